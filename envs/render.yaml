@@ -1,0 +1,26 @@
+# Depth rendering (pyrender; OSMesa or EGL) and fusion (open3d). pyrender itself: pip install --no-deps pyrender==0.1.45. Versions = requirements/constraints.txt.
+channels: [conda-forge, nodefaults]
+dependencies:
+  - python=3.11
+  - pip
+  - pip:
+      - numpy==2.4.6
+      - scipy==1.17.1
+      - pandas==3.1.2
+      - pyarrow==26.0.1
+      - pyyaml==6.0.4
+      - jsonschema==4.26.0
+      - tqdm==4.70.1
+      - trimesh==5.2.5
+      - rtree==1.4.1
+      - matplotlib==3.11.2
+      - pillow==13.0.0
+      - mlflow==3.18.0
+      - snakemake==9.27.1
+      - open3d==0.20.0
+      - PyOpenGL==3.1.10
+      - networkx==3.6.1
+      - pyglet==1.5.31
+      - freetype-py==2.5.1
+      - ImageIO==2.38.2
+      - six==1.17.0

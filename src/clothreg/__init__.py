@@ -1,0 +1,3 @@
+"""clothreg: wrinkle-accurate cloth registration with a diffusion shape prior."""
+
+__version__ = "0.1.0"

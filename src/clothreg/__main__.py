@@ -1,0 +1,5 @@
+import sys
+
+from clothreg.cli import main
+
+sys.exit(main())

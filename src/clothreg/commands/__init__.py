@@ -1,0 +1,1 @@
+"""CLI subcommands, one module per stage; each module defines ``register(subparsers)``."""

@@ -1,0 +1,59 @@
+"""``clothreg ingest`` and ``clothreg normalize``."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from clothreg import tracking
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    ingest = sub.add_parser("ingest", help="convert per-frame meshes into the dataset format",
+                            description="Validate a folder of per-frame meshes (OBJ/PLY, in the "
+                            "template's vertex order) and write a garment folder in the clothreg "
+                            "dataset format. Nothing is written when any input is bad.")
+    ingest.add_argument("--frames", required=True, help="directory of per-frame .obj/.ply meshes")
+    ingest.add_argument("--template", required=True, help="template OBJ with per-corner UVs")
+    ingest.add_argument("--table", help="optional CSV/parquet: source (file name), clip, subject")
+    ingest.add_argument("--units", default="mm", choices=["mm", "cm", "m"],
+                        help="units of the input meshes (default mm)")
+    ingest.add_argument("--garment", help="garment name (default: name of --out)")
+    ingest.add_argument("--out", required=True, help="output garment folder")
+    ingest.set_defaults(func=run_ingest)
+
+    norm = sub.add_parser("normalize", help="Procrustes-normalise a garment folder",
+                          description="Generalised Procrustes analysis (rotation and translation) "
+                          "of every frame to the mean shape; writes the normalised garment folder "
+                          "with per-frame transforms back to world coordinates.")
+    norm.add_argument("--data", required=True, help="garment folder in the dataset format")
+    norm.add_argument("--out", required=True, help="output folder")
+    norm.add_argument("--tol-mm", type=float, default=1e-4, help="convergence threshold (mm)")
+    norm.add_argument("--max-iter", type=int, default=100)
+    norm.add_argument("--garment", help="garment name for tracking")
+    norm.set_defaults(func=run_normalize)
+
+
+def run_ingest(args: argparse.Namespace) -> None:
+    from clothreg.ingest import ingest
+
+    data = ingest(args.frames, args.template, args.out, table=args.table, units=args.units,
+                  garment=args.garment)
+    with tracking.start_run("ingest", data.meta["garment"], params=vars_of(args)) as mlflow:
+        mlflow.log_metrics({"frames": len(data.vertices), "vertices": data.template.n_vertices,
+                            "wedges": data.template.n_wedges})
+
+
+def run_normalize(args: argparse.Namespace) -> None:
+    from clothreg.procrustes import normalize_garment
+
+    result = normalize_garment(args.data, args.out, tol=args.tol_mm, max_iter=args.max_iter)
+    residual = np.linalg.norm(result.aligned - result.mean, axis=-1).mean()
+    with tracking.start_run("normalize", args.garment, params=vars_of(args)) as mlflow:
+        mlflow.log_metrics({"iterations": result.iterations,
+                            "mean_residual_mm": float(residual)})
+
+
+def vars_of(args: argparse.Namespace) -> dict:
+    return {k: v for k, v in vars(args).items() if k != "func"}

@@ -1,0 +1,43 @@
+"""Loading and validating a workflow config outside Snakemake (CLI, tests).
+
+The Snakefile validates with the very same schema, so both paths accept the same files.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from clothreg.errors import ConfigError
+
+SCHEMA = Path(__file__).resolve().parents[2] / "workflow" / "schemas" / "config.schema.yaml"
+
+
+def validate_config(config: dict[str, Any], schema: str | os.PathLike[str] = SCHEMA) -> dict:
+    """Validate in place (defaults filled in); raise :class:`ConfigError` naming the key."""
+    import jsonschema
+    from snakemake.exceptions import WorkflowError
+    from snakemake.utils import validate
+
+    try:
+        validate(config, str(schema))
+    except WorkflowError as exc:
+        cause = exc.__cause__ or (exc.args[0] if exc.args else exc)
+        if isinstance(cause, jsonschema.ValidationError):
+            key = "/".join(str(p) for p in cause.absolute_path) or "<top level>"
+            raise ConfigError(f"invalid config at {key}: {cause.message}") from exc
+        raise ConfigError(f"invalid config: {exc}") from exc
+    return config
+
+
+def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    try:
+        config = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path}: cannot read config ({exc})") from exc
+    if not isinstance(config, dict):
+        raise ConfigError(f"{path}: config must be a mapping")
+    return validate_config(config)

@@ -1,0 +1,127 @@
+"""Ingestion: a folder of per-frame meshes in the template's vertex order -> dataset format.
+
+Every check runs before anything is written, so bad input leaves no output.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import trimesh
+from tqdm import tqdm
+
+from clothreg.dataset import GarmentData, write_garment
+from clothreg.errors import InputError
+from clothreg.io.obj import read_obj
+from clothreg.template import Template
+
+UNIT_SCALE_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+MESH_SUFFIXES = (".obj", ".ply")
+# A garment in millimetres is hundreds of units across; under this it is surely metres.
+MIN_EXTENT_MM = 5.0
+
+
+def _natural_key(path: Path) -> list[object]:
+    return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", path.name)]
+
+
+def list_frame_files(frames_dir: str | os.PathLike[str]) -> list[Path]:
+    frames_dir = Path(frames_dir)
+    if not frames_dir.is_dir():
+        raise InputError(f"{frames_dir}: frames directory does not exist")
+    files = sorted((p for p in frames_dir.iterdir() if p.suffix.lower() in MESH_SUFFIXES),
+                   key=_natural_key)
+    if not files:
+        raise InputError(f"{frames_dir}: no .obj or .ply frame meshes in this directory")
+    return files
+
+
+def read_frame(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Vertex positions (file order) and faces, if the file has any."""
+    if path.suffix.lower() == ".obj":
+        obj = read_obj(path)
+        return obj.vertices, obj.faces if len(obj.faces) else None
+    try:
+        mesh = trimesh.load(path, process=False, maintain_order=True)
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise InputError(f"{path}: cannot read PLY file ({exc})") from exc
+    vertices = np.asarray(getattr(mesh, "vertices", np.empty((0, 3))), dtype=np.float64)
+    faces = getattr(mesh, "faces", None)
+    if len(vertices) == 0:
+        raise InputError(f"{path}: no vertices")
+    return vertices, None if faces is None or len(faces) == 0 else np.asarray(faces)
+
+
+def check_frame(path: Path, vertices: np.ndarray, faces: np.ndarray | None,
+                template: Template) -> None:
+    if len(vertices) != template.n_vertices:
+        raise InputError(f"{path}: {len(vertices)} vertices, but the template has "
+                         f"{template.n_vertices} (frames must be in the template's topology)")
+    if faces is not None and not np.array_equal(faces, template.faces):
+        raise InputError(f"{path}: face list does not match the template's "
+                         f"({len(faces)} faces vs {len(template.faces)})")
+    if not np.isfinite(vertices).all():
+        bad = int((~np.isfinite(vertices)).any(axis=1).sum())
+        raise InputError(f"{path}: {bad} vertices have NaN or inf coordinates")
+
+
+def check_units(extent: float, units: str, where: str) -> None:
+    if extent * UNIT_SCALE_TO_MM[units] < MIN_EXTENT_MM:
+        raise InputError(f"{where}: garment extent is {extent:.3g} {units}, too small for "
+                         "millimetres; the data look like metres: pass --units m")
+
+
+def read_frame_table(table: str | os.PathLike[str] | None, files: list[Path]) -> pd.DataFrame:
+    """Frame rows; clip/subject come from an optional CSV/parquet keyed by file name."""
+    frames = pd.DataFrame({"frame": np.arange(len(files)), "clip": "default",
+                           "subject": "default", "source": [p.name for p in files]})
+    if table is None:
+        return frames
+    table = Path(table)
+    try:
+        info = pd.read_parquet(table) if table.suffix == ".parquet" else pd.read_csv(table)
+    except Exception as exc:
+        raise InputError(f"{table}: cannot read frame table ({exc})") from exc
+    key = "source" if "source" in info.columns else "file"
+    if key not in info.columns:
+        raise InputError(f"{table}: frame table needs a 'source' (or 'file') column")
+    info = info.assign(source=info[key].map(lambda s: Path(str(s)).name)).set_index("source")
+    unknown = sorted(set(frames["source"]) - set(info.index))
+    if unknown:
+        raise InputError(f"{table}: no row for frame file {unknown[0]}")
+    for column in ("clip", "subject", "extrapolation"):
+        if column in info.columns:
+            frames[column] = frames["source"].map(info[column]).to_numpy()
+    return frames
+
+
+def ingest(frames_dir: str | os.PathLike[str], template_path: str | os.PathLike[str],
+           out_dir: str | os.PathLike[str], table: str | os.PathLike[str] | None = None,
+           units: str = "mm", garment: str | None = None) -> GarmentData:
+    """Validate every input, then write the garment folder atomically."""
+    if units not in UNIT_SCALE_TO_MM:
+        raise InputError(f"unknown units {units!r}; use one of {sorted(UNIT_SCALE_TO_MM)}")
+    template = Template.from_obj(template_path)
+    check_units(float(np.ptp(template.vertices, axis=0).max()), units, str(template_path))
+    files = list_frame_files(frames_dir)
+    frame_table = read_frame_table(table, files)
+    scale = UNIT_SCALE_TO_MM[units]
+    vertices = np.empty((len(files), template.n_vertices, 3), dtype=np.float32)
+    for i, path in enumerate(tqdm(files, desc="ingest", unit="frame")):
+        frame_vertices, faces = read_frame(path)
+        check_frame(path, frame_vertices, faces, template)
+        check_units(float(np.ptp(frame_vertices, axis=0).max()), units, str(path))
+        vertices[i] = frame_vertices * scale
+    data = GarmentData(
+        template=template.with_vertices(template.vertices * scale),
+        vertices=vertices,
+        frames=frame_table,
+        meta={"garment": garment or Path(out_dir).name, "source": str(frames_dir),
+              "source_units": units},
+    )
+    write_garment(out_dir, data)
+    return data

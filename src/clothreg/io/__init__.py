@@ -1,0 +1,1 @@
+"""File formats: OBJ with UV wedges, per-frame meshes, point clouds."""

@@ -1,0 +1,106 @@
+"""Generalised Procrustes analysis (rotation + translation, no scale).
+
+Pure array math; :func:`normalize_garment` is the stage that reads and writes files.
+A rigid transform (R, t) maps a point p to ``p @ R.T + t``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from clothreg.dataset import GarmentData, load_garment, write_garment
+
+
+def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Best rotation and translation taking ``source`` onto ``target`` in least squares.
+
+    Batched: ``source`` [..., V, 3] and ``target`` [..., V, 3] (broadcast), returns
+    R [..., 3, 3] and t [..., 3].
+    """
+    source = np.asarray(source, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    mu_s = source.mean(axis=-2, keepdims=True)
+    mu_t = target.mean(axis=-2, keepdims=True)
+    cov = np.swapaxes(source - mu_s, -1, -2) @ (target - mu_t)  # [..., 3, 3]
+    u, _, vt = np.linalg.svd(cov)
+    # Reflection guard: flip the last singular direction where det < 0.
+    d = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
+    flip = np.ones(d.shape + (3,))
+    flip[..., 2] = d
+    rotation = np.swapaxes(vt, -1, -2) @ (flip[..., :, None] * np.swapaxes(u, -1, -2))
+    translation = mu_t[..., 0, :] - np.einsum("...ij,...j->...i", rotation, mu_s[..., 0, :])
+    return rotation, translation
+
+
+def apply_rigid(points: np.ndarray, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """``points @ R.T + t``, batched over leading dimensions."""
+    return np.einsum("...ij,...vj->...vi", rotation, points) + translation[..., None, :]
+
+
+def invert_rigid(rotation: np.ndarray, translation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rot_inv = np.swapaxes(rotation, -1, -2)
+    return rot_inv, -np.einsum("...ij,...j->...i", rot_inv, translation)
+
+
+@dataclass(frozen=True)
+class ProcrustesResult:
+    mean: np.ndarray  # [V, 3] mean shape, in the reference's frame
+    aligned: np.ndarray  # [F, V, 3] frames in the normalised frame
+    rotations: np.ndarray  # [F, 3, 3] normalised -> world
+    translations: np.ndarray  # [F, 3] normalised -> world
+    iterations: int
+
+    def to_world(self, vertices: np.ndarray, frame: int) -> np.ndarray:
+        return apply_rigid(vertices, self.rotations[frame], self.translations[frame])
+
+
+def generalized_procrustes(frames: np.ndarray, reference: np.ndarray | None = None,
+                           tol: float = 1e-6, max_iter: int = 100) -> ProcrustesResult:
+    """Align every frame rigidly to the mean shape, iterating until the mean is stable.
+
+    The mean is defined up to a rigid motion; it is pinned to ``reference`` (default:
+    the first frame) at every iteration, so the normalised frame is the reference's.
+    ``tol`` is the largest change of any mean vertex between iterations (data units).
+    """
+    frames = np.asarray(frames, dtype=np.float64)
+    reference = frames[0] if reference is None else np.asarray(reference, dtype=np.float64)
+    mean = reference
+    for iteration in range(1, max_iter + 1):
+        rot, trans = kabsch(frames, mean[None])
+        new_mean = apply_rigid(frames, rot, trans).mean(axis=0)
+        pin_rot, pin_trans = kabsch(new_mean, reference)
+        new_mean = apply_rigid(new_mean, pin_rot, pin_trans)
+        shift = float(np.abs(new_mean - mean).max())
+        mean = new_mean
+        if shift < tol:
+            break
+    rot, trans = kabsch(frames, mean[None])
+    aligned = apply_rigid(frames, rot, trans)
+    rot_world, trans_world = invert_rigid(rot, trans)
+    return ProcrustesResult(mean, aligned, rot_world, trans_world, iteration)
+
+
+def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+                      tol: float = 1e-4, max_iter: int = 100) -> ProcrustesResult:
+    """Stage: Procrustes-normalise a garment folder; the template becomes the mean shape."""
+    data = load_garment(data_dir)
+    result = generalized_procrustes(data.vertices, reference=data.template.vertices,
+                                    tol=tol, max_iter=max_iter)
+    normalized = GarmentData(
+        template=data.template.with_vertices(result.mean),
+        vertices=result.aligned.astype(np.float32),
+        frames=data.frames,
+        meta={**data.meta, "normalized": True, "procrustes_iterations": result.iterations},
+    )
+    write_garment(out_dir, normalized, extra={"rotations": result.rotations,
+                                              "translations": result.translations})
+    return result
+
+
+def load_transforms(normalized_dir: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame normalised -> world transforms written by :func:`normalize_garment`."""
+    return (np.load(os.path.join(normalized_dir, "rotations.npy")),
+            np.load(os.path.join(normalized_dir, "translations.npy")))

@@ -1,0 +1,106 @@
+"""The one MLflow helper every stage uses to open a run.
+
+Tracking URI: ``mlflow.tracking_uri`` of the config (exported by the Snakefile as
+``MLFLOW_TRACKING_URI``), else the ``MLFLOW_TRACKING_URI`` of the environment, else a
+SQLite store ``results/<run>/mlflow.db``. Every run is tagged with the config name,
+the stage, the garment and the git commit, so runs can be compared (``clothreg compare``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import functools
+import os
+import subprocess
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+RUN_ENV = "CLOTHREG_RUN"
+RESULTS_ENV = "CLOTHREG_RESULTS"
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def run_name() -> str:
+    """The config's run name (``smoke``, ``demo``, ...) exported by the workflow."""
+    return os.environ.get(RUN_ENV, "adhoc")
+
+
+def default_tracking_uri(run: str) -> str:
+    results = Path(os.environ.get(RESULTS_ENV, REPO_ROOT / "results" / run)).resolve()
+    return f"sqlite:///{results / 'mlflow.db'}"
+
+
+def tracking_uri(run: str | None = None) -> str:
+    return os.environ.get("MLFLOW_TRACKING_URI") or default_tracking_uri(run or run_name())
+
+
+@functools.cache
+def git_commit() -> str:
+    try:
+        commit = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"],
+                                capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain",
+                                "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return os.environ.get("CLOTHREG_GIT_COMMIT", "unknown")
+    return commit + ("-dirty" if dirty else "")
+
+
+@contextlib.contextmanager
+def _store_lock(uri: str) -> Iterator[None]:
+    """Serialise first-time creation of a SQLite store: parallel jobs would race the schema."""
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    db = Path(uri.removeprefix("sqlite:///"))
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{db}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _flatten(params: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in params.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            flat.update(_flatten(value, f"{name}."))
+        else:
+            flat[name] = value
+    return flat
+
+
+@contextlib.contextmanager
+def start_run(stage: str, garment: str | None = None, params: Mapping[str, Any] | None = None,
+              run: str | None = None) -> Iterator[Any]:
+    """Open an MLflow run for one stage (and garment); yields the ``mlflow`` module.
+
+    Inside, log with ``mlflow.log_metric``/``log_artifact`` as usual.
+    """
+    import mlflow  # slow import: only for stages that log
+
+    run = run or run_name()
+    uri = tracking_uri(run)
+    with _store_lock(uri):
+        mlflow.set_tracking_uri(uri)
+        experiment = f"clothreg-{run}"
+        if mlflow.get_experiment_by_name(experiment) is None:
+            location = None
+            if uri.startswith("sqlite:///"):
+                location = (Path(uri.removeprefix("sqlite:///")).parent / "mlartifacts").as_uri()
+            mlflow.create_experiment(experiment, artifact_location=location)
+        mlflow.set_experiment(experiment)
+    tags = {"clothreg.config": run, "clothreg.stage": stage,
+            "clothreg.garment": garment or "", "mlflow.source.git.commit": git_commit(),
+            "clothreg.git_commit": git_commit()}
+    name = f"{stage}/{garment}" if garment else stage
+    with mlflow.start_run(run_name=name, tags=tags):
+        if params:
+            mlflow.log_params({k: str(v)[:500] for k, v in _flatten(params).items()})
+        yield mlflow

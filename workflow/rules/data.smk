@@ -1,0 +1,25 @@
+# Stage 1: datasets. Ingestion of a user's registered frames into the dataset format.
+# (The embedded simulated default joins here as its own rule.)
+
+
+rule ingest:
+    input:
+        frames=lambda wc: garment_config(wc)["frames"],
+        template=lambda wc: garment_config(wc)["template"],
+    output:
+        **dataset_files(f"{RESULTS}/data/{{garment}}"),
+    params:
+        table=lambda wc: (
+            f"--table {garment_config(wc)['table']}" if garment_config(wc)["table"] else ""
+        ),
+        units=lambda wc: garment_config(wc)["units"],
+        out=lambda wc: f"{RESULTS}/data/{wc.garment}",
+    wildcard_constraints:
+        garment=wildcard_choice(garments_with_source("ingest")),
+    log:
+        f"{LOGS}/ingest/{{garment}}.log",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "{CLOTHREG} ingest --frames {input.frames} --template {input.template} {params.table} "
+        "--units {params.units} --garment {wildcards.garment} --out {params.out} > {log} 2>&1"

@@ -1,0 +1,27 @@
+# Stage 2: Procrustes normalisation of every frame to the mean shape.
+
+
+rule normalize:
+    input:
+        **dataset_files(f"{RESULTS}/data/{{garment}}"),
+    output:
+        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+        rotations=f"{RESULTS}/normalized/{{garment}}/rotations.npy",
+        translations=f"{RESULTS}/normalized/{{garment}}/translations.npy",
+    params:
+        data=lambda wc: f"{RESULTS}/data/{wc.garment}",
+        out=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        tol=config["normalize"]["tol_mm"],
+        max_iter=config["normalize"]["max_iter"],
+    log:
+        f"{LOGS}/normalize/{{garment}}.log",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "{CLOTHREG} normalize --data {params.data} --out {params.out} --tol-mm {params.tol} "
+        "--max-iter {params.max_iter} --garment {wildcards.garment} > {log} 2>&1"
+
+
+FINAL_TARGETS.extend(
+    expand(f"{RESULTS}/normalized/{{garment}}/meta.json", garment=GARMENTS)
+)

@@ -19,17 +19,17 @@ SCHEMA = Path(__file__).resolve().parents[2] / "workflow" / "schemas" / "config.
 def validate_config(config: dict[str, Any], schema: str | os.PathLike[str] = SCHEMA) -> dict:
     """Validate in place (defaults filled in); raise :class:`ConfigError` naming the key."""
     import jsonschema
-    from snakemake.exceptions import WorkflowError
     from snakemake.utils import validate
 
-    try:
-        validate(config, str(schema))
-    except WorkflowError as exc:
-        cause = exc.__cause__ or (exc.args[0] if exc.args else exc)
-        if isinstance(cause, jsonschema.ValidationError):
-            key = "/".join(str(p) for p in cause.absolute_path) or "<top level>"
-            raise ConfigError(f"invalid config at {key}: {cause.message}") from exc
-        raise ConfigError(f"invalid config: {exc}") from exc
+    # Plain jsonschema first, for a message that names the key; then Snakemake's own
+    # validation, which also fills in the defaults exactly as the workflow does.
+    spec = yaml.safe_load(Path(schema).read_text())
+    error = jsonschema.exceptions.best_match(
+        jsonschema.Draft202012Validator(spec).iter_errors(config))
+    if error is not None:
+        key = "/".join(str(p) for p in error.absolute_path) or "<top level>"
+        raise ConfigError(f"invalid config at {key}: {error.message}")
+    validate(config, str(schema))
     return config
 
 

@@ -1,5 +1,4 @@
 # Shared constants and input functions of every stage.
-import os
 from pathlib import Path
 
 RUN = config["run"]
@@ -11,13 +10,17 @@ SRC = str(Path(workflow.basedir) / "src")
 # Rules call the package through its CLI, from src/, in whatever env runs the job.
 CLOTHREG = "python -m clothreg"
 
-# Every job (local or on SLURM) inherits these: run name and tracking store.
-os.environ["CLOTHREG_RUN"] = RUN
-os.environ["CLOTHREG_RESULTS"] = str(Path(RESULTS).resolve())
+# Every job (local or on SLURM) runs with the package source on PYTHONPATH and knows
+# its run name and tracking store (see clothreg.tracking).
+_exports = {
+    "PYTHONPATH": f"{SRC}:${{{{PYTHONPATH:-}}}}",  # braces doubled for shell formatting
+    "CLOTHREG_RUN": RUN,
+    "CLOTHREG_RESULTS": str(Path(RESULTS).resolve()),
+}
 if config["mlflow"]["tracking_uri"]:
-    os.environ["MLFLOW_TRACKING_URI"] = config["mlflow"]["tracking_uri"]
-os.environ["PYTHONPATH"] = os.pathsep.join(
-    p for p in (SRC, os.environ.get("PYTHONPATH", "")) if p
+    _exports["MLFLOW_TRACKING_URI"] = config["mlflow"]["tracking_uri"]
+shell.prefix(
+    "set -euo pipefail; " + " ".join(f'export {k}="{v}";' for k, v in _exports.items()) + " "
 )
 
 # Files of a garment folder in the dataset format (see README, "Dataset format").

@@ -21,5 +21,5 @@ rule ingest:
     conda:
         "../../envs/core.yaml"
     shell:
-        "{CLOTHREG} ingest --frames {input.frames} --template {input.template} {params.table} "
+        "python -m clothreg ingest --frames {input.frames} --template {input.template} {params.table} "
         "--units {params.units} --garment {wildcards.garment} --out {params.out} > {log} 2>&1"

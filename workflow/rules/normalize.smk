@@ -18,7 +18,7 @@ rule normalize:
     conda:
         "../../envs/core.yaml"
     shell:
-        "{CLOTHREG} normalize --data {params.data} --out {params.out} --tol-mm {params.tol} "
+        "python -m clothreg normalize --data {params.data} --out {params.out} --tol-mm {params.tol} "
         "--max-iter {params.max_iter} --garment {wildcards.garment} > {log} 2>&1"
 
 

@@ -85,9 +85,9 @@ def write_obj(path: str | os.PathLike[str], vertices: np.ndarray, faces: np.ndar
               uvs: np.ndarray | None = None, face_uvs: np.ndarray | None = None) -> None:
     """Write triangles (with per-corner UVs when given) atomically."""
     lines = ["# written by clothreg"]
-    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in np.asarray(vertices, dtype=np.float64)]
+    lines += [f"v {x:.10g} {y:.10g} {z:.10g}" for x, y, z in np.asarray(vertices, dtype=np.float64)]
     if uvs is not None and face_uvs is not None:
-        lines += [f"vt {u:.8f} {v:.8f}" for u, v in np.asarray(uvs, dtype=np.float64)]
+        lines += [f"vt {u:.10g} {v:.10g}" for u, v in np.asarray(uvs, dtype=np.float64)]
         lines += [f"f {a + 1}/{ta + 1} {b + 1}/{tb + 1} {c + 1}/{tc + 1}"
                   for (a, b, c), (ta, tb, tc) in zip(faces, face_uvs, strict=True)]
     else:

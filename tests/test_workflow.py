@@ -1,0 +1,98 @@
+"""The Snakemake workflow: every config parses and lints; a tiny ingest run end to end."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import yaml
+from conftest import deforming_sequence, grid_template
+
+from clothreg.io.obj import write_obj
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEMAKE = [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile")]
+CONFIGS = ["config", "smoke", "full", "paper"]
+
+
+def snakemake(*args: str, cwd: Path = REPO, env: dict | None = None):
+    full_env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}",
+                **(env or {})}
+    return subprocess.run([*SNAKEMAKE, *args], cwd=cwd, capture_output=True, text=True,
+                          env=full_env, timeout=600)
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_dry_run_builds_dag(name):
+    result = snakemake("-n", "-q", "--configfile", f"config/{name}.yaml")
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_lint_is_clean(name):
+    result = snakemake("--lint", "--configfile", f"config/{name}.yaml")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "Congratulations" in result.stdout + result.stderr
+
+
+def test_invalid_config_stops_with_the_key(tmp_path):
+    config = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
+    config["normalize"]["max_itre"] = 3
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(config))
+    result = snakemake("-n", "--configfile", str(tmp_path / "bad.yaml"))
+    assert result.returncode != 0
+    assert "max_itre" in result.stdout + result.stderr
+
+
+@pytest.fixture(scope="module")
+def ingest_run(tmp_path_factory):
+    """ingest -> normalize of a tiny generated sequence, through Snakemake."""
+    work = tmp_path_factory.mktemp("workflow")
+    template = grid_template(10)
+    write_obj(work / "template.obj", template.vertices, template.faces, template.uvs,
+              template.face_wedges)
+    (work / "frames").mkdir()
+    rng = np.random.default_rng(0)
+    for i, verts in enumerate(deforming_sequence(template, n_frames=4)):
+        moved = verts + rng.normal(scale=100.0, size=3)
+        trimesh.Trimesh(moved, template.faces, process=False).export(work / "frames" / f"{i}.ply")
+    config = {"run": "tiny", "garments": {"grid": {
+        "source": "ingest", "frames": str(work / "frames"),
+        "template": str(work / "template.obj")}}}
+    (work / "tiny.yaml").write_text(yaml.safe_dump(config))
+    targets = ["results/tiny/normalized/grid/meta.json"]
+    result = snakemake("--cores", "2", "--configfile", str(work / "tiny.yaml"), "-d", str(work),
+                       *targets, env={"MLFLOW_TRACKING_URI": ""})
+    assert result.returncode == 0, result.stdout + result.stderr
+    return work, template
+
+
+def test_ingest_and_normalize_rules(ingest_run):
+    from clothreg.dataset import load_garment
+    from clothreg.procrustes import apply_rigid, load_transforms
+
+    work, template = ingest_run
+    data = load_garment(work / "results/tiny/data/grid")
+    norm = load_garment(work / "results/tiny/normalized/grid")
+    assert norm.template.n_wedges == template.n_wedges
+    rotations, translations = load_transforms(work / "results/tiny/normalized/grid")
+    back = apply_rigid(np.asarray(norm.vertices, dtype=np.float64), rotations, translations)
+    assert np.abs(back - data.vertices).max() < 1e-2  # float32 storage of ~1e3 mm values
+    np.testing.assert_allclose(norm.vertices.mean(axis=0), norm.template.vertices, atol=1e-2)
+
+
+def test_stages_are_tracked_in_mlflow(ingest_run):
+    import mlflow
+
+    work, _ = ingest_run
+    mlflow.set_tracking_uri(f"sqlite:///{work / 'results/tiny/mlflow.db'}")
+    runs = mlflow.search_runs(experiment_names=["clothreg-tiny"])
+    assert set(runs["tags.clothreg.stage"]) == {"ingest", "normalize"}
+    assert set(runs["tags.clothreg.config"]) == {"tiny"}
+    assert set(runs["tags.clothreg.garment"]) == {"grid"}
+    assert runs["tags.clothreg.git_commit"].str.len().min() >= 7

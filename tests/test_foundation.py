@@ -124,7 +124,7 @@ def test_ingest_template_without_uvs(ingest_case, capsys):
 
 
 def test_ingest_non_triangular_template(ingest_case, capsys):
-    case, template = ingest_case
+    case, _ = ingest_case
     text = (case / "template.obj").read_text() + "f 1/1 2/2 3/3 4/4\n"
     (case / "quad.obj").write_text(text)
     assert_refused(*run_ingest(case, template="quad.obj"), capsys, "quad.obj", "triangles")

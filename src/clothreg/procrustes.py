@@ -28,7 +28,7 @@ def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarr
     u, _, vt = np.linalg.svd(cov)
     # Reflection guard: flip the last singular direction where det < 0.
     d = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
-    flip = np.ones(d.shape + (3,))
+    flip = np.ones((*d.shape, 3))
     flip[..., 2] = d
     rotation = np.swapaxes(vt, -1, -2) @ (flip[..., :, None] * np.swapaxes(u, -1, -2))
     translation = mu_t[..., 0, :] - np.einsum("...ij,...j->...i", rotation, mu_s[..., 0, :])
@@ -67,20 +67,18 @@ def generalized_procrustes(frames: np.ndarray, reference: np.ndarray | None = No
     """
     frames = np.asarray(frames, dtype=np.float64)
     reference = frames[0] if reference is None else np.asarray(reference, dtype=np.float64)
-    mean = reference
-    for iteration in range(1, max_iter + 1):
+    mean, iterations, shift = reference, 0, np.inf
+    while shift >= tol and iterations < max_iter:
         rot, trans = kabsch(frames, mean[None])
         new_mean = apply_rigid(frames, rot, trans).mean(axis=0)
         pin_rot, pin_trans = kabsch(new_mean, reference)
         new_mean = apply_rigid(new_mean, pin_rot, pin_trans)
         shift = float(np.abs(new_mean - mean).max())
-        mean = new_mean
-        if shift < tol:
-            break
+        mean, iterations = new_mean, iterations + 1
     rot, trans = kabsch(frames, mean[None])
     aligned = apply_rigid(frames, rot, trans)
     rot_world, trans_world = invert_rigid(rot, trans)
-    return ProcrustesResult(mean, aligned, rot_world, trans_world, iteration)
+    return ProcrustesResult(mean, aligned, rot_world, trans_world, iterations)
 
 
 def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],

@@ -1,0 +1,535 @@
+"""UV displacement maps: the operators Φ (mesh -> map) and Ψ (map -> mesh).
+
+The prior lives on R×R images of the displacement of a mesh from the mean shape
+(paper, Sec. 3.1). A :class:`UVLayout` is built once per template and resolution:
+
+* **Φ** (``to_map``) rasterises every UV triangle at the pixel centres: a covered pixel
+  holds the barycentric blend of its triangle's three vertex displacements. Pixels
+  within ``dilation`` pixels of a chart get the value at the nearest point of the
+  nearest triangle, so that every wedge's bilinear footprint reads valid pixels. With
+  ``refine_iterations > 0`` the baked values are then corrected (a few Landweber steps,
+  pre-computed into the matrix) so that bilinear reads at the wedges give back the
+  vertex values: the round trip becomes (nearly) exact and the wedges of a seam vertex
+  read the same value. Φ is one sparse matrix [R², V].
+* **Ψ** (``to_vertices``) samples the map bilinearly at every wedge's UV and averages the
+  wedges of each vertex (the paper's rule for seam vertices): a sparse matrix [V, R²].
+* **stitch** = Φ∘Ψ, applied in map space after each denoising step (Sec. 3.2).
+
+Displacements are divided by a per-channel scale (fitted on the training frames,
+stored with the layout) so that maps have roughly unit variance.
+
+Map convention: ``maps[b, c, row, col]``, channel c = x, y, z of the displacement;
+pixel (row, col) has its centre at UV ``u = (col + 0.5) / R``, ``v = 1 - (row + 0.5) / R``
+(row 0 is the top of the image, so saved PNGs are upright). All operators are
+batched, differentiable (custom autograd with the transposed matrix) and work on any
+device and floating dtype; they are cached per (device, dtype).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from clothreg.atomic import atomic_path
+from clothreg.errors import InputError
+from clothreg.template import Template
+
+LAYOUT_VERSION = 1
+
+
+# --------------------------------------------------------------------------- rasterisation
+
+
+def _pixel_coords(uvs: np.ndarray, resolution: int) -> np.ndarray:
+    """UV [.., 2] -> continuous pixel coordinates (x = col, y = row) of the pixel centres."""
+    x = uvs[..., 0] * resolution - 0.5
+    y = (1.0 - uvs[..., 1]) * resolution - 0.5
+    return np.stack([x, y], axis=-1)
+
+
+def _nearest_on_segments(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray,
+                                                                               np.ndarray]:
+    """Squared distance from p to segment ab and the segment parameter t (all [N])."""
+    ab = b - a
+    denom = np.maximum((ab * ab).sum(-1), 1e-30)
+    t = np.clip(((p - a) * ab).sum(-1) / denom, 0.0, 1.0)
+    d = p - (a + t[:, None] * ab)
+    return (d * d).sum(-1), t
+
+
+def rasterize(uv_px: np.ndarray, face_corners: np.ndarray, resolution: int,
+              dilation: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rasterise UV triangles (in pixel coordinates) at the pixel centres.
+
+    Returns, for every pixel within ``dilation`` pixels of a triangle: its flat index
+    [P], the three corner indices of its (nearest) triangle [P, 3], the barycentric
+    weights of the nearest point of that triangle [P, 3] and the distance in pixels [P]
+    (0 where the centre is covered). Written with numpy (not a GL rasteriser) because
+    we need exact barycentrics and the nearest-triangle rule for the border ring.
+    """
+    tri = uv_px[face_corners]  # [F, 3, 2]
+    lo = np.floor(tri.min(axis=1) - dilation).astype(np.int64)
+    hi = np.ceil(tri.max(axis=1) + dilation).astype(np.int64)
+    lo = np.clip(lo, 0, resolution - 1)
+    hi = np.clip(hi, 0, resolution - 1)
+    nx = hi[:, 0] - lo[:, 0] + 1
+    ny = hi[:, 1] - lo[:, 1] + 1
+    counts = nx * ny
+    face = np.repeat(np.arange(len(tri)), counts)
+    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    col = lo[face, 0] + local % nx[face]
+    row = lo[face, 1] + local // nx[face]
+    p = np.stack([col, row], axis=1).astype(np.float64)
+    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
+
+    # Barycentrics (unclamped) of the pixel centre; degenerate triangles never "cover".
+    v0, v1, v2 = b - a, c - a, p - a
+    det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    safe = np.where(np.abs(det) > 1e-14, det, 1.0)
+    wb = (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / safe
+    wc = (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / safe
+    wa = 1.0 - wb - wc
+    bary = np.stack([wa, wb, wc], axis=1)
+    eps = 1e-9
+    inside = (np.abs(det) > 1e-14) & (bary >= -eps).all(axis=1)
+
+    # Outside: the nearest point on the three edges.
+    dists, ts = [], []
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        d2, t = _nearest_on_segments(p, tri[face, i], tri[face, j])
+        dists.append(d2)
+        ts.append(t)
+    dists = np.stack(dists, axis=1)
+    edge = dists.argmin(axis=1)
+    t = np.stack(ts, axis=1)[np.arange(len(p)), edge]
+    near = np.zeros_like(bary)
+    first = np.array([0, 1, 2])[edge]
+    second = np.array([1, 2, 0])[edge]
+    near[np.arange(len(p)), first] = 1.0 - t
+    near[np.arange(len(p)), second] += t
+    dist = np.sqrt(dists[np.arange(len(p)), edge])
+    dist = np.where(inside, 0.0, dist)
+    weights = np.where(inside[:, None], np.clip(bary, 0.0, None), near)
+    weights /= weights.sum(axis=1, keepdims=True)
+
+    keep = dist <= dilation
+    pixel = (row * resolution + col)[keep]
+    face, weights, dist = face[keep], weights[keep], dist[keep]
+    # One triangle per pixel: the nearest (covering) one; ties go to the lower face id.
+    order = np.lexsort((face, dist, pixel))
+    pixel, face, weights, dist = pixel[order], face[order], weights[order], dist[order]
+    first_of_pixel = np.concatenate([[True], pixel[1:] != pixel[:-1]])
+    return (pixel[first_of_pixel], face_corners[face[first_of_pixel]],
+            weights[first_of_pixel], dist[first_of_pixel])
+
+
+def bilinear_footprints(uv_px: np.ndarray, valid: np.ndarray,
+                        resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bilinear sampling matrix rows: (row id, flat pixel, weight) for every point.
+
+    Footprint pixels that are not ``valid`` (off the grid or not baked) are dropped and
+    the remaining weights renormalised, so a point never reads a pixel with no value.
+    """
+    x0 = np.floor(uv_px[:, 0]).astype(np.int64)
+    y0 = np.floor(uv_px[:, 1]).astype(np.int64)
+    fx = uv_px[:, 0] - x0
+    fy = uv_px[:, 1] - y0
+    rows, pixels, weights = [], [], []
+    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        cx, cy = x0 + dx, y0 + dy
+        w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy)
+        inside = (cx >= 0) & (cx < resolution) & (cy >= 0) & (cy < resolution)
+        flat = np.where(inside, cy * resolution + cx, 0)
+        ok = inside & valid[flat]
+        rows.append(np.flatnonzero(ok))
+        pixels.append(flat[ok])
+        weights.append(w[ok])
+    rows = np.concatenate(rows)
+    pixels = np.concatenate(pixels)
+    weights = np.concatenate(weights)
+    total = np.bincount(rows, weights=weights, minlength=len(uv_px))
+    if (total[rows] <= 0).any() or np.bincount(rows, minlength=len(uv_px)).min() == 0:
+        missing = np.flatnonzero(np.bincount(rows, weights=weights, minlength=len(uv_px)) <= 1e-12)
+        raise InputError(f"{len(missing)} UV points read no baked pixel (e.g. point "
+                         f"{missing[0]}); increase uv.dilation")
+    return rows, pixels, weights / total[rows]
+
+
+# --------------------------------------------------------------------------- operators
+
+
+def _build_operators(template: Template, resolution: int, dilation: float,
+                     refine_iterations: int, prune: float
+                     ) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray, np.ndarray]:
+    """Φ [R², V], wedge sampling S [W, R²] (scipy CSR, float64), mask and coverage [R²]."""
+    n_pix = resolution * resolution
+    n_vert = template.n_vertices
+    uv_px = _pixel_coords(template.uvs, resolution)
+    pixel, corners, weights, dist = rasterize(uv_px, template.face_wedges, resolution,
+                                              dilation)
+    vertex_of_corner = template.wedge_vertex[corners]  # [P, 3]
+    bake = sp.coo_matrix((weights.ravel(), (np.repeat(pixel, 3), vertex_of_corner.ravel())),
+                         shape=(n_pix, n_vert)).tocsr()
+    bake.sum_duplicates()
+    mask = np.zeros(n_pix, dtype=bool)
+    mask[pixel] = True
+    coverage = np.zeros(n_pix, dtype=bool)
+    coverage[pixel[dist == 0]] = True
+
+    rows, pix, w = bilinear_footprints(uv_px, mask, resolution)
+    sample = sp.coo_matrix((w, (rows, pix)), shape=(template.n_wedges, n_pix)).tocsr()
+    phi = bake
+    if refine_iterations > 0:
+        phi = _refine_bake(bake, sample, template.wedge_vertex, n_vert, refine_iterations,
+                           prune)
+    return phi, sample, mask, coverage
+
+
+def wedge_average(wedge_vertex: np.ndarray, n_vert: int) -> sp.csr_matrix:
+    """[V, W] matrix averaging the wedges of each vertex (rows of unused vertices are 0)."""
+    counts = np.bincount(wedge_vertex, minlength=n_vert).astype(np.float64)
+    n_wedges = len(wedge_vertex)
+    return sp.coo_matrix((1.0 / counts[wedge_vertex], (wedge_vertex, np.arange(n_wedges))),
+                         shape=(n_vert, n_wedges)).tocsr()
+
+
+def _refine_bake(bake: sp.csr_matrix, sample: sp.csr_matrix, wedge_vertex: np.ndarray,
+                 n_vert: int, iterations: int, prune: float) -> sp.csr_matrix:
+    """Correct the bake so that bilinear reads at the wedges return the vertex values.
+
+    Solves ``S Φ = A`` (S: wedge sampling [W, R²], A: wedge -> vertex [W, V]) by
+    preconditioned Landweber (Cimmino) steps starting from the plain bake:
+    ``Φ <- Φ + Sᵀ D⁻¹ (A - S Φ)`` with D the row sums of S S^T restricted to each wedge's
+    row (weighted by how many wedges share a pixel). Only pixels some wedge reads are
+    changed; where the constraints conflict (more wedges than pixels in a cell at low R)
+    it converges to a least-squares compromise. Entries below ``prune`` are dropped so Φ
+    stays sparse.
+    """
+    n_wedges = sample.shape[0]
+    assign = sp.coo_matrix((np.ones(n_wedges), (np.arange(n_wedges), wedge_vertex)),
+                           shape=(n_wedges, n_vert)).tocsr()
+    # Cimmino step G = Sᵀ diag(1/|s_w|²) scaled by the pixel sharing, which keeps the
+    # iteration a contraction (simultaneous projections averaged per pixel).
+    row_norm = np.asarray(sample.multiply(sample).sum(axis=1)).ravel()
+    share = np.asarray((sample != 0).sum(axis=0)).ravel()
+    share = np.maximum(share, 1)
+    gain = sp.diags(1.0 / share) @ sample.T @ sp.diags(1.0 / np.maximum(row_norm, 1e-12))
+    gain = gain.tocsr()
+    phi = bake.copy()
+    for _ in range(iterations):
+        residual = assign - sample @ phi
+        phi = (phi + gain @ residual).tocsr()
+        if prune > 0:
+            phi.data[np.abs(phi.data) < prune] = 0.0
+            phi.eliminate_zeros()
+    return phi
+
+
+def _to_torch_csr(matrix: sp.csr_matrix, device: torch.device,
+                  dtype: torch.dtype) -> torch.Tensor:
+    matrix = matrix.tocsr()
+    with warnings.catch_warnings():  # "CSR support is in beta": the ops used here are stable
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(
+            torch.from_numpy(matrix.indptr.astype(np.int64)),
+            torch.from_numpy(matrix.indices.astype(np.int64)),
+            torch.from_numpy(matrix.data.astype(np.float64)), size=matrix.shape,
+            check_invariants=False,
+        ).to(device=device, dtype=dtype)
+
+
+class _SparseApply(torch.autograd.Function):
+    """``A @ X`` for a fixed sparse A, with the transposed matrix for the backward pass."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, matrix: torch.Tensor,
+                matrix_t: torch.Tensor) -> torch.Tensor:
+        ctx.matrix_t = matrix_t
+        ctx.matrix = matrix
+        return torch.sparse.mm(matrix, x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        return _SparseApply.apply(grad.contiguous(), ctx.matrix_t, ctx.matrix), None, None
+
+
+# --------------------------------------------------------------------------- the layout
+
+
+@dataclass(eq=False)
+class UVLayout:
+    """Φ, Ψ and the mask of one template at one resolution (see module docstring).
+
+    Build with :meth:`from_template`; fit the normalisation with :meth:`fit_scale`;
+    persist with :meth:`save` / :meth:`load` (safetensors, no pickle).
+    """
+
+    resolution: int
+    phi: sp.csr_matrix  # [R², V] float64: vertex displacements (mm) -> pixel values (mm)
+    sample: sp.csr_matrix  # [W, R²] float64: bilinear read of every wedge
+    wedge_vertex: np.ndarray  # [W] int64, the vertex of each wedge
+    mask_flat: np.ndarray  # [R²] bool, pixels that carry a value (covered or dilated)
+    coverage_flat: np.ndarray  # [R²] bool, pixels whose centre a UV triangle covers
+    mean_shape: np.ndarray  # [V, 3] float64, mm
+    faces: np.ndarray  # [F, 3] int64 (kept so stages can rebuild meshes)
+    scale_mm: np.ndarray = field(default_factory=lambda: np.ones(3))  # [3] per channel
+    settings: dict = field(default_factory=dict)
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_template(cls, template: Template | str | os.PathLike[str], resolution: int,
+                      dilation: float = 2.0, refine_iterations: int = 0,
+                      prune: float = 1e-6) -> UVLayout:
+        """Build the layout of a template (its positions are the mean shape).
+
+        ``template``: a :class:`Template` or the path of a template OBJ with per-corner
+        UVs. ``dilation``: how many pixels beyond the charts are filled (>= 1.5 so every
+        bilinear footprint is valid). ``refine_iterations``: Landweber steps that make
+        the bilinear reads at the wedges exact (0 = the plain barycentric bake).
+        """
+        if not isinstance(template, Template):
+            template = Template.from_obj(template)
+        if resolution < 4:
+            raise InputError(f"uv resolution must be >= 4, got {resolution}")
+        if (template.uvs < 0).any() or (template.uvs > 1).any():
+            raise InputError("template UVs must lie in [0, 1]")
+        phi, sample, mask, coverage = _build_operators(template, resolution, dilation,
+                                                       refine_iterations, prune)
+        settings = {"dilation": float(dilation), "refine_iterations": int(refine_iterations),
+                    "prune": float(prune)}
+        return cls(resolution=resolution, phi=phi, sample=sample,
+                   wedge_vertex=np.asarray(template.wedge_vertex, np.int64), mask_flat=mask,
+                   coverage_flat=coverage, mean_shape=np.asarray(template.vertices, float),
+                   faces=np.asarray(template.faces, np.int64), settings=settings)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_vertices(self) -> int:
+        return self.phi.shape[1]
+
+    @property
+    def n_wedges(self) -> int:
+        return self.sample.shape[0]
+
+    @cached_property
+    def psi(self) -> sp.csr_matrix:
+        """[V, R²] float64: the wedge reads averaged per vertex (Ψ without scale/mean)."""
+        return (wedge_average(self.wedge_vertex, self.n_vertices) @ self.sample).tocsr()
+
+    @property
+    def mask(self) -> torch.Tensor:
+        """[R, R] bool on the layout's device: pixels that carry a value (charts + ring)."""
+        return self._tensor("mask", self.mask_flat.reshape(self.resolution, self.resolution))
+
+    @property
+    def coverage(self) -> torch.Tensor:
+        """[R, R] bool: pixels whose centre lies inside a UV triangle (no dilation)."""
+        return self._tensor("coverage",
+                            self.coverage_flat.reshape(self.resolution, self.resolution))
+
+    @property
+    def scale(self) -> torch.Tensor:
+        """[3] float32 per-channel scale (mm): map value = displacement / scale."""
+        return self._tensor("scale", self.scale_mm.astype(np.float32))
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """[V, 3] float32 mean shape (mm) on the layout's device."""
+        return self._tensor("mean", self.mean_shape.astype(np.float32))
+
+    def _tensor(self, name: str, array: np.ndarray) -> torch.Tensor:
+        key = (name, self.device)
+        if key not in self._cache:
+            self._cache[key] = torch.from_numpy(np.ascontiguousarray(array)).to(self.device)
+        return self._cache[key]
+
+    def _operator(self, name: str, device: torch.device,
+                  dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (name, device, dtype)
+        if key not in self._cache:
+            matrix = {"phi": self.phi, "psi": self.psi, "sample": self.sample}[name]
+            self._cache[key] = (_to_torch_csr(matrix, device, dtype),
+                                _to_torch_csr(matrix.T.tocsr(), device, dtype))
+        return self._cache[key]
+
+    def to(self, device: str | torch.device) -> UVLayout:
+        """The same layout with its tensors on ``device`` (operators built lazily there)."""
+        return UVLayout(self.resolution, self.phi, self.sample, self.wedge_vertex,
+                        self.mask_flat,
+                        self.coverage_flat, self.mean_shape, self.faces, self.scale_mm.copy(),
+                        dict(self.settings), torch.device(device))
+
+    # ------------------------------------------------------------------ raw operators
+    def apply_phi(self, displacement: torch.Tensor) -> torch.Tensor:
+        """Raw Φ: displacements [B, V, C] -> maps [B, C, R, R] (same units, no scaling)."""
+        batch, n_vert, channels = displacement.shape
+        self._check_vertices(n_vert)
+        phi, phi_t = self._operator("phi", displacement.device, displacement.dtype)
+        x = displacement.permute(1, 0, 2).reshape(n_vert, batch * channels)
+        out = _SparseApply.apply(x.contiguous(), phi, phi_t)  # [R², B*C]
+        r = self.resolution
+        return out.reshape(r, r, batch, channels).permute(2, 3, 0, 1)
+
+    def apply_psi(self, maps: torch.Tensor) -> torch.Tensor:
+        """Raw Ψ: maps [B, C, R, R] -> per-vertex values [B, V, C] (no scaling, no mean)."""
+        batch, channels, r, r2 = maps.shape
+        if r != self.resolution or r2 != self.resolution:
+            raise ValueError(f"maps are {r}x{r2}, layout is {self.resolution}")
+        psi, psi_t = self._operator("psi", maps.device, maps.dtype)
+        x = maps.permute(2, 3, 0, 1).reshape(r * r, batch * channels)
+        out = _SparseApply.apply(x.contiguous(), psi, psi_t)  # [V, B*C]
+        return out.reshape(self.n_vertices, batch, channels).permute(1, 0, 2)
+
+    def read_wedges(self, maps: torch.Tensor) -> torch.Tensor:
+        """Bilinear reads at every wedge: maps [B, C, R, R] -> [B, W, C] (raw, no scaling).
+
+        Ψ is the per-vertex average of these; after :meth:`stitch` the wedges of a seam
+        vertex read (nearly) the same value.
+        """
+        batch, channels, r, _ = maps.shape
+        sample, sample_t = self._operator("sample", maps.device, maps.dtype)
+        x = maps.permute(2, 3, 0, 1).reshape(r * r, batch * channels)
+        out = _SparseApply.apply(x.contiguous(), sample, sample_t)
+        return out.reshape(self.n_wedges, batch, channels).permute(1, 0, 2)
+
+    def _check_vertices(self, n_vert: int) -> None:
+        if n_vert != self.n_vertices:
+            raise ValueError(f"expected {self.n_vertices} vertices, got {n_vert}")
+
+    # ------------------------------------------------------------------ public API
+    def to_map(self, vertices: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Φ of the displacement from the mean shape, normalised by :attr:`scale`.
+
+        ``vertices``: [B, V, 3] or [V, 3] positions in mm (normalised frame), tensor or
+        array (arrays become float32 on the layout's device). Returns maps [B, 3, R, R]
+        (a batch of one for [V, 3] input) in units of the per-channel scale; pixels
+        outside :attr:`mask` are 0.
+        """
+        vertices = self._as_tensor(vertices)
+        if vertices.ndim == 2:
+            vertices = vertices[None]
+        mean = self.mean.to(vertices.dtype)
+        scale = self.scale.to(vertices.dtype)
+        return self.apply_phi((vertices - mean) / scale)
+
+    def to_vertices(self, maps: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Ψ: maps [B, 3, R, R] (normalised) -> vertex positions [B, V, 3] in mm.
+
+        Reads each wedge bilinearly, averages the wedges of a vertex, multiplies by the
+        scale and adds the mean shape.
+        """
+        maps = self._as_tensor(maps)
+        if maps.ndim == 3:
+            maps = maps[None]
+        scale = self.scale.to(maps.dtype)
+        return self.apply_psi(maps) * scale + self.mean.to(maps.dtype)
+
+    def stitch(self, maps: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Seam stitching Φ∘Ψ in map space: [B, 3, R, R] -> [B, 3, R, R] (normalised).
+
+        Averages the seam wedges of each vertex and re-bakes, so that both sides of a
+        seam carry the same values (the sampler applies it after every step).
+        """
+        maps = self._as_tensor(maps)
+        if maps.ndim == 3:
+            maps = maps[None]
+        return self.apply_phi(self.apply_psi(maps))
+
+    def _as_tensor(self, value: torch.Tensor | np.ndarray) -> torch.Tensor:
+        if isinstance(value, torch.Tensor):
+            return value
+        return torch.as_tensor(np.asarray(value, dtype=np.float32), device=self.device)
+
+    # ------------------------------------------------------------------ normalisation
+    def fit_scale(self, vertices: np.ndarray, floor_mm: float = 1e-3) -> np.ndarray:
+        """Set the per-channel scale to the RMS displacement of ``vertices`` [F, V, 3].
+
+        RMS about zero (not the std) so that map value 0 stays the mean shape. Returns
+        the scale (mm, [3]).
+        """
+        vertices = np.asarray(vertices, dtype=np.float64)
+        if vertices.ndim != 3 or vertices.shape[1:] != self.mean_shape.shape:
+            raise InputError(f"fit_scale: vertices have shape {vertices.shape}, expected "
+                             f"[frames, {self.n_vertices}, 3]")
+        if len(vertices) == 0:
+            raise InputError("fit_scale: no training frames")
+        sq = np.zeros(3)
+        for frame in vertices:  # frame by frame: vertices may be a memory map
+            sq += ((frame - self.mean_shape) ** 2).sum(axis=0)
+        rms = np.sqrt(sq / (len(vertices) * self.n_vertices))
+        self.scale_mm = np.maximum(rms, floor_mm)
+        self._cache = {k: v for k, v in self._cache.items() if k[0] != "scale"}
+        return self.scale_mm
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the layout (operators, mask, mean shape, scale) to ``.safetensors``/``.npz``."""
+        path = Path(path)
+        arrays = {
+            "phi_indptr": self.phi.indptr.astype(np.int64),
+            "phi_indices": self.phi.indices.astype(np.int64),
+            "phi_data": self.phi.data.astype(np.float64),
+            "sample_indptr": self.sample.indptr.astype(np.int64),
+            "sample_indices": self.sample.indices.astype(np.int64),
+            "sample_data": self.sample.data.astype(np.float64),
+            "wedge_vertex": self.wedge_vertex.astype(np.int64),
+            "mask": self.mask_flat.astype(np.uint8),
+            "coverage": self.coverage_flat.astype(np.uint8),
+            "mean_shape": self.mean_shape.astype(np.float64),
+            "faces": self.faces.astype(np.int64),
+            "scale_mm": self.scale_mm.astype(np.float64),
+        }
+        meta = {"version": LAYOUT_VERSION, "resolution": self.resolution,
+                "n_vertices": self.n_vertices, "settings": self.settings}
+        with atomic_path(path) as tmp:
+            if path.suffix == ".safetensors":
+                from safetensors.numpy import save_file
+
+                save_file(arrays, str(tmp), metadata={"clothreg_uv": json.dumps(meta)})
+            elif path.suffix == ".npz":
+                with open(tmp, "wb") as fh:
+                    np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays)
+            else:
+                raise InputError(f"{path}: layout must be .safetensors or .npz")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> UVLayout:
+        """Read a layout written by :meth:`save`."""
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(f"{path}: no such UV layout file")
+        try:
+            if path.suffix == ".safetensors":
+                from safetensors import safe_open
+                from safetensors.numpy import load_file
+
+                arrays = load_file(str(path))
+                with safe_open(str(path), framework="numpy") as fh:
+                    meta = json.loads(fh.metadata()["clothreg_uv"])
+            else:
+                with np.load(path, allow_pickle=False) as npz:
+                    arrays = {k: npz[k] for k in npz.files}
+                meta = json.loads(str(arrays.pop("meta")))
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"{path}: not a clothreg UV layout ({exc})") from exc
+        r, n_vert = int(meta["resolution"]), int(meta["n_vertices"])
+        phi = sp.csr_matrix((arrays["phi_data"], arrays["phi_indices"], arrays["phi_indptr"]),
+                            shape=(r * r, n_vert))
+        wedge_vertex = arrays["wedge_vertex"].astype(np.int64)
+        sample = sp.csr_matrix((arrays["sample_data"], arrays["sample_indices"],
+                                arrays["sample_indptr"]), shape=(len(wedge_vertex), r * r))
+        return cls(resolution=r, phi=phi, sample=sample, wedge_vertex=wedge_vertex,
+                   mask_flat=arrays["mask"].astype(bool),
+                   coverage_flat=arrays["coverage"].astype(bool),
+                   mean_shape=arrays["mean_shape"], faces=arrays["faces"],
+                   scale_mm=arrays["scale_mm"], settings=dict(meta.get("settings", {})))

@@ -1,0 +1,125 @@
+"""Guidance terms d(V̂, ·) of the paper's Eq. 7, and the schedule that picks them by step.
+
+Each term maps predicted vertices [B, V, 3] (mm, normalised frame) to one distance per
+frame [B]; targets are given per frame. Terms compose by :class:`WeightedSum`; a new
+source of targets (another coarse registration, markers, ...) is just another term
+instance: the sampler does not change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+import torch.nn.functional as F
+
+
+class GuidanceTerm(Protocol):
+    def distance(self, vertices: torch.Tensor) -> torch.Tensor:
+        """[B, V, 3] predicted vertices -> [B] distance (differentiable)."""
+        ...
+
+
+def huber(x: torch.Tensor, delta: float) -> torch.Tensor:
+    """The Huber function ϱ (quadratic below ``delta``, linear above), elementwise."""
+    return F.huber_loss(x, torch.zeros_like(x), reduction="none", delta=delta)
+
+
+def _safe_norm(x: torch.Tensor) -> torch.Tensor:
+    # sqrt(|x|² + ε²): the plain norm has no gradient at 0, where guidance starts to agree.
+    return torch.sqrt((x * x).sum(-1) + 1e-12)
+
+
+@dataclass
+class VertexTargets:
+    """Σ_i ϱ(‖ṽ_i − v̂_i‖) over target positions of (some) template vertices.
+
+    ``targets`` [B, K, 3]; ``indices`` [K] the template vertices they belong to (None =
+    all vertices, as for a dense coarse registration such as SyNoRiM).
+    """
+
+    targets: torch.Tensor
+    delta: float = 10.0
+    indices: torch.Tensor | None = None
+
+    def distance(self, vertices: torch.Tensor) -> torch.Tensor:
+        if self.indices is not None:
+            vertices = vertices[:, self.indices]
+        targets = self.targets.to(vertices)
+        return huber(_safe_norm(targets - vertices), self.delta).sum(-1)
+
+
+def coarse_targets(targets: torch.Tensor, delta: float = 10.0) -> VertexTargets:
+    """Dense per-vertex targets from a coarse registration (SyNoRiM by default)."""
+    return VertexTargets(targets=targets, delta=delta)
+
+
+def sparse_keypoints(positions: torch.Tensor, indices: torch.Tensor,
+                     delta: float = 10.0) -> VertexTargets:
+    """N_k tracked vertices (the paper's application experiment, Table 4)."""
+    return VertexTargets(targets=positions, delta=delta, indices=indices)
+
+
+def nearest_vertices(points: torch.Tensor, vertices: torch.Tensor,
+                     chunk: int = 4096) -> torch.Tensor:
+    """Index of the nearest vertex of each point: [B, P, 3], [B, V, 3] -> [B, P]."""
+    with torch.no_grad():
+        parts = [torch.cdist(points[:, i:i + chunk], vertices).argmin(-1)
+                 for i in range(0, points.shape[1], chunk)]
+    return torch.cat(parts, dim=1)
+
+
+@dataclass
+class PointToPlane:
+    """Σ_i ϱ((y_i − N(V̂, y_i))ᵀ n_{y_i}) over the scan points (N = nearest vertex).
+
+    ``points``/``normals`` [B, P, 3]. The nearest-vertex assignment is recomputed at
+    every call and is not differentiated (as in ICP); the gradient flows through the
+    positions of the chosen vertices.
+    """
+
+    points: torch.Tensor
+    normals: torch.Tensor
+    delta: float = 2.0
+
+    def distance(self, vertices: torch.Tensor) -> torch.Tensor:
+        points = self.points.to(vertices)
+        normals = self.normals.to(vertices)
+        nearest = nearest_vertices(points, vertices)
+        matched = torch.gather(vertices, 1, nearest[..., None].expand(-1, -1, 3))
+        offsets = ((points - matched) * normals).sum(-1)
+        return huber(offsets, self.delta).sum(-1)
+
+
+@dataclass
+class WeightedSum:
+    """Σ_k w_k d_k: several measurements at once (e.g. keypoints and point-to-plane)."""
+
+    terms: list[GuidanceTerm]
+    weights: list[float]
+
+    def distance(self, vertices: torch.Tensor) -> torch.Tensor:
+        return sum(w * term.distance(vertices) for term, w in zip(self.terms, self.weights,
+                                                                     strict=True))
+
+
+@dataclass
+class MultiStageSchedule:
+    """The paper's schedule: ``early`` for steps k > τ, ``late`` for k ≤ τ, ``final`` for the
+    repeated last step. Steps are counted down S, S−1, ..., 1 over the DDIM trajectory.
+
+    τ = S gives point-to-plane guidance only (no coarse stage); τ = 0 coarse only.
+    """
+
+    early: GuidanceTerm
+    late: GuidanceTerm
+    tau: int
+    final: GuidanceTerm | None = None
+
+    def term_at(self, step: int) -> GuidanceTerm:
+        return self.early if step > self.tau else self.late
+
+    @property
+    def final_term(self) -> GuidanceTerm:
+        return self.final if self.final is not None else self.late

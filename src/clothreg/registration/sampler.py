@@ -1,0 +1,93 @@
+"""Guided DDIM (η = 0) with seam stitching: the paper's manifold guidance (Sec. 3.3).
+
+At each step:  ε̂ = ε_θ(x_t, t);  x̂0 = (x_t − √(1−ᾱ_t) ε̂)/√ᾱ_t  (Eq. 6);
+V̂ = Ψ(x̂0) + mean;  d = term(V̂);  x_{t−1} = DDIM(x_t, ε̂, x̂0) − ρ ∇_{x_t} d,
+the gradient taken through the U-Net, then x_{t−1} ← Φ(Ψ(x_{t−1})). After the last step,
+the final denoising step is repeated with the schedule's final term.
+
+The step is normalised per frame as in DPS (Chung et al. 2023): ρ ∇d / √d, so that ρ
+does not depend on the number of targets or on their units.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import torch
+from tqdm import tqdm
+
+from clothreg.prior.schedule import ddim_step, predict_x0
+from clothreg.registration.guidance import GuidanceTerm, MultiStageSchedule
+
+
+class Layout(Protocol):
+    def to_vertices(self, maps: torch.Tensor) -> torch.Tensor: ...
+    def stitch(self, maps: torch.Tensor) -> torch.Tensor: ...
+
+
+class Prior(Protocol):
+    layout: Layout
+
+    def timesteps(self, sample_steps: int | None = None) -> list[int]: ...
+    def alpha_bar(self, t: int) -> torch.Tensor: ...
+    def eps(self, x_t: torch.Tensor, t: int) -> torch.Tensor: ...
+
+
+@dataclass(frozen=True)
+class GuidanceSettings:
+    sample_steps: int = 50
+    rho: float = 1.0
+    final_repeats: int = 5
+    normalize_step: bool = True
+
+
+@dataclass
+class StepResult:
+    x_prev: torch.Tensor  # stitched x_{t-1}
+    x0: torch.Tensor  # x̂0 at this step (before guidance)
+    distance: torch.Tensor  # [B] d(Ψ(x̂0))
+
+
+def guided_step(prior: Prior, x_t: torch.Tensor, t: int, t_prev: int, term: GuidanceTerm,
+                rho: float, normalize: bool = True) -> StepResult:
+    """One guided DDIM step (η = 0) from ``t`` to ``t_prev`` (−1 = the clean signal)."""
+    x_t = x_t.detach().requires_grad_(True)
+    alpha_t = prior.alpha_bar(t).to(x_t)
+    alpha_prev = prior.alpha_bar(t_prev).to(x_t)
+    eps = prior.eps(x_t, t)
+    x0 = predict_x0(x_t, eps, alpha_t)
+    distance = term.distance(prior.layout.to_vertices(x0))
+    (grad,) = torch.autograd.grad(distance.sum(), x_t)
+    with torch.no_grad():
+        scale = rho / torch.sqrt(distance.clamp_min(1e-12)) if normalize else \
+            torch.full_like(distance, rho)
+        x_prev = ddim_step(x_t, eps, alpha_t, alpha_prev, x0=x0)
+        x_prev = x_prev - scale.view(-1, *([1] * (x_t.dim() - 1))) * grad
+        x_prev = prior.layout.stitch(x_prev)
+    return StepResult(x_prev.detach(), x0.detach(), distance.detach())
+
+
+def guided_sample(prior: Prior, schedule: MultiStageSchedule, x_T: torch.Tensor,
+                  settings: GuidanceSettings,
+                  callback: Callable[[int, StepResult], Any] | None = None,
+                  progress: bool = False) -> torch.Tensor:
+    """Register by guided reverse diffusion from the noise ``x_T`` [B, C, R, R]; returns x0."""
+    timesteps = prior.timesteps(settings.sample_steps)
+    x = prior.layout.stitch(x_T)
+    steps = len(timesteps)
+    iterator = enumerate(timesteps)
+    if progress:
+        iterator = tqdm(iterator, total=steps, desc="guided DDIM", unit="step", leave=False)
+    for i, t in iterator:
+        t_prev = timesteps[i + 1] if i + 1 < steps else -1
+        result = guided_step(prior, x, t, t_prev, schedule.term_at(steps - i), settings.rho,
+                             settings.normalize_step)
+        x = result.x_prev
+        if callback is not None:
+            callback(steps - i, result)
+    for _ in range(settings.final_repeats):
+        x = guided_step(prior, x, timesteps[-1], -1, schedule.final_term, settings.rho,
+                        settings.normalize_step).x_prev
+    return x

@@ -1,0 +1,160 @@
+"""Guided DDIM: guidance terms, the multi-stage schedule, and that guidance steers."""
+
+from __future__ import annotations
+
+import torch
+
+from clothreg.prior.schedule import alpha_bar_at, alphas_cumprod, ddim_timesteps, predict_x0
+from clothreg.registration.guidance import (
+    MultiStageSchedule,
+    PointToPlane,
+    VertexTargets,
+    WeightedSum,
+    coarse_targets,
+    huber,
+    sparse_keypoints,
+)
+from clothreg.registration.sampler import GuidanceSettings, guided_sample, guided_step
+
+torch.manual_seed(0)
+
+
+class IdentityLayout:
+    """Maps [B, 3, V, 1] hold the vertex displacement directly (scale mm per unit)."""
+
+    def __init__(self, mean: torch.Tensor, scale: float = 10.0) -> None:
+        self.mean, self.scale = mean, scale
+
+    def to_vertices(self, maps: torch.Tensor) -> torch.Tensor:
+        return maps[..., 0].transpose(1, 2) * self.scale + self.mean
+
+    def stitch(self, maps: torch.Tensor) -> torch.Tensor:
+        return maps
+
+
+class GaussianPrior:
+    """Data x0 ~ N(mu, s² I): its optimal noise prediction is known in closed form."""
+
+    def __init__(self, mu: torch.Tensor, s: float, layout: IdentityLayout,
+                 network: torch.nn.Module | None = None) -> None:
+        self.mu, self.s, self.layout, self.network = mu, s, layout, network
+        self.alphas = alphas_cumprod()
+
+    def timesteps(self, sample_steps=None):
+        return ddim_timesteps(1000, sample_steps or 50)
+
+    def alpha_bar(self, t):
+        return alpha_bar_at(self.alphas, t)
+
+    def eps(self, x_t, t):
+        a = self.alpha_bar(t)
+        eps = torch.sqrt(1 - a) * (x_t - torch.sqrt(a) * self.mu) / (a * self.s**2 + 1 - a)
+        if self.network is not None:  # a network on top, to check gradients flow through it
+            eps = eps + 0.1 * self.network(x_t)
+        return eps
+
+
+def make_case(n_vertices: int = 40, batch: int = 2):
+    mean = torch.randn(n_vertices, 3) * 100.0
+    layout = IdentityLayout(mean)
+    mu = torch.zeros(1, 3, n_vertices, 1)
+    truth = torch.randn(batch, 3, n_vertices, 1)  # plausible shapes under the prior
+    return layout, mu, truth, layout.to_vertices(truth)
+
+
+def test_huber_is_quadratic_then_linear():
+    x = torch.tensor([0.5, 3.0, -3.0])
+    assert torch.allclose(huber(x, 1.0), torch.tensor([0.125, 2.5, 2.5]))
+
+
+def test_vertex_targets_and_keypoints():
+    verts = torch.randn(2, 10, 3)
+    assert torch.allclose(coarse_targets(verts).distance(verts), torch.zeros(2), atol=1e-5)
+    moved = verts.clone()
+    moved[:, 3] += torch.tensor([30.0, 40.0, 0.0])  # 50 mm off, Huber delta 10
+    assert torch.allclose(coarse_targets(moved, delta=10.0).distance(verts),
+                          torch.full((2,), 10.0 * (50.0 - 5.0)), atol=1e-3)
+    keypoints = sparse_keypoints(moved[:, [0, 1]], torch.tensor([0, 1]))
+    assert torch.allclose(keypoints.distance(verts), torch.zeros(2), atol=1e-5)
+
+
+def test_point_to_plane_ignores_sliding_but_not_offsets():
+    verts = torch.zeros(1, 4, 3)
+    verts[0, :, 0] = torch.tensor([0.0, 10.0, 20.0, 30.0])
+    normals = torch.tensor([[[0.0, 0.0, 1.0]]]).expand(1, 4, 3)
+    slid = PointToPlane(verts + torch.tensor([2.0, 0.0, 0.0]), normals, delta=5.0)
+    assert torch.allclose(slid.distance(verts), torch.zeros(1))
+    lifted = PointToPlane(verts + torch.tensor([0.0, 0.0, 1.0]), normals, delta=5.0)
+    assert torch.allclose(lifted.distance(verts), torch.full((1,), 4 * 0.5))
+
+
+def test_weighted_sum_composes_terms():
+    verts = torch.randn(1, 5, 3)
+    far = coarse_targets(verts + 1.0)
+    total = WeightedSum([far, far], [1.0, 2.0]).distance(verts)
+    assert torch.allclose(total, 3.0 * far.distance(verts))
+
+
+def test_schedule_switches_at_tau():
+    early, late = object(), object()
+    schedule = MultiStageSchedule(early=early, late=late, tau=20)
+    picked = [schedule.term_at(k) for k in range(50, 0, -1)]
+    assert picked.count(early) == 30 and picked.count(late) == 20
+    assert picked[0] is early and picked[-1] is late and schedule.final_term is late
+    assert all(MultiStageSchedule(early, late, tau=50).term_at(k) is late for k in range(1, 51))
+
+
+def test_one_guided_step_lowers_d_through_a_network():
+    layout, mu, truth, target_verts = make_case()
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 1), torch.nn.Tanh(), torch.nn.Conv2d(8, 3, 1))
+    prior = GaussianPrior(mu, 1.0, layout, network=net)
+    term = coarse_targets(target_verts)
+    t = 500
+    x_t = torch.randn_like(truth)
+    a = prior.alpha_bar(t)
+
+    def d_of(x):
+        with torch.no_grad():
+            return term.distance(layout.to_vertices(predict_x0(x, prior.eps(x, t), a)))
+
+    before = d_of(x_t)
+    step = guided_step(prior, x_t, t, 480, term, rho=1e-3, normalize=False)
+    assert torch.allclose(step.distance, before, rtol=1e-4)
+    # Moving x_t along the guidance direction lowers d for every frame in the batch.
+    x_t.requires_grad_(True)
+    d = term.distance(layout.to_vertices(predict_x0(x_t, prior.eps(x_t, t), a)))
+    (grad,) = torch.autograd.grad(d.sum(), x_t)
+    assert (d_of(x_t.detach() - 1e-4 * grad) < before).all()
+
+
+def test_guided_sampling_reaches_the_targets():
+    layout, mu, truth, target_verts = make_case()
+    prior = GaussianPrior(mu, 1.0, layout)
+    noise = torch.randn_like(truth)
+    settings = GuidanceSettings(sample_steps=50, rho=0.3, final_repeats=5)
+    free = guided_sample(prior, MultiStageSchedule(coarse_targets(target_verts),
+                                                   coarse_targets(target_verts), tau=0),
+                         noise, GuidanceSettings(sample_steps=50, rho=0.0, final_repeats=0))
+    guided = guided_sample(prior, MultiStageSchedule(coarse_targets(target_verts),
+                                                     coarse_targets(target_verts), tau=20),
+                           noise, settings)
+    err_free = (layout.to_vertices(free) - target_verts).norm(dim=-1).mean()
+    err_guided = (layout.to_vertices(guided) - target_verts).norm(dim=-1).mean()
+    assert err_guided < 0.2 * err_free
+
+
+def test_callback_sees_every_step_and_the_stage():
+    layout, mu, truth, target_verts = make_case(batch=1)
+    prior = GaussianPrior(mu, 1.0, layout)
+    seen = []
+    schedule = MultiStageSchedule(coarse_targets(target_verts),
+                                  PointToPlane(target_verts, torch.zeros_like(target_verts)),
+                                  tau=4)
+    guided_sample(prior, schedule, torch.randn_like(truth),
+                  GuidanceSettings(sample_steps=10, rho=0.1, final_repeats=0),
+                  callback=lambda k, r: seen.append(k))
+    assert seen == list(range(10, 0, -1))
+
+
+def test_vertex_targets_type():
+    assert isinstance(coarse_targets(torch.zeros(1, 2, 3)), VertexTargets)

@@ -1,0 +1,176 @@
+"""The denoising network (diffusers' ``UNet2DModel``) and a trained prior as an object.
+
+:class:`DiffusionPrior` is what the samplers use: ``.eps(x_t, t)`` (the noise estimate,
+whatever the network was trained to predict), ``.x0(x_t, t)``, ``.layout`` (the UV
+layout: Φ, Ψ, stitching), ``.timesteps(S)`` and ``.alpha_bar(t)``.
+
+The network only ever sees ``x_t * mask``: pixels outside the UV charts carry no
+signal (Φ leaves them 0), so masking its input keeps training and sampling consistent
+whatever the sampler leaves there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from clothreg.atomic import save_json
+from clothreg.errors import InputError
+from clothreg.prior.schedule import (
+    alpha_bar_at,
+    alphas_cumprod,
+    ddim_timesteps,
+    predict_eps,
+    predict_x0,
+)
+from clothreg.prior.settings import PriorSettings
+
+MODEL_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+LAYOUT_FILE = "layout.safetensors"
+FORMAT_VERSION = 1
+
+
+def unet_kwargs(settings: PriorSettings, resolution: int) -> dict[str, Any]:
+    """Keyword arguments of ``UNet2DModel`` for the settings (also stored in config.json)."""
+    levels = len(settings.block_out_channels)
+    factor = 2 ** (levels - 1)
+    if resolution % factor:
+        raise InputError(f"UV resolution {resolution} is not divisible by {factor} "
+                         f"({levels} U-Net levels)")
+    attn = set(settings.attention_levels)
+    down = [("AttnDownBlock2D" if i in attn else "DownBlock2D") for i in range(levels)]
+    up = [("AttnUpBlock2D" if i in attn else "UpBlock2D") for i in reversed(range(levels))]
+    return {
+        "sample_size": resolution,
+        "in_channels": 3,
+        "out_channels": 3,
+        "block_out_channels": list(settings.block_out_channels),
+        "layers_per_block": settings.layers_per_block,
+        "down_block_types": down,
+        "up_block_types": up,
+        "add_attention": settings.mid_attention,
+        "attention_head_dim": settings.attention_head_dim,
+        "norm_num_groups": settings.norm_num_groups,
+        "dropout": settings.dropout,
+    }
+
+
+def build_unet(settings: PriorSettings, resolution: int):
+    """A freshly initialised ``UNet2DModel`` (initialise under ``torch.manual_seed``)."""
+    from diffusers import UNet2DModel
+
+    return UNet2DModel(**unet_kwargs(settings, resolution))
+
+
+def count_parameters(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+class DiffusionPrior:
+    """A trained (or training) diffusion prior over the UV maps of one garment."""
+
+    def __init__(self, unet: torch.nn.Module, layout: Any, settings: PriorSettings,
+                 device: str | torch.device = "cpu") -> None:
+        self.device = torch.device(device)
+        self.unet = unet.to(self.device)
+        self.layout = layout.to(self.device)
+        self.settings = settings
+        self.alphas = alphas_cumprod(settings.train_timesteps, settings.beta_start,
+                                     settings.beta_end).to(self.device)
+        self._mask = self.layout.mask.to(torch.float32)
+
+    @property
+    def resolution(self) -> int:
+        return int(self.layout.resolution)
+
+    @property
+    def mask(self) -> torch.Tensor:
+        """[R, R] float 0/1 mask of the pixels that carry a value."""
+        return self._mask
+
+    def timesteps(self, sample_steps: int | None = None) -> list[int]:
+        return ddim_timesteps(self.settings.train_timesteps,
+                              sample_steps or self.settings.sample_steps)
+
+    def alpha_bar(self, t: int) -> torch.Tensor:
+        return alpha_bar_at(self.alphas, int(t))
+
+    def network(self, x_t: torch.Tensor, t: int | torch.Tensor) -> torch.Tensor:
+        """The raw network output (ε or x0, see ``settings.prediction``)."""
+        if not torch.is_tensor(t):
+            t = torch.full((x_t.shape[0],), int(t), device=x_t.device, dtype=torch.long)
+        return self.unet(x_t * self._mask.to(x_t.dtype), t).sample
+
+    def eps(self, x_t: torch.Tensor, t: int) -> torch.Tensor:
+        """ε_θ(x_t, t); differentiable in ``x_t`` (guided sampling needs the gradient)."""
+        out = self.network(x_t, t)
+        if self.settings.prediction == "epsilon":
+            return out
+        return predict_eps(x_t, out, self.alpha_bar(t).to(x_t.dtype))
+
+    def x0(self, x_t: torch.Tensor, t: int) -> torch.Tensor:
+        """x̂0(x_t, t) (paper Eq. 6 for ε prediction; the output itself for x0 prediction)."""
+        out = self.network(x_t, t)
+        if self.settings.prediction == "sample":
+            return out
+        return predict_x0(x_t, out, self.alpha_bar(t).to(x_t.dtype))
+
+    def eval(self) -> DiffusionPrior:
+        self.unet.eval()
+        return self
+
+    def requires_grad_(self, flag: bool) -> DiffusionPrior:
+        self.unet.requires_grad_(flag)
+        return self
+
+
+def write_prior_config(folder: Path, settings: PriorSettings, resolution: int,
+                       extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    config = {"format_version": FORMAT_VERSION, "resolution": resolution,
+              "settings": settings.to_dict(), "unet": unet_kwargs(settings, resolution),
+              "model_file": MODEL_FILE, "layout_file": LAYOUT_FILE, **(extra or {})}
+    save_json(folder / CONFIG_FILE, config)
+    return config
+
+
+def load_prior(folder: str | os.PathLike[str], device: str | torch.device = "cpu",
+               layout: Any | None = None) -> DiffusionPrior:
+    """Load a prior folder written by ``train-prior`` (EMA weights, config, layout)."""
+    from safetensors.torch import load_file
+
+    from clothreg.uv import UVLayout
+
+    folder = Path(folder)
+    for name in (CONFIG_FILE, MODEL_FILE):
+        if not (folder / name).is_file():
+            raise InputError(f"{folder}: missing {name} (not a trained prior folder)")
+    try:
+        config = json.loads((folder / CONFIG_FILE).read_text())
+        settings = PriorSettings.from_dict(config["settings"])
+    except (ValueError, KeyError) as exc:
+        raise InputError(f"{folder / CONFIG_FILE}: unreadable prior config ({exc})") from exc
+    if layout is None:
+        layout = UVLayout.load(folder / config.get("layout_file", LAYOUT_FILE))
+    if int(layout.resolution) != int(config["resolution"]):
+        raise InputError(f"{folder}: layout is {layout.resolution}px, prior was trained at "
+                         f"{config['resolution']}px")
+    unet = build_unet(settings, int(config["resolution"]))
+    state = load_file(str(folder / config.get("model_file", MODEL_FILE)))
+    missing, unexpected = unet.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise InputError(f"{folder}: weights do not match the config (missing {missing[:3]}, "
+                         f"unexpected {unexpected[:3]})")
+    return DiffusionPrior(unet, layout, settings, device).eval()
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"device {name!r} requested but CUDA is not available")
+    return torch.device(name)

@@ -1,0 +1,112 @@
+"""Render grids of meshes for inspection (pyrender, offscreen; OSMesa on CPU)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from clothreg.atomic import atomic_path
+
+
+def view_frame(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centre, view direction, up) for a garment: look along its thinnest principal
+    axis, with the up vector the remaining principal axis closest to world +y, else +z.
+
+    Principal axes rather than a fixed world axis because the garments come from
+    different sources (simulation, ingestion) with different axis conventions.
+    """
+    centre = vertices.mean(axis=0)
+    _, _, axes = np.linalg.svd(vertices - centre, full_matrices=False)
+    view = axes[2]
+    if view[2] < 0 and abs(view[2]) >= abs(view[1]):
+        view = -view
+    others = axes[:2]
+    world_up = np.array([0.0, 1.0, 0.0])
+    if np.abs(others @ world_up).max() < 0.5:
+        world_up = np.array([0.0, 0.0, 1.0])
+    up = others[np.argmax(np.abs(others @ world_up))]
+    up = up if up @ world_up >= 0 else -up
+    return centre, view, up
+
+
+def _look_at(eye: np.ndarray, centre: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Camera-to-world pose (OpenGL convention: the camera looks down its -z)."""
+    back = eye - centre
+    back /= np.linalg.norm(back)
+    right = np.cross(up, back)
+    right /= np.linalg.norm(right)
+    true_up = np.cross(back, right)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, true_up, back, eye
+    return pose
+
+
+def render_meshes(meshes: np.ndarray, faces: np.ndarray, size: int = 256,
+                  reference: np.ndarray | None = None) -> list[np.ndarray]:
+    """One RGB image [size, size, 3] uint8 per mesh [V, 3], all from the same camera
+    (framed on ``reference``, default the first mesh)."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    import pyrender
+    import trimesh
+
+    reference = np.asarray(meshes[0] if reference is None else reference, dtype=np.float64)
+    centre, view, up = view_frame(reference)
+    radius = np.linalg.norm(reference - centre, axis=1).max()
+    yfov = np.pi / 5
+    eye = centre + view * radius / np.tan(yfov / 2) * 1.1
+    pose = _look_at(eye, centre, up)
+    renderer = pyrender.OffscreenRenderer(size, size)
+    material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[0.75, 0.78, 0.85, 1.0],
+                                                  metallicFactor=0.0, roughnessFactor=0.8,
+                                                  doubleSided=True)
+    images = []
+    try:
+        for vertices in meshes:
+            mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), faces, process=False)
+            scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[0.25] * 3)
+            scene.add(pyrender.Mesh.from_trimesh(mesh, material=material, smooth=True))
+            scene.add(pyrender.PerspectiveCamera(yfov=yfov, znear=radius * 0.05,
+                                                 zfar=radius * 10), pose=pose)
+            scene.add(pyrender.DirectionalLight(intensity=3.0), pose=pose)
+            color, _ = renderer.render(scene)
+            images.append(np.asarray(color[..., :3], dtype=np.uint8))
+    finally:
+        renderer.delete()
+    return images
+
+
+def save_grid(path: str | os.PathLike[str], images: list[np.ndarray],
+              titles: list[str] | None = None, cols: int = 4,
+              suptitle: str | None = None) -> None:
+    """Tile images into one PNG (matplotlib, titled)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = max(1, min(cols, len(images)))
+    rows = int(np.ceil(len(images) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.8 * rows), squeeze=False)
+    for i, ax in enumerate(axes.ravel()):
+        ax.axis("off")
+        if i < len(images):
+            ax.imshow(images[i])
+            if titles:
+                ax.set_title(titles[i], fontsize=8)
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+
+
+def render_grid(path: str | os.PathLike[str], meshes: np.ndarray, faces: np.ndarray,
+                titles: list[str] | None = None, cols: int = 4, size: int = 256,
+                reference: np.ndarray | None = None, suptitle: str | None = None) -> None:
+    """Render ``meshes`` [N, V, 3] and write them as one titled PNG grid."""
+    images = render_meshes(meshes, faces, size=size, reference=reference)
+    save_grid(path, images, titles=titles, cols=cols, suptitle=suptitle)

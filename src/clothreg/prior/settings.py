@@ -1,0 +1,108 @@
+"""Settings of the diffusion prior: the ``prior`` block of the workflow config.
+
+The defaults here are the schema's defaults (workflow/schemas/config.schema.yaml);
+``PriorSettings.from_dict`` refuses unknown keys so that a typo never trains silently
+with a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from clothreg.errors import ConfigError
+
+PREDICTIONS = ("epsilon", "sample")
+
+
+@dataclass(frozen=True)
+class PriorSettings:
+    # U-Net (diffusers UNet2DModel)
+    block_out_channels: tuple[int, ...] = (16, 32, 64, 64)
+    layers_per_block: int = 1
+    attention_levels: tuple[int, ...] = ()
+    mid_attention: bool = False
+    attention_head_dim: int = 8
+    norm_num_groups: int = 8
+    dropout: float = 0.0
+    # diffusion
+    prediction: str = "epsilon"
+    train_timesteps: int = 1000
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+    # optimisation
+    steps: int = 2000
+    batch_size: int = 16
+    lr: float = 1e-3
+    lr_warmup: int = 100
+    lr_min_ratio: float = 0.1
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    amp: bool = True
+    checkpoint_every: int = 200
+    log_every: int = 10
+    threads: int = 1
+    device: str = "auto"
+    # sampling and its report
+    sample_steps: int = 50
+    eta: float = 0.0
+    stitch: bool = True
+    grid_samples: int = 8
+    quality_samples: int = 16
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any] | None) -> PriorSettings:
+        values = dict(values or {})
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ConfigError(f"prior: unknown setting(s) {unknown}")
+        for key in ("block_out_channels", "attention_levels"):
+            if key in values:
+                values[key] = tuple(int(v) for v in values[key])
+        settings = cls(**values)
+        settings.check()
+        return settings
+
+    def check(self) -> None:
+        if self.prediction not in PREDICTIONS:
+            raise ConfigError(f"prior.prediction must be one of {PREDICTIONS}, "
+                              f"got {self.prediction!r}")
+        if not self.block_out_channels:
+            raise ConfigError("prior.block_out_channels must not be empty")
+        bad = [c for c in self.block_out_channels if c % self.norm_num_groups]
+        if bad:
+            raise ConfigError(f"prior.block_out_channels {bad} are not divisible by "
+                              f"norm_num_groups={self.norm_num_groups}")
+        levels = len(self.block_out_channels)
+        if any(not 0 <= i < levels for i in self.attention_levels):
+            raise ConfigError(f"prior.attention_levels must index 0..{levels - 1}")
+        if not 1 <= self.sample_steps <= self.train_timesteps:
+            raise ConfigError("prior.sample_steps must be in [1, train_timesteps]")
+        if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
+            raise ConfigError("prior.steps, batch_size and checkpoint_every must be >= 1")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ConfigError("prior.ema_decay must be in [0, 1)")
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for key in ("block_out_channels", "attention_levels"):
+            out[key] = list(out[key])
+        return out
+
+    def fingerprint(self, *extra: Any) -> str:
+        """A hash of everything that changes the training trajectory (for resume checks).
+
+        Bookkeeping that does not change the trajectory (checkpoint/log cadence, sampling,
+        threads, device) is left out, so a resumed job may change them.
+        """
+        keep = {k: v for k, v in self.to_dict().items()
+                if k not in {"checkpoint_every", "log_every", "threads", "device",
+                             "sample_steps", "eta", "stitch", "grid_samples",
+                             "quality_samples"}}
+        text = json.dumps([keep, *extra], sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]

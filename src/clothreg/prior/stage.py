@@ -1,0 +1,313 @@
+"""Stage functions of the prior (file I/O and tracking around the pure pieces).
+
+``train_prior_stage``   maps.npy + layout -> models/<garment>/prior/ (EMA weights,
+                        config.json, layout, checkpoints/, losses, loss.png, samples.png)
+``sample_stage``        a prior folder -> sampled meshes (PLY) + a render grid
+``quality_stage``       a prior folder -> quality.parquet / quality.json / quality.png
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from clothreg import tracking
+from clothreg.atomic import atomic_path, save_json, save_parquet
+from clothreg.errors import InputError
+from clothreg.prior.model import (
+    LAYOUT_FILE,
+    MODEL_FILE,
+    count_parameters,
+    load_prior,
+    resolve_device,
+    write_prior_config,
+)
+from clothreg.prior.settings import PriorSettings
+
+CHECKPOINT = "checkpoints/last.pt"
+
+
+def load_maps(path: str | os.PathLike[str], resolution: int) -> np.ndarray:
+    """The normalised training maps [N, 3, R, R] of ``bake_uv`` (checked, memory-mapped)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such maps file")
+    try:
+        maps = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: unreadable maps ({exc})") from exc
+    if maps.ndim != 4 or maps.shape[1:] != (3, resolution, resolution):
+        raise InputError(f"{path}: maps have shape {maps.shape}, expected "
+                         f"[N, 3, {resolution}, {resolution}] (the layout's resolution)")
+    if len(maps) == 0:
+        raise InputError(f"{path}: no training maps")
+    if not np.isfinite(maps).all():
+        raise InputError(f"{path}: maps contain NaN or inf")
+    return maps
+
+
+def load_layout(path: str | os.PathLike[str]):
+    from clothreg.uv import UVLayout
+
+    return UVLayout.load(path)
+
+
+def _set_threads(threads: int | None) -> None:
+    if threads:
+        torch.set_num_threads(int(threads))
+
+
+def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.PathLike[str],
+                      out_dir: str | os.PathLike[str], settings: PriorSettings, seed: int = 0,
+                      garment: str | None = None, device: str | None = None,
+                      threads: int | None = None) -> dict[str, Any]:
+    """Train (resuming from ``out_dir/checkpoints``) and write the prior folder."""
+    from safetensors.torch import save_file
+
+    from clothreg.prior.train import train
+
+    _set_threads(threads or settings.threads)
+    out = Path(out_dir)
+    layout = load_layout(layout_path)
+    maps = load_maps(maps_path, layout.resolution)
+    dev = resolve_device(device or settings.device)
+    params = {**settings.to_dict(), "seed": seed, "train_maps": len(maps),
+              "resolution": layout.resolution, "device": str(dev),
+              "threads": torch.get_num_threads()}
+    window: list[float] = []
+    with tracking.start_run("train_prior", garment, params=params) as mlflow:
+        start = time.perf_counter()
+
+        def log_step(step: int, loss: float) -> None:
+            window.append(loss)
+            if step % settings.log_every == 0 or step == settings.steps:
+                mlflow.log_metrics({"loss": float(np.mean(window))}, step=step)
+                window.clear()
+
+        result = train(maps, layout.mask.cpu(), settings, seed, checkpoint=out / CHECKPOINT,
+                       device=dev, on_step=log_step)
+        seconds = time.perf_counter() - start
+        trained = result.step - (result.resumed_from or 0)
+        unet = result.ema_unet(settings, layout.resolution)
+        weights = {k: v.detach().cpu().contiguous() for k, v in unet.state_dict().items()}
+        with atomic_path(out / MODEL_FILE) as tmp:
+            save_file(weights, str(tmp), metadata={"clothreg": "prior EMA weights"})
+        layout.save(out / LAYOUT_FILE)
+        final_loss = float(np.mean(result.losses[-max(1, settings.log_every):]))
+        summary = {"steps": result.step, "resumed_from": result.resumed_from,
+                   "final_loss": final_loss, "parameters": count_parameters(unet),
+                   "train_maps": len(maps), "seconds": seconds,
+                   "steps_per_second": trained / seconds if trained else None,
+                   "seed": seed, "garment": garment}
+        save_parquet(out / "losses.parquet",
+                     pd.DataFrame({"step": np.arange(1, len(result.losses) + 1),
+                                   "loss": result.losses}))
+        plot_losses(out / "loss.png", result.losses, settings.log_every)
+
+        write_prior_config(out, settings, layout.resolution, extra={"training": summary})
+        prior = load_prior(out, dev, layout=layout)
+        grid_seconds = write_sample_grid(prior, out / "samples.png", settings.grid_samples,
+                                         seed, title=f"{garment or ''} prior samples "
+                                         f"(DDIM {settings.sample_steps}, stitched)")
+        summary["seconds_per_sample"] = grid_seconds / max(settings.grid_samples, 1)
+        write_prior_config(out, settings, layout.resolution, extra={"training": summary})
+        mlflow.log_metrics({k: float(v) for k, v in summary.items()
+                            if isinstance(v, int | float) and not isinstance(v, bool)})
+        for name in (MODEL_FILE, "config.json", "samples.png", "loss.png"):
+            mlflow.log_artifact(str(out / name))
+    print(f"prior: {result.step} steps, final loss {final_loss:.4f}, "
+          f"{summary['parameters']} parameters", file=sys.stderr)
+    return summary
+
+
+def plot_losses(path: Path, losses: list[float], window: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    losses_a = np.asarray(losses, dtype=np.float64)
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot(np.arange(1, len(losses_a) + 1), losses_a, lw=0.5, alpha=0.4, label="step")
+    if len(losses_a) >= window > 1:
+        smooth = np.convolve(losses_a, np.ones(window) / window, mode="valid")
+        ax.plot(np.arange(window, len(losses_a) + 1), smooth, lw=1.2, label=f"mean of {window}")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("masked MSE")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+
+
+def sample_meshes(prior: Any, n: int, seed: int, stitch: bool = True,
+                  steps: int | None = None, eta: float | None = None) -> tuple[np.ndarray,
+                                                                               np.ndarray]:
+    """(maps [n, 3, R, R], vertices [n, V, 3] mm) of ``n`` unconditional samples."""
+    from clothreg.prior.sample import ddim_sample
+
+    maps = ddim_sample(prior, n, seed=seed, steps=steps, eta=eta, stitch=stitch)
+    with torch.no_grad():
+        vertices = prior.layout.to_vertices(maps)
+    return maps.cpu().numpy(), vertices.cpu().numpy()
+
+
+def write_sample_grid(prior: Any, path: Path, n: int, seed: int, title: str = "") -> float:
+    """Sample ``n`` meshes and render them; returns the sampling seconds."""
+    from clothreg.prior.render import render_grid
+
+    start = time.perf_counter()
+    _, vertices = sample_meshes(prior, n, seed)
+    seconds = time.perf_counter() - start
+    render_grid(path, vertices, prior.layout.faces, titles=[f"sample {i}" for i in range(n)],
+                reference=prior.layout.mean_shape, suptitle=title)
+    return seconds
+
+
+def sample_stage(prior_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str], n: int = 8,
+                 seed: int = 0, steps: int | None = None, eta: float | None = None,
+                 stitch: bool = True, device: str | None = None,
+                 threads: int | None = None) -> list[Path]:
+    """``clothreg sample``: write ``sample_<i>.ply`` meshes and ``grid.png``."""
+    import trimesh
+
+    from clothreg.prior.render import render_grid
+
+    _set_threads(threads)
+    if n < 1:
+        raise InputError(f"-n must be >= 1, got {n}")
+    prior = load_prior(prior_dir, resolve_device(device or "auto"))
+    _, vertices = sample_meshes(prior, n, seed, stitch=stitch, steps=steps, eta=eta)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, verts in enumerate(vertices):
+        path = out / f"sample_{i:03d}.ply"
+        mesh = trimesh.Trimesh(verts.astype(np.float64), prior.layout.faces, process=False)
+        with atomic_path(path) as tmp:
+            mesh.export(tmp, file_type="ply")
+        paths.append(path)
+    render_grid(out / "grid.png", vertices, prior.layout.faces,
+                titles=[f"sample {i}" for i in range(n)], reference=prior.layout.mean_shape,
+                suptitle=f"{n} samples, DDIM {steps or prior.settings.sample_steps} steps, "
+                f"{'stitched' if stitch else 'no stitching'}")
+    return paths
+
+
+def _decoded_chunks(layout: Any, maps: np.ndarray, chunk: int = 64):
+    for start in range(0, len(maps), chunk):
+        batch = np.array(maps[start:start + chunk], dtype=np.float32)
+        batch = torch.from_numpy(batch).to(layout.device)
+        with torch.no_grad():
+            yield layout.to_vertices(batch).cpu().numpy()
+
+
+def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLike[str],
+                  template_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+                  n: int = 16, seed: int = 0, garment: str | None = None,
+                  device: str | None = None, threads: int | None = None) -> dict[str, Any]:
+    """Prior-quality report of ``n`` samples with and without seam stitching.
+
+    ``template_path``: the garment's template OBJ (UV wedges for the seam gap; its
+    positions are the reference edge lengths). Nearest-frame distances are to the
+    training maps decoded with Ψ (the training set as the prior sees it).
+    """
+    from clothreg.prior.quality import (
+        edge_length_distortion,
+        nearest_frame_distance,
+        seam_gaps,
+        unique_edges,
+        wedge_sampler,
+    )
+    from clothreg.prior.render import render_grid
+    from clothreg.template import Template
+
+    _set_threads(threads)
+    prior = load_prior(prior_dir, resolve_device(device or "auto"))
+    layout = prior.layout
+    template = Template.from_obj(template_path)
+    if template.n_vertices != layout.n_vertices:
+        raise InputError(f"{template_path}: {template.n_vertices} vertices, the prior's "
+                         f"layout has {layout.n_vertices}")
+    maps = load_maps(maps_path, layout.resolution)
+    edges = unique_edges(np.asarray(layout.faces))
+    sampler = wedge_sampler(template, layout.resolution, layout.mask_flat)
+    scale = np.asarray(layout.scale_mm)
+
+    rows = []
+    timings = {}
+    decoded: dict[bool, np.ndarray] = {}
+    for stitch in (True, False):
+        start = time.perf_counter()
+        sample_maps, vertices = sample_meshes(prior, n, seed, stitch=stitch)
+        timings[stitch] = (time.perf_counter() - start) / n
+        decoded[stitch] = vertices
+        distortion = edge_length_distortion(vertices, template.vertices, edges)
+        gaps = seam_gaps(sample_maps, sampler, template, scale)
+        nearest, index = nearest_frame_distance(vertices, _decoded_chunks(layout, maps))
+        for i in range(n):
+            rows.append({"sample": i, "stitched": stitch,
+                         "nearest_train_mm": nearest[i], "nearest_train_index": int(index[i]),
+                         "edge_distortion_median": float(np.median(distortion[i])),
+                         "edge_distortion_mean": float(distortion[i].mean()),
+                         "edge_distortion_p95": float(np.percentile(distortion[i], 95)),
+                         "seam_gap_mean_mm": float(gaps[i].mean()),
+                         "seam_gap_max_mm": float(gaps[i].max())})
+    table = pd.DataFrame(rows)
+
+    # The training frames through the same measures: the floor a perfect prior reaches.
+    reference_index = np.linspace(0, len(maps) - 1, min(len(maps), 32)).round().astype(int)
+    reference_maps = np.asarray(maps[np.unique(reference_index)], dtype=np.float32)
+    train_vertices = next(_decoded_chunks(layout, reference_maps, chunk=len(reference_maps)))
+    train_distortion = edge_length_distortion(train_vertices, template.vertices, edges)
+    train_gaps = seam_gaps(reference_maps, sampler, template, scale)
+
+    def median_of(stitched: bool, column: str) -> float:
+        return float(table.loc[table.stitched == stitched, column].median())
+
+    summary = {
+        "garment": garment, "samples": n, "seed": seed,
+        "sample_steps": prior.settings.sample_steps, "eta": prior.settings.eta,
+        "nearest_train_mm_median": median_of(True, "nearest_train_mm"),
+        "edge_distortion_median": median_of(True, "edge_distortion_median"),
+        "edge_distortion_median_unstitched": median_of(False, "edge_distortion_median"),
+        "seam_gap_mean_mm": median_of(True, "seam_gap_mean_mm"),
+        "seam_gap_mean_mm_unstitched": median_of(False, "seam_gap_mean_mm"),
+        "seam_gap_max_mm": median_of(True, "seam_gap_max_mm"),
+        "seam_gap_max_mm_unstitched": median_of(False, "seam_gap_max_mm"),
+        "train_edge_distortion_median": float(np.median(np.median(train_distortion, axis=1))),
+        "train_seam_gap_mean_mm": float(train_gaps.mean()),
+        "seconds_per_sample": timings[True],
+        "seam_vertices": len(template.seam_vertices),
+    }
+    out = Path(out_dir)
+    save_parquet(out / "quality.parquet", table)
+    save_json(out / "quality.json", summary)
+    stitched = table[table.stitched]
+    shown = min(n, 8)
+    both = np.concatenate([decoded[True][:shown], decoded[False][:shown]])
+    titles = ([f"stitched {i}: gap {g:.2f} mm" for i, g in
+               enumerate(stitched.seam_gap_mean_mm[:shown])] +
+              [f"unstitched {i}: gap {g:.2f} mm" for i, g in
+               enumerate(table[~table.stitched].seam_gap_mean_mm[:shown])])
+    render_grid(out / "quality.png", both, layout.faces, titles=titles, cols=min(shown, 8),
+                reference=layout.mean_shape,
+                suptitle=f"{garment or ''}: median edge distortion "
+                f"{summary['edge_distortion_median']:.1%}, nearest training frame "
+                f"{summary['nearest_train_mm_median']:.1f} mm")
+    with tracking.start_run("prior_quality", garment, params={"samples": n, "seed": seed,
+                                                              "prior": str(prior_dir)}) as mlflow:
+        mlflow.log_metrics({k: float(v) for k, v in summary.items()
+                            if isinstance(v, int | float) and not isinstance(v, bool)})
+        mlflow.log_artifact(str(out / "quality.png"))
+        mlflow.log_artifact(str(out / "quality.parquet"))
+    return summary

@@ -1,0 +1,209 @@
+"""Training of the diffusion prior: masked ε- (or x0-) prediction loss, AdamW, EMA.
+
+Resumable: every ``checkpoint_every`` steps the whole state (weights, EMA, optimiser,
+the random generator, the loss history) is written atomically to one checkpoint that
+loads with ``torch.load(weights_only=True)``; a job killed at any point and started
+again continues from its last checkpoint and follows the same trajectory as an
+uninterrupted run (same seed, same thread count, CPU).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from clothreg.atomic import atomic_path
+from clothreg.errors import InputError
+from clothreg.prior.model import build_unet
+from clothreg.prior.schedule import make_noise_scheduler
+from clothreg.prior.settings import PriorSettings
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class TrainResult:
+    unet: torch.nn.Module  # the raw (non-EMA) network
+    ema: object  # diffusers EMAModel
+    step: int
+    losses: list[float] = field(default_factory=list)
+    resumed_from: int | None = None
+
+    def ema_unet(self, settings: PriorSettings, resolution: int) -> torch.nn.Module:
+        """A copy of the network holding the EMA weights (what is saved and sampled)."""
+        unet = build_unet(settings, resolution).to(next(self.unet.parameters()).device)
+        unet.load_state_dict(self.unet.state_dict())
+        self.ema.copy_to(unet.parameters())
+        return unet.eval()
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the valid UV pixels only (mask [R, R] of 0/1)."""
+    weight = mask.to(pred.dtype).expand_as(pred)
+    return ((pred - target) ** 2 * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def learning_rate(step: int, settings: PriorSettings) -> float:
+    """Linear warm-up, then cosine decay to ``lr_min_ratio * lr`` at the last step."""
+    if step < settings.lr_warmup:
+        return settings.lr * (step + 1) / settings.lr_warmup
+    span = max(settings.steps - settings.lr_warmup, 1)
+    progress = min((step - settings.lr_warmup) / span, 1.0)
+    floor = settings.lr_min_ratio
+    return settings.lr * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def data_fingerprint(maps: np.ndarray) -> list:
+    """Shape and a cheap checksum of the training maps (a resume needs the same data)."""
+    return [list(maps.shape), float(np.asarray(maps, dtype=np.float64).sum())]
+
+
+def _amp_dtype(settings: PriorSettings, device: torch.device) -> torch.dtype | None:
+    """Mixed precision on CUDA only (bf16 where supported, else fp16 with a scaler)."""
+    if not settings.amp or device.type != "cuda":
+        return None
+    return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+
+
+def save_checkpoint(path: Path, fingerprint: str, step: int, unet: torch.nn.Module,
+                    ema: object, optimizer: torch.optim.Optimizer, scaler: object,
+                    generator: torch.Generator, losses: list[float]) -> None:
+    state = {
+        "version": CHECKPOINT_VERSION,
+        "fingerprint": fingerprint,
+        "step": step,
+        "model": unet.state_dict(),
+        "ema": ema.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scaler": scaler.state_dict(),
+        "generator": generator.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        "losses": torch.tensor(losses, dtype=torch.float64),
+    }
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: Path, device: torch.device) -> dict:
+    """A checkpoint's state; ``weights_only=True``: tensors and plain containers only."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # any unreadable file is reported the same way
+        raise InputError(f"{path}: unreadable prior checkpoint ({exc})") from exc
+
+
+def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: int,
+          checkpoint: str | os.PathLike[str] | None = None, device: str | torch.device = "cpu",
+          on_step: Callable[[int, float], None] | None = None,
+          progress: bool = True) -> TrainResult:
+    """Train (or resume training) the denoiser on normalised UV maps [N, 3, R, R].
+
+    ``mask`` [R, R]: the valid pixels (the loss ignores the others). ``checkpoint``: a
+    file path; when it exists with a matching fingerprint (settings, seed, data) the
+    run resumes from it, otherwise it starts from step 0. ``on_step(step, loss)`` is
+    called after every step (step counted from 1).
+    """
+    from diffusers.training_utils import EMAModel
+
+    device = torch.device(device)
+    maps = np.asarray(maps)
+    if maps.ndim != 4 or maps.shape[1] != 3 or maps.shape[2:] != tuple(mask.shape):
+        raise InputError(f"training maps have shape {maps.shape}, expected "
+                         f"[N, 3, {mask.shape[0]}, {mask.shape[1]}]")
+    if len(maps) == 0:
+        raise InputError("no training maps")
+    fingerprint = settings.fingerprint(seed, data_fingerprint(maps))
+    resolution = maps.shape[-1]
+
+    torch.manual_seed(seed)
+    unet = build_unet(settings, resolution).to(device)
+    optimizer = torch.optim.AdamW(unet.parameters(), lr=settings.lr,
+                                  weight_decay=settings.weight_decay)
+    ema = EMAModel(unet.parameters(), decay=settings.ema_decay)
+    amp_dtype = _amp_dtype(settings, device)
+    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
+    generator = torch.Generator().manual_seed(seed)
+    losses: list[float] = []
+    start = 0
+    resumed_from = None
+
+    checkpoint = Path(checkpoint) if checkpoint else None
+    if checkpoint is not None and checkpoint.is_file():
+        state = load_checkpoint(checkpoint, device)
+        if state.get("fingerprint") == fingerprint:
+            unet.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            ema.load_state_dict(state["ema"])
+            ema.to(device)
+            scaler.load_state_dict(state["scaler"])
+            generator.set_state(state["generator"].cpu())
+            torch.set_rng_state(state["torch_rng"].cpu())
+            losses = state["losses"].tolist()
+            start = resumed_from = int(state["step"])
+            print(f"resuming prior training from step {start} ({checkpoint})", file=sys.stderr)
+        else:
+            print(f"{checkpoint}: settings or data changed; training from step 0",
+                  file=sys.stderr)
+
+    data = torch.from_numpy(np.array(maps, dtype=np.float32)).to(device)
+    mask_t = mask.to(device=device, dtype=torch.float32)
+    scheduler = make_noise_scheduler(settings.train_timesteps, settings.beta_start,
+                                     settings.beta_end, prediction=settings.prediction)
+    unet.train()
+    bar = tqdm(range(start, settings.steps), initial=start, total=settings.steps,
+               desc="prior", disable=not progress, mininterval=1.0 if sys.stderr.isatty() else 10.0)
+    for step in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(step, settings)
+        loss = _train_step(unet, optimizer, scaler, scheduler, data, mask_t, settings,
+                           generator, amp_dtype)
+        ema.step(unet.parameters())
+        losses.append(loss)
+        done = step + 1
+        if on_step is not None:
+            on_step(done, loss)
+        if checkpoint is not None and (done % settings.checkpoint_every == 0
+                                       or done == settings.steps):
+            save_checkpoint(checkpoint, fingerprint, done, unet, ema, optimizer, scaler,
+                            generator, losses)
+        bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+    bar.close()
+    return TrainResult(unet=unet, ema=ema, step=max(start, settings.steps), losses=losses,
+                       resumed_from=resumed_from)
+
+
+def _train_step(unet: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: object,
+                scheduler: object, data: torch.Tensor, mask: torch.Tensor,
+                settings: PriorSettings, generator: torch.Generator,
+                amp_dtype: torch.dtype | None) -> float:
+    device = data.device
+    batch = settings.batch_size
+    # All randomness from one CPU generator: the same draws on any device, and its
+    # state is checkpointed, so a resumed run draws what the uninterrupted one would.
+    index = torch.randint(0, len(data), (batch,), generator=generator)
+    t = torch.randint(0, settings.train_timesteps, (batch,), generator=generator)
+    noise = torch.randn((batch, *data.shape[1:]), generator=generator)
+    x0 = data[index.to(device)]
+    t, noise = t.to(device), noise.to(device)
+    x_t = scheduler.add_noise(x0, noise, t)
+    target = noise if settings.prediction == "epsilon" else x0
+    with torch.autocast(device.type, dtype=amp_dtype or torch.float32,
+                        enabled=amp_dtype is not None):
+        pred = unet(x_t * mask, t).sample
+    loss = masked_mse(pred.float(), target, mask)
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    if settings.grad_clip > 0:
+        scaler.unscale_(optimizer)
+        torch.nn.utils.clip_grad_norm_(unet.parameters(), settings.grad_clip)
+    scaler.step(optimizer)
+    scaler.update()
+    return float(loss.detach())

@@ -30,3 +30,4 @@ rule all:
 
 include: "workflow/rules/data.smk"
 include: "workflow/rules/normalize.smk"
+include: "workflow/rules/prior.smk"

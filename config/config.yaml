@@ -11,3 +11,19 @@ garments:
 normalize:
   tol_mm: 1.0e-4
   max_iter: 100
+prior:  # slim U-Net sized for ~4 min per garment on one CPU core at 64x64
+  block_out_channels: [16, 32, 64, 64]
+  layers_per_block: 1
+  norm_num_groups: 8
+  steps: 600
+  batch_size: 16
+  lr: 2.0e-3
+  lr_warmup: 50
+  ema_decay: 0.995
+  checkpoint_every: 100
+  log_every: 10
+  threads: 1
+  sample_steps: 50
+  eta: 0.0
+  grid_samples: 8
+  quality_samples: 16

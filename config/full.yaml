@@ -12,3 +12,20 @@ garments:
 normalize:
   tol_mm: 1.0e-4
   max_iter: 100
+prior:  # 128x128 maps, a mid-size U-Net; a GPU workstation trains it in about an hour
+  block_out_channels: [32, 64, 128, 128, 256]
+  layers_per_block: 2
+  attention_levels: [4]
+  mid_attention: true
+  norm_num_groups: 32
+  steps: 30000
+  batch_size: 16
+  lr: 2.0e-4
+  lr_warmup: 500
+  ema_decay: 0.9995
+  checkpoint_every: 1000
+  log_every: 50
+  threads: 4
+  sample_steps: 50
+  eta: 0.0
+  quality_samples: 32

@@ -13,3 +13,27 @@ garments:
 normalize:
   tol_mm: 1.0e-5
   max_iter: 200
+prior:  # the paper: 256x256 maps, T = 1000, linear beta 1e-4..0.02, 100k iterations, S = 50, eta = 0
+  block_out_channels: [128, 128, 256, 256, 512, 512]
+  layers_per_block: 2
+  attention_levels: [4]
+  mid_attention: true
+  norm_num_groups: 32
+  prediction: epsilon
+  train_timesteps: 1000
+  beta_start: 1.0e-4
+  beta_end: 0.02
+  steps: 100000
+  batch_size: 16
+  lr: 1.0e-4
+  lr_warmup: 1000
+  lr_min_ratio: 1.0
+  ema_decay: 0.9999
+  amp: true
+  checkpoint_every: 5000
+  log_every: 100
+  threads: 4
+  device: auto
+  sample_steps: 50
+  eta: 0.0
+  quality_samples: 64

@@ -9,3 +9,16 @@ garments:
 normalize:
   tol_mm: 1.0e-3
   max_iter: 50
+prior:  # tiny: a few dozen steps of a 0.16M-parameter U-Net at 32x32 (seconds)
+  block_out_channels: [8, 16, 32]
+  norm_num_groups: 8
+  steps: 40
+  batch_size: 8
+  lr: 2.0e-3
+  lr_warmup: 5
+  ema_decay: 0.99
+  checkpoint_every: 20
+  log_every: 5
+  sample_steps: 10
+  grid_samples: 4
+  quality_samples: 4

@@ -47,6 +47,158 @@ properties:
         type: integer
         minimum: 1
         default: 100
+  prior:
+    type: object
+    description: >-
+      diffusion shape prior (paper Sec. 3.2, 4.1): a DDPM over the UV displacement maps,
+      diffusers' UNet2DModel, AdamW, EMA, masked loss; DDIM sampling with seam stitching
+    additionalProperties: false
+    default: {}
+    properties:
+      block_out_channels:
+        type: array
+        items: {type: integer, minimum: 1}
+        minItems: 1
+        default: [16, 32, 64, 64]
+        description: U-Net channels per resolution level (one down/up block each)
+      layers_per_block:
+        type: integer
+        minimum: 1
+        default: 1
+        description: ResNet layers per U-Net block
+      attention_levels:
+        type: array
+        items: {type: integer, minimum: 0}
+        default: []
+        description: indices of the levels whose blocks have self-attention (0 = full resolution)
+      mid_attention:
+        type: boolean
+        default: false
+        description: self-attention in the U-Net's middle block
+      attention_head_dim:
+        type: integer
+        minimum: 1
+        default: 8
+        description: channels per attention head
+      norm_num_groups:
+        type: integer
+        minimum: 1
+        default: 8
+        description: GroupNorm groups (must divide every block_out_channels entry)
+      dropout:
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.0
+        description: dropout in the ResNet blocks
+      prediction:
+        enum: [epsilon, sample]
+        default: epsilon
+        description: what the network predicts; epsilon = the paper's noise prediction, sample = x0 (ablation)
+      train_timesteps:
+        type: integer
+        minimum: 2
+        default: 1000
+        description: diffusion steps T
+      beta_start:
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0e-4
+        description: first beta of the linear variance schedule
+      beta_end:
+        type: number
+        exclusiveMinimum: 0
+        default: 0.02
+        description: last beta of the linear variance schedule
+      steps:
+        type: integer
+        minimum: 1
+        default: 2000
+        description: training iterations (the paper trains 100k)
+      batch_size:
+        type: integer
+        minimum: 1
+        default: 16
+        description: maps per training step
+      lr:
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0e-3
+        description: peak AdamW learning rate
+      lr_warmup:
+        type: integer
+        minimum: 0
+        default: 100
+        description: linear warm-up steps, then cosine decay
+      lr_min_ratio:
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.1
+        description: learning rate at the last step, as a fraction of lr
+      weight_decay:
+        type: number
+        minimum: 0
+        default: 0.0
+        description: AdamW weight decay
+      grad_clip:
+        type: number
+        minimum: 0
+        default: 1.0
+        description: gradient-norm clipping (0 = off)
+      ema_decay:
+        type: number
+        minimum: 0
+        exclusiveMaximum: 1
+        default: 0.999
+        description: maximum EMA decay (diffusers EMAModel warms up towards it); the EMA weights are saved
+      amp:
+        type: boolean
+        default: true
+        description: mixed precision (bf16, else fp16 with a grad scaler) on CUDA; ignored on CPU
+      checkpoint_every:
+        type: integer
+        minimum: 1
+        default: 200
+        description: steps between resumable checkpoints (models/<garment>/prior/checkpoints/last.pt)
+      log_every:
+        type: integer
+        minimum: 1
+        default: 10
+        description: steps between MLflow loss points (mean over the window)
+      threads:
+        type: integer
+        minimum: 1
+        default: 1
+        description: CPU threads per training job (Snakemake threads and torch.set_num_threads)
+      device:
+        type: string
+        default: auto
+        description: torch device of training and sampling (auto = cuda when available)
+      sample_steps:
+        type: integer
+        minimum: 1
+        default: 50
+        description: DDIM steps S of the reverse process
+      eta:
+        type: number
+        minimum: 0
+        default: 0.0
+        description: DDIM eta (0 = deterministic)
+      stitch:
+        type: boolean
+        default: true
+        description: seam stitching Φ(Ψ(x)) after every DDIM step
+      grid_samples:
+        type: integer
+        minimum: 1
+        default: 8
+        description: samples in the grid that train_prior renders (samples.png)
+      quality_samples:
+        type: integer
+        minimum: 1
+        default: 16
+        description: samples of the prior-quality report (each drawn with and without stitching)
 $defs:
   garment:
     type: object

@@ -1,0 +1,77 @@
+# Stage: the diffusion shape prior (paper Sec. 3.2): a DDPM per garment on its UV
+# displacement maps, then a prior-quality report of unconditional samples.
+import json
+
+PRIOR = f"{RESULTS}/models/{{garment}}/prior"
+
+
+rule train_prior:
+    input:
+        layout=f"{RESULTS}/uv/{{garment}}/layout.safetensors",
+        maps=f"{RESULTS}/uv/{{garment}}/maps.npy",
+    output:
+        model=f"{PRIOR}/model.safetensors",
+        config=f"{PRIOR}/config.json",
+        layout=f"{PRIOR}/layout.safetensors",
+        losses=f"{PRIOR}/losses.parquet",
+        loss=report(
+            f"{PRIOR}/loss.png",
+            caption="../report/prior_loss.rst",
+            category="Shape prior",
+            subcategory="{garment}",
+        ),
+        samples=report(
+            f"{PRIOR}/samples.png",
+            caption="../report/prior_samples.rst",
+            category="Shape prior",
+            subcategory="{garment}",
+        ),
+    params:
+        out=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
+        settings=json.dumps(config["prior"], sort_keys=True),
+        seed=config["seed"],
+    threads: config["prior"]["threads"]
+    log:
+        f"{LOGS}/train_prior/{{garment}}.log",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "{CLOTHREG} train-prior --layout {input.layout} --maps {input.maps} --out {params.out} "
+        "--settings '{params.settings}' --seed {params.seed} --garment {wildcards.garment} "
+        "--threads {threads} > {log} 2>&1"
+
+
+rule prior_quality:
+    input:
+        model=f"{PRIOR}/model.safetensors",
+        config=f"{PRIOR}/config.json",
+        maps=f"{RESULTS}/uv/{{garment}}/maps.npy",
+        template=f"{RESULTS}/data/{{garment}}/template.obj",
+    output:
+        table=f"{PRIOR}/quality/quality.parquet",
+        summary=f"{PRIOR}/quality/quality.json",
+        grid=report(
+            f"{PRIOR}/quality/quality.png",
+            caption="../report/prior_quality.rst",
+            category="Shape prior",
+            subcategory="{garment}",
+        ),
+    params:
+        prior=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
+        out=lambda wc: f"{RESULTS}/models/{wc.garment}/prior/quality",
+        n=config["prior"]["quality_samples"],
+        seed=config["seed"],
+    threads: config["prior"]["threads"]
+    log:
+        f"{LOGS}/prior_quality/{{garment}}.log",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "{CLOTHREG} prior-quality --prior {params.prior} --maps {input.maps} "
+        "--template {input.template} --out {params.out} -n {params.n} --seed {params.seed} "
+        "--garment {wildcards.garment} --threads {threads} > {log} 2>&1"
+
+
+FINAL_TARGETS.extend(
+    expand(f"{RESULTS}/models/{{garment}}/prior/quality/quality.json", garment=GARMENTS)
+)

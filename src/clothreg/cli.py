@@ -13,6 +13,8 @@ from clothreg.errors import ClothregError
 COMMAND_MODULES = (
     "clothreg.commands.data",
     "clothreg.commands.prior",
+    "clothreg.commands.scans",
+    "clothreg.commands.registration",
 )
 
 

@@ -1,0 +1,123 @@
+"""``clothreg register``, ``register-shard``, ``evaluate``, ``aggregate``, ``figures``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from clothreg import tracking
+
+
+def _settings(text: str | None):
+    from clothreg.registration.stage import RegistrationSettings
+
+    return RegistrationSettings.from_dict(json.loads(text) if text else {})
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    one = sub.add_parser("register", help="register the template to one scan",
+                         description="Register a trained prior's template to a scan (PLY "
+                         "point cloud or mesh, millimetres) by multi-stage manifold guidance; "
+                         "writes a PLY mesh in the template's topology.")
+    one.add_argument("--prior", required=True, help="trained prior folder (train-prior)")
+    one.add_argument("--scan", required=True, help="scan: .ply/.pcd/.xyz points, mm; normals "
+                     "are estimated when missing")
+    one.add_argument("--targets", help="coarse targets: a mesh in the template's topology or "
+                     "a [V,3] .npy (default: the rigidly aligned mean shape)")
+    one.add_argument("--out", required=True, help="output PLY mesh")
+    one.add_argument("--no-align", action="store_true",
+                     help="the scan is already in the prior's normalised frame")
+    one.add_argument("--settings", help="JSON of registration settings (tau, rho, ...)")
+    one.add_argument("--seed", type=int, default=0)
+    one.set_defaults(func=run_register)
+
+    shard = sub.add_parser("register-shard", help="register one shard of a garment's test frames")
+    shard.add_argument("--prior", required=True)
+    shard.add_argument("--scans", required=True, help="scans/<garment>/test.npz")
+    shard.add_argument("--splits", required=True, help="splits/<garment>.parquet")
+    shard.add_argument("--normalized", required=True, help="normalized/<garment>/ folder")
+    shard.add_argument("--coarse", help="coarse/<method>/<garment>/test.npz (early targets)")
+    shard.add_argument("--shard", type=int, required=True)
+    shard.add_argument("--frames-per-job", type=int, required=True)
+    shard.add_argument("--settings", help="JSON of the variant's settings")
+    shard.add_argument("--seed", type=int, default=0)
+    shard.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    shard.add_argument("--method", default="ours")
+    shard.add_argument("--garment")
+    shard.add_argument("--out", required=True, help="shard .npz (frames, vertices, seconds)")
+    shard.add_argument("--meshes", required=True, help="folder for the PLY meshes")
+    shard.set_defaults(func=run_register_shard)
+
+    ev = sub.add_parser("evaluate", help="E_v, E_pt, E_ps of one method on one garment")
+    ev.add_argument("--method", required=True)
+    ev.add_argument("--garment", required=True)
+    ev.add_argument("--results", nargs="+", required=True, help="result .npz files")
+    ev.add_argument("--normalized", required=True, help="normalized/<garment>/ (ground truth)")
+    ev.add_argument("--splits", required=True)
+    ev.add_argument("--out", required=True, help="per-frame metrics parquet")
+    ev.set_defaults(func=run_evaluate)
+
+    agg = sub.add_parser("aggregate", help="frames.parquet, summary.parquet and summary.md")
+    agg.add_argument("--tables", nargs="+", required=True)
+    agg.add_argument("--methods", nargs="*", help="row order of the summary table")
+    agg.add_argument("--out-dir", required=True)
+    agg.set_defaults(func=run_aggregate)
+
+
+def run_register(args: argparse.Namespace) -> None:
+    from clothreg.registration.stage import register_scan_stage
+
+    register_scan_stage(args.prior, args.scan, args.out, _settings(args.settings),
+                        targets_path=args.targets, align=not args.no_align, seed=args.seed)
+    print(f"wrote {args.out}")
+
+
+def run_register_shard(args: argparse.Namespace) -> None:
+    import torch
+
+    from clothreg.registration.stage import register_shard_stage
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    info = register_shard_stage(args.prior, args.scans, args.splits, args.normalized,
+                                args.shard, args.frames_per_job, _settings(args.settings),
+                                args.seed, args.out, args.meshes, coarse_path=args.coarse)
+    with tracking.start_run(f"register/{args.method}", args.garment,
+                            params={"shard": args.shard, **info}) as mlflow:
+        mlflow.log_metric("seconds_per_frame", info["seconds_per_frame"])
+
+
+def run_evaluate(args: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from clothreg.atomic import save_parquet
+    from clothreg.dataset import load_garment
+    from clothreg.evaluation import evaluate
+
+    truth = load_garment(args.normalized)
+    table = evaluate(args.method, args.garment, args.results, truth.vertices,
+                     truth.template.faces, pd.read_parquet(args.splits))
+    save_parquet(args.out, table)
+
+
+def run_aggregate(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from clothreg.atomic import save_parquet, save_text
+    from clothreg.evaluation import read_tables, summarize, table2_markdown
+
+    frames = read_tables(args.tables)
+    summary = summarize(frames)
+    out = Path(args.out_dir)
+    save_parquet(out / "frames.parquet", frames)
+    save_parquet(out / "summary.parquet", summary)
+    save_text(out / "summary.md", "# Registration errors (mm)\n\n"
+              + table2_markdown(summary, args.methods or None))
+    with tracking.start_run("aggregate", params={"methods": sorted(set(frames["method"]))}) \
+            as mlflow:
+        for row in summary.itertuples():
+            for metric in ("E_v", "E_pt", "E_ps"):
+                mlflow.log_metric(f"{row.method}.{row.garment}.{row.split}.{metric}",
+                                  float(getattr(row, metric)))
+        mlflow.log_artifact(str(out / "summary.md"))
+        mlflow.log_artifact(str(out / "frames.parquet"))

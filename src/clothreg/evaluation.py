@@ -1,0 +1,92 @@
+"""Per-frame metrics for every method, and their aggregation into the paper's Table 2.
+
+Every method's result (the diffusion registration, SyNoRiM, each baseline) is a file with
+``frames`` [N] and per-vertex positions [N, V, 3] (``vertices``, or ``targets`` for a coarse
+registration), mm, normalised frame; all are scored by :mod:`clothreg.metrics`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from clothreg.errors import InputError
+from clothreg.metrics import frame_metrics
+
+FRAME_COLUMNS = ["method", "garment", "split", "frame", "E_v", "E_pt", "E_ps", "seconds"]
+SPLIT_ORDER = ["interpolation", "extrapolation"]
+
+
+def load_result(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frames, vertices [N,V,3], seconds [N]) of one result file."""
+    with np.load(path, allow_pickle=False) as data:
+        key = "vertices" if "vertices" in data.files else "targets"
+        if key not in data.files or "frames" not in data.files:
+            raise InputError(f"{path}: not a registration result (needs frames and vertices)")
+        frames = data["frames"].astype(np.int64)
+        seconds = data["seconds"] if "seconds" in data.files else np.full(len(frames), np.nan)
+        return frames, data[key].astype(np.float64), np.asarray(seconds, dtype=np.float64)
+
+
+def evaluate(method: str, garment: str, results: Iterable[str | os.PathLike[str]],
+             truth: np.ndarray, faces: np.ndarray, splits: pd.DataFrame) -> pd.DataFrame:
+    """One row per frame: E_v, E_pt, E_ps (mm) against the ground truth ``truth`` [F, V, 3]."""
+    split_of = dict(zip(splits["frame"].astype(int), splits["split"], strict=True))
+    rows = []
+    for path in results:
+        frames, vertices, seconds = load_result(path)
+        for frame, verts, sec in tqdm(zip(frames, vertices, seconds, strict=True),
+                                      total=len(frames), desc=f"metrics {method}/{garment}",
+                                      unit="frame", leave=False):
+            gt = np.asarray(truth[frame], dtype=np.float64)
+            rows.append({"method": method, "garment": garment,
+                         "split": split_of.get(int(frame), "unknown"), "frame": int(frame),
+                         **frame_metrics(verts, gt, faces), "seconds": float(sec)})
+    table = pd.DataFrame(rows, columns=FRAME_COLUMNS)
+    return table.sort_values(["split", "frame"]).reset_index(drop=True)
+
+
+def summarize(frames: pd.DataFrame) -> pd.DataFrame:
+    """Mean errors per method × garment × split (the cells of the paper's Table 2)."""
+    summary = (frames.groupby(["method", "garment", "split"], sort=False)
+               .agg(E_v=("E_v", "mean"), E_pt=("E_pt", "mean"), E_ps=("E_ps", "mean"),
+                    seconds=("seconds", "mean"), frames=("frame", "count"))
+               .reset_index())
+    return summary
+
+
+def table2_markdown(summary: pd.DataFrame, methods: list[str] | None = None) -> str:
+    """Methods × (garment, split) with ``E_v`` and ``E_pt/E_ps``, best E_v in bold."""
+    methods = methods or list(dict.fromkeys(summary["method"]))
+    garments = list(dict.fromkeys(summary["garment"]))
+    cells = summary.set_index(["method", "garment", "split"])
+    columns = [(g, s) for g in garments for s in SPLIT_ORDER
+               if (g, s) in set(zip(summary["garment"], summary["split"], strict=True))]
+    best = {col: cells.xs(col, level=("garment", "split"))["E_v"].min() for col in columns}
+    header = "| method | " + " | ".join(f"{g} {s[:3]}. E_v | {g} {s[:3]}. E_pt/E_ps"
+                                         for g, s in columns) + " |"
+    lines = [header, "|---|" + "---:|---:|" * len(columns)]
+    for method in methods:
+        row = [method]
+        for col in columns:
+            if (method, *col) not in cells.index:
+                row += ["–", "–"]
+                continue
+            cell = cells.loc[(method, *col)]
+            e_v = f"{cell['E_v']:.2f}"
+            row += [f"**{e_v}**" if np.isclose(cell["E_v"], best[col]) else e_v,
+                    f"{cell['E_pt']:.2f}/{cell['E_ps']:.2f}"]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def read_tables(paths: Iterable[str | os.PathLike[str]]) -> pd.DataFrame:
+    tables = [pd.read_parquet(Path(p)) for p in paths]
+    if not tables:
+        raise InputError("no per-method metrics to aggregate")
+    return pd.concat(tables, ignore_index=True)[FRAME_COLUMNS]

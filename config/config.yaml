@@ -27,3 +27,16 @@ prior:  # slim U-Net sized for ~4 min per garment on one CPU core at 64x64
   eta: 0.0
   grid_samples: 8
   quality_samples: 16
+splits:
+  stride: 20  # paper: every 20th frame of the ordinary clips is an interpolation frame
+  offset: 0
+  extrapolation_clips: []  # besides frames flagged 'extrapolation' by the simulator
+scans:
+  backend: osmesa
+  points: 16384
+  voxel_mm: 3.0
+  normal_neighbours: 12
+  train_frames: 150
+  quality_every: 10
+  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 336.0, fy: 336.0, up_axis: auto}
+  noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}

@@ -37,3 +37,16 @@ prior:  # the paper: 256x256 maps, T = 1000, linear beta 1e-4..0.02, 100k iterat
   sample_steps: 50
   eta: 0.0
   quality_samples: 64
+splits:
+  stride: 20
+  offset: 0
+  extrapolation_clips: []
+scans:
+  backend: egl
+  points: 20000
+  voxel_mm: 2.0
+  normal_neighbours: 16
+  train_frames: 0  # all training frames
+  quality_every: 20
+  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 512, height: 512, fx: 672.0, fy: 672.0, up_axis: auto}
+  noise: {gaussian: [1.0, 2.0, 3.0, 4.0, 5.0], laplace: [3.0, 4.0, 5.0], reestimate_normals: true}

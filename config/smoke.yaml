@@ -22,3 +22,16 @@ prior:  # tiny: a few dozen steps of a 0.16M-parameter U-Net at 32x32 (seconds)
   sample_steps: 10
   grid_samples: 4
   quality_samples: 4
+splits:
+  stride: 20
+  offset: 0
+  extrapolation_clips: []
+scans:
+  backend: osmesa
+  points: 2048
+  voxel_mm: 4.0
+  normal_neighbours: 10
+  train_frames: 16
+  quality_every: 4
+  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 128, height: 128, fx: 168.0, fy: 168.0, up_axis: auto}
+  noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}

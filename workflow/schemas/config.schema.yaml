@@ -47,6 +47,144 @@ properties:
         type: integer
         minimum: 1
         default: 100
+  splits:
+    type: object
+    description: train / interpolation / extrapolation split of every garment's frames (paper, supp. "Dataset")
+    additionalProperties: false
+    default: {}
+    properties:
+      stride:
+        type: integer
+        minimum: 1
+        default: 20
+        description: every stride-th ordinary frame (in frame order) is an interpolation frame
+      offset:
+        type: integer
+        minimum: 0
+        default: 0
+        description: position of the first interpolation frame among the ordinary frames (< stride)
+      extrapolation_clips:
+        type: array
+        items: {type: string}
+        default: []
+        description: clips of the extrapolation set, besides frames flagged 'extrapolation' in frames.parquet
+  scans:
+    type: object
+    description: >-
+      synthetic partial scans: seven depth images (pyrender) fused into P points with normals
+      (open3d), in the normalised frame, mm; noisy variants for the robustness experiment
+    additionalProperties: false
+    default: {}
+    properties:
+      backend:
+        enum: [osmesa, egl]
+        default: osmesa
+        description: headless OpenGL platform of pyrender (osmesa = CPU, egl = GPU nodes)
+      points:
+        type: integer
+        minimum: 1
+        default: 16384
+        description: points per scan (P), after voxel down-sampling and random sub-sampling
+      voxel_mm:
+        type: number
+        minimum: 0
+        default: 3.0
+        description: voxel size of the fusion's down-sampling (0 = none)
+      normal_neighbours:
+        type: integer
+        minimum: 3
+        default: 12
+        description: nearest neighbours of open3d's normal estimation
+      train_frames:
+        type: integer
+        minimum: 0
+        default: 200
+        description: training frames scanned for the coarse-registration training, evenly spread (0 = all)
+      quality_every:
+        type: integer
+        minimum: 0
+        default: 10
+        description: measure coverage and accuracy of every N-th scan (quality.parquet; 0 = never)
+      up_axis_by_garment:
+        type: object
+        default: {}
+        additionalProperties: {type: string, pattern: "^(auto|[+-]?[xyz])$"}
+        description: per-garment up axis, overriding rig.up_axis
+      rig:
+        type: object
+        additionalProperties: false
+        default: {}
+        description: the camera rig around the normalised mean shape
+        properties:
+          side_cameras:
+            type: integer
+            minimum: 0
+            default: 6
+            description: cameras evenly around the garment
+          top_cameras:
+            type: integer
+            minimum: 0
+            maximum: 1
+            default: 1
+            description: a camera above the garment, looking down
+          distance_mm:
+            type: number
+            exclusiveMinimum: 0
+            default: 1500.0
+            description: distance of every camera to the centre of the mean shape's bounding box
+          elevation_deg:
+            type: number
+            default: 0.0
+            description: elevation of the side cameras (0 = mid height)
+          azimuth_offset_deg:
+            type: number
+            default: 0.0
+            description: azimuth of the first side camera
+          width:
+            type: integer
+            minimum: 1
+            default: 256
+            description: image width, pixels
+          height:
+            type: integer
+            minimum: 1
+            default: 256
+            description: image height, pixels
+          fx:
+            type: number
+            exclusiveMinimum: 0
+            default: 336.0
+            description: focal length along x, pixels (principal point at the image centre)
+          fy:
+            type: number
+            exclusiveMinimum: 0
+            default: 336.0
+            description: focal length along y, pixels
+          up_axis:
+            type: string
+            pattern: "^(auto|[+-]?[xyz])$"
+            default: auto
+            description: up axis of the normalised frame; auto = the dataset's meta.json 'up_axis', else z
+      noise:
+        type: object
+        additionalProperties: false
+        default: {}
+        description: noisy variants of every test scan set (scans/<garment>/test_<kind>_<level>.npz)
+        properties:
+          gaussian:
+            type: array
+            items: {type: number, exclusiveMinimum: 0}
+            default: []
+            description: standard deviations sigma (mm) of Gaussian noise on point positions
+          laplace:
+            type: array
+            items: {type: number, exclusiveMinimum: 0}
+            default: []
+            description: scales b (mm) of Laplace noise on point positions
+          reestimate_normals:
+            type: boolean
+            default: true
+            description: re-estimate normals from the noisy points (oriented like the clean ones)
   prior:
     type: object
     description: >-

@@ -1,0 +1,121 @@
+"""``clothreg splits``, ``clothreg scans`` and ``clothreg noise``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from clothreg import tracking
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    splits = sub.add_parser("splits", help="train / interpolation / extrapolation split tables",
+                            description="Split a garment's frames: extrapolation = the rare "
+                            "clip(s) (frames flagged 'extrapolation' or clips given here), "
+                            "interpolation = every STRIDE-th of the other frames, train = the "
+                            "rest; plus cross-subject folds (train on all frames of the other "
+                            "subjects, validate on every STRIDE-th frame of one).")
+    splits.add_argument("--frames", required=True, help="the garment's frames.parquet")
+    splits.add_argument("--out", required=True, help="output split table (.parquet)")
+    splits.add_argument("--cross-out", help="output cross-subject folds (.parquet)")
+    splits.add_argument("--stride", type=int, default=20)
+    splits.add_argument("--offset", type=int, default=0,
+                        help="position of the first interpolation frame (0 <= offset < stride)")
+    splits.add_argument("--extrapolation-clip", action="append", default=[],
+                        help="a clip of the extrapolation set (repeatable)")
+    splits.add_argument("--garment", help="garment name for tracking")
+    splits.set_defaults(func=run_splits)
+
+    scans = sub.add_parser("scans", help="render and fuse partial scans of test/train frames",
+                           description="Render depth images of every test frame (and of an "
+                           "evenly spread subset of training frames) from a camera rig with "
+                           "pyrender, fuse them with open3d into P points with normals, and "
+                           "write test.npz, train.npz and quality.parquet. Nothing is written "
+                           "when a frame fails.")
+    scans.add_argument("--data", required=True, help="normalised garment folder")
+    scans.add_argument("--splits", required=True, help="split table of the garment")
+    scans.add_argument("--out-dir", required=True, help="output folder (scans/<garment>)")
+    scans.add_argument("--points", type=int, default=16384, help="points per scan (P)")
+    scans.add_argument("--voxel-mm", type=float, default=3.0, help="voxel size of the fusion")
+    scans.add_argument("--normal-neighbours", type=int, default=12)
+    scans.add_argument("--train-frames", type=int, default=200,
+                       help="at most this many training frames, evenly spread (0 = all)")
+    scans.add_argument("--backend", default="osmesa", choices=["osmesa", "egl"])
+    scans.add_argument("--quality-every", type=int, default=10,
+                       help="measure coverage/accuracy on every N-th scan (0 = never)")
+    scans.add_argument("--rig", default="{}",
+                       help="camera rig as JSON: side_cameras, top_cameras, distance_mm, "
+                       "elevation_deg, azimuth_offset_deg, width, height, fx, fy, up_axis")
+    scans.add_argument("--seed", type=int, default=0)
+    scans.add_argument("--garment", help="garment name for tracking")
+    scans.set_defaults(func=run_scans)
+
+    noise = sub.add_parser("noise", help="a noisy variant of a scan set",
+                           description="Perturb scan points with seeded Gaussian (sigma) or "
+                           "Laplace (b) noise in mm; normals are re-estimated from the noisy "
+                           "points unless --keep-normals.")
+    noise.add_argument("--scans", required=True, help="clean scan set (.npz)")
+    noise.add_argument("--out", required=True, help="output scan set (.npz)")
+    noise.add_argument("--kind", required=True, choices=["gaussian", "laplace"])
+    noise.add_argument("--level", required=True, type=float, help="sigma or b, mm")
+    noise.add_argument("--keep-normals", action="store_true")
+    noise.add_argument("--normal-neighbours", type=int, default=12)
+    noise.add_argument("--seed", type=int, default=0)
+    noise.add_argument("--garment", default="", help="garment name (seed and tracking)")
+    noise.set_defaults(func=run_noise)
+
+
+def run_splits(args: argparse.Namespace) -> None:
+    from clothreg.splits import write_splits
+
+    splits, folds = write_splits(args.frames, args.out, args.cross_out, args.stride,
+                                 args.offset, args.extrapolation_clip)
+    counts = splits["split"].value_counts()
+    with tracking.start_run("splits", args.garment, params=vars_of(args)) as mlflow:
+        mlflow.log_metrics({f"frames_{name}": int(counts.get(name, 0))
+                            for name in ("train", "interpolation", "extrapolation")}
+                           | {"cross_subject_folds": int(folds["fold"].nunique())})
+    print(", ".join(f"{name}: {int(counts.get(name, 0))}"
+                    for name in ("train", "interpolation", "extrapolation")))
+
+
+def run_scans(args: argparse.Namespace) -> None:
+    from clothreg.errors import ConfigError
+    from clothreg.scans.rig import RigSettings
+    from clothreg.scans.stage import ScanSettings, synthesize_scans
+
+    try:
+        rig = RigSettings.from_mapping(json.loads(args.rig))
+    except (json.JSONDecodeError, TypeError) as exc:
+        raise ConfigError(f"--rig: not a JSON object of rig settings ({exc})") from exc
+    settings = ScanSettings(points=args.points, voxel_mm=args.voxel_mm,
+                            normal_neighbours=args.normal_neighbours,
+                            train_frames=args.train_frames or None, backend=args.backend,
+                            quality_every=args.quality_every, rig=rig)
+    result = synthesize_scans(args.data, args.splits, args.out_dir, settings, seed=args.seed)
+    metrics = {"test_frames": len(result.test), "train_frames": len(result.train),
+               "seconds": result.seconds, "frames_per_second": result.frames_per_second}
+    if len(result.quality):
+        q = result.quality
+        metrics |= {"coverage_median": float(q["coverage"].median()),
+                    "coverage_min": float(q["coverage"].min()),
+                    "within_1mm_min": float(q["within_1mm"].min()),
+                    "p99_distance_mm_max": float(q["p99_distance_mm"].max())}
+    params = vars_of(args) | {"settings": settings.as_params(), "up_axis": result.up_axis}
+    with tracking.start_run("scans", args.garment, params=params) as mlflow:
+        mlflow.log_metrics(metrics)
+    print(json.dumps(metrics, sort_keys=True))
+
+
+def run_noise(args: argparse.Namespace) -> None:
+    from clothreg.scans.stage import make_noisy_scans
+
+    noisy = make_noisy_scans(args.scans, args.out, args.kind, args.level, args.seed,
+                             args.garment, not args.keep_normals, args.normal_neighbours)
+    with tracking.start_run("noise", args.garment or None, params=vars_of(args)) as mlflow:
+        mlflow.log_metrics({"frames": len(noisy), "points": noisy.num_points,
+                            "sample_std_mm": float(noisy.extra["noise_sample_std"])})
+
+
+def vars_of(args: argparse.Namespace) -> dict:
+    return {k: v for k, v in vars(args).items() if k != "func"}

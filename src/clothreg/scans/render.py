@@ -1,0 +1,78 @@
+"""Headless depth rendering with pyrender (OSMesa on CPU machines, EGL on GPU nodes).
+
+One :class:`DepthRenderer` per process: the OpenGL context and the cameras are made once,
+each frame only swaps the mesh. pyrender picks its OpenGL platform when first imported,
+so :func:`import_pyrender` sets ``PYOPENGL_PLATFORM`` before that.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from types import ModuleType
+
+import numpy as np
+
+from clothreg.errors import ConfigError
+from clothreg.scans.rig import CameraRig
+
+BACKENDS = ("osmesa", "egl")
+
+
+def import_pyrender(backend: str = "osmesa") -> ModuleType:
+    """pyrender on the requested headless platform (refuses to mix platforms in a process)."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"scans.backend: {backend!r} is not one of {BACKENDS}")
+    current = os.environ.get("PYOPENGL_PLATFORM")
+    if "OpenGL" in sys.modules and current and current != backend:
+        raise ConfigError(f"scans.backend={backend}, but this process already loaded OpenGL "
+                          f"for PYOPENGL_PLATFORM={current}")
+    os.environ["PYOPENGL_PLATFORM"] = backend
+    return importlib.import_module("pyrender")
+
+
+class DepthRenderer:
+    """Z-depth images (mm along each camera's axis, 0 where nothing) of a mesh from a rig."""
+
+    def __init__(self, rig: CameraRig, backend: str = "osmesa") -> None:
+        self._pyrender = pyrender = import_pyrender(backend)
+        self.rig = rig
+        self._renderer = pyrender.OffscreenRenderer(rig.width, rig.height)
+        self._scene = pyrender.Scene(ambient_light=np.zeros(3))
+        camera = pyrender.IntrinsicsCamera(rig.fx, rig.fy, rig.cx, rig.cy,
+                                           znear=rig.znear, zfar=rig.zfar)
+        self._cameras = [self._scene.add(camera, pose=pose) for pose in rig.poses_gl]
+        # Cloth is a thin open surface: both sides must occlude (no back-face culling).
+        self._material = pyrender.MetallicRoughnessMaterial(doubleSided=True)
+        self._mesh_node = None
+
+    def set_mesh(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        pyrender = self._pyrender
+        if self._mesh_node is not None:
+            self._scene.remove_node(self._mesh_node)
+        primitive = pyrender.Primitive(positions=np.ascontiguousarray(vertices, np.float32),
+                                       indices=np.ascontiguousarray(faces, np.uint32),
+                                       material=self._material)
+        self._mesh_node = self._scene.add(pyrender.Mesh([primitive]))
+
+    def render(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """[C, H, W] float32 z-depth of the mesh seen by every camera of the rig."""
+        self.set_mesh(vertices, faces)
+        flags = self._pyrender.RenderFlags.DEPTH_ONLY
+        depths = np.empty((self.rig.num_cameras, self.rig.height, self.rig.width), np.float32)
+        for i, node in enumerate(self._cameras):
+            self._scene.main_camera_node = node
+            depths[i] = self._renderer.render(self._scene, flags=flags)
+        return depths
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.delete()
+            self._renderer = None
+
+    def __enter__(self) -> DepthRenderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

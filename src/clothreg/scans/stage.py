@@ -1,0 +1,160 @@
+"""Stages: render and fuse the scans of a garment's test and training frames; noisy variants.
+
+File I/O and orchestration only; the math is in :mod:`rig`, :mod:`render`, :mod:`fusion`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from clothreg.atomic import save_parquet
+from clothreg.dataset import load_garment
+from clothreg.errors import InputError
+from clothreg.scans.fusion import check_mesh, fuse_depths, reestimate_normals
+from clothreg.scans.noise import add_noise, noise_rng
+from clothreg.scans.quality import scan_quality
+from clothreg.scans.rig import RigSettings, build_rig, resolve_up_axis
+from clothreg.scans.storage import ScanSet, load_scans, save_scans
+from clothreg.splits import evenly_spread, frames_of, held_out_frames, load_splits
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ScanSettings:
+    points: int = 16384
+    voxel_mm: float = 3.0
+    normal_neighbours: int = 12
+    train_frames: int | None = 200
+    backend: str = "osmesa"
+    quality_every: int = 10
+    rig: RigSettings = field(default_factory=RigSettings)
+
+    def as_params(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class ScanResult:
+    test: ScanSet
+    train: ScanSet
+    quality: pd.DataFrame
+    up_axis: str
+    seconds: float
+
+    @property
+    def frames_per_second(self) -> float:
+        n = len(self.test) + len(self.train)
+        return n / self.seconds if self.seconds > 0 else float("inf")
+
+
+def frame_rng(seed: int, frame: int) -> np.random.Generator:
+    """Each frame's sub-sampling has its own stream: a frame's scan does not depend on
+    which other frames are scanned with it."""
+    return np.random.default_rng([int(seed), int(frame)])
+
+
+def select_frames(splits: pd.DataFrame, train_count: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """(test frames: every interpolation + extrapolation frame, training frames to scan)."""
+    return held_out_frames(splits), evenly_spread(frames_of(splits, "train"), train_count)
+
+
+def scan_frames(vertices: np.ndarray, faces: np.ndarray, frames: np.ndarray,
+                rig_mean: np.ndarray, settings: ScanSettings, seed: int, up_axis: str,
+                quality_every: int = 0, rows_of_frames: np.ndarray | None = None,
+                desc: str = "scans") -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]]]:
+    """Render and fuse the given frames; (points [N,P,3], normals [N,P,3], quality rows).
+
+    ``vertices[rows_of_frames[i]]`` is frame ``frames[i]`` (default: the frame number is
+    the row); frame numbers name the frame in messages and seed its sub-sampling.
+    """
+    rows_of_frames = frames if rows_of_frames is None else rows_of_frames
+    from clothreg.scans.render import DepthRenderer
+
+    rig = build_rig(rig_mean, settings.rig, up_axis)
+    points = np.empty((len(frames), settings.points, 3), np.float32)
+    normals = np.empty_like(points)
+    rows: list[dict[str, Any]] = []
+    with DepthRenderer(rig, settings.backend) as renderer:
+        for i, frame in enumerate(tqdm(frames, desc=desc, unit="frame", mininterval=2.0)):
+            where = f"frame {int(frame)}"
+            frame_vertices = np.asarray(vertices[rows_of_frames[i]], dtype=np.float32)
+            check_mesh(frame_vertices, faces, where)
+            depths = renderer.render(frame_vertices, faces)
+            points[i], normals[i] = fuse_depths(depths, rig, settings.points, settings.voxel_mm,
+                                                frame_rng(seed, frame),
+                                                settings.normal_neighbours, where)
+            if quality_every and i % quality_every == 0:
+                rows.append({"frame": int(frame), "seen_pixels": int((depths > 0).sum()),
+                             **scan_quality(points[i], frame_vertices, faces)})
+    return points, normals, rows
+
+
+def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
+                     out_dir: str | os.PathLike[str], settings: ScanSettings, seed: int = 0,
+                     up_axis: str | None = None) -> ScanResult:
+    """Stage: ``test.npz``, ``train.npz`` and ``quality.parquet`` under ``out_dir``.
+
+    Everything is computed before anything is written: a bad frame leaves no output.
+    """
+    data = load_garment(normalized_dir)
+    splits = load_splits(splits_path)
+    known = set(data.frames["frame"].astype(int))
+    unknown = sorted(set(splits["frame"].astype(int)) - known)
+    if unknown:
+        raise InputError(f"{splits_path}: frame {unknown[0]} is not in {normalized_dir}")
+    test, train = select_frames(splits, settings.train_frames)
+    if len(test) == 0:
+        raise InputError(f"{splits_path}: no interpolation or extrapolation frame to scan")
+    axis, source = resolve_up_axis(up_axis or settings.rig.up_axis, data.meta)
+    log.info("up axis %s (from %s)", axis, source)
+    # frames.parquet maps frame numbers to rows of vertices.npy.
+    row_of = pd.Series(np.arange(len(data.frames)), index=data.frames["frame"].astype(int))
+    order = np.concatenate([test, train])
+    start = time.perf_counter()
+    points, normals, rows = scan_frames(
+        data.vertices, data.template.faces, order, data.template.vertices, settings, seed,
+        axis, settings.quality_every, rows_of_frames=row_of.loc[order].to_numpy())
+    seconds = time.perf_counter() - start
+    rig_arrays = build_rig(data.template.vertices, settings.rig, axis).storage_arrays()
+    split_of = splits.set_index("frame")["split"]
+    sets = []
+    for chosen, part in ((test, slice(0, len(test))), (train, slice(len(test), None))):
+        sets.append(ScanSet(chosen, points[part], normals[part],
+                            {"split": split_of.loc[chosen].to_numpy().astype(str),
+                             "up_axis": np.array(axis), **rig_arrays}))
+    quality = pd.DataFrame(rows, columns=["frame", "seen_pixels", "coverage", "within_1mm",
+                                          "median_distance_mm", "p99_distance_mm"])
+    out_dir = Path(out_dir)
+    save_scans(out_dir / "test.npz", sets[0])
+    save_scans(out_dir / "train.npz", sets[1])
+    save_parquet(out_dir / "quality.parquet", quality)
+    return ScanResult(sets[0], sets[1], quality, axis, seconds)
+
+
+def make_noisy_scans(scans_path: str | os.PathLike[str], out: str | os.PathLike[str],
+                     kind: str, level: float, seed: int = 0, garment: str = "",
+                     renormalize: bool = True, normal_neighbours: int = 16) -> ScanSet:
+    """Stage: a noisy variant of a scan set (positions perturbed; normals re-estimated
+    from the noisy points, as a capture system would, oriented like the clean ones)."""
+    clean = load_scans(scans_path)
+    rng = noise_rng(seed, garment, kind, level)
+    points = add_noise(clean.points, kind, level, rng)
+    normals = clean.normals
+    if renormalize and level > 0:
+        normals = np.stack([reestimate_normals(p, n, normal_neighbours)
+                            for p, n in zip(points, clean.normals, strict=True)])
+    noisy = clean.with_points(points, normals, noise=np.array(kind),
+                              noise_level=np.array(float(level)),
+                              noise_sample_std=np.array(float((points - clean.points).std())))
+    save_scans(out, noisy)
+    return noisy

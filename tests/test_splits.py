@@ -1,0 +1,138 @@
+"""Split rules: disjoint sets, the rare clip never in training, every 20th frame exactly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from clothreg.errors import InputError
+from clothreg.splits import (
+    cross_subject_folds,
+    evenly_spread,
+    frames_of,
+    held_out_frames,
+    load_splits,
+    make_splits,
+    write_splits,
+)
+
+
+def frame_table(clip_lengths: dict[str, int], subject: str = "subject_00",
+                start: int = 0) -> pd.DataFrame:
+    clips = np.concatenate([[name] * n for name, n in clip_lengths.items()])
+    n = len(clips)
+    return pd.DataFrame({"frame": np.arange(start, start + n), "clip": clips,
+                         "subject": subject, "source": "test"})
+
+
+def test_sets_are_disjoint_and_cover_every_frame():
+    frames = frame_table({"walk": 130, "rare": 35, "jump": 77})
+    table = make_splits(frames, stride=20, extrapolation_clips=["rare"])
+    assert len(table) == len(frames)
+    assert not table["frame"].duplicated().any()
+    assert set(table["split"]) == {"train", "interpolation", "extrapolation"}
+    sets = [set(frames_of(table, s)) for s in ("train", "interpolation", "extrapolation")]
+    assert sum(len(s) for s in sets) == len(frames)
+    assert set.union(*sets) == set(frames["frame"])
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert not sets[i] & sets[j]
+
+
+def test_extrapolation_clip_never_in_training():
+    frames = frame_table({"walk": 100, "rare": 40, "jump": 60})
+    table = make_splits(frames, extrapolation_clips=["rare"])
+    rare = set(frames.loc[frames["clip"] == "rare", "frame"])
+    assert set(frames_of(table, "extrapolation")) == rare
+    assert not rare & set(frames_of(table, "train"))
+    assert not rare & set(frames_of(table, "interpolation"))
+
+
+def test_extrapolation_column_marks_the_rare_frames():
+    frames = frame_table({"walk": 50, "rare": 10})
+    frames["extrapolation"] = frames["clip"] == "rare"
+    table = make_splits(frames)
+    assert set(frames_of(table, "extrapolation")) == set(range(50, 60))
+
+
+def test_every_20th_ordinary_frame_exactly():
+    frames = frame_table({"walk": 130, "rare": 35, "jump": 77})
+    table = make_splits(frames, stride=20, offset=0, extrapolation_clips=["rare"])
+    ordinary = frames.loc[frames["clip"] != "rare", "frame"].to_numpy()  # in frame order
+    np.testing.assert_array_equal(frames_of(table, "interpolation"), ordinary[::20])
+    assert len(frames_of(table, "interpolation")) == int(np.ceil(len(ordinary) / 20))
+    shifted = make_splits(frames, stride=20, offset=19, extrapolation_clips=["rare"])
+    np.testing.assert_array_equal(frames_of(shifted, "interpolation"), ordinary[19::20])
+
+
+def test_order_of_rows_does_not_matter():
+    frames = frame_table({"walk": 90, "rare": 20})
+    shuffled = frames.sample(frac=1.0, random_state=1)
+    a = make_splits(frames, extrapolation_clips=["rare"])
+    b = make_splits(shuffled, extrapolation_clips=["rare"])
+    pd.testing.assert_frame_equal(a, b)
+
+
+def test_bad_split_inputs_are_refused():
+    frames = frame_table({"walk": 30})
+    with pytest.raises(InputError, match="not in the frames table"):
+        make_splits(frames, extrapolation_clips=["missing"])
+    with pytest.raises(InputError, match="stride"):
+        make_splits(frames, stride=20, offset=20)
+    with pytest.raises(InputError, match="duplicate"):
+        make_splits(pd.concat([frames, frames]))
+
+
+def test_cross_subject_folds():
+    parts = [frame_table({"walk": 45 + 10 * k}, subject=f"subject_0{k}",
+                         start=sum(45 + 10 * j for j in range(k))) for k in range(4)]
+    frames = pd.concat(parts, ignore_index=True)
+    folds = cross_subject_folds(frames, stride=20)
+    assert sorted(folds["fold"].unique()) == [0, 1, 2, 3]
+    for fold, held_out in enumerate(sorted(frames["subject"].unique())):
+        rows = folds[folds["fold"] == fold]
+        train = set(rows.loc[rows["split"] == "train", "frame"])
+        val = rows.loc[rows["split"] == "validation", "frame"].to_numpy()
+        others = frames.loc[frames["subject"] != held_out, "frame"]
+        own = frames.loc[frames["subject"] == held_out, "frame"].to_numpy()
+        assert train == set(others)  # all frames of the other three subjects
+        np.testing.assert_array_equal(np.sort(val), own[::20])
+        assert not train & set(val)
+
+
+def test_single_subject_has_no_folds():
+    folds = cross_subject_folds(frame_table({"walk": 30}))
+    assert len(folds) == 0
+    assert list(folds.columns) == ["frame", "subject", "fold", "split"]
+
+
+def test_evenly_spread():
+    frames = np.arange(100, 200)
+    chosen = evenly_spread(frames, 10)
+    assert len(chosen) == 10 and chosen[0] == 100 and chosen[-1] == 199
+    assert np.all(np.diff(chosen) >= 10)
+    np.testing.assert_array_equal(evenly_spread(frames, None), frames)
+    np.testing.assert_array_equal(evenly_spread(frames, 500), frames)
+
+
+def test_write_splits_and_cli(tmp_path, monkeypatch):
+    from clothreg.cli import main
+
+    monkeypatch.setenv("CLOTHREG_RESULTS", str(tmp_path / "results"))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    frames = frame_table({"walk": 60, "rare": 15})
+    frames.to_parquet(tmp_path / "frames.parquet", index=False)
+    table, _ = write_splits(tmp_path / "frames.parquet", tmp_path / "direct.parquet",
+                            extrapolation_clips=["rare"])
+    rc = main(["splits", "--frames", str(tmp_path / "frames.parquet"),
+               "--out", str(tmp_path / "g.parquet"), "--cross-out", str(tmp_path / "g_x.parquet"),
+               "--extrapolation-clip", "rare", "--garment", "g"])
+    assert rc == 0
+    written = load_splits(tmp_path / "g.parquet")
+    pd.testing.assert_frame_equal(written, table)
+    assert set(held_out_frames(written)) == set(range(0, 60, 20)) | set(range(60, 75))
+    assert len(pd.read_parquet(tmp_path / "g_x.parquet")) == 0
+    rc = main(["splits", "--frames", str(tmp_path / "frames.parquet"),
+               "--out", str(tmp_path / "bad.parquet"), "--extrapolation-clip", "nope"])
+    assert rc == 1 and not (tmp_path / "bad.parquet").exists()

@@ -7,10 +7,10 @@ The prior lives on R×R images of the displacement of a mesh from the mean shape
   holds the barycentric blend of its triangle's three vertex displacements. Pixels
   within ``dilation`` pixels of a chart get the value at the nearest point of the
   nearest triangle, so that every wedge's bilinear footprint reads valid pixels. With
-  ``refine_iterations > 0`` the baked values are then corrected (a few Landweber steps,
-  pre-computed into the matrix) so that bilinear reads at the wedges give back the
-  vertex values: the round trip becomes (nearly) exact and the wedges of a seam vertex
-  read the same value. Φ is one sparse matrix [R², V].
+  ``refine="exact"`` the baked values are then corrected (the smallest change, solved
+  once with a sparse LU and pre-computed into the matrix) so that bilinear reads at the
+  wedges give back the vertex values: the round trip becomes exact, the wedges of a seam
+  vertex read the same value and stitch is idempotent. Φ is one sparse matrix [R², V].
 * **Ψ** (``to_vertices``) samples the map bilinearly at every wedge's UV and averages the
   wedges of each vertex (the paper's rule for seam vertices): a sparse matrix [V, R²].
 * **stitch** = Φ∘Ψ, applied in map space after each denoising step (Sec. 3.2).
@@ -43,6 +43,10 @@ from clothreg.errors import InputError
 from clothreg.template import Template
 
 LAYOUT_VERSION = 1
+REFINE_MODES = ("none", "exact", "auto")
+# refine="auto" solves the exact bake only when there are this many baked pixels per
+# wedge: below it footprints overlap so much that the corrections blow up.
+AUTO_PIXELS_PER_WEDGE = 4.0
 
 
 # --------------------------------------------------------------------------- rasterisation
@@ -167,9 +171,10 @@ def bilinear_footprints(uv_px: np.ndarray, valid: np.ndarray,
 
 
 def _build_operators(template: Template, resolution: int, dilation: float,
-                     refine_iterations: int, prune: float
-                     ) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray, np.ndarray]:
-    """Φ [R², V], wedge sampling S [W, R²] (scipy CSR, float64), mask and coverage [R²]."""
+                     refine_iterations: int, prune: float, refine: str, ridge: float,
+                     ) -> tuple[sp.csr_matrix, sp.csr_matrix, np.ndarray, np.ndarray, str]:
+    """Φ [R², V], wedge sampling S [W, R²] (scipy CSR, float64), mask and coverage [R²],
+    and the refinement applied."""
     n_pix = resolution * resolution
     n_vert = template.n_vertices
     uv_px = _pixel_coords(template.uvs, resolution)
@@ -187,10 +192,51 @@ def _build_operators(template: Template, resolution: int, dilation: float,
     rows, pix, w = bilinear_footprints(uv_px, mask, resolution)
     sample = sp.coo_matrix((w, (rows, pix)), shape=(template.n_wedges, n_pix)).tocsr()
     phi = bake
+    if refine == "auto":
+        refine = "exact" if mask.sum() >= AUTO_PIXELS_PER_WEDGE * template.n_wedges else "none"
+    if refine == "exact":
+        phi = _refine_exact(bake, sample, template.wedge_vertex, n_vert, ridge, prune)
+    elif refine != "none":
+        raise InputError(f"uv refine must be none, exact or auto, got {refine!r}")
     if refine_iterations > 0:
-        phi = _refine_bake(bake, sample, template.wedge_vertex, n_vert, refine_iterations,
+        phi = _refine_bake(phi, sample, template.wedge_vertex, n_vert, refine_iterations,
                            prune)
-    return phi, sample, mask, coverage
+    return phi, sample, mask, coverage, refine
+
+
+def _wedge_assignment(wedge_vertex: np.ndarray, n_vert: int) -> sp.csr_matrix:
+    """A [W, V]: the one-hot vertex of every wedge."""
+    n_wedges = len(wedge_vertex)
+    return sp.coo_matrix((np.ones(n_wedges), (np.arange(n_wedges), wedge_vertex)),
+                         shape=(n_wedges, n_vert)).tocsr()
+
+
+def _refine_exact(bake: sp.csr_matrix, sample: sp.csr_matrix, wedge_vertex: np.ndarray,
+                  n_vert: int, ridge: float, prune: float, chunk: int = 512) -> sp.csr_matrix:
+    """The smallest change of the bake that makes every wedge read its vertex's value.
+
+    ``Φ = B + Sᵀ Y`` with ``(S Sᵀ + ridge I) Y = A - S B`` (sparse LU, solved in column
+    chunks; entries below ``prune`` dropped): then ``S Φ = A``, so Ψ∘Φ is the identity,
+    seam wedges read identical values after stitching and stitch is idempotent. Well
+    posed when the wedges' bilinear footprints are nearly independent, i.e. when pixels
+    are finer than the mesh (``refine="auto"`` checks a pixels-per-wedge ratio); at
+    coarse R the constraints conflict and the corrections become large.
+    """
+    import scipy.sparse.linalg as spla
+
+    n_wedges = sample.shape[0]
+    gram = (sample @ sample.T).tocsc() + ridge * sp.identity(n_wedges, format="csc")
+    solver = spla.splu(gram)
+    residual = (_wedge_assignment(wedge_vertex, n_vert) - sample @ bake).tocsc()
+    blocks = []
+    for start in range(0, n_vert, chunk):
+        y = solver.solve(residual[:, start:start + chunk].toarray())
+        y[np.abs(y) < prune] = 0.0
+        blocks.append(sp.csc_matrix(y))
+    phi = (bake + sample.T @ sp.hstack(blocks).tocsr()).tocsr()
+    phi.data[np.abs(phi.data) < prune] = 0.0
+    phi.eliminate_zeros()
+    return phi
 
 
 def wedge_average(wedge_vertex: np.ndarray, n_vert: int) -> sp.csr_matrix:
@@ -213,9 +259,7 @@ def _refine_bake(bake: sp.csr_matrix, sample: sp.csr_matrix, wedge_vertex: np.nd
     it converges to a least-squares compromise. Entries below ``prune`` are dropped so Φ
     stays sparse.
     """
-    n_wedges = sample.shape[0]
-    assign = sp.coo_matrix((np.ones(n_wedges), (np.arange(n_wedges), wedge_vertex)),
-                           shape=(n_wedges, n_vert)).tocsr()
+    assign = _wedge_assignment(wedge_vertex, n_vert)
     # Cimmino step G = Sᵀ diag(1/|s_w|²) scaled by the pixel sharing, which keeps the
     # iteration a contraction (simultaneous projections averaged per pixel).
     row_norm = np.asarray(sample.multiply(sample).sum(axis=1)).ravel()
@@ -289,13 +333,18 @@ class UVLayout:
     @classmethod
     def from_template(cls, template: Template | str | os.PathLike[str], resolution: int,
                       dilation: float = 2.0, refine_iterations: int = 0,
-                      prune: float = 1e-6) -> UVLayout:
+                      prune: float = 1e-7, refine: str = "none",
+                      ridge: float = 1e-8) -> UVLayout:
         """Build the layout of a template (its positions are the mean shape).
 
         ``template``: a :class:`Template` or the path of a template OBJ with per-corner
         UVs. ``dilation``: how many pixels beyond the charts are filled (>= 1.5 so every
-        bilinear footprint is valid). ``refine_iterations``: Landweber steps that make
-        the bilinear reads at the wedges exact (0 = the plain barycentric bake).
+        bilinear footprint is valid). ``refine``: ``"none"`` (the plain barycentric
+        bake), ``"exact"`` (the smallest correction of the bake after which every wedge
+        reads exactly its vertex's value: exact round trip and seams) or ``"auto"``
+        (exact when there are >= 4 baked pixels per wedge, else none).
+        ``refine_iterations``: further Landweber steps towards the same goal (cheap,
+        approximate; 0 = none). ``prune``: matrix entries below it are dropped.
         """
         if not isinstance(template, Template):
             template = Template.from_obj(template)
@@ -303,10 +352,12 @@ class UVLayout:
             raise InputError(f"uv resolution must be >= 4, got {resolution}")
         if (template.uvs < 0).any() or (template.uvs > 1).any():
             raise InputError("template UVs must lie in [0, 1]")
-        phi, sample, mask, coverage = _build_operators(template, resolution, dilation,
-                                                       refine_iterations, prune)
+        phi, sample, mask, coverage, applied = _build_operators(template, resolution, dilation,
+                                                       refine_iterations, prune, refine,
+                                                       ridge)
         settings = {"dilation": float(dilation), "refine_iterations": int(refine_iterations),
-                    "prune": float(prune)}
+                    "prune": float(prune), "refine": refine, "ridge": float(ridge),
+                    "refine_applied": applied}
         return cls(resolution=resolution, phi=phi, sample=sample,
                    wedge_vertex=np.asarray(template.wedge_vertex, np.int64), mask_flat=mask,
                    coverage_flat=coverage, mean_shape=np.asarray(template.vertices, float),

@@ -48,7 +48,7 @@ def evaluate(method: str, garment: str, results: Iterable[str | os.PathLike[str]
                          "split": split_of.get(int(frame), "unknown"), "frame": int(frame),
                          **frame_metrics(verts, gt, faces), "seconds": float(sec)})
     table = pd.DataFrame(rows, columns=FRAME_COLUMNS)
-    return table.sort_values(["split", "frame"]).reset_index(drop=True)
+    return table.sort_values("frame").reset_index(drop=True)
 
 
 def summarize(frames: pd.DataFrame) -> pd.DataFrame:

@@ -39,17 +39,18 @@ class Template:
     def from_arrays(cls, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
                     face_uvs: np.ndarray) -> Template:
         """Build from OBJ-style arrays; a wedge is each distinct (vertex, uv) corner pair."""
-        faces = np.asarray(faces, dtype=np.int64)
-        face_uvs = np.asarray(face_uvs, dtype=np.int64)
+        # C order throughout: some writers (safetensors) silently mis-store other layouts.
+        faces = np.ascontiguousarray(faces, dtype=np.int64)
+        face_uvs = np.ascontiguousarray(face_uvs, dtype=np.int64)
         pairs = np.stack([face_uvs.ravel(), faces.ravel()], axis=1)
         # Sorting by uv index first keeps the file's vt order for ordinary files.
         unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
         return cls(
-            vertices=np.asarray(vertices, dtype=np.float64),
+            vertices=np.ascontiguousarray(vertices, dtype=np.float64),
             faces=faces,
-            uvs=np.asarray(uvs, dtype=np.float64)[unique[:, 0]],
-            face_wedges=inverse.reshape(faces.shape).astype(np.int64),
-            wedge_vertex=unique[:, 1].astype(np.int64),
+            uvs=np.ascontiguousarray(np.asarray(uvs, dtype=np.float64)[unique[:, 0]]),
+            face_wedges=np.ascontiguousarray(inverse.reshape(faces.shape), dtype=np.int64),
+            wedge_vertex=np.ascontiguousarray(unique[:, 1], dtype=np.int64),
         )
 
     @property
@@ -71,7 +72,7 @@ class Template:
 
     def with_vertices(self, vertices: np.ndarray) -> Template:
         """The same topology and UVs at other positions (e.g. the mean shape)."""
-        vertices = np.asarray(vertices, dtype=np.float64)
+        vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         if vertices.shape != self.vertices.shape:
             raise ValueError(f"expected {self.vertices.shape}, got {vertices.shape}")
         return Template(vertices, self.faces, self.uvs, self.face_wedges, self.wedge_vertex)

@@ -1,0 +1,156 @@
+"""Registration stage: sharding invariance, a user's scan, and bad scans."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+import trimesh
+from conftest import deforming_sequence, grid_template
+
+from clothreg.cli import main
+from clothreg.dataset import GarmentData, write_garment
+from clothreg.evaluation import evaluate
+from clothreg.metrics import area_weighted_vertex_normals
+from clothreg.procrustes import apply_rigid
+from clothreg.registration.stage import RegistrationSettings, register_shard_stage
+from clothreg.scans import ScanSet, save_scans
+
+SETTINGS = {"sample_steps": 6, "tau": 3, "final_repeats": 1, "batch_frames": 2}
+
+
+@pytest.fixture(scope="module")
+def tiny_prior(tmp_path_factory):
+    """An untrained (random) prior on a small sheet: enough to exercise the machinery."""
+    from safetensors.torch import save_file
+
+    from clothreg.prior.model import LAYOUT_FILE, MODEL_FILE, build_unet, write_prior_config
+    from clothreg.prior.settings import PriorSettings
+    from clothreg.uv import UVLayout
+
+    folder = tmp_path_factory.mktemp("prior")
+    template = grid_template(10)
+    layout = UVLayout.from_template(template, 16)
+    settings = PriorSettings(block_out_channels=(8, 16), norm_num_groups=4, sample_steps=6)
+    torch.manual_seed(0)
+    unet = build_unet(settings, 16)
+    save_file({k: v.contiguous() for k, v in unet.state_dict().items()},
+              str(folder / MODEL_FILE))
+    layout.save(folder / LAYOUT_FILE)
+    write_prior_config(folder, settings, 16)
+    return folder, template
+
+
+@pytest.fixture(scope="module")
+def garment_case(tiny_prior, tmp_path_factory):
+    _, template = tiny_prior
+    work = tmp_path_factory.mktemp("garment")
+    truth = deforming_sequence(template, n_frames=6).astype(np.float32)
+    frames = pd.DataFrame({"frame": range(6), "clip": "c", "subject": "s",
+                           "source": [f"{i}" for i in range(6)]})
+    write_garment(work / "normalized", GarmentData(template, truth, frames),
+                  extra={"rotations": np.tile(np.eye(3), (6, 1, 1)),
+                         "translations": np.zeros((6, 3))})
+    splits = frames.assign(split=["train", "interpolation", "interpolation", "extrapolation",
+                                  "extrapolation", "interpolation"])
+    splits.to_parquet(work / "splits.parquet")
+    normals = np.stack([area_weighted_vertex_normals(v, template.faces) for v in truth])
+    save_scans(work / "test.npz", ScanSet(np.arange(6), truth, normals.astype(np.float32)))
+    rng = np.random.default_rng(0)
+    np.savez(work / "coarse.npz", frames=np.arange(6),
+             targets=(truth + rng.normal(scale=3.0, size=truth.shape)).astype(np.float32))
+    return work, truth
+
+
+def run_shards(prior_dir, work, frames_per_job: int, tag: str) -> pd.DataFrame:
+    settings = RegistrationSettings.from_dict(SETTINGS)
+    outs = []
+    for shard in range(int(np.ceil(5 / frames_per_job))):
+        out = work / f"{tag}_{shard}.npz"
+        register_shard_stage(prior_dir, work / "test.npz", work / "splits.parquet",
+                             work / "normalized", shard, frames_per_job, settings, seed=3,
+                             out=out, mesh_dir=work / f"{tag}_meshes_{shard}",
+                             coarse_path=work / "coarse.npz")
+        outs.append(out)
+    from clothreg.dataset import load_garment
+
+    truth = load_garment(work / "normalized")
+    return evaluate("ours", "grid", outs, truth.vertices, truth.template.faces,
+                    pd.read_parquet(work / "splits.parquet"))
+
+
+def test_sharded_run_gives_the_same_metrics(tiny_prior, garment_case):
+    prior_dir, _ = tiny_prior
+    work, _ = garment_case
+    whole = run_shards(prior_dir, work, 5, "whole")
+    sharded = run_shards(prior_dir, work, 2, "sharded")
+    assert list(whole["frame"]) == [1, 2, 3, 4, 5] == list(sharded["frame"])
+    assert set(whole["split"]) == {"interpolation", "extrapolation"}
+    for column in ("E_v", "E_pt", "E_ps"):
+        np.testing.assert_allclose(whole[column], sharded[column], atol=1e-3)
+    meshes = sorted(p.name for p in (work / "sharded_meshes_0").iterdir())
+    assert meshes == ["frame_000001_normalized.ply", "frame_000001_world.ply",
+                      "frame_000002_normalized.ply", "frame_000002_world.ply"]
+
+
+def test_keypoint_variant_needs_no_coarse_targets(tiny_prior, garment_case):
+    prior_dir, template = tiny_prior
+    work, _ = garment_case
+    settings = RegistrationSettings.from_dict({**SETTINGS, "keypoints": 20})
+    register_shard_stage(prior_dir, work / "test.npz", work / "splits.parquet",
+                         work / "normalized", 0, 5, settings, seed=0, out=work / "kp.npz",
+                         mesh_dir=work / "kp_meshes")
+    with np.load(work / "kp.npz") as data:
+        assert data["vertices"].shape == (5, template.n_vertices, 3)
+        assert np.isfinite(data["vertices"]).all()
+
+
+def write_scan(path, points, normals=None):
+    cloud = trimesh.PointCloud(points)
+    if normals is not None:
+        cloud.metadata["normals"] = normals
+    cloud.export(path)
+
+
+def test_register_a_users_scan(tiny_prior, tmp_path):
+    prior_dir, template = tiny_prior
+    shape = deforming_sequence(template, n_frames=1)[0]
+    rotation = trimesh.transformations.rotation_matrix(0.3, [0, 0, 1])[:3, :3]
+    world = apply_rigid(shape, rotation, np.array([500.0, -200.0, 1000.0]))
+    write_scan(tmp_path / "scan.ply", world)  # no normals: they are estimated
+    rc = main(["register", "--prior", str(prior_dir), "--scan", str(tmp_path / "scan.ply"),
+               "--out", str(tmp_path / "mesh.ply"), "--settings", json.dumps(SETTINGS)])
+    assert rc == 0
+    mesh = trimesh.load(tmp_path / "mesh.ply", process=False)
+    assert mesh.vertices.shape == (template.n_vertices, 3)
+    assert np.array_equal(mesh.faces, template.faces)
+    # The result lives where the scan is (world coordinates), not in the normalised frame.
+    assert np.linalg.norm(mesh.vertices.mean(0) - world.mean(0)) < 100.0
+
+
+@pytest.mark.parametrize("case,words", [
+    ("empty", "empty"), ("nan", "NaN"), ("metres", "millimetres"), ("few", "at least")])
+def test_register_refuses_bad_scans(tiny_prior, tmp_path, capsys, case, words):
+    prior_dir, template = tiny_prior
+    points = deforming_sequence(template, n_frames=1)[0]
+    if case == "empty":
+        (tmp_path / "scan.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\n"
+                                           "property float x\nproperty float y\n"
+                                           "property float z\nend_header\n")
+    else:
+        if case == "nan":
+            points = points.copy()
+            points[3] = np.nan
+        elif case == "metres":
+            points = points / 1000.0
+        elif case == "few":
+            points = points[:50]
+        write_scan(tmp_path / "scan.ply", points)
+    rc = main(["register", "--prior", str(prior_dir), "--scan", str(tmp_path / "scan.ply"),
+               "--out", str(tmp_path / "mesh.ply")])
+    assert rc != 0
+    assert words in capsys.readouterr().err
+    assert not (tmp_path / "mesh.ply").exists()

@@ -31,3 +31,6 @@ rule all:
 include: "workflow/rules/data.smk"
 include: "workflow/rules/normalize.smk"
 include: "workflow/rules/prior.smk"
+include: "workflow/rules/splits.smk"
+include: "workflow/rules/scans.smk"
+include: "workflow/rules/simulate.smk"

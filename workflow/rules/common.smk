@@ -50,3 +50,17 @@ FINAL_TARGETS = []
 
 def all_targets(wildcards):
     return FINAL_TARGETS
+
+
+# Noisy scan sets of the robustness experiment, as listed in config (scans.noise):
+# scans/<garment>/test_<variant>.npz with variant e.g. "gaussian_2" or "laplace_3".
+SCAN_NOISE_VARIANTS = [
+    f"{kind}_{float(level):g}"
+    for kind in ("gaussian", "laplace")
+    for level in config["scans"]["noise"][kind]
+]
+
+
+def scan_set(garment, variant="test"):
+    """Path of a garment's scan set: "test", "train" or a noisy "test_<variant>"."""
+    return f"{RESULTS}/scans/{garment}/{variant}.npz"

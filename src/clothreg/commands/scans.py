@@ -47,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="camera rig as JSON: side_cameras, top_cameras, distance_mm, "
                        "elevation_deg, azimuth_offset_deg, width, height, fx, fy, up_axis")
     scans.add_argument("--seed", type=int, default=0)
+    scans.add_argument("--preview", action="store_true", help="also write preview.png")
     scans.add_argument("--garment", help="garment name for tracking")
     scans.set_defaults(func=run_scans)
 
@@ -92,7 +93,8 @@ def run_scans(args: argparse.Namespace) -> None:
                             normal_neighbours=args.normal_neighbours,
                             train_frames=args.train_frames or None, backend=args.backend,
                             quality_every=args.quality_every, rig=rig)
-    result = synthesize_scans(args.data, args.splits, args.out_dir, settings, seed=args.seed)
+    result = synthesize_scans(args.data, args.splits, args.out_dir, settings, seed=args.seed,
+                              preview=args.preview)
     metrics = {"test_frames": len(result.test), "train_frames": len(result.train),
                "seconds": result.seconds, "frames_per_second": result.frames_per_second}
     if len(result.quality):

@@ -101,7 +101,7 @@ def scan_frames(vertices: np.ndarray, faces: np.ndarray, frames: np.ndarray,
 
 def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
                      out_dir: str | os.PathLike[str], settings: ScanSettings, seed: int = 0,
-                     up_axis: str | None = None) -> ScanResult:
+                     up_axis: str | None = None, preview: bool = False) -> ScanResult:
     """Stage: ``test.npz``, ``train.npz`` and ``quality.parquet`` under ``out_dir``.
 
     Everything is computed before anything is written: a bad frame leaves no output.
@@ -138,7 +138,38 @@ def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | 
     save_scans(out_dir / "test.npz", sets[0])
     save_scans(out_dir / "train.npz", sets[1])
     save_parquet(out_dir / "quality.parquet", quality)
+    if preview:
+        save_preview(out_dir / "preview.png", sets[0], quality, Path(normalized_dir).name)
     return ScanResult(sets[0], sets[1], quality, axis, seconds)
+
+
+def save_preview(path: str | os.PathLike[str], scans: ScanSet, quality: pd.DataFrame,
+                 title: str = "") -> None:
+    """PNG of the middle test scan from three orthogonal views (for the report)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from clothreg.atomic import atomic_path
+
+    frame = int(scans.frames[len(scans) // 2])
+    points = scans.get(frame)[0]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4.4))
+    for ax, (i, j, k) in zip(axes, ((0, 1, 2), (0, 2, 1), (1, 2, 0)), strict=True):
+        ax.scatter(points[:, i], points[:, j], c=points[:, k], s=0.3, cmap="viridis")
+        ax.set_aspect("equal")
+        ax.set_xlabel("xyz"[i] + " (mm)")
+        ax.set_ylabel("xyz"[j] + " (mm)")
+    stats = ""
+    if len(quality):
+        stats = (f"; coverage {quality['coverage'].median():.0%}, "
+                 f"within 1 mm {quality['within_1mm'].min():.1%}")
+    fig.suptitle(f"{title} frame {frame}: {scans.num_points} points{stats}")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90)
+    plt.close(fig)
 
 
 def make_noisy_scans(scans_path: str | os.PathLike[str], out: str | os.PathLike[str],

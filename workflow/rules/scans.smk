@@ -1,0 +1,75 @@
+# Stage 4: synthetic partial scans. Seven depth images per frame (pyrender, headless),
+# fused into P points with normals (open3d), for every test frame and an evenly spread
+# subset of training frames; then the noisy variants of the robustness experiment.
+import json
+
+SCANS = f"{RESULTS}/scans/{{garment}}"
+
+
+rule scans:
+    input:
+        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+        splits=f"{RESULTS}/splits/{{garment}}.parquet",
+    output:
+        test=f"{SCANS}/test.npz",
+        train=f"{SCANS}/train.npz",
+        quality=f"{SCANS}/quality.parquet",
+        preview=report(
+            f"{SCANS}/preview.png",
+            caption="../report/scans.rst",
+            category="Scans",
+            subcategory="{garment}",
+        ),
+    params:
+        data=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        out=lambda wc: f"{RESULTS}/scans/{wc.garment}",
+        rig=lambda wc: json.dumps(
+            config["scans"]["rig"]
+            | {"up_axis": config["scans"]["up_axis_by_garment"].get(
+                wc.garment, config["scans"]["rig"]["up_axis"])},
+            sort_keys=True,
+        ),
+        s=config["scans"],
+        seed=config["seed"],
+    wildcard_constraints:
+        garment=wildcard_choice(GARMENTS),
+    log:
+        f"{LOGS}/scans/{{garment}}.log",
+    conda:
+        "../../envs/render.yaml"
+    shell:
+        "python -m clothreg scans --data {params.data} --splits {input.splits} --out-dir {params.out} "
+        "--points {params.s[points]} --voxel-mm {params.s[voxel_mm]} "
+        "--normal-neighbours {params.s[normal_neighbours]} "
+        "--train-frames {params.s[train_frames]} --backend {params.s[backend]} "
+        "--quality-every {params.s[quality_every]} --rig '{params.rig}' --seed {params.seed} "
+        "--preview --garment {wildcards.garment} > {log} 2>&1"
+
+
+rule scan_noise:
+    input:
+        f"{SCANS}/test.npz",
+    output:
+        f"{SCANS}/test_{{kind}}_{{level}}.npz",
+    params:
+        normals="" if config["scans"]["noise"]["reestimate_normals"] else "--keep-normals",
+        neighbours=config["scans"]["normal_neighbours"],
+        seed=config["seed"],
+    wildcard_constraints:
+        garment=wildcard_choice(GARMENTS),
+        kind="gaussian|laplace",
+        level=r"[0-9]+(\.[0-9]+)?",
+    log:
+        f"{LOGS}/scan_noise/{{garment}}_{{kind}}_{{level}}.log",
+    conda:
+        "../../envs/render.yaml"
+    shell:
+        "python -m clothreg noise --scans {input} --out {output} --kind {wildcards.kind} "
+        "--level {wildcards.level} {params.normals} --normal-neighbours {params.neighbours} "
+        "--seed {params.seed} --garment {wildcards.garment} > {log} 2>&1"
+
+
+FINAL_TARGETS.extend(
+    expand(f"{SCANS}/{{name}}.npz", garment=GARMENTS, name=["test", "train"])
+    + expand(f"{SCANS}/test_{{variant}}.npz", garment=GARMENTS, variant=SCAN_NOISE_VARIANTS)
+)

@@ -1,0 +1,34 @@
+# Stage 3: train / interpolation / extrapolation splits (paper, supp. "Dataset") and
+# cross-subject folds (supp. "Cross-subject generalization"), from the frames table.
+import shlex
+
+
+rule splits:
+    input:
+        frames=f"{RESULTS}/normalized/{{garment}}/frames.parquet",
+    output:
+        splits=f"{RESULTS}/splits/{{garment}}.parquet",
+        cross=f"{RESULTS}/splits/{{garment}}_cross_subject.parquet",
+    params:
+        stride=config["splits"]["stride"],
+        offset=config["splits"]["offset"],
+        clips=" ".join(
+            f"--extrapolation-clip {shlex.quote(c)}"
+            for c in config["splits"]["extrapolation_clips"]
+        ),
+    wildcard_constraints:
+        garment=wildcard_choice(GARMENTS),
+    log:
+        f"{LOGS}/splits/{{garment}}.log",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "python -m clothreg splits --frames {input.frames} --out {output.splits} "
+        "--cross-out {output.cross} --stride {params.stride} --offset {params.offset} "
+        "{params.clips} --garment {wildcards.garment} > {log} 2>&1"
+
+
+FINAL_TARGETS.extend(
+    expand(f"{RESULTS}/splits/{{garment}}{{suffix}}.parquet", garment=GARMENTS,
+           suffix=["", "_cross_subject"])
+)

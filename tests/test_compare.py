@@ -1,0 +1,151 @@
+"""``clothreg compare``: MLflow runs side by side, and result trees file by file."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from clothreg import compare, tracking
+from clothreg.cli import main
+from clothreg.errors import InputError
+
+
+def log_stage(uri: str, monkeypatch, run: str, stage: str, garment: str | None,
+              params: dict, metrics: dict) -> str:
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    with tracking.start_run(stage, garment, params=params, run=run) as mlflow:
+        mlflow.log_metrics(metrics)
+        return mlflow.active_run().info.run_id
+
+
+@pytest.fixture(scope="module")
+def two_stores(tmp_path_factory):
+    """Two stores of a config 'tiny': b re-ran with another lr and got other metrics.
+
+    Module-scoped: creating an MLflow SQLite store takes seconds.
+    """
+    tmp_path = tmp_path_factory.mktemp("stores")
+    uri_a = f"sqlite:///{tmp_path / 'a.db'}"
+    uri_b = f"sqlite:///{tmp_path / 'b.db'}"
+    ids = {}
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        for uri, lr, loss in ((uri_a, 0.1, 0.5), (uri_b, 0.2, 0.25)):
+            ids[uri] = log_stage(uri, monkeypatch, "tiny", "train_prior", "shirt",
+                                 {"lr": lr, "steps": 10, "model": {"width": 8}},
+                                 {"loss": loss, "iterations": 10})
+            log_stage(uri, monkeypatch, "tiny", "normalize", "shirt", {"tol": 1e-3},
+                      {"mean_residual_mm": 1.0})
+    return uri_a, uri_b, ids
+
+
+def test_tags_of_every_run(two_stores):
+    uri_a, _, _ = two_stores
+    runs = compare.resolve_runs("tiny", uri_a)
+    assert {r.key for r in runs} == {("train_prior", "shirt"), ("normalize", "shirt")}
+    assert all(r.config == "tiny" and r.commit for r in runs)
+    assert all(r.commit == tracking.git_commit() for r in runs)
+
+
+def test_config_names_compare_latest_runs_side_by_side(two_stores):
+    uri_a, uri_b, _ = two_stores
+    pairs, only_a, only_b = compare.compare_runs("tiny", "tiny", uri_a, uri_b)
+    assert len(pairs) == 2 and not only_a and not only_b
+    table = compare.comparison_table(pairs)
+    train = table[table.stage == "train_prior"].set_index("name")
+    # Only the parameter that differs is listed; nested params are flattened.
+    assert list(train[train.kind == "param"].index) == ["lr"]
+    assert (train.loc["lr", "a"], train.loc["lr", "b"]) == ("0.1", "0.2")
+    assert train.loc["loss", "delta"] == pytest.approx(-0.25)
+    assert train.loc["iterations", "delta"] == 0
+    norm = table[table.stage == "normalize"]
+    assert set(norm.kind) == {"metric"}
+
+
+def test_cli_prints_metrics_side_by_side(two_stores, capsys, tmp_path):
+    uri_a, uri_b, ids = two_stores
+    csv = tmp_path / "cmp.csv"
+    assert main(["compare", "tiny", "tiny", "--tracking-uri", uri_a, "--tracking-uri-b", uri_b,
+                 "--stage", "train_prior", "--csv", str(csv)]) == 0
+    out = capsys.readouterr().out
+    assert "== train_prior / shirt ==" in out and "normalize" not in out
+    loss_line = next(line for line in out.splitlines() if line.strip().startswith("loss"))
+    assert loss_line.split()[1:] == ["0.5", "0.25", "-0.25"]
+    assert pd.read_csv(csv).name.tolist() == ["lr", "iterations", "loss"]
+    # Two run ids in two stores pair directly.
+    assert main(["compare", ids[uri_a], ids[uri_b], "--tracking-uri", uri_a,
+                 "--tracking-uri-b", uri_b]) == 0
+    assert ids[uri_a] in capsys.readouterr().out
+
+
+def test_latest_run_wins_and_run_ids_are_found_in_the_working_directory(
+        tmp_path, monkeypatch, capsys):
+    db = tmp_path / "results" / "tiny" / "mlflow.db"
+    older = log_stage(f"sqlite:///{db}", monkeypatch, "tiny", "metrics", None, {}, {"e_v": 9.0})
+    newest = log_stage(f"sqlite:///{db}", monkeypatch, "tiny", "metrics", None, {}, {"e_v": 3.0})
+    monkeypatch.delenv("MLFLOW_TRACKING_URI")
+    # The config name finds results/tiny/mlflow.db below the working directory.
+    (run,) = compare.resolve_runs("tiny", cwd=tmp_path)
+    assert run.run_id == newest and run.metrics["e_v"] == 3.0
+    (run,) = compare.resolve_runs(older, cwd=tmp_path)
+    assert run.run_id == older and run.stage == "metrics"
+    monkeypatch.chdir(tmp_path)
+    assert main(["compare", older, "tiny"]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.strip().startswith("e_v"))
+    assert line.split()[1:] == ["9", "3", "-6"]
+
+
+def test_unknown_config_and_missing_store_are_input_errors(two_stores, tmp_path, capsys):
+    uri_a, _, _ = two_stores
+    with pytest.raises(InputError, match="clothreg-nosuch"):
+        compare.resolve_runs("nosuch", uri_a)
+    with pytest.raises(InputError, match="no MLflow store"):
+        compare.resolve_runs("tiny", f"sqlite:///{tmp_path / 'absent.db'}")
+    assert not (tmp_path / "absent.db").exists()
+    assert main(["compare", "tiny", "nosuch", "--tracking-uri", uri_a]) == 1
+    assert "nosuch" in capsys.readouterr().err
+
+
+def write_tree(root, vertices, loss, wall_s=1.0):
+    (root / "normalized/g").mkdir(parents=True)
+    np.save(root / "normalized/g/vertices.npy", vertices)
+    pd.DataFrame({"frame": [0, 1], "e_v": [loss, 2 * loss], "wall_s": [wall_s, wall_s]}) \
+        .to_parquet(root / "normalized/g/frames.parquet")
+    (root / "normalized/g/meta.json").write_text(json.dumps(
+        {"garment": "g", "loss": loss, "elapsed": wall_s}))
+    (root / "logs").mkdir()
+    (root / "logs/x.log").write_text(f"took {wall_s}")
+
+
+def test_diff_outputs_exact_tolerant_and_volatile_keys(tmp_path):
+    verts = np.random.default_rng(0).normal(size=(2, 5, 3)).astype(np.float32)
+    write_tree(tmp_path / "a", verts, 0.5, wall_s=1.0)
+    write_tree(tmp_path / "b", verts, 0.5, wall_s=7.0)  # only timings and logs differ
+    assert compare.diff_outputs(tmp_path / "a", tmp_path / "b") == []
+
+    write_tree(tmp_path / "c", verts * (1 + 1e-7), 0.5 + 1e-9)
+    exact = compare.diff_outputs(tmp_path / "a", tmp_path / "c")
+    assert {d.split(":")[0] for d in exact} == {"normalized/g/vertices.npy",
+                                                "normalized/g/frames.parquet",
+                                                "normalized/g/meta.json"}
+    loose = compare.Tolerance(rtol=1e-5, atol=1e-6)
+    assert compare.diff_outputs(tmp_path / "a", tmp_path / "c", loose) == []
+
+    write_tree(tmp_path / "d", verts, 0.6)
+    (tmp_path / "d/extra.npy").write_bytes((tmp_path / "d/normalized/g/vertices.npy").read_bytes())
+    diffs = compare.diff_outputs(tmp_path / "a", tmp_path / "d", loose)
+    assert any(d.startswith("extra.npy: only in") for d in diffs)
+    assert any("frames.parquet: column e_v" in d for d in diffs)
+    assert any("meta.json: loss" in d for d in diffs)
+
+
+def test_cli_outputs_exit_status(tmp_path, capsys):
+    verts = np.zeros((1, 3, 3), np.float32)
+    write_tree(tmp_path / "a", verts, 0.5)
+    write_tree(tmp_path / "b", verts, 0.5)
+    assert main(["compare", "--outputs", str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    write_tree(tmp_path / "c", verts + 1, 0.5)
+    assert main(["compare", "--outputs", str(tmp_path / "a"), str(tmp_path / "c")]) == 1
+    assert "vertices.npy" in capsys.readouterr().out

@@ -8,6 +8,16 @@ mlflow:
 garments:
   tshirt1: {source: simulate, pattern: tshirt1}
   skirt1: {source: simulate, pattern: skirt1}
+simulation:  # ~1.6k vertices, 6 clips + the rare one, 40 frames each (280 frames per garment)
+  resolution: 1600
+  subjects: [subject_00]
+  clips:
+    tshirt: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk]
+    skirt: [walk, kick, squat, torso_twist, torso_bend, arm_swing]
+  frames_per_clip: 40
+  fps: 25.0
+  dt: 0.004
+  settle_s: 1.0
 normalize:
   tol_mm: 1.0e-4
   max_iter: 100

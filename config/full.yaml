@@ -9,6 +9,16 @@ garments:
   tshirt2: {source: simulate, pattern: tshirt2}
   skirt1: {source: simulate, pattern: skirt1}
   skirt2: {source: simulate, pattern: skirt2}
+simulation:  # 4 subjects x (6 clips + the rare one) x 15 frames = 420 frames per garment
+  resolution: 1500
+  subjects: [subject_00, subject_01, subject_02, subject_03]
+  clips:
+    tshirt: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk]
+    skirt: [walk, kick, squat, torso_twist, torso_bend, arm_swing]
+  frames_per_clip: 15
+  fps: 12.5
+  dt: 0.004
+  settle_s: 0.8
 normalize:
   tol_mm: 1.0e-4
   max_iter: 100

@@ -10,6 +10,14 @@ garments:
   tshirt2: {source: simulate, pattern: tshirt2}
   skirt1: {source: simulate, pattern: skirt1}
   skirt2: {source: simulate, pattern: skirt2}
+simulation:  # paper-like: ~10k vertices (the real template has 10186), every clip, 4 subjects
+  resolution: 10000
+  subjects: [subject_00, subject_01, subject_02, subject_03]
+  clips: null
+  frames_per_clip: 120
+  fps: 30.0
+  dt: 0.002
+  settle_s: 1.5
 normalize:
   tol_mm: 1.0e-5
   max_iter: 200

@@ -6,6 +6,14 @@ mlflow:
 garments:
   tshirt1: {source: simulate, pattern: tshirt1}
   skirt1: {source: simulate, pattern: skirt1}
+simulation:  # tiny: ~300 vertices, 2 clips + the rare one, 12 frames each, one subject
+  resolution: 300
+  subjects: [subject_00]
+  clips: {tshirt: [arm_raise, torso_twist], skirt: [walk, torso_twist]}
+  frames_per_clip: 12
+  fps: 12.0
+  dt: 0.004
+  settle_s: 0.6
 normalize:
   tol_mm: 1.0e-3
   max_iter: 50

@@ -32,6 +32,101 @@ properties:
       pattern: "^[A-Za-z0-9_]+$"
     additionalProperties:
       $ref: "#/$defs/garment"
+  simulation:
+    type: object
+    description: the embedded default dataset, simulated with MuJoCo (garments with source simulate)
+    additionalProperties: false
+    default: {}
+    properties:
+      resolution:
+        type: integer
+        minimum: 100
+        default: 1600
+        description: target number of garment vertices (the sewn mesh gets about this many)
+      subjects:
+        type: array
+        minItems: 1
+        items: {enum: [subject_00, subject_01, subject_02, subject_03, subject_04]}
+        default: [subject_00]
+        description: mannequins (height and girth differ); the template is the rest shape on the first
+      clips:
+        description: >-
+          ordinary motion clips, played on every subject; a list for every garment, or a
+          mapping {tshirt: [...], skirt: [...]}; null = all ordinary clips
+        default: null
+        oneOf:
+          - type: "null"
+          - {type: array, minItems: 1, items: {$ref: "#/$defs/clip"}}
+          - type: object
+            additionalProperties: false
+            properties:
+              tshirt: {type: array, minItems: 1, items: {$ref: "#/$defs/clip"}}
+              skirt: {type: array, minItems: 1, items: {$ref: "#/$defs/clip"}}
+      extrapolation_clip:
+        type: object
+        additionalProperties: false
+        default: {}
+        description: the rare clip of each garment kind (frames marked extrapolation); null = none
+        properties:
+          tshirt:
+            anyOf: [{$ref: "#/$defs/clip"}, {type: "null"}]
+            default: arms_crossed_overhead
+          skirt:
+            anyOf: [{$ref: "#/$defs/clip"}, {type: "null"}]
+            default: high_kick
+      frames_per_clip:
+        type: integer
+        minimum: 2
+        default: 40
+        description: frames recorded per clip and subject (clip duration = frames_per_clip / fps)
+      fps:
+        type: number
+        exclusiveMinimum: 0
+        default: 25.0
+        description: capture frame rate (frames per second of simulated time)
+      dt:
+        type: number
+        exclusiveMinimum: 0
+        maximum: 0.01
+        default: 0.004
+        description: simulation time step in seconds (discrete integrator; 4 ms is stable)
+      settle_s:
+        type: number
+        minimum: 0.1
+        default: 1.0
+        description: seconds to let the dressed garment settle (and move to the base pose)
+      solver_iterations:
+        type: integer
+        minimum: 1
+        default: 8
+        description: MuJoCo constraint solver (CG) iterations per step
+      amplitude_jitter:
+        type: number
+        minimum: 0
+        maximum: 0.5
+        default: 0.1
+        description: each clip's amplitude is scaled by 1 ± this (seeded), so subjects move differently
+      threads:
+        type: integer
+        minimum: 1
+        default: 1
+        description: threads of one simulation (MuJoCo is deterministic on one thread)
+      materials:
+        type: object
+        default: {}
+        description: per-pattern overrides of the cloth material (defaults in clothreg.sim.simulate)
+        propertyNames: {enum: [tshirt1, tshirt2, skirt1, skirt2]}
+        additionalProperties:
+          type: object
+          additionalProperties: false
+          properties:
+            young: {type: number, exclusiveMinimum: 0, description: Young's modulus (Pa)}
+            poisson: {type: number, minimum: 0, maximum: 0.49}
+            thickness: {type: number, exclusiveMinimum: 0, description: shell thickness (m)}
+            density: {type: number, exclusiveMinimum: 0, description: areal density (kg/m^2)}
+            damping: {type: number, minimum: 0, description: elasticity damping (s)}
+            edge_damping: {type: number, minimum: 0}
+            friction: {type: number, minimum: 0}
   normalize:
     type: object
     description: Procrustes normalisation of every frame to the mean shape
@@ -338,6 +433,10 @@ properties:
         default: 16
         description: samples of the prior-quality report (each drawn with and without stitching)
 $defs:
+  clip:
+    enum: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk, squat, kick,
+           arms_crossed_overhead, high_kick]
+    description: a motion clip of clothreg.sim.motions
   garment:
     type: object
     additionalProperties: false
@@ -347,7 +446,7 @@ $defs:
         enum: [simulate, ingest]
         description: simulate = the embedded default (MuJoCo); ingest = your own registered frames
       pattern:
-        type: string
+        enum: [tshirt1, tshirt2, skirt1, skirt2]
         description: sewing pattern of a simulated garment (tshirt1, tshirt2, skirt1, skirt2)
       frames:
         type: string
@@ -366,3 +465,5 @@ $defs:
     allOf:
       - if: {properties: {source: {const: ingest}}}
         then: {required: [frames, template]}
+      - if: {properties: {source: {const: simulate}}}
+        then: {required: [pattern]}

@@ -1,0 +1,83 @@
+"""``clothreg simulate`` and ``clothreg sim-quality``: the embedded simulated dataset."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from clothreg import tracking
+from clothreg.errors import ConfigError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    sim = sub.add_parser("simulate", help="simulate a garment with MuJoCo (embedded dataset)",
+                         description="Sew a garment from its pattern, dress the mannequin, "
+                         "play the motion clips on every subject with MuJoCo and write the "
+                         "garment folder in the clothreg dataset format (millimetres).")
+    sim.add_argument("--garment", required=True, help="garment name (dataset folder name)")
+    sim.add_argument("--pattern", required=True,
+                     help="sewing pattern: tshirt1, tshirt2, skirt1 or skirt2")
+    source = sim.add_mutually_exclusive_group()
+    source.add_argument("--config", help="workflow config YAML; its `simulation` block is used")
+    source.add_argument("--settings", help="the `simulation` block as JSON")
+    sim.add_argument("--seed", type=int, help="seed (default: the config's `seed`, else 0)")
+    sim.add_argument("--out", required=True, help="output garment folder")
+    sim.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sim.set_defaults(func=run_simulate)
+
+    qual = sub.add_parser("sim-quality", help="quality report of a simulated garment",
+                          description="Edge strain, body penetration, frame-to-frame jumps "
+                          "and wrinkle measure of a simulated garment folder; writes "
+                          "quality.parquet, frames.parquet, summary.json and PNG renders.")
+    qual.add_argument("--data", required=True, help="simulated garment folder")
+    qual.add_argument("--out", required=True, help="output folder")
+    qual.add_argument("--garment", help="garment name for tracking")
+    qual.set_defaults(func=run_quality)
+
+
+def _settings(args: argparse.Namespace) -> tuple[dict, int]:
+    seed = 0
+    block: dict = {}
+    if args.config:
+        from clothreg.config import load_config
+
+        config = load_config(args.config)
+        block, seed = config.get("simulation", {}), config.get("seed", 0)
+    elif args.settings:
+        try:
+            block = json.loads(args.settings)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"--settings is not valid JSON ({exc})") from exc
+    if args.seed is not None:
+        seed = args.seed
+    return block, seed
+
+
+def run_simulate(args: argparse.Namespace) -> None:
+    import time
+
+    from clothreg.sim.simulate import resolve_settings, simulate, write_simulation
+
+    block, seed = _settings(args)
+    resolved = resolve_settings(block, args.pattern)  # fails before any work
+    start = time.perf_counter()
+    result = simulate(args.garment, args.pattern, block, seed, progress=not args.no_progress)
+    seconds = time.perf_counter() - start
+    write_simulation(args.out, result)
+    params = {"pattern": args.pattern, "seed": seed,
+              **{k: v for k, v in resolved.items() if k not in ("clips", "kind")}}
+    with tracking.start_run("simulate", args.garment, params=params) as mlflow:
+        mlflow.log_metrics({"frames": len(result.data.vertices),
+                            "vertices": result.data.template.n_vertices,
+                            "wedges": result.data.template.n_wedges, "seconds": seconds})
+
+
+def run_quality(args: argparse.Namespace) -> None:
+    from clothreg.sim.quality import write_quality
+
+    summary = write_quality(args.data, args.out)
+    overall = summary.iloc[-1]
+    with tracking.start_run("sim_quality", args.garment, params={"data": args.data}) as mlflow:
+        mlflow.log_metrics({k: float(overall[k]) for k in (
+            "max_strain", "median_strain", "inside_share", "max_jump_mm",
+            "mean_dihedral_deg", "wrinkle_vs_rest", "wrinkle_vs_template")})

@@ -1,0 +1,199 @@
+"""Stage function: simulate one garment on every subject and clip, write the dataset.
+
+Per subject: dress the sewn garment around the mannequin in the dressing pose, let it
+settle while the body moves to the base pose, then play the clips back to back (each
+clip starts and ends in the base pose) and record frames at the configured rate. The
+template is the settled rest shape on the first subject.
+"""
+
+from __future__ import annotations
+
+import os
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from clothreg.dataset import GarmentData, write_garment
+from clothreg.errors import ConfigError
+from clothreg.sim.mannequin import Subject, envelope_subject, get_subject, signed_distance
+from clothreg.sim.motions import (
+    BASE_POSE,
+    DRESS_POSES,
+    ORDINARY_CLIPS,
+    RARE_CLIPS,
+    blend_poses,
+    get_clip,
+)
+from clothreg.sim.mujoco_sim import ClothSim, Material, SimSettings
+from clothreg.sim.patterns import GarmentMesh, make_pattern, sew
+from clothreg.template import Template
+
+# Defaults of the `simulation` config block (the schema carries the same values).
+DEFAULT_MATERIALS = {
+    "tshirt1": {"young": 2.0e5, "poisson": 0.3, "thickness": 0.001, "density": 0.16,
+                "damping": 0.002, "edge_damping": 0.0, "friction": 0.5},
+    "tshirt2": {"young": 6.0e5, "poisson": 0.3, "thickness": 0.0014, "density": 0.22,
+                "damping": 0.002, "edge_damping": 0.0, "friction": 0.5},
+    "skirt1": {"young": 3.0e5, "poisson": 0.3, "thickness": 0.001, "density": 0.18,
+               "damping": 0.002, "edge_damping": 0.0, "friction": 0.4},
+    "skirt2": {"young": 3.0e5, "poisson": 0.3, "thickness": 0.001, "density": 0.18,
+               "damping": 0.002, "edge_damping": 0.0, "friction": 0.4},
+}
+DEFAULTS = {
+    "resolution": 1600, "subjects": ["subject_00"], "clips": None,
+    "extrapolation_clip": {"tshirt": RARE_CLIPS["tshirt"], "skirt": RARE_CLIPS["skirt"]},
+    "frames_per_clip": 40, "fps": 25.0, "dt": 0.004, "settle_s": 1.0,
+    "solver_iterations": 8, "amplitude_jitter": 0.1, "threads": 1, "materials": {},
+}
+
+
+@dataclass(eq=False)
+class Simulation:
+    data: GarmentData
+    garment: GarmentMesh
+    rest_vertices: np.ndarray  # [V, 3] mm, the unstressed sewn shape (first subject)
+    mannequin_poses: np.ndarray  # [F, G, 7] mm + quaternion wxyz
+    mannequin_sizes: np.ndarray  # [S, G, 3] mm, per subject in `meta["subjects"]` order
+    mannequin_types: np.ndarray  # [G] MuJoCo geom type codes
+
+    def extras(self) -> dict[str, np.ndarray]:
+        return {"rest_vertices": self.rest_vertices.astype(np.float32),
+                "mannequin_poses": self.mannequin_poses.astype(np.float32),
+                "mannequin_sizes": self.mannequin_sizes.astype(np.float32),
+                "mannequin_types": self.mannequin_types.astype(np.int32)}
+
+
+def resolve_settings(sim_config: dict | None, pattern: str) -> dict:
+    """The `simulation` block with defaults filled, checked (names, pattern, clips)."""
+    cfg = {**DEFAULTS, **(sim_config or {})}
+    if pattern not in DEFAULT_MATERIALS:
+        raise ConfigError(f"garment pattern {pattern!r} has no sewing pattern; known: "
+                          f"{', '.join(DEFAULT_MATERIALS)}")
+    kind = "skirt" if pattern.startswith("skirt") else "tshirt"
+    clips = cfg["clips"]
+    if isinstance(clips, dict):
+        clips = clips.get(kind)
+    clips = list(clips) if clips is not None else list(ORDINARY_CLIPS)
+    rare = dict(DEFAULTS["extrapolation_clip"], **(cfg.get("extrapolation_clip") or {}))[kind]
+    for name in [*clips, *([rare] if rare else [])]:
+        get_clip(name)
+    for name in cfg["subjects"]:
+        get_subject(name)
+    if not cfg["subjects"]:
+        raise ConfigError("simulation.subjects is empty")
+    material = {**DEFAULT_MATERIALS[pattern], **(cfg["materials"].get(pattern) or {})}
+    return {**cfg, "kind": kind, "clip_list": [c for c in clips if c != rare],
+            "rare_clip": rare, "material": material}
+
+
+def _anchor_height(subject: Subject, kind: str) -> float:
+    return float(subject.rest_joints()["shoulder_l"][2]) if kind == "tshirt" \
+        else subject.waist_height()
+
+
+def _scaled(pose: dict, factor: float) -> dict:
+    """A pose whose deviation from the base pose is scaled by ``factor``."""
+    keys = set(pose) | set(BASE_POSE)
+    zero = (0.0, 0.0, 0.0)
+    return {k: tuple(np.asarray(BASE_POSE.get(k, zero)) + factor
+                     * (np.asarray(pose.get(k, zero)) - np.asarray(BASE_POSE.get(k, zero))))
+            for k in keys}
+
+
+def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed: int,
+             progress: bool = True) -> Simulation:
+    """Run the whole simulation of one garment (pure: returns arrays, writes nothing)."""
+    from tqdm import tqdm
+
+    cfg = resolve_settings(sim_config, pattern_name)
+    os.environ.setdefault("OMP_NUM_THREADS", str(cfg["threads"]))
+    kind = cfg["kind"]
+    rng = np.random.default_rng([seed, zlib.crc32(garment_name.encode())])
+    envelope = envelope_subject()
+    garment = sew(make_pattern(pattern_name, envelope), int(cfg["resolution"]))
+    material = Material.from_dict(cfg["material"])
+    settings = SimSettings(dt=float(cfg["dt"]), fps=float(cfg["fps"]),
+                           settle_s=float(cfg["settle_s"]),
+                           solver_iterations=int(cfg["solver_iterations"]))
+    clips = [*cfg["clip_list"], *([cfg["rare_clip"]] if cfg["rare_clip"] else [])]
+    n_frames = int(cfg["frames_per_clip"])
+    duration = n_frames / settings.fps
+    steps_total = len(cfg["subjects"]) * round(
+        (settings.settle_s + len(clips) * duration) / settings.dt)
+    bar = tqdm(total=steps_total, desc=f"simulate {garment_name}", unit="step",
+               disable=not progress, mininterval=2.0)
+
+    frames, rows, bodies, sizes = [], [], [], []
+    template_vertices = rest = None
+    for _s_index, subject_name in enumerate(cfg["subjects"]):
+        subject = get_subject(subject_name)
+        start = garment.vertices.copy()
+        start[:, 2] += _anchor_height(subject, kind) - _anchor_height(envelope, kind)
+        # A sub-millimetre jitter breaks the mirror symmetry, so folds differ per seed.
+        start += rng.normal(scale=2e-4, size=start.shape)
+        _check_dressing(start, subject, DRESS_POSES[kind], subject_name)
+        sim = ClothSim(garment, start, subject, DRESS_POSES[kind], material, settings)
+        dress, hold = DRESS_POSES[kind], 0.4 * settings.settle_s
+        for _ in sim.play(lambda t, d=dress, h=hold: blend_poses(
+                d, BASE_POSE, float(np.clip((t - h) / h, 0.0, 1.0))), settings.settle_s):
+            pass
+        bar.update(round(settings.settle_s / settings.dt))
+        _check_finite(sim.cloth_vertices(), garment_name, subject_name, "settle")
+        if template_vertices is None:
+            template_vertices, rest = sim.cloth_vertices() * 1000.0, start * 1000.0
+        for clip_name in clips:
+            clip = get_clip(clip_name)
+            factor = 1.0 + cfg["amplitude_jitter"] * rng.uniform(-1.0, 1.0)
+            before = len(frames)
+            for k, (cloth, body) in enumerate(sim.play(
+                    lambda t, c=clip, f=factor: _scaled(c(t / duration), f), duration,
+                    record_fps=settings.fps)):
+                frames.append(cloth * 1000.0)
+                body_mm = body.copy()
+                body_mm[:, :3] *= 1000.0
+                bodies.append(body_mm)
+                rows.append({"clip": clip_name, "subject": subject_name,
+                             "source": f"sim:{clip_name}:{subject_name}",
+                             "extrapolation": clip_name == cfg["rare_clip"],
+                             "clip_frame": k, "time_s": (k + 1) / settings.fps})
+            bar.update(round(duration / settings.dt))
+            _check_finite(np.asarray(frames[before:]), garment_name, subject_name, clip_name)
+        sizes.append(np.stack([g[5] for g in subject.geom_table]) * 1000.0)
+    bar.close()
+
+    table = pd.DataFrame(rows)
+    table.insert(0, "frame", np.arange(len(table)))
+    template = Template.from_arrays(template_vertices, garment.faces, garment.uvs,
+                                    garment.face_uvs)
+    meta = {"garment": garment_name, "source": "clothreg.sim mujoco", "pattern": pattern_name,
+            "kind": kind, "fps": settings.fps, "dt": settings.dt, "seed": seed,
+            "subjects": list(cfg["subjects"]), "clips": clips,
+            "extrapolation_clip": cfg["rare_clip"], "material": cfg["material"],
+            "panels": list(garment.panel_names), "attached_vertices": len(garment.attached),
+            "frames_per_clip": n_frames, "axes": "z up, body faces +y"}
+    data = GarmentData(template, np.asarray(frames, dtype=np.float32), table, meta)
+    return Simulation(data, garment, rest, np.asarray(bodies), np.asarray(sizes),
+                      np.array([g[1] for g in envelope.geom_table]))
+
+
+def _check_dressing(vertices: np.ndarray, subject: Subject, pose: dict, name: str) -> None:
+    types = np.array([g[1] for g in subject.geom_table])
+    sizes = np.stack([g[5] for g in subject.geom_table])
+    pos, quat = subject.geom_poses(pose)
+    inside = signed_distance(vertices, types, sizes, pos, quat) < 0.0
+    if inside.mean() > 0.002:
+        raise RuntimeError(f"the sewn garment starts inside {name}'s body at "
+                           f"{int(inside.sum())} vertices; the pattern needs more ease")
+
+
+def _check_finite(vertices: np.ndarray, garment: str, subject: str, where: str) -> None:
+    if not np.isfinite(vertices).all():
+        raise RuntimeError(f"simulation of {garment} on {subject} diverged during {where}; "
+                           "use a smaller simulation.dt")
+
+
+def write_simulation(out: str | os.PathLike[str], result: Simulation) -> None:
+    write_garment(Path(out), result.data, extra=result.extras())

@@ -12,6 +12,7 @@ from clothreg.errors import ClothregError
 # Each module defines register(subparsers); a new stage adds its module here.
 COMMAND_MODULES = (
     "clothreg.commands.data",
+    "clothreg.commands.simulate",
     "clothreg.commands.compare",
     "clothreg.commands.prior",
     "clothreg.commands.scans",

@@ -21,6 +21,12 @@ simulation:  # ~1.6k vertices, 6 clips + the rare one, 40 frames each (280 frame
 normalize:
   tol_mm: 1.0e-4
   max_iter: 100
+uv:  # demo: 64x64 maps
+  resolution: 64
+  dilation: 2.0
+  refine: auto
+  previews: 8
+  threads: 1
 prior:  # slim U-Net sized for ~4 min per garment on one CPU core at 64x64
   block_out_channels: [16, 32, 64, 64]
   layers_per_block: 1

@@ -22,6 +22,12 @@ simulation:  # 4 subjects x (6 clips + the rare one) x 15 frames = 420 frames pe
 normalize:
   tol_mm: 1.0e-4
   max_iter: 100
+uv:  # 128x128 maps
+  resolution: 128
+  dilation: 2.0
+  refine: auto
+  previews: 8
+  threads: 1
 prior:  # 128x128 maps, a mid-size U-Net; a GPU workstation trains it in about an hour
   block_out_channels: [32, 64, 128, 128, 256]
   layers_per_block: 2

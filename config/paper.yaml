@@ -21,6 +21,12 @@ simulation:  # paper-like: ~10k vertices (the real template has 10186), every cl
 normalize:
   tol_mm: 1.0e-5
   max_iter: 200
+uv:  # the paper: 256x256 maps
+  resolution: 256
+  dilation: 2.0
+  refine: auto
+  previews: 8
+  threads: 1
 prior:  # the paper: 256x256 maps, T = 1000, linear beta 1e-4..0.02, 100k iterations, S = 50, eta = 0
   block_out_channels: [128, 128, 256, 256, 512, 512]
   layers_per_block: 2

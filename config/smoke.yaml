@@ -17,6 +17,12 @@ simulation:  # tiny: ~300 vertices, 2 clips + the rare one, 12 frames each, one 
 normalize:
   tol_mm: 1.0e-3
   max_iter: 50
+uv:  # tiny maps
+  resolution: 32
+  dilation: 2.0
+  refine: auto
+  previews: 8
+  threads: 1
 prior:  # tiny: a few dozen steps of a 0.16M-parameter U-Net at 32x32 (seconds)
   block_out_channels: [8, 16, 32]
   norm_num_groups: 8

@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "clothreg.commands.prior",
     "clothreg.commands.scans",
     "clothreg.commands.registration",
+    "clothreg.commands.uv",
 )
 
 

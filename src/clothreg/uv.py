@@ -518,7 +518,8 @@ class UVLayout:
         for frame in vertices:  # frame by frame: vertices may be a memory map
             sq += ((frame - self.mean_shape) ** 2).sum(axis=0)
         rms = np.sqrt(sq / (len(vertices) * self.n_vertices))
-        self.scale_mm = np.maximum(rms, floor_mm)
+        # A channel that barely moves (a flat test garment) would blow up its map values.
+        self.scale_mm = np.maximum(rms, max(floor_mm, 0.01 * float(rms.max())))
         self._cache = {k: v for k, v in self._cache.items() if k[0] != "scale"}
         return self.scale_mm
 
@@ -584,3 +585,143 @@ class UVLayout:
                    coverage_flat=arrays["coverage"].astype(bool),
                    mean_shape=arrays["mean_shape"], faces=arrays["faces"],
                    scale_mm=arrays["scale_mm"], settings=dict(meta.get("settings", {})))
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+def bake_maps(layout: UVLayout, vertices: np.ndarray, out: np.ndarray | None = None,
+              batch: int = 32) -> np.ndarray:
+    """Normalised maps float32 [N, 3, R, R] of ``vertices`` [N, V, 3] (mm), in batches.
+
+    ``out`` may be a (memory-mapped) array to fill in place.
+    """
+    r = layout.resolution
+    if out is None:
+        out = np.empty((len(vertices), 3, r, r), dtype=np.float32)
+    with torch.no_grad():
+        for start in range(0, len(vertices), batch):
+            chunk = torch.from_numpy(np.asarray(vertices[start:start + batch], np.float32))
+            out[start:start + batch] = layout.to_map(chunk).numpy()
+    return out
+
+
+def round_trip_errors(layout: UVLayout, vertices: np.ndarray, batch: int = 32) -> np.ndarray:
+    """Per-vertex |Ψ(Φ(V)) - V| (mm) [N, V] of ``vertices`` [N, V, 3]."""
+    errors = []
+    with torch.no_grad():
+        for start in range(0, len(vertices), batch):
+            chunk = torch.from_numpy(np.asarray(vertices[start:start + batch], np.float64))
+            back = layout.to_vertices(layout.to_map(chunk))
+            errors.append(torch.linalg.norm(back - chunk, dim=-1).numpy())
+    return np.concatenate(errors) if errors else np.zeros((0, layout.n_vertices))
+
+
+def _map_colors(maps: np.ndarray, mask: np.ndarray, spread: float = 3.0) -> np.ndarray:
+    """[N, 3, R, R] normalised maps -> uint8 RGB [N, R, R, 3]: 0 is grey, ±spread saturate."""
+    rgb = np.clip(0.5 + maps.transpose(0, 2, 3, 1) / (2 * spread), 0.0, 1.0)
+    rgb[:, ~mask] = 0.0
+    return (rgb * 255).astype(np.uint8)
+
+
+def _save_png(path: str | os.PathLike[str], image: np.ndarray, min_size: int = 256) -> None:
+    from PIL import Image
+
+    zoom = max(1, int(np.ceil(min_size / image.shape[0])))
+    image = np.repeat(np.repeat(image, zoom, axis=0), zoom, axis=1)
+    with atomic_path(path) as tmp:
+        Image.fromarray(image).save(tmp, format="PNG")
+
+
+def save_mask_png(path: str | os.PathLike[str], layout: UVLayout) -> None:
+    """White: pixel centres inside a UV triangle; grey: the dilated ring; black: unused."""
+    r = layout.resolution
+    image = np.zeros(r * r, dtype=np.uint8)
+    image[layout.mask_flat] = 110
+    image[layout.coverage_flat] = 255
+    _save_png(path, image.reshape(r, r))
+
+
+def save_maps_png(path: str | os.PathLike[str], layout: UVLayout, maps: np.ndarray,
+                  columns: int = 4) -> None:
+    """A grid of a few normalised maps (x, y, z displacement as R, G, B)."""
+    r = layout.resolution
+    colors = _map_colors(np.asarray(maps, np.float32),
+                         layout.mask_flat.reshape(r, r))
+    rows = int(np.ceil(len(colors) / columns))
+    grid = np.zeros((rows * (r + 2), columns * (r + 2), 3), dtype=np.uint8)
+    for i, tile in enumerate(colors):
+        y, x = divmod(i, columns)
+        grid[y * (r + 2) + 1:y * (r + 2) + 1 + r, x * (r + 2) + 1:x * (r + 2) + 1 + r] = tile
+    _save_png(path, grid, min_size=512)
+
+
+def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
+                 out_dir: str | os.PathLike[str], resolution: int, dilation: float = 2.0,
+                 refine: str = "auto", previews: int = 8,
+                 layout_name: str = "layout.safetensors") -> dict:
+    """Stage ``bake_uv``: layout + normalised training maps of one garment.
+
+    Reads the normalised garment folder (template = mean shape) and the split table
+    (training frames = split "train"); writes into ``out_dir``: the layout,
+    ``maps.npy`` (float32 [N_train, 3, R, R], row i = the i-th training frame in
+    ``frames.npy``), ``frames.npy``, ``mask.png``, ``maps.png`` and ``stats.json``.
+    Returns the statistics.
+    """
+    import time
+
+    from clothreg.atomic import save_json, save_npy
+    from clothreg.dataset import load_garment
+    from clothreg.splits import frames_of, load_splits
+
+    out_dir = Path(out_dir)
+    data = load_garment(normalized_dir)
+    train = frames_of(load_splits(splits_path), "train")
+    if len(train) == 0:
+        raise InputError(f"{splits_path}: no training frames")
+    if train.min() < 0 or train.max() >= len(data.vertices):
+        raise InputError(f"{splits_path}: training frame {int(train.max())} is out of range "
+                         f"for {normalized_dir} ({len(data.vertices)} frames)")
+    started = time.perf_counter()
+    layout = UVLayout.from_template(data.template, resolution, dilation=dilation,
+                                    refine=refine)
+    build_s = time.perf_counter() - started
+    train_vertices = data.vertices[train]
+    layout.fit_scale(train_vertices)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    maps_path = out_dir / "maps.npy"
+    with atomic_path(maps_path) as tmp:
+        maps = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
+                                         shape=(len(train), 3, resolution, resolution))
+        bake_maps(layout, train_vertices, out=maps)
+        maps.flush()
+        pick = np.unique(np.linspace(0, len(train) - 1, min(previews, len(train))).astype(int))
+        preview = np.array(maps[pick])
+        del maps
+    save_npy(out_dir / "frames.npy", train.astype(np.int64))
+    layout.save(out_dir / layout_name)
+    save_mask_png(out_dir / "mask.png", layout)
+    save_maps_png(out_dir / "maps.png", layout, preview)
+
+    check = train_vertices[np.unique(np.linspace(0, len(train) - 1, min(16, len(train)))
+                                     .astype(int))]
+    errors = round_trip_errors(layout, check)
+    disp_rms = float(np.sqrt(((np.asarray(check, np.float64) - layout.mean_shape) ** 2)
+                             .sum(-1).mean()))
+    stats = {
+        "resolution": resolution, "train_frames": len(train),
+        "vertices": layout.n_vertices, "wedges": layout.n_wedges,
+        "mask_pixels": int(layout.mask_flat.sum()),
+        "covered_pixels": int(layout.coverage_flat.sum()),
+        "phi_nnz": int(layout.phi.nnz), "refine_applied": layout.settings["refine_applied"],
+        "scale_mm": [float(s) for s in layout.scale_mm],
+        "round_trip_mean_mm": float(errors.mean()),
+        "round_trip_p99_mm": float(np.percentile(errors, 99)),
+        "round_trip_max_mm": float(errors.max()),
+        "displacement_rms_mm": disp_rms,
+        "round_trip_mean_rel": float(errors.mean() / max(disp_rms, 1e-12)),
+        "build_seconds": build_s,
+    }
+    save_json(out_dir / "stats.json", stats)
+    return stats

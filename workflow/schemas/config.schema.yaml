@@ -280,6 +280,43 @@ properties:
             type: boolean
             default: true
             description: re-estimate normals from the noisy points (oriented like the clean ones)
+  uv:
+    type: object
+    description: >-
+      UV displacement maps (paper Sec. 3.1): the layout (Φ, Ψ, mask, per-channel scale)
+      of each garment's mean shape and its training frames baked into R x R maps
+    additionalProperties: false
+    default: {}
+    properties:
+      resolution:
+        type: integer
+        minimum: 8
+        default: 64
+        description: map size R (smoke 32, demo 64, full 128, paper 256)
+      dilation:
+        type: number
+        minimum: 1.5
+        default: 2.0
+        description: >-
+          pixels beyond the chart borders that are filled with the nearest triangle's value,
+          so every wedge's bilinear footprint reads baked pixels
+      refine:
+        enum: [none, exact, auto]
+        default: auto
+        description: >-
+          none = plain barycentric bake; exact = the smallest correction of the bake after
+          which every wedge reads its vertex exactly (exact round trip and seams, idempotent
+          stitch); auto = exact when pixels are fine enough for the mesh, else none
+      previews:
+        type: integer
+        minimum: 1
+        default: 8
+        description: training maps shown in maps.png
+      threads:
+        type: integer
+        minimum: 1
+        default: 1
+        description: torch CPU threads of the bake
   prior:
     type: object
     description: >-

@@ -1,0 +1,46 @@
+# Stage: UV displacement maps (paper Sec. 3.1). The layout (Φ, Ψ, mask, per-channel scale)
+# of each garment's mean shape, and its training frames baked into normalised maps.
+
+UV = f"{RESULTS}/uv/{{garment}}"
+
+
+rule bake_uv:
+    input:
+        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+        splits=f"{RESULTS}/splits/{{garment}}.parquet",
+    output:
+        layout=f"{UV}/layout.safetensors",
+        maps=f"{UV}/maps.npy",
+        frames=f"{UV}/frames.npy",
+        stats=f"{UV}/stats.json",
+        mask=report(
+            f"{UV}/mask.png",
+            caption="../report/uv_mask.rst",
+            category="UV maps",
+            subcategory="{garment}",
+        ),
+        previews=report(
+            f"{UV}/maps.png",
+            caption="../report/uv_maps.rst",
+            category="UV maps",
+            subcategory="{garment}",
+        ),
+    params:
+        data=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        out=lambda wc: f"{RESULTS}/uv/{wc.garment}",
+        uv=config["uv"],
+    wildcard_constraints:
+        garment=wildcard_choice(GARMENTS),
+    threads: config["uv"]["threads"]
+    log:
+        f"{LOGS}/bake_uv/{{garment}}.log",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "{CLOTHREG} bake-uv --data {params.data} --splits {input.splits} --out {params.out} "
+        "--resolution {params.uv[resolution]} --dilation {params.uv[dilation]} "
+        "--refine {params.uv[refine]} --previews {params.uv[previews]} --threads {threads} "
+        "--garment {wildcards.garment} > {log} 2>&1"
+
+
+FINAL_TARGETS.extend(expand(f"{RESULTS}/uv/{{garment}}/stats.json", garment=GARMENTS))

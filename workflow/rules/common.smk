@@ -1,5 +1,10 @@
 # Shared constants and input functions of every stage.
+import json
+import math
+import os
 from pathlib import Path
+
+import pandas as pd
 
 RUN = config["run"]
 RESULTS = f"results/{RUN}"
@@ -47,6 +52,10 @@ def garment_config(wildcards):
 # Each stage appends the outputs that `snakemake` (rule all) should build.
 FINAL_TARGETS = []
 
+# Baseline stages register `name -> function(garment) -> [result .npz files]` so that the
+# evaluation scores them like every other method (see registration.smk).
+BASELINE_RESULTS = {}
+
 
 def all_targets(wildcards):
     return FINAL_TARGETS
@@ -64,3 +73,50 @@ SCAN_NOISE_VARIANTS = [
 def scan_set(garment, variant="test"):
     """Path of a garment's scan set: "test", "train" or a noisy "test_<variant>"."""
     return f"{RESULTS}/scans/{garment}/{variant}.npz"
+
+
+# --- registration and evaluation (registration.smk) --------------------------------
+REG = f"{RESULTS}/registration/{{method}}/{{garment}}"
+COARSE_METHODS = ("mean", "icp", "synorim")
+VARIANTS = config["registration"]["variants"]
+EVALUATED = config["evaluation"]["methods"]
+
+
+def variant_settings(method):
+    return {**config["registration"]["defaults"], **VARIANTS[method]}
+
+
+def variant_inputs(wildcards):
+    settings = variant_settings(wildcards.method)
+    if settings.get("keypoints", 0) > 0:
+        return {}
+    coarse = settings.get("coarse", "synorim")
+    return {"coarse": f"{RESULTS}/coarse/{coarse}/{wildcards.garment}/test.npz"}
+
+
+def registration_shards(method, garment):
+    """Shard files of a variant; their number follows the test split (a checkpoint)."""
+    split = checkpoints.splits.get(garment=garment).output.splits
+    tests = pd.read_parquet(split, columns=["split"])["split"]
+    count = int(tests.isin(["interpolation", "extrapolation"]).sum())
+    shards = max(1, math.ceil(count / config["registration"]["frames_per_job"]))
+    return expand(f"{RESULTS}/registration/{method}/{garment}/shard_{{shard}}.npz",
+                  shard=range(shards))
+
+
+def results_of(method, garment):
+    """The result files of any evaluated method (coarse, registration variant, baseline)."""
+    if method in VARIANTS:
+        return registration_shards(method, garment)
+    if method in COARSE_METHODS:
+        return [f"{RESULTS}/coarse/{method}/{garment}/test.npz"]
+    if method in BASELINE_RESULTS:
+        return BASELINE_RESULTS[method](garment)
+    raise ValueError(
+        f"evaluation.methods: unknown method {method!r}; known: coarse {COARSE_METHODS}, "
+        f"variants {sorted(VARIANTS)}, baselines {sorted(BASELINE_RESULTS)}"
+    )
+
+
+def method_results(wildcards):
+    return results_of(wildcards.method, wildcards.garment)

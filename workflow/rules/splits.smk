@@ -3,7 +3,8 @@
 import shlex
 
 
-rule splits:
+# A checkpoint: the number of registration shards follows the size of the test split.
+checkpoint splits:
     input:
         frames=f"{RESULTS}/normalized/{{garment}}/frames.parquet",
     output:

@@ -469,7 +469,194 @@ properties:
         minimum: 1
         default: 16
         description: samples of the prior-quality report (each drawn with and without stitching)
+  registration:
+    type: object
+    description: >-
+      registration by multi-stage manifold guidance of the prior (paper Sec. 3.3): guided
+      DDIM over the test frames, in per-frame shards
+    additionalProperties: false
+    default: {}
+    properties:
+      frames_per_job:
+        type: integer
+        minimum: 1
+        default: 16
+        description: test frames per registration job (shard)
+      threads:
+        type: integer
+        minimum: 1
+        default: 1
+        description: torch threads of one registration job
+      defaults:
+        $ref: "#/$defs/registration_variant"
+        default: {}
+        description: settings shared by every variant (a variant's own keys win)
+      variants:
+        type: object
+        default: {ours: {}}
+        description: >-
+          named variants of the method, each a method row of the tables (e.g. ours,
+          ours_tau50 for the tau ablation, ours_kp50 for sparse keypoints)
+        propertyNames:
+          pattern: "^[A-Za-z0-9_]+$"
+        additionalProperties:
+          $ref: "#/$defs/registration_variant"
+  evaluation:
+    type: object
+    description: metrics (E_v, E_pt, E_ps; paper Sec. 4.1), the summary table and the report
+    additionalProperties: false
+    default: {}
+    properties:
+      methods:
+        type: array
+        items: {type: string}
+        minItems: 1
+        default: [synorim, ours]
+        description: >-
+          rows of the summary table, in order: coarse methods (mean, icp, synorim),
+          registration variants, baselines
+      figure_frames:
+        type: integer
+        minimum: 0
+        default: 2
+        description: frames per split and garment shown as error-coloured renders in the report
+  synorim:
+    type: object
+    description: >-
+      coarse registration: pairwise SyNoRiM (learned bases + Huber-robust functional maps)
+      between the mean template and a scan, and the simple baselines (mean shape, rigid ICP
+      + nearest-point snapping); paper Sec. 3.3 and 4.1
+    additionalProperties: false
+    default: {}
+    properties:
+      threads:
+        type: integer
+        minimum: 1
+        default: 2
+        description: torch threads of a training or inference job
+      n_basis:
+        type: integer
+        minimum: 2
+        default: 24
+        description: M, number of learned basis functions per point
+      descriptor_dim:
+        type: integer
+        minimum: 4
+        default: 32
+        description: dimension of the learned point descriptors
+      width:
+        type: integer
+        minimum: 4
+        default: 32
+        description: channels of each EdgeConv layer of the three point networks
+      layers:
+        type: integer
+        minimum: 1
+        default: 3
+        description: EdgeConv layers per network
+      k:
+        type: integer
+        minimum: 2
+        default: 12
+        description: neighbours of the kNN graph of every point set
+      source_points:
+        type: integer
+        minimum: 64
+        default: 512
+        description: template vertices sub-sampled per training step (and per inference chunk)
+      target_points:
+        type: integer
+        minimum: 100
+        default: 512
+        description: scan points sub-sampled per training step and per inference
+      irls_iterations:
+        type: integer
+        minimum: 0
+        default: 3
+        description: Huber IRLS re-weightings of the functional-map least squares
+      huber_k:
+        type: number
+        exclusiveMinimum: 0
+        default: 1.5
+        description: Huber threshold as a multiple of the median functional-map residual
+      descriptor_steps:
+        type: integer
+        minimum: 0
+        default: 150
+        description: stage 1 steps (descriptor network, InfoNCE on ground-truth matches)
+      basis_steps:
+        type: integer
+        minimum: 0
+        default: 300
+        description: stage 2 steps (basis and refinement networks, flow loss)
+      lr:
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0e-3
+        description: Adam learning rate (cosine decay within each stage)
+      gt_align_prob:
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.5
+        description: probability that a stage-2 step fits the map on ground-truth matches
+      checkpoint_every:
+        type: integer
+        minimum: 1
+        default: 100
+        description: steps between resumable training checkpoints (state.pt)
+      icp_iterations:
+        type: integer
+        minimum: 1
+        default: 30
+        description: iterations of the rigid ICP baseline
+      icp_trim:
+        type: number
+        exclusiveMinimum: 0
+        maximum: 1
+        default: 0.9
+        description: fraction of closest pairs each ICP iteration keeps (scans are partial)
 $defs:
+  registration_variant:
+    type: object
+    additionalProperties: false
+    properties:
+      coarse:
+        type: string
+        description: coarse method whose targets guide the steps k > tau (default synorim)
+      keypoints:
+        type: integer
+        minimum: 0
+        description: ">0: N_k ground-truth vertices replace the coarse targets (paper Table 4)"
+      sample_steps:
+        type: integer
+        minimum: 1
+        description: DDIM steps S (paper 50)
+      tau:
+        type: integer
+        minimum: 0
+        description: steps k > tau are guided by the coarse targets, k <= tau by point-to-plane (paper 20)
+      rho:
+        type: number
+        minimum: 0
+        description: guidance step size (normalised per frame as in DPS)
+      final_repeats:
+        type: integer
+        minimum: 0
+        description: repeats of the final denoising step with point-to-plane guidance
+      huber_coarse_mm:
+        type: number
+        exclusiveMinimum: 0
+      huber_p2p_mm:
+        type: number
+        exclusiveMinimum: 0
+      batch_frames:
+        type: integer
+        minimum: 1
+        description: frames per network pass
+      device:
+        type: string
+        description: auto, cpu or cuda[:N]
   clip:
     enum: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk, squat, kick,
            arms_crossed_overhead, high_kick]

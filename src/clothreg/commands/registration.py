@@ -62,6 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     agg.add_argument("--methods", nargs="*", help="row order of the summary table")
     agg.add_argument("--out-dir", required=True)
     agg.set_defaults(func=run_aggregate)
+    register_figures(sub)
 
 
 def run_register(args: argparse.Namespace) -> None:
@@ -121,3 +122,51 @@ def run_aggregate(args: argparse.Namespace) -> None:
                                   float(getattr(row, metric)))
         mlflow.log_artifact(str(out / "summary.md"))
         mlflow.log_artifact(str(out / "frames.parquet"))
+
+
+def register_figures(sub: argparse._SubParsersAction) -> None:
+    fig = sub.add_parser("figures", help="error plot and error-coloured renders for the report")
+    fig.add_argument("--frames-table", required=True, help="metrics/frames.parquet")
+    fig.add_argument("--error-plot", help="output PNG: E_v vs E_pt/E_ps of every method")
+    renders = fig.add_argument_group("error-coloured renders of one garment")
+    renders.add_argument("--renders", help="output PNG")
+    renders.add_argument("--garment")
+    renders.add_argument("--normalized")
+    renders.add_argument("--scans", help="scans/<garment>/test.npz")
+    renders.add_argument("--results", nargs="+", metavar="FILE",
+                         help="result files, each at <...>/<method>/<garment>/<name>.npz")
+    renders.add_argument("--per-split", type=int, default=2, help="frames per split")
+    fig.set_defaults(func=run_figures)
+
+
+def run_figures(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    import numpy as np
+    import pandas as pd
+
+    from clothreg.dataset import load_garment
+    from clothreg.evaluation import load_result
+    from clothreg.figures import error_plot, error_renders
+    from clothreg.scans import load_scans
+    from clothreg.scans.rig import parse_axis, resolve_up_axis
+
+    table = pd.read_parquet(args.frames_table)
+    if args.error_plot:
+        error_plot(table, args.error_plot)
+    if not args.renders:
+        return
+    truth = load_garment(args.normalized)
+    ours = table[table["garment"] == args.garment]
+    frames = [int(f) for split in ("interpolation", "extrapolation")
+              for f in sorted(set(ours.loc[ours["split"] == split, "frame"]))[:args.per_split]]
+    results: dict[str, dict[int, np.ndarray]] = {}
+    for path in args.results:
+        method = Path(path).parent.parent.name
+        for frame, verts, _ in zip(*load_result(path), strict=True):
+            if int(frame) in frames:
+                results.setdefault(method, {})[int(frame)] = verts
+    scans = load_scans(args.scans)
+    up = int(np.abs(parse_axis(resolve_up_axis("auto", truth.meta)[0])).argmax())
+    error_renders(frames, np.asarray(truth.vertices, dtype=np.float64), truth.template.faces,
+                  {f: scans.get(f)[0] for f in frames}, results, args.renders, up_axis=up)

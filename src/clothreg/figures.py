@@ -1,0 +1,108 @@
+"""Pictures for the report: the paper's error plot and error-coloured renders.
+
+Drawn with matplotlib (no GL context needed, so the report builds anywhere).
+"""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+from clothreg.atomic import atomic_path
+
+ERROR_RANGE_MM = 50.0  # the paper's colour scale: 0 mm .. > 50 mm
+SPLIT_MARKERS = {"interpolation": "o", "extrapolation": "^"}
+
+
+def error_plot(frames: pd.DataFrame, path: str | os.PathLike[str]) -> None:
+    """E_v against E_pt/E_ps (mean of both), one point per method and split (paper Fig. 7)."""
+    garments = list(dict.fromkeys(frames["garment"]))
+    methods = list(dict.fromkeys(frames["method"]))
+    colours = dict(zip(methods, plt.cm.tab10(np.linspace(0, 1, max(len(methods), 2))),
+                       strict=False))
+    means = (frames.groupby(["garment", "method", "split"], sort=False)[["E_v", "E_pt", "E_ps"]]
+             .mean().reset_index())
+    fig, axes = plt.subplots(1, len(garments), figsize=(4.5 * len(garments), 4), squeeze=False)
+    for ax, garment in zip(axes[0], garments, strict=True):
+        for row in means[means["garment"] == garment].itertuples():
+            ax.scatter(row.E_v, (row.E_pt + row.E_ps) / 2, color=colours[row.method],
+                       marker=SPLIT_MARKERS.get(row.split, "s"), s=60,
+                       label=f"{row.method} ({row.split[:3]}.)")
+        ax.set(title=garment, xlabel="E_v (mm)", ylabel="(E_pt + E_ps) / 2 (mm)")
+        ax.set_xlim(left=0)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.suptitle("Closer to the origin is better")
+    _save(fig, path)
+
+
+def _draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray | None) -> None:
+    tri = vertices[faces]
+    if values is None:
+        # Grey Lambert shading by the face normal's angle to the view.
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-12
+        shade = 0.35 + 0.6 * np.abs(normal[:, 1])
+        colours = np.stack([shade] * 3 + [np.ones_like(shade)], axis=1)
+    else:
+        colours = plt.cm.jet(np.clip(values[faces].mean(1) / ERROR_RANGE_MM, 0, 1))
+    ax.add_collection3d(Poly3DCollection(tri[:, :, [0, 2, 1]], facecolors=colours,
+                                         edgecolor="none"))
+
+
+def _frame_axes(ax, vertices: np.ndarray, title: str) -> None:
+    lo, hi = vertices.min(0), vertices.max(0)
+    centre, half = (lo + hi) / 2, (hi - lo).max() / 2
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[2] - half, centre[2] + half)
+    ax.set_zlim(centre[1] - half, centre[1] + half)
+    ax.view_init(elev=10, azim=-90)
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=8)
+
+
+def error_renders(frames: list[int], truth: np.ndarray, faces: np.ndarray,
+                  scans: dict[int, np.ndarray], results: dict[str, dict[int, np.ndarray]],
+                  path: str | os.PathLike[str], up_axis: int = 1) -> None:
+    """Rows of frames: input scan, ground truth, then each method coloured by its vertex
+    error (0 → 50 mm, as in the paper's figures)."""
+    order = [up_axis, *[a for a in range(3) if a != up_axis]]
+    swap = [order[1], order[0], order[2]]  # draw with the up axis as matplotlib's z
+    methods = list(results)
+    cols = 2 + len(methods)
+    fig = plt.figure(figsize=(2.2 * cols, 2.4 * len(frames)))
+    for r, frame in enumerate(frames):
+        gt = truth[frame][:, swap]
+        ax = fig.add_subplot(len(frames), cols, r * cols + 1, projection="3d")
+        points = scans[frame][:, swap]
+        ax.scatter(points[:, 0], points[:, 2], points[:, 1], s=0.3, c="k")
+        _frame_axes(ax, gt, f"frame {frame}: input scan")
+        ax = fig.add_subplot(len(frames), cols, r * cols + 2, projection="3d")
+        _draw_mesh(ax, gt, faces, None)
+        _frame_axes(ax, gt, "ground truth")
+        for c, method in enumerate(methods):
+            ax = fig.add_subplot(len(frames), cols, r * cols + 3 + c, projection="3d")
+            verts = results[method].get(frame)
+            if verts is None:
+                ax.set_axis_off()
+                continue
+            error = np.linalg.norm(verts - truth[frame], axis=1)
+            _draw_mesh(ax, verts[:, swap], faces, error)
+            _frame_axes(ax, gt, f"{method}: E_v {error.mean():.1f} mm")
+    mappable = plt.cm.ScalarMappable(cmap="jet", norm=plt.Normalize(0, ERROR_RANGE_MM))
+    fig.colorbar(mappable, ax=fig.axes, shrink=0.5, label="vertex error (mm)")
+    _save(fig, path)
+
+
+def _save(fig, path: str | os.PathLike[str]) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)

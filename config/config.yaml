@@ -56,3 +56,22 @@ scans:
   quality_every: 10
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 336.0, fy: 336.0, up_axis: auto}
   noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}
+synorim:  # SyNoRiM coarse registration: <= 3 min training per garment, <= 2 s/frame
+  threads: 1
+  n_basis: 24
+  width: 32
+  k: 12
+  source_points: 512
+  target_points: 512
+  descriptor_steps: 150
+  basis_steps: 300
+  checkpoint_every: 100
+registration:  # the paper's sampler (S = 50, tau = 20); the tau = 50 row is its main ablation
+  frames_per_job: 16
+  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 5, batch_frames: 8}
+  variants:
+    ours: {}
+    ours_tau50: {tau: 50}
+evaluation:
+  methods: [mean, icp, synorim, ours, ours_tau50]
+  figure_frames: 2

@@ -58,3 +58,30 @@ scans:
   quality_every: 10
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 320, height: 320, fx: 420.0, fy: 420.0, up_axis: auto}
   noise: {gaussian: [1.0, 2.0, 3.0, 4.0, 5.0], laplace: [3.0, 4.0, 5.0], reestimate_normals: true}
+synorim:
+  threads: 4
+  n_basis: 24
+  width: 64
+  k: 16
+  source_points: 1024
+  target_points: 1024
+  descriptor_steps: 2000
+  basis_steps: 6000
+  checkpoint_every: 500
+registration:
+  frames_per_job: 16
+  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 5, batch_frames: 8}
+  variants:
+    ours: {}
+    ours_tau50: {tau: 50}
+    ours_tau40: {tau: 40}
+    ours_tau30: {tau: 30}
+    ours_tau10: {tau: 10}
+    ours_tau0: {tau: 0}
+    ours_kp50: {keypoints: 50}
+    ours_kp100: {keypoints: 100}
+    ours_kp200: {keypoints: 200}
+evaluation:
+  methods: [mean, icp, synorim, ours, ours_tau50, ours_tau40, ours_tau30, ours_tau10, ours_tau0,
+            ours_kp50, ours_kp100, ours_kp200]
+  figure_frames: 2

@@ -64,3 +64,31 @@ scans:
   quality_every: 20
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 512, height: 512, fx: 672.0, fy: 672.0, up_axis: auto}
   noise: {gaussian: [1.0, 2.0, 3.0, 4.0, 5.0], laplace: [3.0, 4.0, 5.0], reestimate_normals: true}
+synorim:  # pairwise SyNoRiM trained to convergence (paper Sec. 4.1)
+  threads: 8
+  n_basis: 24
+  descriptor_dim: 32
+  width: 128
+  k: 16
+  source_points: 2048
+  target_points: 2048
+  descriptor_steps: 20000
+  basis_steps: 60000
+  checkpoint_every: 1000
+registration:  # the paper: S = 50, eta = 0, tau = 20 (Table 3 ablates tau; Table 4 keypoints)
+  frames_per_job: 50
+  threads: 4
+  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 5, batch_frames: 16, device: cuda}
+  variants:
+    ours: {}
+    ours_tau40: {tau: 40}
+    ours_tau30: {tau: 30}
+    ours_tau10: {tau: 10}
+    ours_tau0: {tau: 0}
+    ours_kp50: {keypoints: 50}
+    ours_kp100: {keypoints: 100}
+    ours_kp200: {keypoints: 200}
+evaluation:
+  methods: [synorim, ours, ours_tau40, ours_tau30, ours_tau10, ours_tau0, ours_kp50,
+            ours_kp100, ours_kp200]
+  figure_frames: 3

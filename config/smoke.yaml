@@ -49,3 +49,20 @@ scans:
   quality_every: 4
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 128, height: 128, fx: 168.0, fy: 168.0, up_axis: auto}
   noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}
+synorim:  # tiny: a few dozen steps of 16-channel networks on 256-point subsets
+  threads: 1
+  width: 16
+  k: 10
+  source_points: 256
+  target_points: 256
+  descriptor_steps: 20
+  basis_steps: 30
+  checkpoint_every: 25
+registration:  # tiny: 10 DDIM steps instead of the paper's 50
+  frames_per_job: 8
+  defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4}
+  variants:
+    ours: {}
+evaluation:
+  methods: [mean, icp, synorim, ours]
+  figure_frames: 1

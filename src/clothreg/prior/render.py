@@ -10,25 +10,17 @@ import numpy as np
 from clothreg.atomic import atomic_path
 
 
-def view_frame(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(centre, view direction, up) for a garment: look along its thinnest principal
-    axis, with the up vector the remaining principal axis closest to world +y, else +z.
+def view_frame(vertices: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0),
+               front: tuple[float, float, float] = (0.0, 1.0, 0.0),
+               elevation: float = 0.35) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centre, unit view direction, up) of a slightly elevated front view.
 
-    Principal axes rather than a fixed world axis because the garments come from
-    different sources (simulation, ingestion) with different axis conventions.
+    Defaults follow the simulator's axes (z up, the body faces +y), which Procrustes
+    normalisation keeps (the mean shape starts from a data frame).
     """
-    centre = vertices.mean(axis=0)
-    _, _, axes = np.linalg.svd(vertices - centre, full_matrices=False)
-    view = axes[2]
-    if view[2] < 0 and abs(view[2]) >= abs(view[1]):
-        view = -view
-    others = axes[:2]
-    world_up = np.array([0.0, 1.0, 0.0])
-    if np.abs(others @ world_up).max() < 0.5:
-        world_up = np.array([0.0, 0.0, 1.0])
-    up = others[np.argmax(np.abs(others @ world_up))]
-    up = up if up @ world_up >= 0 else -up
-    return centre, view, up
+    up_v = np.asarray(up, dtype=np.float64)
+    view = np.asarray(front, dtype=np.float64) + elevation * up_v
+    return vertices.mean(axis=0), view / np.linalg.norm(view), up_v
 
 
 def _look_at(eye: np.ndarray, centre: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -57,19 +49,23 @@ def render_meshes(meshes: np.ndarray, faces: np.ndarray, size: int = 256,
     yfov = np.pi / 5
     eye = centre + view * radius / np.tan(yfov / 2) * 1.1
     pose = _look_at(eye, centre, up)
+    side = np.cross(up, view)
+    key = _look_at(centre + (view + up - side) * radius, centre, up)
     renderer = pyrender.OffscreenRenderer(size, size)
-    material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[0.75, 0.78, 0.85, 1.0],
+    material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[0.55, 0.6, 0.72, 1.0],
                                                   metallicFactor=0.0, roughnessFactor=0.8,
                                                   doubleSided=True)
     images = []
     try:
         for vertices in meshes:
             mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), faces, process=False)
-            scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[0.25] * 3)
+            scene = pyrender.Scene(bg_color=[1.0, 1.0, 1.0, 1.0], ambient_light=[0.12] * 3)
             scene.add(pyrender.Mesh.from_trimesh(mesh, material=material, smooth=True))
             scene.add(pyrender.PerspectiveCamera(yfov=yfov, znear=radius * 0.05,
                                                  zfar=radius * 10), pose=pose)
-            scene.add(pyrender.DirectionalLight(intensity=3.0), pose=pose)
+            scene.add(pyrender.DirectionalLight(intensity=2.0), pose=pose)
+            # A grazing key light from above-left shows wrinkles as shading.
+            scene.add(pyrender.DirectionalLight(intensity=2.5), pose=key)
             color, _ = renderer.render(scene)
             images.append(np.asarray(color[..., :3], dtype=np.uint8))
     finally:

@@ -49,6 +49,7 @@ splits:
   extrapolation_clips: []  # besides frames flagged 'extrapolation' by the simulator
 scans:
   backend: osmesa
+  normals: image
   points: 16384
   voxel_mm: 3.0
   normal_neighbours: 12

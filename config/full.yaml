@@ -51,6 +51,7 @@ splits:
   extrapolation_clips: []
 scans:
   backend: osmesa
+  normals: image
   points: 20000
   voxel_mm: 2.5
   normal_neighbours: 16

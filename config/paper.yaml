@@ -57,6 +57,7 @@ splits:
   extrapolation_clips: []
 scans:
   backend: egl
+  normals: image
   points: 20000
   voxel_mm: 2.0
   normal_neighbours: 16

@@ -42,6 +42,7 @@ splits:
   extrapolation_clips: []
 scans:
   backend: osmesa
+  normals: image
   points: 2048
   voxel_mm: 4.0
   normal_neighbours: 10

@@ -158,7 +158,8 @@ def test_fused_tshirt_scan_covers_part_of_the_surface_accurately(renderer_factor
     rig = build_rig(template.vertices, demo_rig(), TSHIRT_UP)
     depths = renderer_factory(rig).render(frame, template.faces)
     points, normals = fuse_depths(depths, rig, block["points"], block["voxel_mm"],
-                                  np.random.default_rng(0), block["normal_neighbours"])
+                                  np.random.default_rng(0), block["normal_neighbours"],
+                                  normals=block["normals"])
     assert points.shape == normals.shape == (block["points"], 3)
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-4)
     quality = scan_quality(points, frame, template.faces)
@@ -166,20 +167,40 @@ def test_fused_tshirt_scan_covers_part_of_the_surface_accurately(renderer_factor
     assert quality["within_1mm"] >= 0.99, quality
 
 
-def test_normals_point_toward_the_seeing_camera(renderer_factory):
+@pytest.mark.parametrize("method", ["image", "knn"])
+def test_normals_point_toward_the_seeing_camera(renderer_factory, method):
     template = tube_template()
     vertices = wrinkled(template, phase=1.0)
     # One camera: every point is seen by it.
     rig = build_rig(template.vertices, RigSettings(side_cameras=1, top_cameras=0,
                                                    width=128, height=128, fx=160, fy=160), "z")
     depths = renderer_factory(rig).render(vertices, template.faces)
-    points, normals = fuse_depths(depths, rig, 1500, 3.0, np.random.default_rng(0), 12)
+    points, normals = fuse_depths(depths, rig, 1000, 3.0, np.random.default_rng(0), 12,
+                                  normals=method)
     to_camera = rig.centers[0] - points
     assert np.mean(np.einsum("ij,ij->i", normals, to_camera) > 0) > 0.99
+    # And they are the surface's normals: compare with the nearest triangle's.
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, template.faces, process=False)
+    _, _, triangle = trimesh.proximity.closest_point(mesh, points)
+    cosine = np.abs(np.einsum("ij,ij->i", normals, mesh.face_normals[triangle]))
+    assert np.median(cosine) > 0.98
     # Only the near side of the tube is seen: the inside and the far side are missing.
     assert np.all(point_to_surface_distances(points, vertices, template.faces) < 1.0)
     forward = rig.poses_cv[0, :3, 2]
     assert np.mean(points @ forward < (vertices @ forward).mean()) > 0.95  # the near half
+
+
+def test_voxel_average_merges_points_of_a_voxel():
+    from clothreg.scans.fusion import voxel_average
+
+    points = np.array([[0.1, 0.1, 0.1], [0.9, 0.9, 0.9], [5.5, 0.2, 0.2]])
+    normals = np.array([[0, 0, 1.0], [0, 1.0, 0], [1.0, 0, 0]])
+    merged, averaged = voxel_average(points, normals, 2.0)
+    order = np.argsort(merged[:, 0])
+    np.testing.assert_allclose(merged[order], [[0.5, 0.5, 0.5], [5.5, 0.2, 0.2]])
+    np.testing.assert_allclose(averaged[order], [[0, 0.5, 0.5], [1.0, 0, 0]])
 
 
 @pytest.mark.parametrize("sigma", [1, 2, 3, 4, 5])

@@ -185,11 +185,17 @@ properties:
         minimum: 0
         default: 3.0
         description: voxel size of the fusion's down-sampling (0 = none)
+      normals:
+        enum: [image, knn]
+        default: image
+        description: >-
+          normals from each depth image (open3d normal maps, fast) or open3d's k-nearest-neighbour
+          estimate on the fused cloud; either way oriented toward the camera that saw the point
       normal_neighbours:
         type: integer
         minimum: 3
         default: 12
-        description: nearest neighbours of open3d's normal estimation
+        description: nearest neighbours of open3d's knn normal estimation (normals = knn, noisy variants)
       train_frames:
         type: integer
         minimum: 0

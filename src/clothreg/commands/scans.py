@@ -37,7 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     scans.add_argument("--out-dir", required=True, help="output folder (scans/<garment>)")
     scans.add_argument("--points", type=int, default=16384, help="points per scan (P)")
     scans.add_argument("--voxel-mm", type=float, default=3.0, help="voxel size of the fusion")
-    scans.add_argument("--normal-neighbours", type=int, default=12)
+    scans.add_argument("--normal-neighbours", type=int, default=12,
+                       help="neighbours of the knn normal estimate")
+    scans.add_argument("--normals", default="image", choices=["image", "knn"],
+                       help="normals from the depth images (fast) or open3d's knn estimate")
     scans.add_argument("--train-frames", type=int, default=200,
                        help="at most this many training frames, evenly spread (0 = all)")
     scans.add_argument("--backend", default="osmesa", choices=["osmesa", "egl"])
@@ -90,7 +93,7 @@ def run_scans(args: argparse.Namespace) -> None:
     except (json.JSONDecodeError, TypeError) as exc:
         raise ConfigError(f"--rig: not a JSON object of rig settings ({exc})") from exc
     settings = ScanSettings(points=args.points, voxel_mm=args.voxel_mm,
-                            normal_neighbours=args.normal_neighbours,
+                            normal_neighbours=args.normal_neighbours, normals=args.normals,
                             train_frames=args.train_frames or None, backend=args.backend,
                             quality_every=args.quality_every, rig=rig)
     result = synthesize_scans(args.data, args.splits, args.out_dir, settings, seed=args.seed,

@@ -50,34 +50,105 @@ def backproject(depths: np.ndarray, rig: CameraRig) -> tuple[np.ndarray, np.ndar
     return np.concatenate(points), np.concatenate(views)
 
 
-def fuse_depths(depths: np.ndarray, rig: CameraRig, num_points: int, voxel_mm: float,
-                rng: np.random.Generator, normal_neighbours: int = 16,
-                where: str = "scan") -> tuple[np.ndarray, np.ndarray]:
-    """(points [P,3], unit normals [P,3]) float32 of the fused scan; P = ``num_points``."""
+# Pixels whose surface is seen more obliquely than this (or that straddle a depth edge)
+# give no point: their depth and normal are the least reliable, as with a real sensor.
+MAX_GRAZING_DEG = 80.0
+NORMAL_METHODS = ("image", "knn")
+
+
+def image_points_and_normals(depths: np.ndarray, rig: CameraRig
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """World points and unit normals of every depth image, normals from the image itself
+    (open3d vertex and normal maps) and oriented toward the camera that took it."""
     import open3d as o3d
 
-    points, views = backproject(depths, rig)
-    if len(points) == 0:
+    k = o3d.core.Tensor(rig.intrinsic_matrix_integer_centres)
+    max_slope = np.tan(np.deg2rad(MAX_GRAZING_DEG))
+    points, normals = [], []
+    for depth, pose in zip(depths, rig.poses_cv, strict=True):
+        depth = np.ascontiguousarray(depth, np.float32)
+        vertex_map = o3d.t.geometry.Image(o3d.core.Tensor(depth)).create_vertex_map(k, 0.0)
+        normal_map = vertex_map.create_normal_map(0.0)
+        p = vertex_map.as_tensor().numpy()
+        n = normal_map.as_tensor().numpy()
+        # The normal map differentiates towards the right and lower neighbours: refuse
+        # pixels whose step to either is steeper than the grazing limit (depth edges).
+        step = np.zeros_like(depth)
+        step[:, :-1] = np.abs(np.diff(depth, axis=1))
+        step[:-1] = np.maximum(step[:-1], np.abs(np.diff(depth, axis=0)))
+        pixel_mm = depth / rig.fx
+        valid = (depth > 0) & (np.einsum("ijk,ijk->ij", n, n) > 0.25) & (
+            step <= max_slope * pixel_mm)
+        p, n = p[valid].astype(np.float64), n[valid].astype(np.float64)
+        facing = -np.einsum("ij,ij->i", n, p) / np.linalg.norm(p, axis=1)
+        n[facing < 0] *= -1.0
+        keep = np.abs(facing) >= np.cos(np.deg2rad(MAX_GRAZING_DEG))
+        points.append(p[keep] @ pose[:3, :3].T + pose[:3, 3])
+        normals.append(n[keep] @ pose[:3, :3].T)
+    return np.concatenate(points), np.concatenate(normals)
+
+
+def voxel_average(points: np.ndarray, channels: np.ndarray,
+                  voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean point and mean channel (e.g. normal) of every occupied voxel.
+
+    Our own rather than open3d's ``voxel_down_sample`` (the same averaging, on a grid
+    anchored at the cloud's minimum): a sort and bincounts take half open3d's time here,
+    and this step runs on every raw point of every frame.
+    """
+    cells = np.floor(points / voxel_mm).astype(np.int64)
+    cells -= cells.min(axis=0)
+    dims = cells.max(axis=0) + 1
+    key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    values = np.concatenate([points, channels], axis=1)
+    means = np.stack([np.bincount(inverse, values[:, c], len(counts)) for c in range(6)], 1)
+    means /= counts[:, None]
+    return means[:, :3], means[:, 3:]
+
+
+def fuse_depths(depths: np.ndarray, rig: CameraRig, num_points: int, voxel_mm: float,
+                rng: np.random.Generator, normal_neighbours: int = 16,
+                where: str = "scan", normals: str = "image") -> tuple[np.ndarray, np.ndarray]:
+    """(points [P,3], unit normals [P,3]) float32 of the fused scan; P = ``num_points``.
+
+    ``normals="image"``: from each depth image (fast); ``"knn"``: open3d's estimate on
+    the fused cloud with ``normal_neighbours`` neighbours. Either way each normal points
+    toward the camera(s) that saw the point.
+    """
+    if normals not in NORMAL_METHODS:
+        raise ValueError(f"normals={normals!r}; expected one of {NORMAL_METHODS}")
+    if not np.any(depths > 0):
         raise InputError(f"{where}: the camera rig sees nothing (every depth image is empty): "
                          "check scans.rig (distance, intrinsics, up axis)")
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    # The colour channel carries each point's direction to its camera through the voxel
-    # averaging: the mean of the seeing cameras' directions still lies on the seen side.
-    cloud.colors = o3d.utility.Vector3dVector(views)
+    if normals == "image":
+        points, directions = image_points_and_normals(depths, rig)
+    else:
+        points, directions = backproject(depths, rig)
+    # The averaged channel: for "knn" each point's direction to its camera (the mean of
+    # the seeing cameras' directions still lies on the seen side), for "image" the
+    # oriented image normals.
     if voxel_mm > 0:
-        cloud = cloud.voxel_down_sample(voxel_mm)
-    count = len(cloud.points)
-    if count < num_points:
-        raise InputError(f"{where}: the rig sees only {count} points after fusion, fewer than "
-                         f"scans.points={num_points}: move the cameras closer, raise the image "
-                         "resolution or lower scans.voxel_mm")
-    keep = np.sort(rng.choice(count, size=num_points, replace=False))
-    cloud = cloud.select_by_index(keep)
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(normal_neighbours))
-    normals = np.asarray(cloud.normals)
-    flip = np.einsum("ij,ij->i", normals, np.asarray(cloud.colors)) < 0
-    normals[flip] *= -1.0
-    return np.asarray(cloud.points, dtype=np.float32), normals.astype(np.float32)
+        points, directions = voxel_average(points, directions, voxel_mm)
+    length = np.linalg.norm(directions, axis=1)
+    # A voxel holding both sides of a thin fold averages opposite normals away: drop it.
+    usable = np.flatnonzero(length > 0.5)
+    if len(usable) < num_points:
+        raise InputError(f"{where}: the rig sees only {len(usable)} points after fusion, fewer "
+                         f"than scans.points={num_points}: move the cameras closer, raise the "
+                         "image resolution or lower scans.voxel_mm")
+    keep = np.sort(rng.choice(usable, size=num_points, replace=False))
+    fused_points = points[keep]
+    oriented = directions[keep] / length[keep, None]
+    if normals == "knn":
+        import open3d as o3d
+
+        view = oriented
+        sub = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(fused_points))
+        sub.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(normal_neighbours))
+        oriented = np.asarray(sub.normals)
+        oriented[np.einsum("ij,ij->i", oriented, view) < 0] *= -1.0
+    return fused_points.astype(np.float32), oriented.astype(np.float32)
 
 
 def reestimate_normals(points: np.ndarray, reference_normals: np.ndarray,

@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ class ScanSettings:
     points: int = 16384
     voxel_mm: float = 3.0
     normal_neighbours: int = 12
+    normals: str = "image"
     train_frames: int | None = 200
     backend: str = "osmesa"
     quality_every: int = 10
@@ -76,26 +78,44 @@ def scan_frames(vertices: np.ndarray, faces: np.ndarray, frames: np.ndarray,
 
     ``vertices[rows_of_frames[i]]`` is frame ``frames[i]`` (default: the frame number is
     the row); frame numbers name the frame in messages and seed its sub-sampling.
+    One render thread owns the OpenGL context and renders frame i+1 while this thread
+    fuses frame i (OpenGL and numpy release the GIL).
     """
-    rows_of_frames = frames if rows_of_frames is None else rows_of_frames
     from clothreg.scans.render import DepthRenderer
 
+    rows_of_frames = frames if rows_of_frames is None else rows_of_frames
     rig = build_rig(rig_mean, settings.rig, up_axis)
     points = np.empty((len(frames), settings.points, 3), np.float32)
     normals = np.empty_like(points)
     rows: list[dict[str, Any]] = []
-    with DepthRenderer(rig, settings.backend) as renderer:
-        for i, frame in enumerate(tqdm(frames, desc=desc, unit="frame", mininterval=2.0)):
-            where = f"frame {int(frame)}"
-            frame_vertices = np.asarray(vertices[rows_of_frames[i]], dtype=np.float32)
-            check_mesh(frame_vertices, faces, where)
-            depths = renderer.render(frame_vertices, faces)
-            points[i], normals[i] = fuse_depths(depths, rig, settings.points, settings.voxel_mm,
-                                                frame_rng(seed, frame),
-                                                settings.normal_neighbours, where)
-            if quality_every and i % quality_every == 0:
-                rows.append({"frame": int(frame), "seen_pixels": int((depths > 0).sum()),
-                             **scan_quality(points[i], frame_vertices, faces)})
+
+    def mesh(i: int) -> np.ndarray:
+        frame_vertices = np.asarray(vertices[rows_of_frames[i]], dtype=np.float32)
+        check_mesh(frame_vertices, faces, f"frame {int(frames[i])}")
+        return frame_vertices
+
+    if len(frames) == 0:
+        return points, normals, rows
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="render") as gl:
+        renderer = gl.submit(DepthRenderer, rig, settings.backend).result()
+        try:
+            meshes = [mesh(0)]
+            pending = gl.submit(renderer.render, meshes[0], faces)
+            for i, frame in enumerate(tqdm(frames, desc=desc, unit="frame", mininterval=2.0)):
+                depths = pending.result()
+                current = meshes.pop(0)
+                if i + 1 < len(frames):
+                    meshes.append(mesh(i + 1))
+                    pending = gl.submit(renderer.render, meshes[-1], faces)
+                where = f"frame {int(frame)}"
+                points[i], normals[i] = fuse_depths(
+                    depths, rig, settings.points, settings.voxel_mm, frame_rng(seed, frame),
+                    settings.normal_neighbours, where, settings.normals)
+                if quality_every and i % quality_every == 0:
+                    rows.append({"frame": int(frame), "seen_pixels": int((depths > 0).sum()),
+                                 **scan_quality(points[i], current, faces)})
+        finally:
+            gl.submit(renderer.close).result()
     return points, normals, rows
 
 

@@ -1,4 +1,4 @@
-"""Scan sets on disk: one compressed ``.npz`` per garment and set, readable without a renderer.
+"""Scan sets on disk: one ``.npz`` per garment and set, readable without a renderer.
 
 Arrays: ``frames`` [N] int64 (rows of the garment's vertices.npy), ``points`` [N,P,3] and
 ``normals`` [N,P,3] float32 (mm, normalised frame; unit normals oriented toward the camera
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from clothreg.atomic import save_npz
+from clothreg.atomic import atomic_path, save_npz
 from clothreg.errors import InputError
 
 REQUIRED = ("frames", "points", "normals")
@@ -66,10 +66,19 @@ class ScanSet:
         save_scans(path, self)
 
 
-def save_scans(path: str | os.PathLike[str], scans: ScanSet) -> None:
-    """Write atomically as a compressed npz (no pickled objects)."""
-    save_npz(path, frames=scans.frames, points=scans.points.astype(np.float32),
-             normals=scans.normals.astype(np.float32), **scans.extra)
+def save_scans(path: str | os.PathLike[str], scans: ScanSet, compress: bool = False) -> None:
+    """Write atomically as an npz (no pickled objects).
+
+    Not deflated by default: float32 point clouds shrink by only ~9 % and deflating them
+    cost as much as a third of the scan stage's time. ``np.load`` reads both kinds.
+    """
+    arrays = {"frames": scans.frames, "points": scans.points.astype(np.float32),
+              "normals": scans.normals.astype(np.float32), **scans.extra}
+    if compress:
+        save_npz(path, **arrays)
+        return
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
 
 
 def load_scans(path: str | os.PathLike[str]) -> ScanSet:

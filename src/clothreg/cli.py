@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "clothreg.commands.scans",
     "clothreg.commands.registration",
     "clothreg.commands.uv",
+    "clothreg.commands.coarse",
 )
 
 

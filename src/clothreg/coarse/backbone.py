@@ -1,0 +1,73 @@
+"""A small DGCNN-style point network in plain torch (no MinkowskiEngine, CPU or GPU).
+
+The neighbourhood graph is a static k-nearest-neighbour graph of the input positions,
+built with scipy's cKDTree (indices carry no gradient, and a k-d tree is far cheaper than
+a dense distance matrix on CPU). Each EdgeConv layer applies one linear map to the edge
+feature [x_i, x_j - x_i] and max-pools over the neighbours; the linear map is split into
+a per-point part and a per-neighbour part so that it costs O(N) matrix products, not O(Nk).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+from torch.nn import functional as F
+
+
+def knn_graph(points: np.ndarray | torch.Tensor, k: int) -> torch.Tensor:
+    """[N, k] int64 indices of each point's k nearest other points (self excluded)."""
+    xyz = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else points
+    xyz = np.asarray(xyz, dtype=np.float64)
+    k_eff = min(k, len(xyz) - 1)
+    if k_eff < 1:
+        raise ValueError("knn_graph needs at least 2 points")
+    _, idx = cKDTree(xyz).query(xyz, k=k_eff + 1)
+    idx = idx[:, 1:]
+    if k_eff < k:  # tiny clouds: repeat neighbours so every layer sees k columns
+        idx = idx[:, np.arange(k) % k_eff]
+    return torch.from_numpy(np.ascontiguousarray(idx, dtype=np.int64))
+
+
+class EdgeConv(nn.Module):
+    """max_j LeakyReLU(LayerNorm(A x_i + B (x_j - x_i))) over the k neighbours j of i."""
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.center = nn.Linear(in_channels, out_channels)
+        self.neighbor = nn.Linear(in_channels, out_channels, bias=False)
+        self.norm = nn.LayerNorm(out_channels)
+
+    def forward(self, x: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
+        nb = self.neighbor(x)  # [N, C]
+        edge = (self.center(x) - nb)[:, None, :] + nb[knn]  # [N, k, C]
+        return F.leaky_relu(self.norm(edge.max(dim=1).values), 0.2)
+
+
+class PointBackbone(nn.Module):
+    """Per-point features [N, in] -> [N, out] from local EdgeConvs plus one global feature."""
+
+    def __init__(self, in_channels: int, out_channels: int, width: int = 64,
+                 layers: int = 3) -> None:
+        super().__init__()
+        chans = [in_channels] + [width] * layers
+        self.convs = nn.ModuleList(EdgeConv(a, b) for a, b in itertools.pairwise(chans))
+        local = width * layers
+        self.global_mlp = nn.Sequential(nn.Linear(local, 2 * width), nn.LeakyReLU(0.2))
+        self.head = nn.Sequential(
+            nn.Linear(local + 2 * width, 2 * width), nn.LeakyReLU(0.2),
+            nn.Linear(2 * width, width), nn.LeakyReLU(0.2),
+            nn.Linear(width, out_channels),
+        )
+
+    def forward(self, x: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
+        feats = []
+        for conv in self.convs:
+            x = conv(x, knn)
+            feats.append(x)
+        local = torch.cat(feats, dim=-1)
+        glob = self.global_mlp(local.max(dim=0).values)
+        return self.head(torch.cat([local, glob.expand(len(local), -1)], dim=-1))

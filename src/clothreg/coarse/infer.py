@@ -1,0 +1,67 @@
+"""SyNoRiM inference: a target position for every template vertex of every scan.
+
+The networks were trained on random subsets of ``source_points`` template vertices; at
+inference the template is cut into random disjoint subsets of that same size (the same
+point density the networks saw), so every vertex gets its own prediction. The template
+side (descriptors, bases, graphs) does not depend on the scan and is computed once.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from clothreg.coarse.synorim import Encoded, Synorim, make_cloud
+from clothreg.coarse.train import check_scan
+
+
+def template_chunks(n_vertices: int, chunk_size: int, seed: int) -> list[np.ndarray]:
+    """Random disjoint vertex subsets of about ``chunk_size`` covering every vertex."""
+    order = np.random.default_rng(seed).permutation(n_vertices)
+    return np.array_split(order, max(1, round(n_vertices / chunk_size)))
+
+
+class SynorimRegistrar:
+    """Callable: (scan points, normals) -> [V, 3] float32 targets in mm."""
+
+    def __init__(self, model: Synorim, mean: np.ndarray, mean_normals: np.ndarray,
+                 seed: int = 0) -> None:
+        self.model = model.eval()
+        self.seed = seed
+        self.n_vertices = len(mean)
+        self.chunks = template_chunks(len(mean), model.config.source_points, seed)
+        with torch.no_grad():
+            self.sources: list[Encoded] = [
+                model.encode(make_cloud(mean[idx], mean_normals[idx], model.config))
+                for idx in self.chunks
+            ]
+
+    def __call__(self, points: np.ndarray, normals: np.ndarray,
+                 where: str = "scan") -> np.ndarray:
+        check_scan(points, normals, where)
+        config = self.model.config
+        rng = np.random.default_rng(self.seed)
+        pick = rng.choice(len(points), size=min(config.target_points, len(points)),
+                          replace=False)
+        targets = np.empty((self.n_vertices, 3), dtype=np.float32)
+        with torch.no_grad():
+            target = self.model.encode(make_cloud(points[pick], normals[pick], config))
+            for idx, source in zip(self.chunks, self.sources, strict=True):
+                flow = self.model.flow(source, target)["final"]
+                targets[idx] = self.model.targets_mm(source, flow)
+        return targets
+
+
+def register_scans(registrar, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                   progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Targets [N, V, 3] and seconds [N] for every scan of a set."""
+    from tqdm import tqdm
+
+    targets, seconds = [], []
+    for i in tqdm(range(len(frames)), desc="coarse", disable=not progress, mininterval=2.0):
+        start = time.perf_counter()
+        targets.append(registrar(points[i], normals[i], where=f"scan of frame {frames[i]}"))
+        seconds.append(time.perf_counter() - start)
+    return np.stack(targets).astype(np.float32), np.asarray(seconds, dtype=np.float64)

@@ -1,0 +1,217 @@
+"""File-level stages of coarse registration: train SyNoRiM, infer targets, evaluate.
+
+Inputs are the agreed formats: the normalised garment folder, ``splits/<garment>.parquet``
+(frame, split) and scan sets ``scans/<garment>/<set>.npz`` (frames, points, normals, mm,
+normalised frame). Outputs: ``models/<garment>/synorim/`` and
+``coarse/<method>/<garment>/<set>.npz`` with frames [N], targets [N,V,3], seconds [N].
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from clothreg import tracking
+from clothreg.atomic import save_npz
+from clothreg.dataset import load_garment
+from clothreg.errors import InputError
+
+# Defaults of the ``synorim`` config block (the schema repeats them with descriptions).
+MODEL_KEYS = ("n_basis", "descriptor_dim", "width", "layers", "k", "source_points",
+              "target_points", "irls_iterations", "huber_k")
+TRAIN_KEYS = ("descriptor_steps", "basis_steps", "lr", "gt_align_prob", "checkpoint_every")
+DEFAULTS: dict[str, Any] = {
+    "threads": 2, "n_basis": 24, "descriptor_dim": 32, "width": 32, "layers": 3, "k": 12,
+    "source_points": 512, "target_points": 512, "irls_iterations": 3, "huber_k": 1.5,
+    "descriptor_steps": 150, "basis_steps": 300, "lr": 1e-3, "gt_align_prob": 0.5,
+    "checkpoint_every": 100, "icp_iterations": 30, "icp_trim": 0.9,
+}
+METHODS = ("synorim", "mean", "icp")
+
+
+def read_scans(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frames [N], points [N,P,3], normals [N,P,3]) of a scan set, checked."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: scan set not found")
+    with np.load(path) as npz:
+        missing = [k for k in ("frames", "points", "normals") if k not in npz]
+        if missing:
+            raise InputError(f"{path}: scan set lacks arrays {missing}")
+        frames = np.asarray(npz["frames"], dtype=np.int64)
+        points = np.asarray(npz["points"], dtype=np.float32)
+        normals = np.asarray(npz["normals"], dtype=np.float32)
+    if points.ndim != 3 or points.shape[-1] != 3 or normals.shape != points.shape \
+            or len(frames) != len(points):
+        raise InputError(f"{path}: expected frames [N], points and normals [N,P,3]; got "
+                         f"{frames.shape}, {points.shape}, {normals.shape}")
+    return frames, points, normals
+
+
+def read_split_table(path: str | os.PathLike[str]) -> pd.DataFrame:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: split table not found")
+    table = pd.read_parquet(path)
+    missing = [c for c in ("frame", "split") if c not in table.columns]
+    if missing:
+        raise InputError(f"{path}: split table lacks columns {missing}")
+    return table
+
+
+def template_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    from clothreg.metrics import area_weighted_vertex_normals
+
+    return area_weighted_vertex_normals(vertices, faces)
+
+
+def load_training_data(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
+                       scans_path: str | os.PathLike[str]):
+    """The mean template, and each training scan with its registered frame."""
+    from clothreg.coarse.train import TrainingData
+
+    garment = load_garment(normalized_dir)
+    table = read_split_table(splits_path)
+    frames, points, normals = read_scans(scans_path)
+    train_frames = set(table.loc[table["split"] == "train", "frame"].astype(int))
+    leaked = sorted(set(frames.tolist()) - train_frames)
+    if leaked:
+        raise InputError(f"{scans_path}: frames {leaked[:5]} are not training frames of "
+                         f"{splits_path}; SyNoRiM must train on training frames only")
+    if frames.max(initial=-1) >= len(garment.vertices):
+        raise InputError(f"{scans_path}: frame {frames.max()} is beyond the "
+                         f"{len(garment.vertices)} frames of {normalized_dir}")
+    mean = garment.template.vertices
+    return TrainingData(mean=mean, mean_normals=template_normals(mean, garment.template.faces),
+                        gt=np.asarray(garment.vertices[frames]), points=list(points),
+                        normals=list(normals), frames=frames)
+
+
+def model_config(mean: np.ndarray, params: dict[str, Any]):
+    from clothreg.coarse.synorim import SynorimConfig
+    from clothreg.coarse.train import default_frame
+
+    center, scale = default_frame(mean)
+    return SynorimConfig(center=center, scale=scale,
+                         **{k: params.get(k, DEFAULTS[k]) for k in MODEL_KEYS})
+
+
+def train_synorim_stage(normalized_dir: str | os.PathLike[str],
+                        splits_path: str | os.PathLike[str], scans_path: str | os.PathLike[str],
+                        out_dir: str | os.PathLike[str], params: dict[str, Any], seed: int = 0,
+                        garment: str | None = None, progress: bool = True) -> list[dict]:
+    """Stage: train on every scan of ``scans_path``; write the model folder."""
+    from clothreg.coarse.train import TrainSettings, save_model, settings_dict, train
+
+    params = {**DEFAULTS, **params}
+    torch.set_num_threads(int(params["threads"]))
+    data = load_training_data(normalized_dir, splits_path, scans_path)
+    config = model_config(data.mean, params)
+    settings = TrainSettings(seed=seed, **{k: params[k] for k in TRAIN_KEYS})
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    with tracking.start_run("train_synorim", garment, params={**params, "seed": seed}) as mlf:
+        def log(step: int, record: dict[str, float]) -> None:
+            if step % 10 == 0:
+                mlf.log_metrics(record, step=step)
+
+        model, history = train(data, config, settings, state_path=out_dir / "state.pt",
+                               callback=log, progress=progress)
+        seconds = time.perf_counter() - start
+        mlf.log_metric("train_seconds", seconds)
+    save_model(model, out_dir, extra={"train": settings_dict(settings), "seconds": seconds,
+                                      "training_frames": len(data.frames)})
+    return history
+
+
+def load_mean(normalized_dir: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    from clothreg.template import Template
+
+    path = Path(normalized_dir) / "template.obj"
+    if not path.is_file():
+        raise InputError(f"{normalized_dir}: missing template.obj (normalise first)")
+    template = Template.from_obj(path)
+    return template.vertices, template.faces
+
+
+def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
+                model_dir: str | os.PathLike[str] | None, params: dict[str, Any], seed: int):
+    """A callable (points, normals, where) -> [V, 3] targets for one method."""
+    from clothreg.coarse import simple
+
+    if method == "synorim":
+        from clothreg.coarse.infer import SynorimRegistrar
+        from clothreg.coarse.train import load_model
+
+        if model_dir is None:
+            raise InputError("--model is required for --method synorim")
+        return SynorimRegistrar(load_model(model_dir), mean, template_normals(mean, faces),
+                                seed=seed)
+    if method == "mean":
+        return lambda points, normals, where="scan": simple.mean_shape_targets(mean)
+    if method == "icp":
+        def icp(points: np.ndarray, normals: np.ndarray, where: str = "scan") -> np.ndarray:
+            if len(points) < 3:
+                raise InputError(f"{where}: scan has {len(points)} points, ICP needs 3")
+            return simple.icp_snap_targets(mean, points, int(params["icp_iterations"]),
+                                           float(params["icp_trim"]))
+        return icp
+    raise InputError(f"unknown coarse method {method!r}; choose from {METHODS}")
+
+
+def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],
+                       scans_path: str | os.PathLike[str], out_path: str | os.PathLike[str],
+                       params: dict[str, Any], model_dir: str | os.PathLike[str] | None = None,
+                       seed: int = 0, garment: str | None = None,
+                       progress: bool = True) -> dict[str, np.ndarray]:
+    """Stage: targets for every scan of a set, written as one npz."""
+    from clothreg.coarse.infer import register_scans
+
+    params = {**DEFAULTS, **params}
+    torch.set_num_threads(int(params["threads"]))
+    frames, points, normals = read_scans(scans_path)
+    mean, faces = load_mean(normalized_dir)
+    registrar = make_method(method, mean, faces, model_dir, params, seed)
+    targets, seconds = register_scans(registrar, frames, points, normals, progress)
+    save_npz(out_path, frames=frames, targets=targets, seconds=seconds)
+    with tracking.start_run(f"infer_coarse_{method}", garment,
+                            params={"method": method, "scans": str(scans_path)}) as mlf:
+        mlf.log_metrics({"frames": len(frames), "seconds_per_frame": float(seconds.mean())})
+    return {"frames": frames, "targets": targets, "seconds": seconds}
+
+
+def evaluate_coarse(coarse_path: str | os.PathLike[str], normalized_dir: str | os.PathLike[str],
+                    splits_path: str | os.PathLike[str] | None = None) -> pd.DataFrame:
+    """Per-frame E_v (mm, ``clothreg.metrics.vertex_error``) of a coarse result, with split."""
+    from clothreg.metrics import vertex_error
+
+    with np.load(coarse_path) as npz:
+        frames, targets, seconds = npz["frames"], npz["targets"], npz["seconds"]
+    gt = load_garment(normalized_dir).vertices
+    rows = [{"frame": int(f), "E_v": vertex_error(targets[i], gt[f]),
+             "seconds": float(seconds[i])} for i, f in enumerate(frames)]
+    table = pd.DataFrame(rows)
+    if splits_path is not None:
+        split = read_split_table(splits_path).set_index("frame")["split"]
+        table["split"] = table["frame"].map(split)
+    return table
+
+
+def summarize(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
+    """Mean E_v and seconds per method and split, from :func:`evaluate_coarse` tables."""
+    parts = []
+    for method, table in tables.items():
+        by = table.groupby("split") if "split" in table.columns else table.assign(split="all")
+        if "split" not in table.columns:
+            by = by.groupby("split")
+        summary = by[["E_v", "seconds"]].mean().reset_index()
+        summary.insert(0, "method", method)
+        parts.append(summary)
+    return pd.concat(parts, ignore_index=True)

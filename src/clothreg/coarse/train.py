@@ -1,0 +1,242 @@
+"""Training SyNoRiM between the mean template and each training frame's scan.
+
+Stage 1 trains the descriptor network alone with an InfoNCE loss on ground-truth
+correspondences; stage 2 freezes it and trains the basis and refinement networks (and the
+soft-correspondence temperature) end to end through the robust functional map, on the
+ground-truth flow of a fresh random subset of template vertices every step (paper, Sec. 4.1).
+
+Ground truth: a template vertex's flow is its registered position in the frame minus its
+mean position; its corresponding scan point is the scan point nearest to that registered
+position, when closer than the scan's own sampling spacing (otherwise it is occluded).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from clothreg.atomic import atomic_path, save_json
+from clothreg.coarse.synorim import Cloud, Synorim, SynorimConfig, make_cloud
+from clothreg.errors import InputError
+
+MIN_SCAN_POINTS = 100
+
+
+@dataclass
+class TrainSettings:
+    descriptor_steps: int = 300
+    basis_steps: int = 600
+    lr: float = 1e-3
+    gt_align_prob: float = 0.5
+    nce_temperature: float = 0.07
+    basis_flow_weight: float = 0.5
+    checkpoint_every: int = 200
+    seed: int = 0
+
+
+@dataclass
+class TrainingData:
+    """Everything a step needs, in mm in the normalised frame."""
+
+    mean: np.ndarray  # [V, 3]
+    mean_normals: np.ndarray  # [V, 3]
+    gt: np.ndarray  # [S, V, 3] registered vertices of the scanned frames
+    points: list[np.ndarray]  # S x [P, 3]
+    normals: list[np.ndarray]  # S x [P, 3]
+    frames: np.ndarray  # [S] frame indices (for messages)
+
+
+@dataclass
+class PairSample:
+    source: Cloud
+    target: Cloud
+    gt_flow: torch.Tensor  # [Ns, 3] normalised units
+    corr_source: torch.Tensor  # [K] indices into source
+    corr_target: torch.Tensor  # [K] indices into target
+
+
+def check_scan(points: np.ndarray, normals: np.ndarray | None, where: str) -> None:
+    """Refuse scans the method cannot register, naming the scan."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"{where}: scan points have shape {points.shape}, expected [P, 3]")
+    if len(points) < MIN_SCAN_POINTS:
+        raise InputError(f"{where}: scan has {len(points)} points; SyNoRiM needs at least "
+                         f"{MIN_SCAN_POINTS} (too few to fit {MIN_SCAN_POINTS} matches)")
+    if not np.isfinite(points).all():
+        raise InputError(f"{where}: scan points contain NaN or inf")
+    if normals is not None and np.shape(normals) != points.shape:
+        raise InputError(f"{where}: normals have shape {np.shape(normals)}, points "
+                         f"{points.shape}")
+
+
+def default_frame(mean: np.ndarray) -> tuple[list[float], float]:
+    """Centre and scale (mm) of the networks' normalised frame, from the mean shape."""
+    center = mean.mean(axis=0)
+    scale = float(np.linalg.norm(mean - center, axis=1).max())
+    return [float(c) for c in center], scale
+
+
+def sample_pair(data: TrainingData, index: int, config: SynorimConfig,
+                rng: np.random.Generator) -> PairSample:
+    """Random template vertices and random scan points of one training frame."""
+    n_vertices = len(data.mean)
+    src = rng.choice(n_vertices, size=min(config.source_points, n_vertices), replace=False)
+    points, normals = data.points[index], data.normals[index]
+    tgt = rng.choice(len(points), size=min(config.target_points, len(points)), replace=False)
+    source = make_cloud(data.mean[src], data.mean_normals[src], config)
+    target = make_cloud(points[tgt], normals[tgt], config)
+    registered = data.gt[index][src].astype(np.float64)
+    gt_flow = (registered - data.mean[src]) / config.scale
+    tree = cKDTree(points[tgt])
+    spacing = float(tree.query(points[tgt], k=2)[0][:, 1].mean())
+    dist, nearest = tree.query(registered)
+    visible = np.flatnonzero(dist < max(spacing, 1e-6))
+    return PairSample(source, target, torch.from_numpy(gt_flow.astype(np.float32)),
+                      torch.from_numpy(visible), torch.from_numpy(nearest[visible]))
+
+
+def descriptor_loss(model: Synorim, pair: PairSample, temperature: float) -> torch.Tensor:
+    """InfoNCE: each visible template vertex must pick its scan point among all of them."""
+    if len(pair.corr_source) == 0:
+        return torch.zeros((), requires_grad=True)
+    desc_s = model.describe(pair.source)[pair.corr_source]
+    desc_t = model.describe(pair.target)
+    logits = desc_s @ desc_t.T / temperature
+    return torch.nn.functional.cross_entropy(logits, pair.corr_target)
+
+
+def flow_loss(model: Synorim, pair: PairSample, use_gt_matches: bool,
+              basis_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """Mean end-point error of the final flow, plus a bounded term on the basis flow."""
+    with torch.no_grad():
+        desc_s, desc_t = model.describe(pair.source), model.describe(pair.target)
+    source, target = model.encode(pair.source, desc_s), model.encode(pair.target, desc_t)
+    matches = None
+    if use_gt_matches and len(pair.corr_source) >= 2 * model.config.n_basis:
+        matches = (pair.corr_source, pair.corr_target)
+    flows = model.flow(source, target, matches)
+    err_final = torch.linalg.norm(flows["final"] - pair.gt_flow, dim=-1)
+    err_basis = torch.linalg.norm(flows["basis"] - pair.gt_flow, dim=-1)
+    # Bounded: a failed map early in training must not dominate the gradient.
+    loss = err_final.mean() + basis_weight * err_basis.clamp_max(0.2).mean()
+    scale = model.config.scale
+    with torch.no_grad():
+        err_soft = torch.linalg.norm(flows["soft"] - pair.gt_flow, dim=-1)
+        errors = {"epe_final_mm": float(err_final.mean()) * scale,
+                  "epe_basis_mm": float(err_basis.mean()) * scale,
+                  "epe_soft_mm": float(err_soft.mean()) * scale}
+    return loss, errors
+
+
+def _state_tensors(model: Synorim, optimizer: torch.optim.Optimizer, stage: str,
+                   step: int) -> dict:
+    return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "stage": stage, "step": step}
+
+
+def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
+          state_path: str | os.PathLike[str] | None = None,
+          callback: Callable[[int, dict[str, float]], None] | None = None,
+          progress: bool = True) -> tuple[Synorim, list[dict[str, float]]]:
+    """Both stages; returns the model and one record per step (stage, loss, errors).
+
+    ``state_path`` (torch file, loaded with ``weights_only=True``) receives a checkpoint
+    every ``checkpoint_every`` steps and is resumed from when it exists.
+    """
+    if len(data.points) == 0:
+        raise InputError("no training scans: the train set is empty")
+    for i, (p, n) in enumerate(zip(data.points, data.normals, strict=True)):
+        check_scan(p, n, f"training scan of frame {int(data.frames[i])}")
+    torch.manual_seed(settings.seed)
+    model = Synorim(config)
+    plan = [("descriptor", settings.descriptor_steps), ("basis", settings.basis_steps)]
+    start_stage, start_step, saved = 0, 0, None
+    if state_path is not None and Path(state_path).is_file():
+        saved = torch.load(state_path, weights_only=True)
+        model.load_state_dict(saved["model"])
+        start_stage = [name for name, _ in plan].index(saved["stage"])
+        start_step = int(saved["step"])
+    history: list[dict[str, float]] = []
+    global_step = sum(n for _, n in plan[:start_stage]) + start_step
+    for stage_index, (stage, steps) in enumerate(plan):
+        if stage_index < start_stage or steps == 0:
+            continue
+        params = (model.descriptor.parameters() if stage == "descriptor" else
+                  [*model.basis.parameters(), *model.refine.parameters(),
+                   model.log_temperature])
+        optimizer = torch.optim.Adam(params, lr=settings.lr)
+        first = start_step if stage_index == start_stage else 0
+        if saved is not None and stage_index == start_stage and first > 0:
+            optimizer.load_state_dict(saved["optimizer"])
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps,
+                                                              last_epoch=-1)
+        for _ in range(first):
+            schedule.step()
+        bar = tqdm(range(first, steps), desc=f"synorim {stage}", disable=not progress,
+                   mininterval=2.0)
+        for step in bar:
+            # One random stream per step: a resumed run draws exactly the same pairs.
+            rng = np.random.default_rng([settings.seed, stage_index, step])
+            pair = sample_pair(data, int(rng.integers(len(data.points))), config, rng)
+            if stage == "descriptor":
+                loss = descriptor_loss(model, pair, settings.nce_temperature)
+                record = {}
+            else:
+                use_gt = bool(rng.random() < settings.gt_align_prob)
+                loss, record = flow_loss(model, pair, use_gt, settings.basis_flow_weight)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            schedule.step()
+            record = {"stage": float(stage_index), "loss": float(loss.detach()), **record}
+            history.append(record)
+            global_step += 1
+            if callback is not None:
+                callback(global_step, record)
+            bar.set_postfix(loss=f"{record['loss']:.4f}")
+            if state_path is not None and (step + 1) % settings.checkpoint_every == 0:
+                with atomic_path(state_path) as tmp:
+                    torch.save(_state_tensors(model, optimizer, stage, step + 1), tmp)
+        if state_path is not None:
+            next_stage = plan[stage_index + 1][0] if stage_index + 1 < len(plan) else stage
+            next_step = 0 if stage_index + 1 < len(plan) else steps
+            with atomic_path(state_path) as tmp:
+                torch.save(_state_tensors(model, optimizer, next_stage, next_step), tmp)
+    return model, history
+
+
+def save_model(model: Synorim, folder: str | os.PathLike[str], extra: dict | None = None) -> None:
+    """``model.safetensors`` (weights) and ``config.json`` (architecture and frame)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    with atomic_path(folder / "model.safetensors") as tmp:
+        save_file(state, str(tmp))
+    save_json(folder / "config.json", {"model": model.config.to_dict(), **(extra or {})})
+
+
+def load_model(folder: str | os.PathLike[str]) -> Synorim:
+    folder = Path(folder)
+    for name in ("model.safetensors", "config.json"):
+        if not (folder / name).is_file():
+            raise InputError(f"{folder}: missing {name} (train SyNoRiM first)")
+    config = SynorimConfig.from_dict(json.loads((folder / "config.json").read_text())["model"])
+    model = Synorim(config)
+    model.load_state_dict(load_file(str(folder / "model.safetensors")))
+    model.eval()
+    return model
+
+
+def settings_dict(settings: TrainSettings) -> dict:
+    return asdict(settings)

@@ -1,0 +1,225 @@
+"""Coarse registration: functional-map solver, SyNoRiM training, baselines, stages."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from conftest import deforming_sequence, grid_template
+
+from clothreg.coarse import simple
+from clothreg.coarse.fmap import (
+    basis_flow,
+    huber_weights,
+    mutual_nearest,
+    robust_fmap,
+    solve_fmap,
+)
+from clothreg.errors import InputError
+
+
+def _random_map(m: int, rng: np.random.Generator) -> torch.Tensor:
+    q, _ = np.linalg.qr(rng.normal(size=(m, m)))
+    return torch.tensor(q * rng.uniform(0.5, 2.0, size=m), dtype=torch.float64)
+
+
+def test_fmap_solver_recovers_known_map_despite_outliers():
+    rng = np.random.default_rng(0)
+    m, n = 12, 400
+    c_true = _random_map(m, rng)
+    phi_s = torch.tensor(rng.normal(size=(n, m)))
+    phi_t = phi_s @ c_true + 1e-3 * torch.tensor(rng.normal(size=(n, m)))
+    outliers = rng.choice(n, size=n // 5, replace=False)
+    phi_t[outliers] = torch.tensor(rng.normal(scale=3.0, size=(len(outliers), m)))
+    c_plain = solve_fmap(phi_s, phi_t, ridge=0.0)
+    c_robust, weights = robust_fmap(phi_s, phi_t, iterations=10, huber_k=1.5, ridge=0.0)
+    err_plain = float(torch.linalg.norm(c_plain - c_true) / torch.linalg.norm(c_true))
+    err_robust = float(torch.linalg.norm(c_robust - c_true) / torch.linalg.norm(c_true))
+    assert err_robust < 0.05
+    assert err_robust < 0.5 * err_plain
+    # Outliers end with small weights, inliers with full ones.
+    inlier = np.setdiff1d(np.arange(n), outliers)
+    assert float(weights[outliers].mean()) < 0.5 * float(weights[inlier].mean())
+
+
+def test_fmap_exact_without_noise_and_huber_weights():
+    rng = np.random.default_rng(1)
+    c_true = _random_map(6, rng)
+    phi_s = torch.tensor(rng.normal(size=(50, 6)))
+    c = solve_fmap(phi_s, phi_s @ c_true, ridge=0.0)
+    assert torch.allclose(c, c_true, atol=1e-8)
+    w = huber_weights(torch.tensor([0.5, 1.0, 4.0]), 1.0)
+    assert torch.allclose(w, torch.tensor([1.0, 1.0, 0.25]))
+
+
+def test_mutual_nearest_and_basis_flow():
+    rng = np.random.default_rng(2)
+    desc = torch.nn.functional.normalize(torch.tensor(rng.normal(size=(30, 8))), dim=1)
+    perm = torch.tensor(rng.permutation(30))
+    src, tgt = mutual_nearest(desc, desc[perm])
+    assert len(src) == 30
+    assert torch.equal(perm[tgt], src)
+    # Bases related by the known permutation and map: the basis flow moves every source
+    # point onto the target position of its counterpart when positions lie in the span.
+    c_true = _random_map(8, rng)
+    phi_s = torch.tensor(rng.normal(size=(30, 8)))
+    phi_s[:, 0] = 1.0  # constants in the span, so centring keeps positions in it
+    phi_t = (phi_s @ c_true)[perm]
+    source = torch.tensor(rng.normal(size=(30, 3)))
+    moved = phi_s @ torch.tensor(rng.normal(size=(8, 3)))
+    # Target point j is source point perm[j] moved: phi_t[j] = phi_s[perm[j]] C.
+    flow = basis_flow(phi_s, phi_t, c_true, source, moved[perm])
+    assert torch.allclose(flow, moved - source, atol=1e-2)  # ridge bias only
+
+
+def _sample_scan(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int):
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    points, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return points.astype(np.float32), mesh.face_normals[face].astype(np.float32)
+
+
+@pytest.fixture
+def tiny_problem():
+    template = grid_template(n=14, seam=False)
+    frames = deforming_sequence(template, n_frames=8, seed=0)
+    scans = [_sample_scan(f, template.faces, 300, seed=i) for i, f in enumerate(frames)]
+    return template, frames, scans
+
+
+def _training_data(template, frames, scans, idx):
+    from clothreg.coarse.train import TrainingData
+    from clothreg.metrics import area_weighted_vertex_normals
+
+    mean = template.vertices
+    return TrainingData(mean=mean, mean_normals=area_weighted_vertex_normals(mean, template.faces),
+                        gt=frames[idx].astype(np.float32), points=[scans[i][0] for i in idx],
+                        normals=[scans[i][1] for i in idx], frames=np.asarray(idx))
+
+
+def _tiny_config(mean):
+    from clothreg.coarse.synorim import SynorimConfig
+    from clothreg.coarse.train import default_frame
+
+    center, scale = default_frame(mean)
+    return SynorimConfig(n_basis=8, descriptor_dim=8, width=16, layers=2, k=8,
+                         source_points=120, target_points=200, center=center, scale=scale)
+
+
+def test_training_loss_falls_on_a_tiny_set(tiny_problem, tmp_path):
+    from clothreg.coarse.train import TrainSettings, train
+
+    template, frames, scans = tiny_problem
+    data = _training_data(template, frames, scans, list(range(6)))
+    settings = TrainSettings(descriptor_steps=40, basis_steps=60, lr=3e-3, seed=0,
+                             checkpoint_every=1000)
+    _, history = train(data, _tiny_config(template.vertices), settings,
+                           state_path=tmp_path / "state.pt", progress=False)
+    desc = [h["loss"] for h in history if h["stage"] == 0]
+    flow = [h["epe_final_mm"] for h in history if h["stage"] == 1]
+    assert len(desc) == 40 and len(flow) == 60
+    assert np.mean(desc[-10:]) < 0.8 * np.mean(desc[:10])
+    assert np.mean(flow[-15:]) < 0.7 * np.mean(flow[:10])
+    assert (tmp_path / "state.pt").is_file()
+
+
+def test_scan_with_too_few_points_is_refused(tiny_problem):
+    from clothreg.coarse.infer import SynorimRegistrar
+    from clothreg.coarse.synorim import Synorim
+    from clothreg.metrics import area_weighted_vertex_normals
+
+    template, _, scans = tiny_problem
+    mean = template.vertices
+    registrar = SynorimRegistrar(Synorim(_tiny_config(mean)), mean,
+                                 area_weighted_vertex_normals(mean, template.faces))
+    points, normals = scans[0]
+    targets = registrar(points, normals)
+    assert targets.shape == mean.shape and np.isfinite(targets).all()
+    with pytest.raises(InputError, match=r"99 points.*at least 100"):
+        registrar(points[:99], normals[:99], where="scan of frame 7")
+
+
+def test_icp_baseline_recovers_a_rigid_motion_and_snaps(tiny_problem):
+    from scipy.spatial.transform import Rotation
+
+    template, _, _ = tiny_problem
+    mean = template.vertices
+    rot = Rotation.from_euler("xyz", [1.5, -1.0, 2.0], degrees=True).as_matrix()
+    moved = mean @ rot.T + np.array([3.0, -2.0, 2.0])
+    r, t = simple.rigid_icp(mean, moved, iterations=50, trim=1.0, tol_mm=1e-9)
+    assert np.abs(mean @ r.T + t - moved).max() < 1e-3
+    snapped = simple.icp_snap_targets(mean, moved.astype(np.float32), iterations=50, trim=1.0)
+    assert np.abs(snapped - moved).max() < 1e-3
+    assert np.array_equal(simple.mean_shape_targets(mean), mean.astype(np.float32))
+
+
+def _write_problem(root, template, frames, scans):
+    from clothreg.atomic import save_npz
+    from clothreg.dataset import GarmentData, write_garment
+
+    n = len(frames)
+    table = pd.DataFrame({"frame": np.arange(n), "clip": 0, "subject": "s",
+                          "source": "synthetic"})
+    write_garment(root / "normalized", GarmentData(template, frames.astype(np.float32), table))
+    split = ["train"] * (n - 2) + ["interpolation", "extrapolation"]
+    pd.DataFrame({"frame": np.arange(n), "clip": 0, "subject": "s",
+                  "split": split}).to_parquet(root / "splits.parquet")
+    for name, idx in (("train", range(n - 2)), ("test", range(n - 2, n))):
+        save_npz(root / f"{name}.npz", frames=np.asarray(list(idx)),
+                 points=np.stack([scans[i][0] for i in idx]),
+                 normals=np.stack([scans[i][1] for i in idx]))
+
+
+def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch):
+    from clothreg.cli import main
+    from clothreg.coarse.stage import evaluate_coarse, summarize
+
+    monkeypatch.setenv("CLOTHREG_RESULTS", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    template, frames, scans = tiny_problem
+    _write_problem(tmp_path, template, frames, scans)
+    common = ["--normalized", str(tmp_path / "normalized")]
+    assert main(["train-synorim", *common, "--splits", str(tmp_path / "splits.parquet"),
+                 "--scans", str(tmp_path / "train.npz"), "--out", str(tmp_path / "model"),
+                 "--n-basis", "8", "--descriptor-dim", "8", "--width", "8", "--layers", "1",
+                 "--source-points", "100", "--target-points", "150", "--descriptor-steps",
+                 "3", "--basis-steps", "3", "--threads", "1", "--no-progress"]) == 0
+    assert (tmp_path / "model" / "model.safetensors").is_file()
+    tables = {}
+    for method in ("synorim", "mean", "icp"):
+        out = tmp_path / f"{method}.npz"
+        assert main(["infer-coarse", "--method", method, *common, "--scans",
+                     str(tmp_path / "test.npz"), "--model", str(tmp_path / "model"),
+                     "--out", str(out), "--threads", "1", "--no-progress"]) == 0
+        with np.load(out) as npz:
+            assert npz["targets"].shape == (2, template.n_vertices, 3)
+            assert list(npz["frames"]) == [6, 7] and (npz["seconds"] > 0).all()
+        tables[method] = evaluate_coarse(out, tmp_path / "normalized",
+                                         tmp_path / "splits.parquet")
+    summary = summarize(tables)
+    assert set(summary["split"]) == {"interpolation", "extrapolation"}
+    gt = frames[6]
+    expected = float(np.linalg.norm(template.vertices - gt, axis=1).mean())
+    mean_row = tables["mean"].set_index("frame").loc[6, "E_v"]
+    assert mean_row == pytest.approx(expected, rel=1e-5)
+
+
+def test_training_refuses_test_frames_and_small_scans(tiny_problem, tmp_path, capsys):
+    from clothreg.atomic import save_npz
+    from clothreg.cli import main
+
+    template, frames, scans = tiny_problem
+    _write_problem(tmp_path, template, frames, scans)
+    args = ["train-synorim", "--normalized", str(tmp_path / "normalized"), "--splits",
+            str(tmp_path / "splits.parquet"), "--out", str(tmp_path / "model"),
+            "--descriptor-steps", "1", "--basis-steps", "1", "--no-progress"]
+    assert main([*args, "--scans", str(tmp_path / "test.npz")]) == 1
+    assert "not training frames" in capsys.readouterr().err
+    save_npz(tmp_path / "small.npz", frames=np.array([0]), points=scans[0][0][None, :50],
+             normals=scans[0][1][None, :50])
+    assert main([*args, "--scans", str(tmp_path / "small.npz")]) == 1
+    err = capsys.readouterr().err
+    assert "frame 0" in err and "50 points" in err and "at least 100" in err
+    assert not (tmp_path / "model" / "model.safetensors").exists()

@@ -1,0 +1,107 @@
+# Stage 6: coarse registration. SyNoRiM (learned bases + robust functional maps) trained
+# between the mean template and the training scans; inference of per-vertex targets for
+# every scan set, by SyNoRiM and by the simple baselines (mean shape, rigid ICP + snap).
+SYNORIM = config["synorim"]
+SYNORIM_TRAIN_KEYS = (
+    "n_basis", "descriptor_dim", "width", "layers", "k", "source_points", "target_points",
+    "irls_iterations", "huber_k", "descriptor_steps", "basis_steps", "lr", "gt_align_prob",
+    "checkpoint_every",
+)
+COARSE_ALL = ("synorim", "mean", "icp")
+
+
+def synorim_flags(keys):
+    return " ".join(f"--{key.replace('_', '-')} {SYNORIM[key]}" for key in keys)
+
+
+def coarse_model(wildcards):
+    if wildcards.method != "synorim":
+        return {}
+    return {"model": f"{RESULTS}/models/{wildcards.garment}/synorim/model.safetensors"}
+
+
+rule train_synorim:
+    input:
+        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+        splits=f"{RESULTS}/splits/{{garment}}.parquet",
+        scans=f"{RESULTS}/scans/{{garment}}/train.npz",
+    output:
+        model=f"{RESULTS}/models/{{garment}}/synorim/model.safetensors",
+        config=f"{RESULTS}/models/{{garment}}/synorim/config.json",
+    params:
+        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        out=lambda wc: f"{RESULTS}/models/{wc.garment}/synorim",
+        flags=synorim_flags(SYNORIM_TRAIN_KEYS),
+        seed=config["seed"],
+    wildcard_constraints:
+        garment=wildcard_choice(GARMENTS),
+    threads: SYNORIM["threads"]
+    log:
+        f"{LOGS}/train_synorim/{{garment}}.log",
+    conda:
+        "../../envs/torch.yaml"
+    shell:
+        "{CLOTHREG} train-synorim --normalized {params.normalized} --splits {input.splits} "
+        "--scans {input.scans} --out {params.out} --seed {params.seed} --threads {threads} "
+        "{params.flags} --garment {wildcards.garment} > {log} 2>&1"
+
+
+rule infer_coarse:
+    input:
+        unpack(coarse_model),
+        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+        scans=f"{RESULTS}/scans/{{garment}}/{{scanset}}.npz",
+    output:
+        f"{RESULTS}/coarse/{{method}}/{{garment}}/{{scanset}}.npz",
+    params:
+        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        model=lambda wc: (
+            f"--model {RESULTS}/models/{wc.garment}/synorim" if wc.method == "synorim" else ""
+        ),
+        flags=synorim_flags(("icp_iterations", "icp_trim")),
+        seed=config["seed"],
+    wildcard_constraints:
+        method=wildcard_choice(COARSE_ALL),
+        garment=wildcard_choice(GARMENTS),
+        scanset=r"test(_(gaussian|laplace)_[0-9]+(\.[0-9]+)?)?",
+    threads: SYNORIM["threads"]
+    log:
+        f"{LOGS}/infer_coarse/{{method}}_{{garment}}_{{scanset}}.log",
+    conda:
+        "../../envs/torch.yaml"
+    shell:
+        "{CLOTHREG} infer-coarse --method {wildcards.method} --normalized {params.normalized} "
+        "--scans {input.scans} {params.model} --out {output} --seed {params.seed} "
+        "--threads {threads} {params.flags} --garment {wildcards.garment} --no-progress "
+        "> {log} 2>&1"
+
+
+rule eval_coarse:
+    input:
+        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+        splits=f"{RESULTS}/splits/{{garment}}.parquet",
+        results=expand(f"{RESULTS}/coarse/{{method}}/{{{{garment}}}}/test.npz",
+                       method=COARSE_ALL),
+    output:
+        f"{RESULTS}/coarse/{{garment}}_eval.csv",
+    params:
+        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        results=lambda wc, input: " ".join(
+            f"{m}={p}" for m, p in zip(COARSE_ALL, input.results)
+        ),
+    wildcard_constraints:
+        garment=wildcard_choice(GARMENTS),
+    log:
+        f"{LOGS}/eval_coarse/{{garment}}.log",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "{CLOTHREG} eval-coarse --normalized {params.normalized} --splits {input.splits} "
+        "{params.results} --out {output} > {log} 2>&1"
+
+
+FINAL_TARGETS.extend(
+    expand(f"{RESULTS}/coarse/{{method}}/{{garment}}/test.npz", method=COARSE_ALL,
+           garment=GARMENTS)
+    + expand(f"{RESULTS}/coarse/{{garment}}_eval.csv", garment=GARMENTS)
+)

@@ -290,19 +290,76 @@ def _to_torch_csr(matrix: sp.csr_matrix, device: torch.device,
         ).to(device=device, dtype=dtype)
 
 
+class SparseOperator:
+    """A fixed sparse matrix applied to dense tensors on any device and dtype.
+
+    On CPU the product runs in scipy (its CSR kernel is several times faster than
+    ``torch.sparse.mm`` for these shapes); on other devices in torch CSR. Copies per
+    dtype/device and the transpose are made once, on first use.
+    """
+
+    def __init__(self, matrix: sp.csr_matrix, transposed: SparseOperator | None = None):
+        self.matrix = matrix.tocsr()
+        self._transposed = transposed
+        self._copies: dict = {}
+        # Row-by-row products avoid transposing the batch; worth it for very sparse rows
+        # (Ψ: 4 entries a wedge), while the dense-ish Φ is faster as one product + copy.
+        self.by_rows = self.matrix.nnz <= 8 * self.matrix.shape[1]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.matrix.shape
+
+    @property
+    def T(self) -> SparseOperator:
+        if self._transposed is None:
+            self._transposed = SparseOperator(self.matrix.T.tocsr(), transposed=self)
+        return self._transposed
+
+    def _copy(self, device: torch.device, dtype: torch.dtype) -> sp.csr_matrix | torch.Tensor:
+        key = (device, dtype)
+        if key not in self._copies:
+            if device.type == "cpu":
+                np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+                self._copies[key] = self.matrix.astype(np_dtype)
+            else:
+                self._copies[key] = _to_torch_csr(self.matrix, device, dtype)
+        return self._copies[key]
+
+    def apply_rows(self, x: torch.Tensor) -> torch.Tensor:
+        """``(A @ x.T).T`` for dense x [K, N]: A applied to every row, giving [K, M].
+
+        No autograd here; see :func:`sparse_apply`.
+        """
+        matrix = self._copy(x.device, x.dtype)
+        if x.device.type != "cpu":
+            return torch.sparse.mm(matrix, x.t()).t().contiguous()
+        rows = x.detach().contiguous().numpy()
+        if self.by_rows:
+            out = np.empty((len(rows), self.shape[0]), dtype=rows.dtype)
+            for k, row in enumerate(rows):
+                out[k] = matrix @ row
+            return torch.from_numpy(out)
+        product = torch.from_numpy(np.asarray(matrix @ np.ascontiguousarray(rows.T)))
+        return product.t().contiguous()
+
+
 class _SparseApply(torch.autograd.Function):
-    """``A @ X`` for a fixed sparse A, with the transposed matrix for the backward pass."""
+    """Rows of X times a fixed sparse Aᵀ; the backward pass applies the transposed matrix."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, matrix: torch.Tensor,
-                matrix_t: torch.Tensor) -> torch.Tensor:
-        ctx.matrix_t = matrix_t
-        ctx.matrix = matrix
-        return torch.sparse.mm(matrix, x)
+    def forward(ctx, x: torch.Tensor, operator: SparseOperator) -> torch.Tensor:
+        ctx.operator = operator
+        return operator.apply_rows(x)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        return _SparseApply.apply(grad.contiguous(), ctx.matrix_t, ctx.matrix), None, None
+        return _SparseApply.apply(grad, ctx.operator.T), None
+
+
+def sparse_apply(operator: SparseOperator, x: torch.Tensor) -> torch.Tensor:
+    """Differentiable ``A`` applied to every row of x [K, N] -> [K, M] (any device/dtype)."""
+    return _SparseApply.apply(x, operator)
 
 
 # --------------------------------------------------------------------------- the layout
@@ -404,13 +461,11 @@ class UVLayout:
             self._cache[key] = torch.from_numpy(np.ascontiguousarray(array)).to(self.device)
         return self._cache[key]
 
-    def _operator(self, name: str, device: torch.device,
-                  dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-        key = (name, device, dtype)
+    def _operator(self, name: str) -> SparseOperator:
+        key = ("operator", name)
         if key not in self._cache:
             matrix = {"phi": self.phi, "psi": self.psi, "sample": self.sample}[name]
-            self._cache[key] = (_to_torch_csr(matrix, device, dtype),
-                                _to_torch_csr(matrix.T.tocsr(), device, dtype))
+            self._cache[key] = SparseOperator(matrix)
         return self._cache[key]
 
     def to(self, device: str | torch.device) -> UVLayout:
@@ -425,21 +480,19 @@ class UVLayout:
         """Raw Φ: displacements [B, V, C] -> maps [B, C, R, R] (same units, no scaling)."""
         batch, n_vert, channels = displacement.shape
         self._check_vertices(n_vert)
-        phi, phi_t = self._operator("phi", displacement.device, displacement.dtype)
-        x = displacement.permute(1, 0, 2).reshape(n_vert, batch * channels)
-        out = _SparseApply.apply(x.contiguous(), phi, phi_t)  # [R², B*C]
+        x = displacement.permute(0, 2, 1).reshape(batch * channels, n_vert)
+        out = sparse_apply(self._operator("phi"), x)  # [B*C, R²]
         r = self.resolution
-        return out.reshape(r, r, batch, channels).permute(2, 3, 0, 1)
+        return out.reshape(batch, channels, r, r)
 
     def apply_psi(self, maps: torch.Tensor) -> torch.Tensor:
         """Raw Ψ: maps [B, C, R, R] -> per-vertex values [B, V, C] (no scaling, no mean)."""
         batch, channels, r, r2 = maps.shape
         if r != self.resolution or r2 != self.resolution:
             raise ValueError(f"maps are {r}x{r2}, layout is {self.resolution}")
-        psi, psi_t = self._operator("psi", maps.device, maps.dtype)
-        x = maps.permute(2, 3, 0, 1).reshape(r * r, batch * channels)
-        out = _SparseApply.apply(x.contiguous(), psi, psi_t)  # [V, B*C]
-        return out.reshape(self.n_vertices, batch, channels).permute(1, 0, 2)
+        x = maps.reshape(batch * channels, r * r)
+        out = sparse_apply(self._operator("psi"), x)  # [B*C, V]
+        return out.reshape(batch, channels, self.n_vertices).permute(0, 2, 1)
 
     def read_wedges(self, maps: torch.Tensor) -> torch.Tensor:
         """Bilinear reads at every wedge: maps [B, C, R, R] -> [B, W, C] (raw, no scaling).
@@ -448,10 +501,9 @@ class UVLayout:
         vertex read (nearly) the same value.
         """
         batch, channels, r, _ = maps.shape
-        sample, sample_t = self._operator("sample", maps.device, maps.dtype)
-        x = maps.permute(2, 3, 0, 1).reshape(r * r, batch * channels)
-        out = _SparseApply.apply(x.contiguous(), sample, sample_t)
-        return out.reshape(self.n_wedges, batch, channels).permute(1, 0, 2)
+        x = maps.reshape(batch * channels, r * r)
+        out = sparse_apply(self._operator("sample"), x)  # [B*C, W]
+        return out.reshape(batch, channels, self.n_wedges).permute(0, 2, 1)
 
     def _check_vertices(self, n_vert: int) -> None:
         if n_vert != self.n_vertices:

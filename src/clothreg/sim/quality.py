@@ -158,7 +158,7 @@ def render_frames(folder: str | os.PathLike[str], per_frame: pd.DataFrame,
     paths = []
     light = np.array([0.3, 0.8, 0.5]) / np.linalg.norm([0.3, 0.8, 0.5])
     for name, views in (("front", (10, 90)), ("side", (10, 20))):
-        fig = plt.figure(figsize=(4 * len(picks), 5), dpi=90)
+        fig = plt.figure(figsize=(3.6 * len(picks), 4.0), dpi=100)
         for k, (title, verts) in enumerate(picks):
             v = np.asarray(verts, dtype=np.float64)
             shade = 0.25 + 0.75 * np.abs(face_normals(v, faces) @ light)
@@ -170,8 +170,9 @@ def render_frames(folder: str | os.PathLike[str], per_frame: pd.DataFrame,
             ax.set(xlim=(c[0] - r, c[0] + r), ylim=(c[1] - r, c[1] + r),
                    zlim=(c[2] - r, c[2] + r), title=title)
             ax.view_init(elev=views[0], azim=views[1])
+            ax.set_box_aspect(None, zoom=1.35)
             ax.set_axis_off()
-        fig.tight_layout()
+        fig.subplots_adjust(left=0, right=1, bottom=0, top=0.93, wspace=0)
         path = out / f"render_{name}.png"
         with atomic_path(path) as tmp:
             fig.savefig(tmp, format="png")

@@ -1,0 +1,254 @@
+"""Embedded simulated dataset: patterns and seams, mannequin, clips, MuJoCo run, quality."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from clothreg.config import validate_config
+from clothreg.dataset import load_garment
+from clothreg.errors import ConfigError
+from clothreg.sim.mannequin import SUBJECTS, envelope_subject, signed_distance
+from clothreg.sim.motions import BASE_POSE, CLIPS, ORDINARY_CLIPS, RARE_CLIPS
+from clothreg.sim.patterns import PATTERNS, make_pattern, sew
+from clothreg.sim.quality import unique_edges, write_quality
+from clothreg.sim.simulate import resolve_settings, simulate, write_simulation
+from clothreg.template import Template
+
+TINY = {"resolution": 160, "subjects": ["subject_00"], "clips": ["arm_raise"],
+        "frames_per_clip": 6, "fps": 5.0, "settle_s": 0.4}
+
+
+@pytest.fixture(scope="module")
+def tiny_runs():
+    """The same tiny T-shirt simulated twice with one seed, once with another."""
+    return [simulate("tshirt1", "tshirt1", TINY, seed, progress=False) for seed in (3, 3, 4)]
+
+
+@pytest.fixture(scope="module")
+def tiny_skirt():
+    return simulate("skirt1", "skirt1", {**TINY, "clips": ["walk"]}, 0, progress=False)
+
+
+# ----------------------------------------------------------------- patterns and seams
+
+def _uv_area(uvs: np.ndarray, face_uvs: np.ndarray) -> np.ndarray:
+    a, b, c = (uvs[face_uvs[:, k]] for k in range(3))
+    return 0.5 * ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+
+
+def _components(n: int, pairs: np.ndarray) -> int:
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[0]
+
+
+@pytest.mark.parametrize("name", PATTERNS)
+def test_panels_are_uv_islands_sewn_into_one_manifold(name):
+    garment = sew(make_pattern(name, envelope_subject()), 400)
+    template = Template.from_arrays(garment.vertices, garment.faces, garment.uvs,
+                                    garment.face_uvs)
+    assert 300 < template.n_vertices < 520
+    # Each panel is one connected UV island and no wedge is shared between panels.
+    wedge_panel = np.full(template.n_wedges, -1)
+    for p in range(len(garment.panel_names)):
+        fw = template.face_wedges[garment.face_panel == p]
+        assert np.all(wedge_panel[np.unique(fw)] == -1)
+        wedge_panel[np.unique(fw)] = p
+        ids = np.unique(fw)
+        remap = np.searchsorted(ids, fw)
+        pairs = np.concatenate([remap[:, [0, 1]], remap[:, [1, 2]]])
+        assert _components(len(ids), pairs) == 1
+    # No overlapping UV triangles: one orientation everywhere, inside [0, 1], and the
+    # islands' boxes are disjoint (an island's own triangles tile its panel polygon).
+    area = _uv_area(template.uvs, template.face_wedges)
+    assert np.all(area > 0)
+    assert template.uvs.min() >= 0 and template.uvs.max() <= 1
+    boxes = [(template.uvs[np.unique(template.face_wedges[garment.face_panel == p])].min(0),
+              template.uvs[np.unique(template.face_wedges[garment.face_panel == p])].max(0))
+             for p in range(len(garment.panel_names))]
+    for i in range(len(boxes)):
+        for j in range(i + 1, len(boxes)):
+            overlap = np.minimum(boxes[i][1], boxes[j][1]) - np.maximum(boxes[i][0], boxes[j][0])
+            assert np.any(overlap <= 0), (garment.panel_names[i], garment.panel_names[j])
+    # Wedges consistent with the 3D mesh: every vertex has one wedge per panel it lies on.
+    assert np.all(template.wedges_per_vertex >= 1)
+    panels_of_vertex = [set() for _ in range(template.n_vertices)]
+    for f, p in zip(template.faces, garment.face_panel, strict=True):
+        for v in f:
+            panels_of_vertex[v].add(int(p))
+    np.testing.assert_array_equal(template.wedges_per_vertex,
+                                  [len(s) for s in panels_of_vertex])
+    assert len(template.seam_vertices) > 20
+    # One manifold surface with the expected openings (Euler characteristic 2 - holes).
+    edges = np.sort(np.concatenate([template.faces[:, [0, 1]], template.faces[:, [1, 2]],
+                                    template.faces[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert counts.max() == 2
+    holes = 4 if garment.kind == "tshirt" else 2  # neck, hem, cuffs / waist, hem
+    chi = template.n_vertices - len(unique_edges(template.faces)) + len(template.faces)
+    assert chi == 2 - holes
+    assert _components(template.n_vertices, unique_edges(template.faces)) == 1
+
+
+def test_skirt_waist_is_attached_and_tshirt_is_not():
+    skirt = sew(make_pattern("skirt1", envelope_subject()), 400)
+    shirt = sew(make_pattern("tshirt1", envelope_subject()), 400)
+    assert len(shirt.attached) == 0
+    z = skirt.vertices[:, 2]
+    assert len(skirt.attached) >= 8
+    np.testing.assert_allclose(z[skirt.attached], z.max())
+    assert np.ptp(sew(make_pattern("skirt2", envelope_subject()), 400).vertices[:, 2]) > np.ptp(z)
+
+
+def test_sewn_garment_clears_every_subject():
+    """The garment is cut around the envelope: it starts outside every body."""
+    for name in ("tshirt1", "skirt1"):
+        garment = sew(make_pattern(name, envelope_subject()), 600)
+        for subject in SUBJECTS.values():
+            types = np.array([g[1] for g in subject.geom_table])
+            sizes = np.stack([g[5] for g in subject.geom_table])
+            pos, quat = subject.geom_poses({} if name == "tshirt1" else BASE_POSE)
+            env_anchor = (envelope_subject().rest_joints()["shoulder_l"][2] if name == "tshirt1"
+                          else envelope_subject().waist_height())
+            anchor = (subject.rest_joints()["shoulder_l"][2] if name == "tshirt1"
+                      else subject.waist_height())
+            v = garment.vertices + np.array([0.0, 0.0, anchor - env_anchor])
+            assert (signed_distance(v, types, sizes, pos, quat) < 0).mean() < 0.002
+
+
+# ---------------------------------------------------------------- mannequin and clips
+
+def test_subjects_differ_in_height_and_girth():
+    heights = {s.rest_joints()["head"][2] for s in SUBJECTS.values()}
+    chests = {round(float(s.chest_radii()[0]), 4) for s in SUBJECTS.values()}
+    assert len(SUBJECTS) >= 4 and len(heights) >= 4 and len(chests) >= 4
+
+
+def _pose_vector(pose: dict) -> np.ndarray:
+    joints = sorted(set(pose) - {"root_pos"})
+    return np.concatenate([np.asarray(pose.get(j, (0, 0, 0)), float) for j in joints])
+
+
+def test_clips_are_smooth_start_at_base_pose_and_rare_ones_are_outside():
+    assert len(ORDINARY_CLIPS) >= 6
+    subject = SUBJECTS["subject_00"]
+    base_pos, _ = subject.geom_poses(BASE_POSE)
+    samples = {}
+    for name, clip in CLIPS.items():
+        u = np.linspace(0, 1, 201)
+        positions = np.stack([subject.geom_poses(clip(t))[0] for t in u])
+        np.testing.assert_allclose(positions[0], base_pos, atol=1e-9)
+        np.testing.assert_allclose(positions[-1], base_pos, atol=1e-9)
+        step = np.linalg.norm(np.diff(positions, axis=0), axis=-1).max()
+        assert step < 0.05, name  # metres per 1/200 of a clip: no jumps
+        samples[name] = positions.reshape(len(u), -1)
+    ordinary = np.concatenate([samples[c] for c in ORDINARY_CLIPS])
+    for kind, rare in RARE_CLIPS.items():
+        distance = np.linalg.norm(samples[rare][:, None] - ordinary[None], axis=-1).min(1)
+        # The rare clip's extreme poses are far (> 0.5 m summed geom motion) from any
+        # ordinary pose.
+        assert distance.max() > 0.5, kind
+
+
+# ------------------------------------------------------------------------- simulation
+
+def test_same_seed_same_arrays(tiny_runs):
+    a, b, c = tiny_runs
+    np.testing.assert_array_equal(a.data.vertices, b.data.vertices)
+    np.testing.assert_array_equal(a.data.template.vertices, b.data.template.vertices)
+    assert not np.array_equal(a.data.vertices, c.data.vertices)
+
+
+def test_written_dataset_format(tiny_runs, tmp_path):
+    result = tiny_runs[0]
+    write_simulation(tmp_path / "tshirt1", result)
+    data = load_garment(tmp_path / "tshirt1")
+    assert data.vertices.dtype == np.float32
+    assert data.vertices.shape == (12, data.template.n_vertices, 3)
+    assert data.template.n_wedges > data.template.n_vertices  # seams survive the OBJ
+    frames = data.frames
+    assert list(frames["frame"]) == list(range(12))
+    assert set(frames["clip"]) == {"arm_raise", "arms_crossed_overhead"}
+    assert frames["extrapolation"].dtype == bool
+    assert frames["extrapolation"].tolist() == [False] * 6 + [True] * 6
+    assert frames["source"].iloc[0] == "sim:arm_raise:subject_00"
+    assert data.meta["units"] == "mm" and data.meta["source"] == "clothreg.sim mujoco"
+    # Millimetres: a T-shirt is some 500-900 mm wide with its sleeves.
+    width = np.ptp(data.template.vertices[:, 0])
+    assert 400 < width < 1000
+
+
+def _quality(result, tmp_path):
+    folder = tmp_path / "data"
+    write_simulation(folder, result)
+    summary = write_quality(folder, tmp_path / "quality")
+    assert (tmp_path / "quality" / "render_front.png").stat().st_size > 5000
+    frames = pd.read_parquet(tmp_path / "quality" / "frames.parquet")
+    assert len(frames) == len(result.data.vertices)
+    return summary.iloc[-1]
+
+
+@pytest.mark.parametrize("which", ["tshirt", "skirt"])
+def test_quality_thresholds(which, tiny_runs, tiny_skirt, tmp_path):
+    result = tiny_runs[0] if which == "tshirt" else tiny_skirt
+    overall = _quality(result, tmp_path)
+    assert overall["finite"]
+    assert overall["median_strain"] < 0.05
+    assert overall["inside_share"] < 0.01
+    # Folds: the mean dihedral angle clearly above the smooth sewn rest shape's.
+    assert overall["wrinkle_vs_rest"] > 1.15
+
+
+def test_quality_detects_a_garment_inside_the_body(tiny_runs, tmp_path):
+    """The penetration measure is real: shrinking the garment onto the body trips it."""
+    result = tiny_runs[0]
+    center = result.data.vertices.mean(axis=1, keepdims=True)
+    result.data.vertices = (center + 0.5 * (result.data.vertices - center)).astype(np.float32)
+    overall = _quality(result, tmp_path)
+    assert overall["inside_share"] > 0.05
+    assert overall["median_strain"] > 0.3
+
+
+# --------------------------------------------------------------------------- bad input
+
+def test_unknown_clip_pattern_or_subject_stop_clearly():
+    with pytest.raises(ConfigError, match="unknown motion clip 'moonwalk'"):
+        resolve_settings({"clips": ["moonwalk"]}, "tshirt1")
+    with pytest.raises(ConfigError, match="'dress1' has no sewing pattern"):
+        resolve_settings({}, "dress1")
+    with pytest.raises(ConfigError, match="unknown subject"):
+        resolve_settings({"subjects": ["subject_99"]}, "skirt1")
+
+
+def test_schema_refuses_bad_simulation_config():
+    good = {"run": "x", "garments": {"a": {"source": "simulate", "pattern": "skirt2"}},
+            "simulation": {"clips": {"skirt": ["walk"]}}}
+    validated = validate_config(good)
+    assert validated["simulation"]["dt"] == pytest.approx(0.004)
+    with pytest.raises(ConfigError, match="pattern"):
+        validate_config({"run": "x", "garments": {"a": {"source": "simulate"}}})
+    with pytest.raises(ConfigError, match="pattern"):
+        validate_config({"run": "x", "garments": {"a": {"source": "simulate",
+                                                        "pattern": "dress"}}})
+    with pytest.raises(ConfigError, match="clips"):
+        validate_config({"run": "x", "garments": {"a": {"source": "simulate",
+                                                        "pattern": "skirt1"}},
+                         "simulation": {"clips": ["moonwalk"]}})
+
+
+def test_cli_bad_clip_is_one_line_error(tmp_path):
+    out = tmp_path / "never"
+    proc = subprocess.run([sys.executable, "-m", "clothreg", "simulate", "--garment", "g",
+                           "--pattern", "tshirt1", "--settings", '{"clips": ["moonwalk"]}',
+                           "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert "unknown motion clip 'moonwalk'" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()

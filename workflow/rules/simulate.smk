@@ -19,7 +19,7 @@ rule simulate:
     conda:
         "../../envs/sim.yaml"
     shell:
-        "{CLOTHREG} simulate --garment {wildcards.garment} --pattern {params.pattern} "
+        "python -m clothreg simulate --garment {wildcards.garment} --pattern {params.pattern} "
         "--settings {params.settings:q} --seed {params.seed} --out {params.out} > {log} 2>&1"
 
 
@@ -54,7 +54,7 @@ rule sim_quality:
     conda:
         "../../envs/sim.yaml"
     shell:
-        "{CLOTHREG} sim-quality --data {params.data} --out {params.out} "
+        "python -m clothreg sim-quality --data {params.data} --out {params.out} "
         "--garment {wildcards.garment} > {log} 2>&1"
 
 

@@ -135,13 +135,37 @@ def rasterize(uv_px: np.ndarray, face_corners: np.ndarray, resolution: int,
             weights[first_of_pixel], dist[first_of_pixel])
 
 
-def bilinear_footprints(uv_px: np.ndarray, valid: np.ndarray,
-                        resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def wedge_charts(face_wedges: np.ndarray, n_wedges: int) -> np.ndarray:
+    """[W] UV chart (island) id of every wedge: connected components of the UV faces."""
+    from scipy.sparse.csgraph import connected_components
+
+    a = face_wedges[:, [0, 1, 2]].ravel()
+    b = face_wedges[:, [1, 2, 0]].ravel()
+    graph = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n_wedges, n_wedges))
+    return connected_components(graph, directed=False)[1].astype(np.int64)
+
+
+def bilinear_footprints(uv_px: np.ndarray, valid: np.ndarray, resolution: int,
+                        point_chart: np.ndarray | None = None,
+                        pixel_chart: np.ndarray | None = None,
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bilinear sampling matrix rows: (row id, flat pixel, weight) for every point.
 
     Footprint pixels that are not ``valid`` (off the grid or not baked) are dropped and
     the remaining weights renormalised, so a point never reads a pixel with no value.
+    With ``point_chart`` [N] and ``pixel_chart`` [R²], a point also ignores pixels baked
+    from another UV chart (charts closer than a pixel would otherwise bleed into each
+    other), unless its whole footprint lies in other charts.
     """
+    if point_chart is not None and pixel_chart is not None:
+        same = bilinear_footprints(uv_px, valid, resolution)
+        keep = pixel_chart[same[1]] == point_chart[same[0]]
+        has_own = np.bincount(same[0][keep], weights=same[2][keep],
+                              minlength=len(uv_px)) > 0.05
+        keep |= ~has_own[same[0]]
+        rows, pixels, weights = same[0][keep], same[1][keep], same[2][keep]
+        total = np.bincount(rows, weights=weights, minlength=len(uv_px))
+        return rows, pixels, weights / total[rows]
     x0 = np.floor(uv_px[:, 0]).astype(np.int64)
     y0 = np.floor(uv_px[:, 1]).astype(np.int64)
     fx = uv_px[:, 0] - x0
@@ -188,8 +212,11 @@ def _build_operators(template: Template, resolution: int, dilation: float,
     mask[pixel] = True
     coverage = np.zeros(n_pix, dtype=bool)
     coverage[pixel[dist == 0]] = True
+    chart = wedge_charts(template.face_wedges, template.n_wedges)
+    pixel_chart = np.full(n_pix, -1, dtype=np.int64)
+    pixel_chart[pixel] = chart[corners[:, 0]]
 
-    rows, pix, w = bilinear_footprints(uv_px, mask, resolution)
+    rows, pix, w = bilinear_footprints(uv_px, mask, resolution, chart, pixel_chart)
     sample = sp.coo_matrix((w, (rows, pix)), shape=(template.n_wedges, n_pix)).tocsr()
     phi = bake
     if refine == "auto":

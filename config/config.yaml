@@ -50,12 +50,12 @@ splits:
 scans:
   backend: osmesa
   normals: image
-  points: 16384
+  points: 24000
   voxel_mm: 3.0
   normal_neighbours: 12
   train_frames: 150
   quality_every: 10
-  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 336.0, fy: 336.0, up_axis: auto}
+  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 300.0, fy: 300.0, up_axis: auto}
   noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}
 synorim:  # SyNoRiM coarse registration: <= 3 min training per garment, <= 2 s/frame
   threads: 1

@@ -52,12 +52,12 @@ splits:
 scans:
   backend: osmesa
   normals: image
-  points: 20000
+  points: 24000
   voxel_mm: 2.5
   normal_neighbours: 16
   train_frames: 1000
   quality_every: 10
-  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 320, height: 320, fx: 420.0, fy: 420.0, up_axis: auto}
+  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 320, height: 320, fx: 375.0, fy: 375.0, up_axis: auto}
   noise: {gaussian: [1.0, 2.0, 3.0, 4.0, 5.0], laplace: [3.0, 4.0, 5.0], reestimate_normals: true}
 synorim:
   threads: 4

@@ -48,7 +48,7 @@ scans:
   normal_neighbours: 10
   train_frames: 16
   quality_every: 4
-  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 128, height: 128, fx: 168.0, fy: 168.0, up_axis: auto}
+  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 128, height: 128, fx: 150.0, fy: 150.0, up_axis: auto}
   noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}
 synorim:  # tiny: a few dozen steps of 16-channel networks on 256-point subsets
   threads: 1

@@ -167,6 +167,27 @@ def test_fused_tshirt_scan_covers_part_of_the_surface_accurately(renderer_factor
     assert quality["within_1mm"] >= 0.99, quality
 
 
+@pytest.mark.parametrize("pattern", ["tshirt1", "skirt1"])
+def test_demo_garments_coverage_and_accuracy(renderer_factory, pattern):
+    """The demo's simulated garments (their sewn shape at the demo resolution), scanned
+    with the demo settings."""
+    from clothreg.sim.mannequin import envelope_subject
+    from clothreg.sim.patterns import make_pattern, sew
+
+    with open(os.path.join(REPO, "config", "config.yaml")) as fh:
+        resolution = yaml.safe_load(fh)["simulation"]["resolution"]
+    garment = sew(make_pattern(pattern, envelope_subject()), resolution)
+    vertices = (garment.vertices * 1000.0).astype(np.float32)  # metres -> mm, z up
+    block = demo_scans_block()
+    rig = build_rig(vertices, demo_rig(), "z")
+    depths = renderer_factory(rig).render(vertices, garment.faces)
+    points, _ = fuse_depths(depths, rig, block["points"], block["voxel_mm"],
+                            np.random.default_rng(0), normals=block["normals"])
+    quality = scan_quality(points, vertices, garment.faces)
+    assert 0.40 <= quality["coverage"] <= 0.90, quality
+    assert quality["within_1mm"] >= 0.99, quality
+
+
 @pytest.mark.parametrize("method", ["image", "knn"])
 def test_normals_point_toward_the_seeing_camera(renderer_factory, method):
     template = tube_template()

@@ -178,7 +178,7 @@ properties:
       points:
         type: integer
         minimum: 1
-        default: 16384
+        default: 24000
         description: points per scan (P), after voxel down-sampling and random sub-sampling
       voxel_mm:
         type: number
@@ -254,12 +254,12 @@ properties:
           fx:
             type: number
             exclusiveMinimum: 0
-            default: 336.0
+            default: 300.0
             description: focal length along x, pixels (principal point at the image centre)
           fy:
             type: number
             exclusiveMinimum: 0
-            default: 336.0
+            default: 300.0
             description: focal length along y, pixels
           up_axis:
             type: string

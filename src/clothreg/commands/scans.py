@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     scans.add_argument("--data", required=True, help="normalised garment folder")
     scans.add_argument("--splits", required=True, help="split table of the garment")
     scans.add_argument("--out-dir", required=True, help="output folder (scans/<garment>)")
-    scans.add_argument("--points", type=int, default=16384, help="points per scan (P)")
+    scans.add_argument("--points", type=int, default=24000, help="points per scan (P)")
     scans.add_argument("--voxel-mm", type=float, default=3.0, help="voxel size of the fusion")
     scans.add_argument("--normal-neighbours", type=int, default=12,
                        help="neighbours of the knn normal estimate")
@@ -105,7 +105,8 @@ def run_scans(args: argparse.Namespace) -> None:
         metrics |= {"coverage_median": float(q["coverage"].median()),
                     "coverage_min": float(q["coverage"].min()),
                     "within_1mm_min": float(q["within_1mm"].min()),
-                    "p99_distance_mm_max": float(q["p99_distance_mm"].max())}
+                    "p99_distance_mm_max": float(q["p99_distance_mm"].max()),
+                    "border_pixels_max": int(q["border_pixels"].max())}
     params = vars_of(args) | {"settings": settings.as_params(), "up_axis": result.up_axis}
     with tracking.start_run("scans", args.garment, params=params) as mlflow:
         mlflow.log_metrics(metrics)

@@ -107,6 +107,39 @@ def voxel_average(points: np.ndarray, channels: np.ndarray,
     return means[:, :3], means[:, 3:]
 
 
+def _one_per_cell(points: np.ndarray, cell_mm: float) -> np.ndarray:
+    """Index of the first point in every occupied ``cell_mm`` cell."""
+    cells = np.floor(points / cell_mm).astype(np.int64)
+    cells -= cells.min(axis=0)
+    dims = cells.max(axis=0) + 1
+    return np.unique((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2],
+                     return_index=True)[1]
+
+
+def stratified_choice(points: np.ndarray, candidates: np.ndarray, count: int, cell_mm: float,
+                      rng: np.random.Generator, refinements: int = 2) -> np.ndarray:
+    """``count`` of the ``candidates`` (indices into ``points``), spread over space: one
+    random point per cell, the cell sized so that about ``count`` cells are occupied
+    (from ``cell_mm``, refined ``refinements`` times), then random others or a random
+    subset to make up the count exactly.
+
+    More even than a plain random choice (clumps and gaps), so the same number of points
+    covers more of the surface, as a capture system's even sampling would.
+    """
+    order = rng.permutation(candidates)
+    ordered = points[order]
+    spread = order[_one_per_cell(ordered, cell_mm)]
+    for _ in range(refinements):
+        # Occupied cells of a surface scale as 1 / cell^2.
+        cell_mm *= float(np.sqrt(len(spread) / count)) * 0.98
+        spread = order[_one_per_cell(ordered, cell_mm)]
+    if len(spread) >= count:
+        return np.sort(rng.choice(spread, size=count, replace=False))
+    rest = np.setdiff1d(order, spread, assume_unique=True)
+    return np.sort(np.concatenate([spread, rng.choice(rest, size=count - len(spread),
+                                                      replace=False)]))
+
+
 def fuse_depths(depths: np.ndarray, rig: CameraRig, num_points: int, voxel_mm: float,
                 rng: np.random.Generator, normal_neighbours: int = 16,
                 where: str = "scan", normals: str = "image") -> tuple[np.ndarray, np.ndarray]:
@@ -137,7 +170,10 @@ def fuse_depths(depths: np.ndarray, rig: CameraRig, num_points: int, voxel_mm: f
         raise InputError(f"{where}: the rig sees only {len(usable)} points after fusion, fewer "
                          f"than scans.points={num_points}: move the cameras closer, raise the "
                          "image resolution or lower scans.voxel_mm")
-    keep = np.sort(rng.choice(usable, size=num_points, replace=False))
+    # Cells holding about one of P points: the fused voxels tile the seen surface at
+    # about voxel_mm spacing, so P cells of that surface are sqrt(n / P) voxels wide.
+    cell = max(voxel_mm, 1.0) * np.sqrt(len(usable) / num_points)
+    keep = stratified_choice(points, usable, num_points, cell, rng)
     fused_points = points[keep]
     oriented = directions[keep] / length[keep, None]
     if normals == "knn":

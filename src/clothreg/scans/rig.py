@@ -31,8 +31,8 @@ class RigSettings:
     azimuth_offset_deg: float = 0.0
     width: int = 256
     height: int = 256
-    fx: float = 336.0
-    fy: float = 336.0
+    fx: float = 300.0
+    fy: float = 300.0
     up_axis: str = "auto"
 
     @classmethod

@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ScanSettings:
-    points: int = 16384
+    points: int = 24000
     voxel_mm: float = 3.0
     normal_neighbours: int = 12
     normals: str = "image"
@@ -63,6 +63,12 @@ def frame_rng(seed: int, frame: int) -> np.random.Generator:
     """Each frame's sub-sampling has its own stream: a frame's scan does not depend on
     which other frames are scanned with it."""
     return np.random.default_rng([int(seed), int(frame)])
+
+
+def border_pixels(depths: np.ndarray) -> int:
+    """Seen pixels on the images' borders: more than a few = the garment is cut off."""
+    seen = depths > 0
+    return int(seen[:, [0, -1], :].sum() + seen[:, 1:-1, [0, -1]].sum())
 
 
 def select_frames(splits: pd.DataFrame, train_count: int | None) -> tuple[np.ndarray, np.ndarray]:
@@ -113,6 +119,7 @@ def scan_frames(vertices: np.ndarray, faces: np.ndarray, frames: np.ndarray,
                     settings.normal_neighbours, where, settings.normals)
                 if quality_every and i % quality_every == 0:
                     rows.append({"frame": int(frame), "seen_pixels": int((depths > 0).sum()),
+                                 "border_pixels": border_pixels(depths),
                                  **scan_quality(points[i], current, faces)})
         finally:
             gl.submit(renderer.close).result()
@@ -152,8 +159,8 @@ def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | 
         sets.append(ScanSet(chosen, points[part], normals[part],
                             {"split": split_of.loc[chosen].to_numpy().astype(str),
                              "up_axis": np.array(axis), **rig_arrays}))
-    quality = pd.DataFrame(rows, columns=["frame", "seen_pixels", "coverage", "within_1mm",
-                                          "median_distance_mm", "p99_distance_mm"])
+    quality = pd.DataFrame(rows, columns=["frame", "seen_pixels", "border_pixels", "coverage",
+                                          "within_1mm", "median_distance_mm", "p99_distance_mm"])
     out_dir = Path(out_dir)
     save_scans(out_dir / "test.npz", sets[0])
     save_scans(out_dir / "train.npz", sets[1])

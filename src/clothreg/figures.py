@@ -65,6 +65,7 @@ def _frame_axes(ax, vertices: np.ndarray, title: str) -> None:
     ax.set_ylim(centre[2] - half, centre[2] + half)
     ax.set_zlim(centre[1] - half, centre[1] + half)
     ax.view_init(elev=10, azim=-90)
+    ax.set_box_aspect((1, 1, 1), zoom=1.5)
     ax.set_axis_off()
     ax.set_title(title, fontsize=8)
 

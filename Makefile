@@ -12,7 +12,7 @@ SYSTEM_PACKAGES := libosmesa6 libusb-1.0-0
 export PYOPENGL_PLATFORM ?= osmesa
 export PATH := $(BIN):$(PATH)
 
-.PHONY: run test bench lint dryrun report venv sysdeps clean
+.PHONY: run test test-slurm bench lint dryrun report venv sysdeps clean
 
 run: venv
 	$(BIN)/snakemake --cores $(CORES) --configfile $(CONFIG)
@@ -25,6 +25,11 @@ report: venv
 
 test: venv
 	$(BIN)/python -m pytest
+
+# Whole-workflow runs of the smoke config: reproducibility, kill + resume, and the
+# slurm profile on a one-node SLURM cluster on localhost (installed as root when missing).
+test-slurm: venv
+	CLOTHREG_E2E=1 $(BIN)/python -m pytest tests/test_slurm.py
 
 bench: venv
 	$(BIN)/python -m benchmarks

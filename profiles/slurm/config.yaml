@@ -1,0 +1,76 @@
+# SLURM cluster execution (snakemake-executor-plugin-slurm), see docs/slurm.md:
+#   snakemake --profile profiles/slurm --configfile config/paper.yaml
+# Resource figures are for the paper's scale (4 garments, ~13k frames, 100k-iteration
+# priors, one GPU per training/registration job). Memory in MB, runtime in minutes;
+# `attempt` is 1, 2, 3 over the retries, so a job killed for memory or time asks for
+# more. CPUs per job = the rule's `threads` (from the config: prior.threads,
+# registration.threads, ...). A rule named here that the workflow does not have is
+# never matched, so the list can run ahead of the stages.
+# (profiles/default, the workflow's own profile, is read too and wins on the keys it
+# sets: `cores: all` and rerun-incomplete/printshellcmds/show-failed-logs.)
+executor: slurm
+jobs: 200                      # SLURM jobs queued or running at once
+retries: 2                     # resubmit a failed job twice (node failure, preemption, OOM)
+keep-going: true               # one failed garment or shard does not stop the others
+latency-wait: 60               # shared file systems show a finished job's outputs late
+max-status-checks-per-second: 1
+
+# Portable defaults: no accounting database is needed. The user's default account is
+# used (add `slurm_account=<name>` to default-resources where one is required), and job
+# states come from squeue (with accounting, `--slurm-status-command sacct` also finds
+# jobs that left the queue long ago).
+slurm-no-account: true
+slurm-status-command: squeue
+slurm-init-seconds-before-status-checks: 5
+slurm-requeue: true            # a preempted or node-failed job goes back to the queue
+
+default-resources:
+  mem_mb: "2000 * attempt"
+  runtime: "30 * attempt"
+  # slurm_partition: "cpu"     # where the cluster has no default partition
+
+set-resources:
+  # CPU stages
+  simulate:       {mem_mb: "8000 * attempt", runtime: "720 * attempt"}
+  sim_quality:    {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
+  ingest:         {mem_mb: "16000 * attempt", runtime: "60 * attempt"}
+  normalize:      {mem_mb: "16000 * attempt", runtime: "60 * attempt"}
+  splits:         {mem_mb: "4000 * attempt", runtime: "15 * attempt"}
+  scans:          {mem_mb: "16000 * attempt", runtime: "480 * attempt"}
+  scan_noise:     {mem_mb: "8000 * attempt", runtime: "60 * attempt"}
+  bake_uv:        {mem_mb: "16000 * attempt", runtime: "120 * attempt"}
+  prior_quality:  {mem_mb: "8000 * attempt", runtime: "60 * attempt"}
+  eval_coarse:    {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
+  evaluate:       {mem_mb: "4000 * attempt", runtime: "30 * attempt"}
+  aggregate:      {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
+  figures:        {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
+  error_plot:     {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
+  report:         {mem_mb: "8000 * attempt", runtime: "60 * attempt"}
+  # GPU stages: one GPU each (`sbatch --gpus=1`). Add gpu_model: "a100" to ask for a
+  # model, slurm_partition: "gpu" where GPUs live in their own partition.
+  train_prior:    {gpu: 1, mem_mb: "32000 * attempt", runtime: "2880 * attempt"}
+  train_synorim:  {gpu: 1, mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
+  infer_coarse:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  register_shard: {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  baselines:      {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+
+# Job groups: the jobs of one group that depend on each other run in one SLURM job, in
+# order (resources: the largest of them); up to `group-components` unconnected
+# ones are bundled side by side (resources summed, at most `cores` wide). GPU rules are
+# never grouped: their fan-out is bounded by registration.frames_per_job instead.
+groups:
+  ingest: prep
+  normalize: prep
+  sim_quality: prep
+  prior_quality: quality
+  eval_coarse: quality
+  evaluate: evaluation
+  aggregate: summary
+  figures: summary
+  error_plot: summary
+  report: summary
+group-components:
+  prep: 4
+  quality: 8
+  evaluation: 8
+  summary: 4

@@ -1,0 +1,307 @@
+"""Reproducible reruns and cluster execution of the whole workflow.
+
+Three runs of the smoke config (``config/smoke.yaml``), each in its own temporary working
+directory, are shared by the tests of this module:
+
+- ``local_run``: a plain local run (``--cores 2``);
+- ``resumed_run``: a local run SIGKILLed (the whole process group) while a job runs,
+  unlocked and resumed with ``--rerun-incomplete``;
+- ``slurm_run``: a run through ``profiles/slurm`` on a one-node SLURM cluster started on
+  localhost by ``tests/slurm/cluster.sh`` (Debian's slurmctld/slurmd/munge, installed
+  when missing). Skipped, with the reason, where SLURM daemons cannot run.
+
+The same seed must give the same outputs: local and resumed bit for bit; SLURM within
+float tolerance (another process layout). When the smoke config cannot build its DAG yet
+(a stage still missing), a tiny ingested sequence stands in for it, and says so.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from clothreg.compare import Tolerance, diff_outputs
+
+REPO = Path(__file__).resolve().parents[1]
+CLUSTER = REPO / "tests" / "slurm" / "cluster.sh"
+SMOKE = REPO / "config" / "smoke.yaml"
+PROFILE = REPO / "profiles" / "slurm"
+# SLURM jobs may lay out threads differently from the local run: floats within this.
+SLURM_TOLERANCE = Tolerance(rtol=1e-4, atol=1e-5, pixel=2)
+RUN_TIMEOUT = 900
+
+# Whole-workflow runs take minutes each: outside the default suite, run by
+# `make test-slurm` (which .ci/run calls after `make test`).
+E2E = os.environ.get("CLOTHREG_E2E") == "1"
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(
+    not E2E, reason="whole-workflow runs (minutes): `make test-slurm` (CLOTHREG_E2E=1)")]
+
+
+@dataclass
+class Case:
+    """What to run: a config file, its run name and explicit targets (none = rule all)."""
+
+    config: Path
+    run: str
+    targets: list[str] = field(default_factory=list)
+    note: str = ""
+
+    def results(self, work: Path) -> Path:
+        return work / "results" / self.run
+
+
+def snakemake_cmd(work: Path, case: Case, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"), "-d", str(work),
+            "--configfile", str(case.config), *extra, *case.targets]
+
+
+def run_env(**extra: str) -> dict[str, str]:
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}",
+           "PYOPENGL_PLATFORM": "osmesa", "MLFLOW_TRACKING_URI": ""}
+    env.pop("CLOTHREG_RUN", None)
+    env.pop("CLOTHREG_RESULTS", None)
+    env.update(extra)
+    return env
+
+
+def run(cmd: list[str], log: Path, env: dict | None = None, timeout: int = RUN_TIMEOUT):
+    with open(log, "a") as out:
+        out.write(f"\n$ {' '.join(cmd)}\n")
+        out.flush()
+        result = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, text=True,
+                                env=env or run_env(), timeout=timeout)
+    return result.returncode
+
+
+def tail(log: Path, lines: int = 60) -> str:
+    return "\n".join(log.read_text(errors="replace").splitlines()[-lines:])
+
+
+def tiny_case(work: Path, reason: str) -> Case:
+    """A tiny ingested sequence (ingest -> normalize), for when the smoke DAG cannot build."""
+    import trimesh
+    from conftest import deforming_sequence, grid_template
+
+    from clothreg.io.obj import write_obj
+
+    template = grid_template(10)
+    write_obj(work / "template.obj", template.vertices, template.faces, template.uvs,
+              template.face_wedges)
+    (work / "frames").mkdir()
+    rng = np.random.default_rng(0)
+    for i, verts in enumerate(deforming_sequence(template, n_frames=6)):
+        moved = verts + rng.normal(scale=100.0, size=3)
+        trimesh.Trimesh(moved, template.faces, process=False).export(work / "frames" / f"{i}.ply")
+    config = {"run": "tiny", "seed": 0, "garments": {
+        name: {"source": "ingest", "frames": str(work / "frames"),
+               "template": str(work / "template.obj")} for name in ("grid_a", "grid_b")}}
+    (work / "tiny.yaml").write_text(yaml.safe_dump(config))
+    targets = [f"results/tiny/normalized/{g}/meta.json" for g in ("grid_a", "grid_b")]
+    return Case(work / "tiny.yaml", "tiny", targets, note=f"tiny ingest config ({reason})")
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory) -> Case:
+    work = tmp_path_factory.mktemp("dry")
+    dry = subprocess.run(snakemake_cmd(work, Case(SMOKE, "smoke"), "-n", "-q"),
+                         capture_output=True, text=True, env=run_env(), timeout=300)
+    if dry.returncode == 0:
+        return Case(SMOKE, yaml.safe_load(SMOKE.read_text())["run"])
+    reason = (dry.stdout + dry.stderr).strip().splitlines()[-1:] or ["?"]
+    warnings.warn(f"smoke config does not build its DAG ({reason[0]}); testing a tiny "
+                  "ingest config instead", stacklevel=1)
+    return tiny_case(tmp_path_factory.mktemp("tiny_inputs"), reason[0])
+
+
+@pytest.fixture(scope="module")
+def local_run(case, tmp_path_factory) -> Path:
+    work = tmp_path_factory.mktemp("local")
+    log = work / "snakemake.log"
+    code = run(snakemake_cmd(work, case, "--cores", "2"), log)
+    assert code == 0, tail(log)
+    return work
+
+
+def progress(log: Path) -> tuple[int, int]:
+    """(done, total) from Snakemake's last 'N of M steps' line."""
+    found = re.findall(r"(\d+) of (\d+) steps", log.read_text(errors="replace"))
+    return tuple(map(int, found[-1])) if found else (0, 0)
+
+
+def running_jobs(work: Path) -> int:
+    """Jobs whose outputs Snakemake has marked incomplete (started, not finished)."""
+    marks = work / ".snakemake" / "incomplete"
+    return sum(1 for p in marks.iterdir() if p.is_file()) if marks.is_dir() else 0
+
+
+@pytest.fixture(scope="module")
+def resumed_run(case, tmp_path_factory) -> dict:
+    """A run killed with SIGKILL in the middle (a job running), then resumed."""
+    work = tmp_path_factory.mktemp("resumed")
+    log = work / "snakemake.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen(snakemake_cmd(work, case, "--cores", "2"), stdout=out,
+                                stderr=subprocess.STDOUT, env=run_env(), start_new_session=True)
+    deadline = time.monotonic() + RUN_TIMEOUT
+    killed_at = None
+    while proc.poll() is None and time.monotonic() < deadline:
+        done, total = progress(log)
+        # "In the middle": past a third of the jobs (the first job for a tiny DAG), with
+        # a job running right now.
+        if total and done >= max(1, total // 3) and running_jobs(work):
+            time.sleep(0.5)
+            killed_at = progress(log)
+            os.killpg(proc.pid, signal.SIGKILL)
+            break
+        time.sleep(0.2)
+    proc.wait(timeout=60)
+    assert killed_at is not None, "the run ended before it could be killed:\n" + tail(log)
+    assert running_jobs(work) > 0, "the kill left no incomplete job behind"
+    # A killed Snakemake leaves its lock: the user's way back is --unlock, then resume.
+    assert run(snakemake_cmd(work, case, "--unlock"), log) == 0, tail(log)
+    code = run(snakemake_cmd(work, case, "--cores", "2", "--rerun-incomplete"), log)
+    assert code == 0, tail(log)
+    return {"work": work, "killed_at": killed_at, "log": log}
+
+
+@pytest.fixture(scope="module")
+def slurm_cluster(tmp_path_factory):
+    """A one-node SLURM cluster on localhost for the module; stopped afterwards."""
+    if sys.platform != "linux":
+        pytest.skip("the SLURM test cluster needs Linux")
+    # Short path: munge's unix socket lives there.
+    state = Path(tmp_path_factory.mktemp("slurm"))
+    env = {**os.environ, "MIN_MEM_MB": str(max_profile_mem_mb() * 2)}
+    try:
+        start = subprocess.run(["bash", str(CLUSTER), "start", str(state)], capture_output=True,
+                               text=True, env=env, timeout=600)
+    except subprocess.TimeoutExpired:
+        subprocess.run(["bash", str(CLUSTER), "stop", str(state)], timeout=120)
+        pytest.skip("starting the SLURM test cluster took over 10 minutes")
+    if start.returncode == 77:
+        pytest.skip(start.stderr.strip().splitlines()[-1])
+    if start.returncode != 0:
+        subprocess.run(["bash", str(CLUSTER), "stop", str(state)], timeout=120)
+        pytest.fail(f"cluster.sh start failed:\n{start.stdout}\n{start.stderr}")
+    conf = re.search(r"SLURM_CONF=(\S+)", start.stdout).group(1)
+    yield {"SLURM_CONF": conf, "state": state}
+    subprocess.run(["bash", str(CLUSTER), "stop", str(state)], timeout=120)
+
+
+def max_profile_mem_mb() -> int:
+    """Largest first-attempt memory request of the slurm profile (the test node declares it)."""
+    profile = yaml.safe_load((PROFILE / "config.yaml").read_text())
+    requests = [profile["default-resources"]["mem_mb"]]
+    requests += [r["mem_mb"] for r in profile["set-resources"].values() if "mem_mb" in r]
+    return max(int(eval(str(r), {}, {"attempt": 1})) for r in requests)
+
+
+@pytest.fixture(scope="module")
+def slurm_run(case, slurm_cluster, tmp_path_factory) -> Path:
+    work = tmp_path_factory.mktemp("slurm_run")
+    log = work / "snakemake.log"
+    # The profile unchanged; only how many jobs this small machine takes at once.
+    cmd = snakemake_cmd(work, case, "--profile", str(PROFILE), "--jobs", "2",
+                        "--slurm-init-seconds-before-status-checks", "2",
+                        "--slurm-keep-successful-logs")
+    code = run(cmd, log, env=run_env(SLURM_CONF=slurm_cluster["SLURM_CONF"]))
+    assert code == 0, tail(log) + "\n" + slurm_logs(work)
+    return work
+
+
+def slurm_logs(work: Path) -> str:
+    logs = sorted((work / ".snakemake" / "slurm_logs").rglob("*.log"))
+    return "\n".join(f"--- {p}\n{tail(p, 15)}" for p in logs[-3:])
+
+
+def metrics_table(results: Path) -> pd.DataFrame | None:
+    path = results / "metrics" / "frames.parquet"
+    return pd.read_parquet(path) if path.is_file() else None
+
+
+# --------------------------------------------------------------------------- tests
+def test_case_is_the_smoke_config_or_says_why(case):
+    if case.run != "smoke":
+        pytest.skip(f"ran {case.note}")
+    assert case.config == SMOKE
+
+
+def test_resumed_run_completes_and_reruns_the_killed_job(case, resumed_run):
+    work, log = resumed_run["work"], resumed_run["log"]
+    done, total = resumed_run["killed_at"]
+    assert total > 0 and done < total
+    assert running_jobs(work) == 0
+    text = log.read_text()
+    assert "Incomplete" in text or "incomplete" in text
+    results = case.results(work)
+    for target in case.targets:
+        assert (work / target).is_file()
+    assert results.is_dir() and any(results.rglob("*.parquet"))
+
+
+def test_same_seed_same_outputs_after_kill_and_resume(case, local_run, resumed_run):
+    """An independent run of the same config and seed, killed and resumed, gives the same
+    outputs, bit for bit, as an uninterrupted one (metrics tables included)."""
+    a, b = case.results(local_run), case.results(resumed_run["work"])
+    diffs = diff_outputs(a, b)
+    assert diffs == [], "\n".join(diffs[:30])
+    table_a, table_b = metrics_table(a), metrics_table(b)
+    if table_a is not None:
+        pd.testing.assert_frame_equal(table_a, table_b)
+
+
+def test_slurm_run_matches_local_run(case, local_run, slurm_run):
+    a, b = case.results(local_run), case.results(slurm_run)
+    diffs = diff_outputs(a, b, SLURM_TOLERANCE)
+    assert diffs == [], "\n".join(diffs[:30])
+    table_a, table_b = metrics_table(a), metrics_table(b)
+    if table_a is not None:
+        numeric = table_a.select_dtypes("number").columns
+        np.testing.assert_allclose(table_b[numeric].to_numpy(float),
+                                   table_a[numeric].to_numpy(float), rtol=1e-4, atol=1e-5)
+
+
+def test_slurm_jobs_ran_on_the_cluster(slurm_run):
+    logs = list((slurm_run / ".snakemake" / "slurm_logs").rglob("*.log"))
+    assert logs, "no SLURM job logs: nothing ran through sbatch"
+    # Small per-garment rules went as group jobs (profiles/slurm `groups`).
+    assert any(p.parent.name.startswith("group_") or "group_" in str(p) for p in logs), \
+        sorted({p.parent.name for p in logs})
+
+
+def test_compare_cli_on_two_smoke_runs(case, local_run, resumed_run, capsys):
+    from clothreg import compare
+    from clothreg.cli import main
+
+    uri_a = f"sqlite:///{case.results(local_run) / 'mlflow.db'}"
+    uri_b = f"sqlite:///{case.results(resumed_run['work']) / 'mlflow.db'}"
+    assert main(["compare", case.run, case.run, "--tracking-uri", uri_a,
+                 "--tracking-uri-b", uri_b]) == 0
+    out = capsys.readouterr().out
+    garments = yaml.safe_load(case.config.read_text())["garments"]
+    assert out.count("== normalize / ") == len(garments)
+    assert "only in" not in out
+
+    pairs, only_a, only_b = compare.compare_runs(case.run, case.run, uri_a, uri_b)
+    assert not only_a and not only_b
+    assert {a.stage for a, _ in pairs} >= {"normalize"}
+    table = compare.comparison_table(pairs)
+    metrics = table[(table.kind == "metric")
+                    & ~table.name.str.contains(compare.VOLATILE_KEY)]
+    assert len(metrics) > 0
+    # Same seed, same metrics in every stage (timings left out: they differ by nature).
+    mismatch = metrics[~np.isclose(metrics.a.astype(float), metrics.b.astype(float),
+                                   rtol=0, atol=0, equal_nan=True)]
+    assert mismatch.empty, mismatch.to_string()

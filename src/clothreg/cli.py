@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "clothreg.commands.registration",
     "clothreg.commands.uv",
     "clothreg.commands.coarse",
+    "clothreg.commands.baselines",
 )
 
 

@@ -1,0 +1,159 @@
+"""3D-CODED (Groueix et al. 2018): a PointNet encoder and a template-deforming decoder.
+
+The encoder maps a scan (a fixed-size random subset of its points) to a latent code; the
+decoder, an MLP applied to every template vertex with the code appended, moves that vertex
+(the original's "3D point translation"). Trained on the training scans with the
+ground-truth registrations as supervision (mean squared vertex error), as the original
+trains on synthetic correspondences. "3D-CODED opt." refines the code of each test scan by
+Adam on the Chamfer distance between the decoded template and the scan (the original's
+test-time optimisation).
+
+Coordinates enter the networks divided by ``scale_mm`` (half the mean shape's extent), so
+inputs and outputs are of order 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from clothreg.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class CodedSettings:
+    """The ``baselines.coded`` config block."""
+
+    latent: int = 256
+    encoder_width: int = 64
+    decoder_width: int = 256
+    input_points: int = 1024  # scan points fed to the encoder
+    decoder_vertices: int = 2048  # template vertices supervised per step (all if fewer)
+    steps: int = 600
+    batch_size: int = 8
+    lr: float = 1e-3
+    checkpoint_every: int = 100
+    log_every: int = 10
+    opt_iterations: int = 100  # "3D-CODED opt.": Adam iterations on the code (Chamfer)
+    opt_lr: float = 5e-3
+    opt_points: int = 4096  # scan points of the Chamfer distance
+    threads: int = 1
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any] | None) -> CodedSettings:
+        values = dict(values or {})
+        unknown = set(values) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ConfigError(f"baselines.coded: unknown keys {sorted(unknown)}")
+        return cls(**values)
+
+    def model_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items()
+                if k in ("latent", "encoder_width", "decoder_width")}
+
+
+class Coded(nn.Module):
+    def __init__(self, template: np.ndarray, scale_mm: float, latent: int = 256,
+                 encoder_width: int = 64, decoder_width: int = 256) -> None:
+        super().__init__()
+        self.scale_mm = float(scale_mm)
+        center = np.asarray(template, dtype=np.float64).mean(axis=0)
+        self.register_buffer("center", torch.as_tensor(center, dtype=torch.float32))
+        self.register_buffer("template", torch.as_tensor(
+            (np.asarray(template) - center) / scale_mm, dtype=torch.float32))
+        w = encoder_width
+        self.encoder = nn.Sequential(nn.Conv1d(3, w, 1), nn.ReLU(), nn.Conv1d(w, 2 * w, 1),
+                                     nn.ReLU(), nn.Conv1d(2 * w, 4 * w, 1), nn.ReLU(),
+                                     nn.Conv1d(4 * w, latent, 1))
+        self.project = nn.Sequential(nn.Linear(latent, latent), nn.ReLU(),
+                                     nn.Linear(latent, latent))
+        d = decoder_width
+        self.decoder = nn.Sequential(nn.Linear(3 + latent, d), nn.ReLU(), nn.Linear(d, d // 2),
+                                     nn.ReLU(), nn.Linear(d // 2, d // 4), nn.ReLU(),
+                                     nn.Linear(d // 4, 3))
+
+    def encode(self, points_mm: torch.Tensor) -> torch.Tensor:
+        """Scans [B, P, 3] mm -> codes [B, latent] (max-pooled PointNet features)."""
+        x = ((points_mm - self.center) / self.scale_mm).transpose(1, 2)
+        return self.project(self.encoder(x).max(dim=2).values)
+
+    def decode(self, codes: torch.Tensor, vertices: torch.Tensor | None = None) -> torch.Tensor:
+        """Codes [B, latent] -> deformed template [B, V, 3] mm (or only ``vertices`` [K])."""
+        template = self.template if vertices is None else self.template[vertices]
+        b, k = len(codes), len(template)
+        inputs = torch.cat([template.expand(b, k, 3),
+                            codes[:, None, :].expand(b, k, codes.shape[1])], dim=-1)
+        moved = template + self.decoder(inputs)
+        return moved * self.scale_mm + self.center
+
+
+def build_coded(settings: CodedSettings, template: np.ndarray,
+                scale_mm: float | None = None) -> Coded:
+    if scale_mm is None:
+        scale_mm = float(np.ptp(np.asarray(template), axis=0).max() / 2.0)
+    return Coded(template, scale_mm, settings.latent, settings.encoder_width,
+                 settings.decoder_width)
+
+
+def make_coded_loss(model: Coded, points: np.ndarray, truth: np.ndarray,
+                    settings: CodedSettings):
+    """Mean squared vertex error (in units of scale_mm) on random scans, points, vertices."""
+    scans = torch.from_numpy(np.array(points, dtype=np.float32))
+    gt = torch.from_numpy(np.array(truth, dtype=np.float32))
+    n_points, n_vertices = scans.shape[1], gt.shape[1]
+
+    def loss_fn(generator: torch.Generator) -> torch.Tensor:
+        index = torch.randint(0, len(scans), (settings.batch_size,), generator=generator)
+        pick = torch.randint(0, n_points, (settings.batch_size, settings.input_points),
+                             generator=generator)
+        batch = torch.gather(scans[index], 1, pick[..., None].expand(-1, -1, 3))
+        verts = None
+        if n_vertices > settings.decoder_vertices:
+            verts = torch.randperm(n_vertices, generator=generator)[:settings.decoder_vertices]
+        pred = model.decode(model.encode(batch), verts)
+        target = gt[index] if verts is None else gt[index][:, verts]
+        return (((pred - target) / model.scale_mm) ** 2).sum(-1).mean()
+
+    return loss_fn
+
+
+def input_subset(points: np.ndarray, count: int, seed: int) -> np.ndarray:
+    """A fixed random subset of a scan's points (the encoder's input)."""
+    points = np.asarray(points)
+    if len(points) <= count:
+        return points
+    return points[np.random.default_rng(seed).choice(len(points), count, replace=False)]
+
+
+def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Symmetric Chamfer distance (mean squared nearest distances both ways), [N,3], [M,3]."""
+    d = torch.cdist(a, b)
+    return (d.min(dim=1).values ** 2).mean() + (d.min(dim=0).values ** 2).mean()
+
+
+def predict(model: Coded, points: np.ndarray, settings: CodedSettings, optimise: bool,
+            seed: int = 0) -> tuple[np.ndarray, list[float]]:
+    """One scan [P, 3] mm -> (vertices [V, 3] mm, Chamfer energies of the optimisation)."""
+    model.requires_grad_(False)
+    inputs = torch.as_tensor(input_subset(points, settings.input_points, seed),
+                             dtype=torch.float32)[None]
+    with torch.no_grad():
+        code = model.encode(inputs)
+    energies: list[float] = []
+    if optimise and settings.opt_iterations > 0:
+        target = torch.as_tensor(input_subset(points, settings.opt_points, seed + 1),
+                                 dtype=torch.float32) / model.scale_mm
+        code = code.clone().requires_grad_(True)
+        optimizer = torch.optim.Adam([code], lr=settings.opt_lr)
+        for _ in range(settings.opt_iterations):
+            energy = chamfer(model.decode(code)[0] / model.scale_mm, target)
+            energies.append(float(energy.detach()))
+            optimizer.zero_grad(set_to_none=True)
+            energy.backward()
+            optimizer.step()
+    with torch.no_grad():
+        return model.decode(code)[0].numpy().astype(np.float32), energies

@@ -1,0 +1,367 @@
+"""Stage functions of the baselines (file I/O and tracking around the pure pieces).
+
+``train_baseline_stage``  pca | vae | 3dcoded -> models/<garment>/<model>/ (weights as
+                          safetensors, config.json, losses, checkpoints/last.pt)
+``run_baseline_stage``    one Table-2 method on a garment's test scans ->
+                          baselines/<method>/<garment>/test.npz (frames [N] in the scans'
+                          order, vertices [N, V, 3] float32 mm normalised frame, seconds [N])
+
+Methods: ``lap_reg``, ``lap_precond``, ``arap`` (SyNoRiM + refinement), ``pca``, ``vae``
+(from SyNoRiM's dense targets), ``3dcoded``, ``3dcoded_opt`` (from the scan alone) and the
+sparse-keypoint variants ``pca_kp<N>``, ``vae_kp<N>`` (N ground-truth vertices, the same
+ones as the registration's ``ours_kp<N>``: :func:`clothreg.registration.stage.keypoint_indices`).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm import tqdm
+
+from clothreg import tracking
+from clothreg.atomic import save_json, save_npz, save_parquet
+from clothreg.errors import ConfigError, InputError
+
+TRAINED = ("pca", "vae", "3dcoded")
+REFINED = ("lap_reg", "lap_precond", "arap")
+FIXED_METHODS = (*REFINED, "pca", "vae", "3dcoded", "3dcoded_opt")
+MODEL_FILE = "model.safetensors"
+CHECKPOINT = "checkpoints/last.pt"
+_KEYPOINT_METHOD = re.compile(r"^(pca|vae)_kp(\d+)$")
+
+
+def parse_method(name: str) -> tuple[str, int]:
+    """'vae_kp100' -> ('vae', 100); 'arap' -> ('arap', 0)."""
+    match = _KEYPOINT_METHOD.match(name)
+    if match:
+        return match.group(1), int(match.group(2))
+    if name not in FIXED_METHODS:
+        raise ConfigError(f"unknown baseline {name!r}; known: {FIXED_METHODS} and "
+                          "pca_kp<N>, vae_kp<N>")
+    return name, 0
+
+
+def model_of(method: str) -> str | None:
+    """The trained model a method needs (models/<garment>/<model>/), if any."""
+    base, _ = parse_method(method)
+    if base in ("pca", "vae"):
+        return base
+    if base.startswith("3dcoded"):
+        return "3dcoded"
+    return None
+
+
+def needs_coarse(method: str) -> bool:
+    base, keypoints = parse_method(method)
+    return keypoints == 0 and base in (*REFINED, "pca", "vae")
+
+
+def _sub(settings: dict[str, Any] | None, key: str) -> dict[str, Any]:
+    return dict((settings or {}).get(key) or {})
+
+
+def _set_threads(threads: int | None) -> None:
+    if threads:
+        torch.set_num_threads(int(threads))
+
+
+# --------------------------------------------------------------------------- training
+
+
+def _train_frames(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str]):
+    from clothreg.dataset import load_garment
+    from clothreg.splits import frames_of, load_splits
+
+    garment = load_garment(normalized_dir)
+    frames = frames_of(load_splits(splits_path), "train")
+    if len(frames) == 0:
+        raise InputError(f"{splits_path}: no training frames")
+    return garment, frames
+
+
+def train_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
+                         splits_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+                         settings: dict[str, Any] | None = None, seed: int = 0,
+                         garment: str | None = None, uv_dir: str | os.PathLike[str] | None = None,
+                         scans_path: str | os.PathLike[str] | None = None,
+                         threads: int | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train ``pca``, ``vae`` or ``3dcoded`` and write its model folder."""
+    if method not in TRAINED:
+        raise ConfigError(f"train-baseline: method must be one of {TRAINED}, got {method!r}")
+    out = Path(out_dir)
+    trainers = {"pca": _train_pca, "vae": _train_vae, "3dcoded": _train_coded}
+    start = time.perf_counter()
+    summary = trainers[method](normalized_dir, splits_path, out, settings or {}, seed, garment,
+                               uv_dir, scans_path, threads, progress)
+    summary["seconds"] = time.perf_counter() - start
+    save_json(out / "summary.json", summary)
+    print(f"train-baseline {method}: {summary}", file=sys.stderr)
+    return summary
+
+
+def _train_pca(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
+               threads, progress) -> dict[str, Any]:
+    from clothreg.baselines.pca import fit_pca
+
+    data, frames = _train_frames(normalized_dir, splits_path)
+    variance = float(_sub(settings, "pca").get("variance", 0.95))
+    with tracking.start_run("train_baseline/pca", garment,
+                            params={"variance": variance, "train_frames": len(frames),
+                                    "seed": seed}) as mlflow:
+        prior = fit_pca(data.vertices[frames], data.template.vertices, variance, seed)
+        prior.save(out / MODEL_FILE)
+        explained = float(prior.explained_variance_ratio.sum())
+        summary = {"method": "pca", "components": prior.n_components,
+                   "explained_variance": explained, "train_frames": len(frames),
+                   "garment": garment, "seed": seed}
+        save_json(out / "config.json", {"variance": variance, **summary})
+        mlflow.log_metrics({"components": prior.n_components, "explained_variance": explained})
+    return summary
+
+
+def _run_training(name: str, model: torch.nn.Module, loss_fn, steps: int, lr: float,
+                  checkpoint_every: int, log_every: int, seed: int, key: str, out: Path,
+                  params: dict[str, Any], garment: str | None, progress: bool) -> dict[str, Any]:
+    from clothreg.baselines.train import save_weights, train_loop
+    from clothreg.prior.stage import plot_losses
+
+    window: list[float] = []
+    with tracking.start_run(f"train_baseline/{name}", garment, params=params) as mlflow:
+        def log_step(step: int, loss: float) -> None:
+            window.append(loss)
+            if step % log_every == 0 or step == steps:
+                mlflow.log_metrics({"loss": float(np.mean(window))}, step=step)
+                window.clear()
+
+        begin = time.perf_counter()
+        losses, resumed = train_loop(model, loss_fn, steps, lr, seed, key,
+                                     checkpoint=out / CHECKPOINT,
+                                     checkpoint_every=checkpoint_every, on_step=log_step,
+                                     desc=name, progress=progress)
+        seconds = time.perf_counter() - begin
+        save_weights(model, out / MODEL_FILE, f"{name} baseline weights")
+        save_parquet(out / "losses.parquet",
+                     pd.DataFrame({"step": np.arange(1, len(losses) + 1), "loss": losses}))
+        plot_losses(out / "loss.png", losses, log_every)
+        window_n = max(1, log_every)
+        summary = {"method": name, "steps": steps, "resumed_from": resumed,
+                   "first_loss": float(np.mean(losses[:window_n])) if losses else None,
+                   "final_loss": float(np.mean(losses[-window_n:])) if losses else None,
+                   "train_seconds": seconds,
+                   "parameters": int(sum(p.numel() for p in model.parameters())),
+                   "garment": garment, "seed": seed}
+        mlflow.log_metrics({k: float(v) for k, v in summary.items()
+                            if isinstance(v, int | float) and not isinstance(v, bool)})
+        mlflow.log_artifact(str(out / MODEL_FILE))
+    return summary
+
+
+def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
+               threads, progress) -> dict[str, Any]:
+    from clothreg.baselines.train import fingerprint
+    from clothreg.baselines.vae import VAESettings, build_vae, make_vae_loss
+    from clothreg.prior.stage import load_layout, load_maps
+    from clothreg.prior.train import data_fingerprint
+
+    if uv_dir is None:
+        raise ConfigError("train-baseline vae: --uv (the bake_uv folder) is required")
+    vae = VAESettings.from_dict(_sub(settings, "vae"))
+    _set_threads(threads or vae.threads)
+    layout = load_layout(Path(uv_dir) / "layout.safetensors")
+    maps = load_maps(Path(uv_dir) / "maps.npy", layout.resolution)
+    torch.manual_seed(seed)
+    model = build_vae(vae, layout.resolution)
+    key = fingerprint(settings=vae.__dict__, seed=seed, data=data_fingerprint(maps))
+    loss_fn = make_vae_loss(model, maps, layout.mask.cpu(), vae)
+    params = {**vae.__dict__, "seed": seed, "train_maps": len(maps),
+              "resolution": layout.resolution}
+    summary = _run_training("vae", model, loss_fn, vae.steps, vae.lr, vae.checkpoint_every,
+                            vae.log_every, seed, key, out, params, garment, progress)
+    layout.save(out / "layout.safetensors")
+    save_json(out / "config.json", {"model": vae.model_dict(), "resolution": layout.resolution,
+                                    "training": summary})
+    return summary
+
+
+def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
+                 threads, progress) -> dict[str, Any]:
+    from clothreg.baselines.coded import CodedSettings, build_coded, make_coded_loss
+    from clothreg.baselines.train import fingerprint
+    from clothreg.scans import load_scans
+
+    if scans_path is None:
+        raise ConfigError("train-baseline 3dcoded: --scans (scans/<garment>/train.npz) is "
+                          "required")
+    coded = CodedSettings.from_dict(_sub(settings, "coded"))
+    _set_threads(threads or coded.threads)
+    data, _ = _train_frames(normalized_dir, splits_path)
+    scans = load_scans(scans_path)
+    if len(scans) == 0:
+        raise InputError(f"{scans_path}: no training scans")
+    if scans.frames.max() >= len(data.vertices):
+        raise InputError(f"{scans_path}: frame {int(scans.frames.max())} is not in "
+                         f"{normalized_dir}")
+    truth = data.vertices[scans.frames]
+    torch.manual_seed(seed)
+    model = build_coded(coded, data.template.vertices)
+    key = fingerprint(settings=coded.__dict__, seed=seed,
+                      data=[list(scans.points.shape), float(np.asarray(truth, np.float64).sum())])
+    loss_fn = make_coded_loss(model, scans.points, truth, coded)
+    params = {**coded.__dict__, "seed": seed, "train_scans": len(scans),
+              "scale_mm": model.scale_mm}
+    summary = _run_training("3dcoded", model, loss_fn, coded.steps, coded.lr,
+                            coded.checkpoint_every, coded.log_every, seed, key, out, params,
+                            garment, progress)
+    save_json(out / "config.json", {"model": coded.model_dict(), "scale_mm": model.scale_mm,
+                                    "training": summary})
+    return summary
+
+
+# --------------------------------------------------------------------------- inference
+
+
+def load_vae(model_dir: str | os.PathLike[str], settings: dict[str, Any] | None):
+    """(model, layout, VAESettings) of a trained VAE folder."""
+    import json
+
+    from clothreg.baselines.train import load_weights
+    from clothreg.baselines.vae import VAESettings, build_vae
+    from clothreg.prior.stage import load_layout
+
+    folder = Path(model_dir)
+    if not (folder / "config.json").is_file():
+        raise InputError(f"{folder}: no trained VAE (config.json missing)")
+    config = json.loads((folder / "config.json").read_text())
+    vae = VAESettings.from_dict({**_sub(settings, "vae"), **config["model"]})
+    model = load_weights(build_vae(vae, int(config["resolution"])), folder / MODEL_FILE)
+    return model, load_layout(folder / "layout.safetensors"), vae
+
+
+def load_coded(model_dir: str | os.PathLike[str], template: np.ndarray,
+               settings: dict[str, Any] | None):
+    import json
+
+    from clothreg.baselines.coded import CodedSettings, build_coded
+    from clothreg.baselines.train import load_weights
+
+    folder = Path(model_dir)
+    if not (folder / "config.json").is_file():
+        raise InputError(f"{folder}: no trained 3D-CODED (config.json missing)")
+    config = json.loads((folder / "config.json").read_text())
+    coded = CodedSettings.from_dict({**_sub(settings, "coded"), **config["model"]})
+    model = build_coded(coded, template, float(config["scale_mm"]))
+    return load_weights(model, folder / MODEL_FILE), coded
+
+
+def run_method(method: str, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
+               mean_shape: np.ndarray, faces: np.ndarray, settings: dict[str, Any] | None,
+               seed: int = 0, coarse: np.ndarray | None = None,
+               truth: np.ndarray | None = None, model_dir: str | os.PathLike[str] | None = None,
+               progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """One method on N scans: (vertices [N, V, 3] float32 mm, seconds [N]).
+
+    ``coarse`` [N, V, 3]: SyNoRiM's targets (refinements, pca, vae); ``truth`` [N, V, 3]:
+    the ground truth, of which the keypoint variants see N_k vertices.
+    """
+    from clothreg.registration.stage import keypoint_indices
+
+    base, n_keypoints = parse_method(method)
+    if needs_coarse(method) and coarse is None:
+        raise ConfigError(f"baseline {method}: SyNoRiM's targets (--coarse) are needed")
+    indices = None
+    if n_keypoints:
+        if truth is None:
+            raise ConfigError(f"baseline {method}: the ground truth (--normalized) is needed")
+        indices = keypoint_indices(len(mean_shape), n_keypoints, seed)
+    if model_of(method) and model_dir is None:
+        raise ConfigError(f"baseline {method}: --model (models/<garment>/{model_of(method)}) "
+                          "is needed")
+    one = _frame_solver(base, indices, mean_shape, faces, settings, model_dir)
+    vertices, seconds = [], []
+    for i in tqdm(range(len(frames)), desc=method, unit="frame", disable=not progress):
+        begin = time.perf_counter()
+        start = None if coarse is None else coarse[i]
+        keypoints = None if indices is None else (indices, truth[i][indices])
+        vertices.append(one(start, points[i], normals[i], keypoints, seed + int(frames[i])))
+        seconds.append(time.perf_counter() - begin)
+    if not vertices:
+        return np.zeros((0, len(mean_shape), 3), np.float32), np.zeros(0)
+    return np.stack(vertices).astype(np.float32), np.asarray(seconds)
+
+
+def _frame_solver(base: str, indices, mean_shape, faces, settings, model_dir):
+    """A function (start, points, normals, keypoints, seed) -> vertices [V, 3] of a method."""
+    if base in REFINED:
+        from clothreg.baselines.refine import Refiner, RefineSettings
+
+        refiner = Refiner(base, faces, mean_shape,
+                          RefineSettings.from_dict(_sub(settings, "refine")))
+        return lambda start, pts, nrm, kp, s: refiner.refine(start, pts, nrm, seed=s)[0]
+    if base == "pca":
+        from clothreg.baselines.pca import PCAPrior
+
+        prior = PCAPrior.load(Path(model_dir) / MODEL_FILE)
+
+        def pca(start, pts, nrm, kp, s):
+            if kp is None:
+                return prior.decode(prior.fit_targets(start[None]))[0]
+            return prior.decode(prior.fit_targets(kp[1][None], kp[0]))[0]
+        return pca
+    if base == "vae":
+        from clothreg.baselines.vae import encode_mean, fit_codes
+
+        model, layout, vae = load_vae(model_dir, settings)
+
+        def vae_fit(start, pts, nrm, kp, s):
+            codes = model.zero_codes(1) if kp is not None else encode_mean(model, layout, start)
+            return fit_codes(model, layout, codes, pts, nrm, vae, keypoints=kp, seed=s)[0]
+        return vae_fit
+    from clothreg.baselines.coded import predict
+
+    model, coded = load_coded(model_dir, mean_shape, settings)
+    optimise = base == "3dcoded_opt"
+    return lambda start, pts, nrm, kp, s: predict(model, pts, coded, optimise, seed=s)[0]
+
+
+def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
+                       scans_path: str | os.PathLike[str], out: str | os.PathLike[str],
+                       settings: dict[str, Any] | None = None, seed: int = 0,
+                       coarse_path: str | os.PathLike[str] | None = None,
+                       model_dir: str | os.PathLike[str] | None = None,
+                       garment: str | None = None, threads: int | None = None,
+                       progress: bool = True) -> dict[str, Any]:
+    """Run one method on every scan of a set; writes ``frames``, ``vertices``, ``seconds``."""
+    from clothreg.dataset import load_garment
+    from clothreg.registration.stage import load_coarse
+    from clothreg.scans import load_scans
+
+    parse_method(method)
+    _set_threads(threads or int((settings or {}).get("threads", 1)))
+    data = load_garment(normalized_dir)
+    scans = load_scans(scans_path)
+    frames = scans.frames
+    if len(frames) and frames.max() >= len(data.vertices):
+        raise InputError(f"{scans_path}: frame {int(frames.max())} is not in {normalized_dir}")
+    coarse = load_coarse(coarse_path, frames) if needs_coarse(method) and coarse_path else None
+    truth = np.asarray(data.vertices[frames]) if parse_method(method)[1] else None
+    vertices, seconds = run_method(method, frames, scans.points, scans.normals,
+                                   data.template.vertices, data.template.faces, settings, seed,
+                                   coarse=coarse, truth=truth, model_dir=model_dir,
+                                   progress=progress)
+    if not np.isfinite(vertices).all():
+        raise InputError(f"baseline {method}: non-finite vertices (diverged optimisation)")
+    save_npz(out, frames=frames, vertices=vertices, seconds=seconds)
+    info = {"method": method, "frames": len(frames),
+            "seconds_per_frame": float(np.mean(seconds)) if len(seconds) else 0.0}
+    with tracking.start_run(f"baseline/{method}", garment, params={"seed": seed, **info,
+                                                                    **(settings or {})}) as mlflow:
+        mlflow.log_metric("seconds_per_frame", info["seconds_per_frame"])
+    return info

@@ -64,28 +64,39 @@ def image_points_and_normals(depths: np.ndarray, rig: CameraRig
 
     k = o3d.core.Tensor(rig.intrinsic_matrix_integer_centres)
     max_slope = np.tan(np.deg2rad(MAX_GRAZING_DEG))
+    min_facing = np.cos(np.deg2rad(MAX_GRAZING_DEG))
+    width = rig.width
     points, normals = [], []
     for depth, pose in zip(depths, rig.poses_cv, strict=True):
         depth = np.ascontiguousarray(depth, np.float32)
+        seen = np.flatnonzero(depth.ravel() > 0)
+        if len(seen) == 0:
+            continue
         vertex_map = o3d.t.geometry.Image(o3d.core.Tensor(depth)).create_vertex_map(k, 0.0)
         normal_map = vertex_map.create_normal_map(0.0)
-        p = vertex_map.as_tensor().numpy()
-        n = normal_map.as_tensor().numpy()
-        # The normal map differentiates towards the right and lower neighbours: refuse
-        # pixels whose step to either is steeper than the grazing limit (depth edges).
-        step = np.zeros_like(depth)
-        step[:, :-1] = np.abs(np.diff(depth, axis=1))
-        step[:-1] = np.maximum(step[:-1], np.abs(np.diff(depth, axis=0)))
-        pixel_mm = depth / rig.fx
-        valid = (depth > 0) & (np.einsum("ijk,ijk->ij", n, n) > 0.25) & (
-            step <= max_slope * pixel_mm)
-        p, n = p[valid].astype(np.float64), n[valid].astype(np.float64)
+        # Work on the seen pixels only. The normal map differentiates towards the right
+        # and lower neighbours: refuse pixels whose step to either is steeper than the
+        # grazing limit (depth edges) or that have no such neighbour.
+        flat = np.append(depth.ravel(), 0.0)  # index -1 reads "nothing there"
+        z = flat[seen]
+        right = np.where(seen % width < width - 1, seen + 1, -1)
+        below = np.where(seen + width < depth.size, seen + width, -1)
+        step = np.maximum(np.abs(flat[right] - z), np.abs(flat[below] - z))
+        ok = (flat[right] > 0) & (flat[below] > 0) & (step <= max_slope * z / rig.fx)
+        seen = seen[ok]
+        p = vertex_map.as_tensor().numpy().reshape(-1, 3)[seen]
+        n = normal_map.as_tensor().numpy().reshape(-1, 3)[seen]
+        # Orient toward the camera (the origin of its frame); drop grazing views.
         facing = -np.einsum("ij,ij->i", n, p) / np.linalg.norm(p, axis=1)
         n[facing < 0] *= -1.0
-        keep = np.abs(facing) >= np.cos(np.deg2rad(MAX_GRAZING_DEG))
-        points.append(p[keep] @ pose[:3, :3].T + pose[:3, 3])
-        normals.append(n[keep] @ pose[:3, :3].T)
-    return np.concatenate(points), np.concatenate(normals)
+        keep = np.abs(facing) >= min_facing
+        rotation = pose[:3, :3].astype(np.float32)
+        points.append(p[keep] @ rotation.T + pose[:3, 3].astype(np.float32))
+        normals.append(n[keep] @ rotation.T)
+    if not points:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    return (np.concatenate(points).astype(np.float64),
+            np.concatenate(normals).astype(np.float64))
 
 
 def voxel_average(points: np.ndarray, channels: np.ndarray,
@@ -117,7 +128,7 @@ def _one_per_cell(points: np.ndarray, cell_mm: float) -> np.ndarray:
 
 
 def stratified_choice(points: np.ndarray, candidates: np.ndarray, count: int, cell_mm: float,
-                      rng: np.random.Generator, refinements: int = 2) -> np.ndarray:
+                      rng: np.random.Generator, refinements: int = 1) -> np.ndarray:
     """``count`` of the ``candidates`` (indices into ``points``), spread over space: one
     random point per cell, the cell sized so that about ``count`` cells are occupied
     (from ``cell_mm``, refined ``refinements`` times), then random others or a random

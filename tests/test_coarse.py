@@ -223,3 +223,26 @@ def test_training_refuses_test_frames_and_small_scans(tiny_problem, tmp_path, ca
     err = capsys.readouterr().err
     assert "frame 0" in err and "50 points" in err and "at least 100" in err
     assert not (tmp_path / "model" / "model.safetensors").exists()
+
+
+def test_killed_training_resumes_to_the_same_weights(tiny_problem, tmp_path):
+    from clothreg.coarse.train import TrainSettings, train
+
+    template, frames, scans = tiny_problem
+    data = _training_data(template, frames, scans, list(range(4)))
+    config = _tiny_config(template.vertices)
+    settings = TrainSettings(descriptor_steps=4, basis_steps=6, checkpoint_every=3, seed=1)
+    reference, _ = train(data, config, settings, progress=False)
+
+    def crash(step: int, record: dict) -> None:
+        if step == 9:
+            raise KeyboardInterrupt
+
+    state = tmp_path / "state.pt"
+    with pytest.raises(KeyboardInterrupt):
+        train(data, config, settings, state_path=state, callback=crash, progress=False)
+    resumed, history = train(data, config, settings, state_path=state, progress=False)
+    assert len(history) < 10  # it did resume, not restart
+    for name, tensor in reference.state_dict().items():
+        diff = float((tensor - resumed.state_dict()[name]).abs().max())
+        assert diff < 1e-4, (name, diff)  # float rounding only

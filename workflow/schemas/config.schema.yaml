@@ -109,8 +109,9 @@ properties:
       threads:
         type: integer
         minimum: 1
+        maximum: 1
         default: 1
-        description: threads of one simulation (MuJoCo is deterministic on one thread)
+        description: threads of one simulation; MuJoCo steps on one thread (deterministic), so 1
       materials:
         type: object
         default: {}
@@ -611,6 +612,13 @@ properties:
         minimum: 1
         default: 100
         description: steps between resumable training checkpoints (state.pt)
+      test_passes:
+        type: integer
+        minimum: 1
+        default: 4
+        description: >-
+          inference passes averaged per scan, each with another random scan subset and
+          template partition (test-time ensembling)
       icp_iterations:
         type: integer
         minimum: 1
@@ -622,6 +630,85 @@ properties:
         maximum: 1
         default: 0.9
         description: fraction of closest pairs each ICP iteration keeps (scans are partial)
+  baselines:
+    type: object
+    description: >-
+      the baselines of the paper's Table 2 (SyNoRiM + Laplacian / Laplacian-preconditioned /
+      ARAP refinement, PCA, compositional VAE, 3D-CODED and 3D-CODED opt.) and the
+      sparse-keypoint variants of Table 4 (pca_kp<N>, vae_kp<N>); list them in
+      evaluation.methods. Settings of supplementary "SyNoRiM refinement"
+    additionalProperties: false
+    default: {}
+    properties:
+      threads:
+        type: integer
+        minimum: 1
+        default: 1
+        description: torch CPU threads of every baseline job
+      refine:
+        type: object
+        description: point-to-plane refinement of SyNoRiM's result (lap_reg, lap_precond, arap)
+        additionalProperties: false
+        default: {}
+        properties:
+          iterations: {type: integer, minimum: 0, default: 200, description: "Adam (AdamUniform for lap_precond) iterations (paper: 200)"}
+          lr: {type: number, exclusiveMinimum: 0, default: 1.0e-3, description: "step size in optimisation units (paper: 1e-3)"}
+          unit_mm: {type: number, exclusiveMinimum: 0, default: 1000.0, description: "mm per optimisation unit: 1000 = metres, so a 1e-3 step moves a vertex ~1 mm"}
+          huber_mm: {type: number, exclusiveMinimum: 0, default: 2.0, description: Huber delta of the point-to-plane term (mm)}
+          correspondence_every: {type: integer, minimum: 1, default: 10, description: "iterations between nearest-vertex (and ARAP rotation) updates"}
+          scan_points: {type: integer, minimum: 0, default: 8192, description: "scan points per frame (fixed random subset; 0 = all)"}
+          lambda_lap: {type: number, minimum: 0, default: 1000.0, description: "Laplacian regularisation weight (paper: 1e3)"}
+          lambda_precond: {type: number, minimum: 0, default: 10.0, description: "lambda of (I + lambda L), Nicolet et al. 2021 Eq. 14 (paper: 10)"}
+          lambda_arap: {type: number, minimum: 0, default: 1.0e-3, description: "ARAP regularisation weight (paper: 1e-3)"}
+      pca:
+        type: object
+        description: PCA of per-vertex displacements from the mean shape
+        additionalProperties: false
+        default: {}
+        properties:
+          variance: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.95, description: "explained variance the kept components reach (paper: 0.95)"}
+      vae:
+        type: object
+        description: compositional (hierarchical convolutional) VAE on the UV displacement maps (Bagautdinov et al. 2018)
+        additionalProperties: false
+        default: {}
+        properties:
+          channels: {type: array, items: {type: integer, minimum: 1}, minItems: 1, default: [16, 32, 64, 64], description: "encoder channels per level (each halves the resolution; uv.resolution must divide by 2^levels)"}
+          latent_channels: {type: array, items: {type: integer, minimum: 1}, minItems: 1, default: [8, 4], description: "channels of the spatial codes at the deepest levels, coarsest first"}
+          groups: {type: integer, minimum: 1, default: 8, description: GroupNorm groups}
+          steps: {type: integer, minimum: 1, default: 600, description: training steps}
+          batch_size: {type: integer, minimum: 1, default: 16}
+          lr: {type: number, exclusiveMinimum: 0, default: 2.0e-3, description: Adam learning rate}
+          kl_weight: {type: number, minimum: 0, default: 1.0e-3, description: weight of the KL term (per latent element) against the masked MSE}
+          checkpoint_every: {type: integer, minimum: 1, default: 100}
+          log_every: {type: integer, minimum: 1, default: 10}
+          fit_iterations: {type: integer, minimum: 0, default: 100, description: test-time Adam iterations on the codes for the point-to-plane distance}
+          fit_lr: {type: number, exclusiveMinimum: 0, default: 1.0e-2}
+          keypoint_iterations: {type: integer, minimum: 0, default: 100, description: "vae_kp<N>: iterations on the keypoint distance before the point-to-plane ones"}
+          huber_mm: {type: number, exclusiveMinimum: 0, default: 2.0}
+          scan_points: {type: integer, minimum: 0, default: 8192}
+          correspondence_every: {type: integer, minimum: 1, default: 10}
+          threads: {type: integer, minimum: 1, default: 1}
+      coded:
+        type: object
+        description: 3D-CODED (Groueix et al. 2018), PointNet encoder + template-deforming decoder, trained on the training scans
+        additionalProperties: false
+        default: {}
+        properties:
+          latent: {type: integer, minimum: 1, default: 256, description: code size}
+          encoder_width: {type: integer, minimum: 1, default: 64}
+          decoder_width: {type: integer, minimum: 4, default: 256}
+          input_points: {type: integer, minimum: 1, default: 1024, description: scan points fed to the encoder}
+          decoder_vertices: {type: integer, minimum: 1, default: 2048, description: template vertices supervised per training step}
+          steps: {type: integer, minimum: 1, default: 600}
+          batch_size: {type: integer, minimum: 1, default: 8}
+          lr: {type: number, exclusiveMinimum: 0, default: 1.0e-3}
+          checkpoint_every: {type: integer, minimum: 1, default: 100}
+          log_every: {type: integer, minimum: 1, default: 10}
+          opt_iterations: {type: integer, minimum: 0, default: 100, description: "3dcoded_opt: Adam iterations on the code for the Chamfer distance"}
+          opt_lr: {type: number, exclusiveMinimum: 0, default: 5.0e-3}
+          opt_points: {type: integer, minimum: 1, default: 4096, description: scan points of the Chamfer distance}
+          threads: {type: integer, minimum: 1, default: 1}
 $defs:
   registration_variant:
     type: object

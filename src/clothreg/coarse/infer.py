@@ -24,18 +24,24 @@ def template_chunks(n_vertices: int, chunk_size: int, seed: int) -> list[np.ndar
 
 
 class SynorimRegistrar:
-    """Callable: (scan points, normals) -> [V, 3] float32 targets in mm."""
+    """Callable: (scan points, normals) -> [V, 3] float32 targets in mm.
+
+    ``passes`` > 1 averages the targets of several random scan subsets and template
+    partitions (test-time ensembling: each pass sees only ``target_points`` scan points).
+    """
 
     def __init__(self, model: Synorim, mean: np.ndarray, mean_normals: np.ndarray,
-                 seed: int = 0) -> None:
+                 seed: int = 0, passes: int = 1) -> None:
         self.model = model.eval()
         self.seed = seed
         self.n_vertices = len(mean)
-        self.chunks = template_chunks(len(mean), model.config.source_points, seed)
+        self.partitions = [template_chunks(len(mean), model.config.source_points, seed + p)
+                           for p in range(max(1, passes))]
         with torch.no_grad():
-            self.sources: list[Encoded] = [
-                model.encode(make_cloud(mean[idx], mean_normals[idx], model.config))
-                for idx in self.chunks
+            self.sources: list[list[Encoded]] = [
+                [model.encode(make_cloud(mean[idx], mean_normals[idx], model.config))
+                 for idx in chunks]
+                for chunks in self.partitions
             ]
 
     def __call__(self, points: np.ndarray, normals: np.ndarray,
@@ -43,15 +49,16 @@ class SynorimRegistrar:
         check_scan(points, normals, where)
         config = self.model.config
         rng = np.random.default_rng(self.seed)
-        pick = rng.choice(len(points), size=min(config.target_points, len(points)),
-                          replace=False)
-        targets = np.empty((self.n_vertices, 3), dtype=np.float32)
+        targets = np.zeros((self.n_vertices, 3), dtype=np.float64)
         with torch.no_grad():
-            target = self.model.encode(make_cloud(points[pick], normals[pick], config))
-            for idx, source in zip(self.chunks, self.sources, strict=True):
-                flow = self.model.flow(source, target)["final"]
-                targets[idx] = self.model.targets_mm(source, flow)
-        return targets
+            for chunks, sources in zip(self.partitions, self.sources, strict=True):
+                pick = rng.choice(len(points), size=min(config.target_points, len(points)),
+                                  replace=False)
+                target = self.model.encode(make_cloud(points[pick], normals[pick], config))
+                for idx, source in zip(chunks, sources, strict=True):
+                    flow = self.model.flow(source, target)["final"]
+                    targets[idx] += self.model.targets_mm(source, flow)
+        return (targets / len(self.partitions)).astype(np.float32)
 
 
 def register_scans(registrar, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,

@@ -30,7 +30,7 @@ DEFAULTS: dict[str, Any] = {
     "threads": 2, "n_basis": 24, "descriptor_dim": 32, "width": 32, "layers": 3, "k": 12,
     "source_points": 512, "target_points": 512, "irls_iterations": 3, "huber_k": 1.5,
     "descriptor_steps": 150, "basis_steps": 300, "lr": 1e-3, "gt_align_prob": 0.5,
-    "checkpoint_every": 100, "icp_iterations": 30, "icp_trim": 0.9,
+    "checkpoint_every": 100, "test_passes": 4, "icp_iterations": 30, "icp_trim": 0.9,
 }
 METHODS = ("synorim", "mean", "icp")
 
@@ -153,7 +153,7 @@ def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
         if model_dir is None:
             raise InputError("--model is required for --method synorim")
         return SynorimRegistrar(load_model(model_dir), mean, template_normals(mean, faces),
-                                seed=seed)
+                                seed=seed, passes=int(params["test_passes"]))
     if method == "mean":
         return lambda points, normals, where="scan": simple.mean_shape_targets(mean)
     if method == "icp":

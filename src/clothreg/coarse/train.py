@@ -13,6 +13,7 @@ position, when closer than the scan's own sampling spacing (otherwise it is occl
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -139,9 +140,17 @@ def flow_loss(model: Synorim, pair: PairSample, use_gt_matches: bool,
 
 
 def _state_tensors(model: Synorim, optimizer: torch.optim.Optimizer, stage: str,
-                   step: int) -> dict:
+                   step: int, signature: str) -> dict:
     return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "stage": stage, "step": step}
+            "stage": stage, "step": step, "signature": signature}
+
+
+def run_signature(data: TrainingData, config: SynorimConfig, settings: TrainSettings) -> str:
+    """What a checkpoint must match to be resumed: settings, architecture and data."""
+    fingerprint = [int(f) for f in data.frames] + [float(np.asarray(data.gt).sum()),
+                                                   float(np.sum([p.sum() for p in data.points]))]
+    return json.dumps({"model": config.to_dict(), "train": asdict(settings),
+                       "data": fingerprint}, sort_keys=True)
 
 
 def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
@@ -161,8 +170,12 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
     model = Synorim(config)
     plan = [("descriptor", settings.descriptor_steps), ("basis", settings.basis_steps)]
     start_stage, start_step, saved = 0, 0, None
+    signature = run_signature(data, config, settings)
     if state_path is not None and Path(state_path).is_file():
         saved = torch.load(state_path, weights_only=True)
+        if saved.get("signature") != signature:  # other settings or data: start afresh
+            saved = None
+    if saved is not None:
         model.load_state_dict(saved["model"])
         start_stage = [name for name, _ in plan].index(saved["stage"])
         start_step = int(saved["step"])
@@ -178,16 +191,15 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
         first = start_step if stage_index == start_stage else 0
         if saved is not None and stage_index == start_stage and first > 0:
             optimizer.load_state_dict(saved["optimizer"])
-        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps,
-                                                              last_epoch=-1)
-        for _ in range(first):
-            schedule.step()
         bar = tqdm(range(first, steps), desc=f"synorim {stage}", disable=not progress,
                    mininterval=2.0)
         for step in bar:
             # One random stream per step: a resumed run draws exactly the same pairs.
             rng = np.random.default_rng([settings.seed, stage_index, step])
             pair = sample_pair(data, int(rng.integers(len(data.points))), config, rng)
+            # Cosine decay as a closed form of the step, so a resumed run matches exactly.
+            for group in optimizer.param_groups:
+                group["lr"] = settings.lr * 0.5 * (1.0 + math.cos(math.pi * step / steps))
             if stage == "descriptor":
                 loss = descriptor_loss(model, pair, settings.nce_temperature)
                 record = {}
@@ -198,7 +210,6 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             optimizer.step()
-            schedule.step()
             record = {"stage": float(stage_index), "loss": float(loss.detach()), **record}
             history.append(record)
             global_step += 1
@@ -207,12 +218,13 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
             bar.set_postfix(loss=f"{record['loss']:.4f}")
             if state_path is not None and (step + 1) % settings.checkpoint_every == 0:
                 with atomic_path(state_path) as tmp:
-                    torch.save(_state_tensors(model, optimizer, stage, step + 1), tmp)
+                    torch.save(_state_tensors(model, optimizer, stage, step + 1, signature), tmp)
         if state_path is not None:
             next_stage = plan[stage_index + 1][0] if stage_index + 1 < len(plan) else stage
             next_step = 0 if stage_index + 1 < len(plan) else steps
             with atomic_path(state_path) as tmp:
-                torch.save(_state_tensors(model, optimizer, next_stage, next_step), tmp)
+                torch.save(_state_tensors(model, optimizer, next_stage, next_step, signature),
+                           tmp)
     return model, history
 
 

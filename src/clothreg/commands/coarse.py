@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     infer.add_argument("--seed", type=int, default=0)
     infer.add_argument("--garment", help="garment name for tracking")
     infer.add_argument("--no-progress", action="store_true")
-    _add_params(infer, ("threads", "icp_iterations", "icp_trim"))
+    _add_params(infer, ("threads", "test_passes", "icp_iterations", "icp_trim"))
     infer.set_defaults(func=run_infer)
 
     ev = sub.add_parser("eval-coarse", help="E_v of coarse results per split",
@@ -71,8 +71,8 @@ def run_train(args: argparse.Namespace) -> None:
 def run_infer(args: argparse.Namespace) -> None:
     from clothreg.coarse.stage import infer_coarse_stage
 
-    params = {"threads": args.threads, "icp_iterations": args.icp_iterations,
-              "icp_trim": args.icp_trim}
+    params = {"threads": args.threads, "test_passes": args.test_passes,
+              "icp_iterations": args.icp_iterations, "icp_trim": args.icp_trim}
     infer_coarse_stage(args.method, args.normalized, args.scans, args.out, params,
                        model_dir=args.model, seed=args.seed, garment=args.garment,
                        progress=not args.no_progress)

@@ -1,0 +1,92 @@
+"""SyNoRiM inference seconds per frame at the demo scale (issue budget: <= 2 s on 2 cores).
+
+Inference cost does not depend on the trained weights, so an untrained model with the demo
+config's architecture is timed on a demo-sized template (~3k vertices) and on one the
+real T-shirt's size (~10k), each against a scan of the demo's ``scans.points`` points.
+One training step (stage 2, the costlier one) is timed too.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+FRAMES = 5
+
+
+def _demo_settings() -> tuple[dict, int]:
+    config = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    from clothreg.coarse.stage import DEFAULTS
+
+    return {**DEFAULTS, **config.get("synorim", {})}, int(config["scans"]["points"])
+
+
+def _problem(n_side: int, n_points: int):
+    sys.path.insert(0, str(REPO / "tests"))
+    import trimesh
+    from conftest import deforming_sequence, grid_template
+
+    template = grid_template(n_side, seam=False)
+    frames = deforming_sequence(template, n_frames=FRAMES, seed=0)
+    scans = []
+    for i, f in enumerate(frames):
+        mesh = trimesh.Trimesh(f, template.faces, process=False)
+        points, face = trimesh.sample.sample_surface(mesh, n_points, seed=i)
+        scans.append((points.astype(np.float32), mesh.face_normals[face].astype(np.float32)))
+    return template, frames, scans
+
+
+def run() -> list[dict]:
+    from clothreg.coarse.infer import SynorimRegistrar
+    from clothreg.coarse.stage import model_config
+    from clothreg.coarse.synorim import Synorim
+    from clothreg.coarse.train import TrainingData, flow_loss, sample_pair
+    from clothreg.metrics import area_weighted_vertex_normals
+
+    params, n_points = _demo_settings()
+    torch.set_num_threads(2)
+    rows = []
+    for n_side, label in ((55, "demo-sized"), (101, "real-T-shirt-sized")):
+        template, frames, scans = _problem(n_side, n_points)
+        mean = template.vertices
+        normals = area_weighted_vertex_normals(mean, template.faces)
+        torch.manual_seed(0)
+        model = Synorim(model_config(mean, params))
+        start = time.perf_counter()
+        registrar = SynorimRegistrar(model, mean, normals)
+        setup_s = time.perf_counter() - start
+        start = time.perf_counter()
+        for points, scan_normals in scans:
+            registrar(points, scan_normals)
+        per_frame = (time.perf_counter() - start) / len(scans)
+        rows.append({"stage": "coarse", "name": f"synorim inference ({label})",
+                     "wall_s": per_frame, "throughput": 1.0 / per_frame, "unit": "frames/s",
+                     "vertices": template.n_vertices, "scan_points": n_points,
+                     "setup_s": setup_s, "gpu": False, "threads": 2})
+        if label == "demo-sized":
+            data = TrainingData(mean, normals, frames.astype(np.float32),
+                                [s[0] for s in scans], [s[1] for s in scans],
+                                np.arange(FRAMES))
+            rng = np.random.default_rng(0)
+            start = time.perf_counter()
+            for i in range(FRAMES):
+                loss, _ = flow_loss(model, sample_pair(data, i, model.config, rng), False, 0.5)
+                loss.backward()
+            step = (time.perf_counter() - start) / FRAMES
+            rows.append({"stage": "coarse", "name": "synorim training step (stage 2)",
+                         "wall_s": step, "throughput": 1.0 / step, "unit": "steps/s",
+                         "vertices": template.n_vertices, "gpu": False, "threads": 2,
+                         "demo_train_s_estimate": step * (params["descriptor_steps"] * 0.4
+                                                          + params["basis_steps"])})
+    return rows
+
+
+if __name__ == "__main__":
+    for row in run():
+        print(row)

@@ -355,3 +355,31 @@ def test_stage_writes_nothing_when_a_frame_is_bad(tmp_path, monkeypatch, capsys)
     assert run_stage(tmp_path, monkeypatch, tmp_path / "data", out) == 1
     assert "frame 20" in capsys.readouterr().err
     assert not (out / "test.npz").exists() and not (out / "train.npz").exists()
+
+
+def test_backend_choice_is_checked():
+    from clothreg.errors import ConfigError
+    from clothreg.scans.render import import_pyrender
+
+    with pytest.raises(ConfigError, match="not one of"):
+        import_pyrender("vulkan")
+    # This process already runs OpenGL on OSMesa: switching platform is refused clearly.
+    import_pyrender("osmesa")
+    with pytest.raises(ConfigError, match="already loaded OpenGL"):
+        import_pyrender("egl")
+
+
+def test_bad_rig_config_is_refused(tmp_path, monkeypatch, capsys):
+    from clothreg.cli import main
+    from clothreg.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown keys"):
+        RigSettings.from_mapping({"cameras": 7})
+    with pytest.raises(ConfigError, match="inside the garment"):
+        build_rig(tube_template().vertices, RigSettings(distance_mm=100.0), "z")
+    with pytest.raises(ConfigError, match="up_axis"):
+        build_rig(tube_template().vertices, RigSettings(), "w")
+    tiny_garment(tmp_path / "data", n_frames=8)
+    rc = main(["scans", "--data", str(tmp_path / "data"), "--splits", "x.parquet",
+               "--out-dir", str(tmp_path / "out"), "--rig", "{not json"])
+    assert rc == 1 and "--rig" in capsys.readouterr().err

@@ -91,5 +91,12 @@ registration:  # the paper: S = 50, eta = 0, tau = 20 (Table 3 ablates tau; Tabl
     ours_kp200: {keypoints: 200}
 evaluation:
   methods: [synorim, ours, ours_tau40, ours_tau30, ours_tau10, ours_tau0, ours_kp50,
-            ours_kp100, ours_kp200]
+            ours_kp100, ours_kp200, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae,
+            pca_kp50, pca_kp100, pca_kp200, vae_kp50, vae_kp100, vae_kp200]
   figure_frames: 3
+baselines:  # the supplementary's refinement settings; learned baselines at full size
+  threads: 4
+  refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, scan_points: 0, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}
+  pca: {variance: 0.95}
+  vae: {channels: [32, 64, 128, 256, 256, 256], latent_channels: [32, 16, 8, 4], steps: 100000, batch_size: 32, fit_iterations: 500, keypoint_iterations: 500, scan_points: 0, threads: 4}
+  coded: {latent: 1024, encoder_width: 64, decoder_width: 1024, input_points: 2500, decoder_vertices: 10186, steps: 100000, batch_size: 32, opt_iterations: 500, opt_points: 16384, threads: 4}

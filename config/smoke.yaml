@@ -65,5 +65,11 @@ registration:  # tiny: 10 DDIM steps instead of the paper's 50
   variants:
     ours: {}
 evaluation:
-  methods: [mean, icp, synorim, ours]
+  methods: [mean, icp, synorim, lap_reg, pca, ours]
   figure_frames: 1
+baselines:  # tiny: only lap_reg and pca are evaluated in the smoke run (seconds)
+  threads: 1
+  refine: {iterations: 200, scan_points: 2048}
+  pca: {variance: 0.95}
+  vae: {channels: [8, 16, 32], latent_channels: [4], steps: 20, batch_size: 4, checkpoint_every: 10, fit_iterations: 10, keypoint_iterations: 10, scan_points: 2048}
+  coded: {latent: 32, encoder_width: 16, decoder_width: 64, input_points: 256, steps: 20, batch_size: 4, checkpoint_every: 10, opt_iterations: 10, opt_points: 1024}

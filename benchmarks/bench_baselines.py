@@ -1,0 +1,132 @@
+"""Baselines: seconds per frame of every Table-2 baseline at demo scale, and the training
+time of the learned ones (PCA fit, VAE and 3D-CODED with the demo config's settings).
+
+Demo scale without the pipeline's outputs: a 40x40 sheet (1600 vertices, about the demo
+garments' size) with smooth random deformations, 64x64 UV maps, scans of 24000 points
+sampled on the ground-truth surface and coarse targets = the ground truth smoothed.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+FRAMES = 4  # timed test frames per method
+
+
+def _demo_block() -> dict:
+    return yaml.safe_load((REPO / "config" / "config.yaml").read_text()).get("baselines", {})
+
+
+def _case():
+    import trimesh
+
+    sys.path.insert(0, str(REPO / "tests"))
+    from conftest import deforming_sequence, grid_template
+
+    template = grid_template(40)
+    train = deforming_sequence(template, n_frames=60, seed=0).astype(np.float32)
+    test = deforming_sequence(template, n_frames=FRAMES, seed=1).astype(np.float32)
+    points, normals = [], []
+    for verts in test:
+        mesh = trimesh.Trimesh(verts, template.faces, process=False)
+        pts, face = trimesh.sample.sample_surface(mesh, 24000, seed=0)
+        points.append(pts.astype(np.float32))
+        normals.append(mesh.face_normals[face].astype(np.float32))
+    return template, train, test, np.stack(points), np.stack(normals)
+
+
+def run() -> list[dict]:
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="bench_baselines_") as tmp:
+        return _run(Path(tmp))
+
+
+def _run(work: Path) -> list[dict]:
+    from clothreg.atomic import save_json
+    from clothreg.baselines.coded import build_coded, make_coded_loss
+    from clothreg.baselines.pca import fit_pca
+    from clothreg.baselines.stage import _frame_solver, _sub
+    from clothreg.baselines.train import save_weights, train_loop
+    from clothreg.baselines.vae import VAESettings, build_vae, make_vae_loss
+    from clothreg.uv import UVLayout
+
+    torch.set_num_threads(1)
+    settings = _demo_block()
+    template, train, test, points, normals = _case()
+    coarse = test + np.random.default_rng(0).normal(scale=2.0, size=test.shape).astype(np.float32)
+    rows: list[dict] = []
+
+    begin = time.perf_counter()
+    prior = fit_pca(train, template.vertices, settings.get("pca", {}).get("variance", 0.95))
+    (work / "pca").mkdir(parents=True, exist_ok=True)
+    prior.save(work / "pca" / "model.safetensors")
+    rows.append({"stage": "baselines", "name": "train pca", "wall_s": time.perf_counter() - begin,
+                 "components": prior.n_components})
+
+    layout = UVLayout.from_template(template, 64)
+    layout.fit_scale(train)
+    maps = layout.to_map(torch.as_tensor(train)).numpy()
+    vae = VAESettings.from_dict(_sub(settings, "vae"))
+    model = build_vae(vae, 64)
+    begin = time.perf_counter()
+    losses, _ = train_loop(model, make_vae_loss(model, maps, layout.mask, vae), vae.steps,
+                           vae.lr, 0, "bench", progress=False)
+    rows.append({"stage": "baselines", "name": "train vae (demo settings)",
+                 "wall_s": time.perf_counter() - begin, "steps": vae.steps,
+                 "throughput": vae.steps / (time.perf_counter() - begin), "unit": "steps/s",
+                 "loss_first": float(np.mean(losses[:10])),
+                 "loss_last": float(np.mean(losses[-10:]))})
+    (work / "vae").mkdir(parents=True, exist_ok=True)
+    save_weights(model, work / "vae" / "model.safetensors", "bench")
+    layout.save(work / "vae" / "layout.safetensors")
+    save_json(work / "vae" / "config.json", {"model": vae.model_dict(), "resolution": 64})
+
+    from clothreg.baselines.coded import CodedSettings
+
+    coded = CodedSettings.from_dict(_sub(settings, "coded"))
+    net = build_coded(coded, template.vertices)
+    begin = time.perf_counter()
+    losses, _ = train_loop(net, make_coded_loss(net, points.repeat(15, axis=0)[:60],
+                                                np.repeat(test, 15, axis=0)[:60], coded),
+                           coded.steps, coded.lr, 0, "bench", progress=False)
+    rows.append({"stage": "baselines", "name": "train 3dcoded (demo settings)",
+                 "wall_s": time.perf_counter() - begin, "steps": coded.steps,
+                 "throughput": coded.steps / (time.perf_counter() - begin), "unit": "steps/s",
+                 "loss_first": float(np.mean(losses[:10])),
+                 "loss_last": float(np.mean(losses[-10:]))})
+    (work / "3dcoded").mkdir(parents=True, exist_ok=True)
+    save_weights(net, work / "3dcoded" / "model.safetensors", "bench")
+    save_json(work / "3dcoded" / "config.json", {"model": coded.model_dict(),
+                                                 "scale_mm": net.scale_mm})
+
+    from clothreg.registration.stage import keypoint_indices
+
+    methods = {"lap_reg": None, "lap_precond": None, "arap": None, "pca": "pca",
+               "pca_kp100": "pca", "vae": "vae", "vae_kp100": "vae", "3dcoded": "3dcoded",
+               "3dcoded_opt": "3dcoded"}
+    for method, model_name in methods.items():
+        base = method.split("_kp")[0]
+        indices = keypoint_indices(template.n_vertices, 100, 0) if "_kp" in method else None
+        solve = _frame_solver(base, indices, template.vertices, template.faces, settings,
+                              work / model_name if model_name else None)
+        begin = time.perf_counter()
+        for i in range(FRAMES):
+            kp = None if indices is None else (indices, test[i][indices])
+            solve(coarse[i], points[i], normals[i], kp, i)
+        wall = time.perf_counter() - begin
+        rows.append({"stage": "baselines", "name": f"{method} per frame", "wall_s": wall / FRAMES,
+                     "throughput": FRAMES / wall, "unit": "frames/s"})
+    return rows
+
+
+if __name__ == "__main__":
+    for row in run():
+        print(row)

@@ -239,28 +239,60 @@ def _wedge_assignment(wedge_vertex: np.ndarray, n_vert: int) -> sp.csr_matrix:
 
 
 def _refine_exact(bake: sp.csr_matrix, sample: sp.csr_matrix, wedge_vertex: np.ndarray,
-                  n_vert: int, ridge: float, prune: float, chunk: int = 512) -> sp.csr_matrix:
+                  n_vert: int, ridge: float, prune: float,
+                  dense_limit: int = 2500) -> sp.csr_matrix:
     """The smallest change of the bake that makes every wedge read its vertex's value.
 
-    ``Φ = B + Sᵀ Y`` with ``(S Sᵀ + ridge I) Y = A - S B`` (sparse LU, solved in column
-    chunks; entries below ``prune`` dropped): then ``S Φ = A``, so Ψ∘Φ is the identity,
-    seam wedges read identical values after stitching and stitch is idempotent. Well
-    posed when the wedges' bilinear footprints are nearly independent, i.e. when pixels
-    are finer than the mesh (``refine="auto"`` checks a pixels-per-wedge ratio); at
-    coarse R the constraints conflict and the corrections become large.
+    ``Φ = B + Sᵀ Y`` with ``(S Sᵀ + ridge I) Y = A - S B`` (entries below ``prune``
+    dropped): then ``S Φ = A``, so Ψ∘Φ is the identity, seam wedges read identical
+    values after stitching and stitch is idempotent. S Sᵀ is block diagonal over groups
+    of wedges whose footprints share pixels, so each group is solved on its own (dense
+    up to ``dense_limit`` wedges, sparse LU above) for the vertices its residual touches.
+    Well posed when the footprints are nearly independent, i.e. when pixels are finer
+    than the mesh (``refine="auto"`` checks a pixels-per-wedge ratio); at coarse R the
+    constraints conflict, ``ridge`` bounds the corrections and the result is a
+    least-squares compromise.
     """
     import scipy.sparse.linalg as spla
+    from scipy.sparse.csgraph import connected_components
 
     n_wedges = sample.shape[0]
-    gram = (sample @ sample.T).tocsc() + ridge * sp.identity(n_wedges, format="csc")
-    solver = spla.splu(gram)
-    residual = (_wedge_assignment(wedge_vertex, n_vert) - sample @ bake).tocsc()
-    blocks = []
-    for start in range(0, n_vert, chunk):
-        y = solver.solve(residual[:, start:start + chunk].toarray())
-        y[np.abs(y) < prune] = 0.0
-        blocks.append(sp.csc_matrix(y))
-    phi = (bake + sample.T @ sp.hstack(blocks).tocsr()).tocsr()
+    gram = (sample @ sample.T).tocsr() + ridge * sp.identity(n_wedges, format="csr")
+    n_groups, group = connected_components(gram, directed=False)
+    residual = (_wedge_assignment(wedge_vertex, n_vert) - sample @ bake).tocsr()
+    residual.eliminate_zeros()
+    sizes = np.bincount(group, minlength=n_groups)
+    rows, cols, vals = [], [], []
+    # Groups of one wedge: a scalar division, vectorised.
+    alone = sizes[group] == 1
+    single = residual[np.flatnonzero(alone)].tocoo()
+    diag = gram.diagonal()
+    alone_ids = np.flatnonzero(alone)
+    rows.append(alone_ids[single.row])
+    cols.append(single.col)
+    vals.append(single.data / diag[alone_ids[single.row]])
+    order = np.argsort(group, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(sizes)])
+    for g in np.flatnonzero(sizes > 1):
+        members = order[bounds[g]:bounds[g + 1]]
+        block = residual[members]
+        touched = np.unique(block.indices)
+        if len(touched) == 0:
+            continue
+        rhs = block[:, touched].toarray()
+        sub = gram[members][:, members]
+        if len(members) <= dense_limit:
+            y = np.linalg.solve(sub.toarray(), rhs)
+        else:
+            y = spla.splu(sub.tocsc()).solve(rhs)
+        r_idx, c_idx = np.nonzero(np.abs(y) >= prune)
+        rows.append(members[r_idx])
+        cols.append(touched[c_idx])
+        vals.append(y[r_idx, c_idx])
+    correction = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows),
+                                                       np.concatenate(cols))),
+                               shape=(n_wedges, n_vert)).tocsr()
+    phi = (bake + sample.T @ correction).tocsr()
     phi.data[np.abs(phi.data) < prune] = 0.0
     phi.eliminate_zeros()
     return phi

@@ -29,7 +29,7 @@ def toy_case():
     truth = template.vertices.copy()
     truth[:, 2] += 6.0 * np.sin(truth[:, 0] / 25.0) * np.cos(truth[:, 1] / 30.0)
     mesh = trimesh.Trimesh(truth, template.faces, process=False)
-    points, face = trimesh.sample.sample_surface(mesh, 3000, seed=0)
+    points, face = trimesh.sample.sample_surface(mesh, 1500, seed=0)
     normals = mesh.face_normals[face]
     start = _smoothed(truth, template.faces) + np.array([0.0, 0.0, 2.0])
     return template, truth, points, normals, start

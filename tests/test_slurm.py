@@ -114,6 +114,8 @@ def tiny_case(work: Path, reason: str) -> Case:
 
 @pytest.fixture(scope="module")
 def case(tmp_path_factory) -> Case:
+    if os.environ.get("CLOTHREG_E2E_CASE") == "tiny":  # a quick check of the machinery
+        return tiny_case(tmp_path_factory.mktemp("tiny_inputs"), "CLOTHREG_E2E_CASE=tiny")
     work = tmp_path_factory.mktemp("dry")
     dry = subprocess.run(snakemake_cmd(work, Case(SMOKE, "smoke"), "-n", "-q"),
                          capture_output=True, text=True, env=run_env(), timeout=300)
@@ -299,7 +301,7 @@ def test_compare_cli_on_two_smoke_runs(case, local_run, resumed_run, capsys):
     assert {a.stage for a, _ in pairs} >= {"normalize"}
     table = compare.comparison_table(pairs)
     metrics = table[(table.kind == "metric")
-                    & ~table.name.str.contains(compare.VOLATILE_KEY)]
+                    & ~table.name.map(lambda n: bool(compare.VOLATILE_KEY.search(n)))]
     assert len(metrics) > 0
     # Same seed, same metrics in every stage (timings left out: they differ by nature).
     mismatch = metrics[~np.isclose(metrics.a.astype(float), metrics.b.astype(float),

@@ -119,12 +119,18 @@ def voxel_average(points: np.ndarray, channels: np.ndarray,
 
 
 def _one_per_cell(points: np.ndarray, cell_mm: float) -> np.ndarray:
-    """Index of the first point in every occupied ``cell_mm`` cell."""
+    """Index of one point in (nearly) every occupied ``cell_mm`` cell: the last one.
+
+    Cells are hashed into a table of 4x as many slots as points instead of sorted
+    (np.unique): linear time; the rare collision merges two cells, which only makes the
+    spread a little less even.
+    """
     cells = np.floor(points / cell_mm).astype(np.int64)
-    cells -= cells.min(axis=0)
-    dims = cells.max(axis=0) + 1
-    return np.unique((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2],
-                     return_index=True)[1]
+    key = (cells[:, 0] * 73856093) ^ (cells[:, 1] * 19349663) ^ (cells[:, 2] * 83492791)
+    slot = key % (4 * len(points) + 1)
+    table = np.empty(4 * len(points) + 1, dtype=np.int64)
+    table[slot] = np.arange(len(points))  # the last write wins
+    return np.flatnonzero(table[slot] == np.arange(len(points)))
 
 
 def stratified_choice(points: np.ndarray, candidates: np.ndarray, count: int, cell_mm: float,

@@ -93,11 +93,20 @@ TSHIRT_UP = "-y"
 
 
 def test_pyrender_setup_renders_a_plane_offscreen(renderer_factory):
+    from importlib.metadata import version
+
     import OpenGL
     import pyrender
 
+    def release(name):
+        return tuple(int(x) for x in version(name).split(".")[:3])
+
+    # pyrender without its pins, beside the versions that work on Python 3.11.
     assert tuple(int(x) for x in OpenGL.__version__.split(".")[:3]) >= (3, 1, 7)
     assert pyrender.__version__ == "0.1.45"
+    assert release("networkx") >= (3, 0, 0) and release("pyglet") < (2, 0, 0)
+    import freetype  # noqa: F401  (pyrender's text rendering needs it at import time)
+    import imageio  # noqa: F401
     # A plane filling the view of one camera 3 m above it: depth is 3000 mm everywhere.
     plane = np.array([[-1500, -1500, 0], [1500, -1500, 0], [1500, 1500, 0], [-1500, 1500, 0.]])
     faces = np.array([[0, 1, 2], [0, 2, 3]])

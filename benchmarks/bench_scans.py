@@ -17,7 +17,7 @@ import yaml
 
 from clothreg.dataset import GarmentData, write_garment
 from clothreg.scans.rig import RigSettings
-from clothreg.scans.stage import ScanSettings, synthesize_scans
+from clothreg.scans.stage import ScanSettings, make_noisy_scans, synthesize_scans
 from clothreg.splits import write_splits
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,6 +67,10 @@ def run() -> list[dict]:
         start, cpu_start = time.perf_counter(), time.process_time()
         result = synthesize_scans(tmp / "data", tmp / "splits.parquet", tmp / "scans", settings)
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+        start = time.perf_counter()
+        noisy = make_noisy_scans(tmp / "scans" / "test.npz", tmp / "scans" / "noisy.npz",
+                                 "gaussian", 2.0)
+        noise_wall = time.perf_counter() - start
     n = len(result.test) + len(result.train)
     return [{"stage": "scans", "name": f"render + fuse + write, demo settings ({name})",
              "wall_s": wall, "throughput": n / wall, "unit": "frames/s", "frames": n,
@@ -75,7 +79,10 @@ def run() -> list[dict]:
              "render_fuse_fps": result.frames_per_second, "gpu": False,
              # CPU seconds of this process (all its threads) per frame: on a shared,
              # oversubscribed machine the wall-clock rate understates what 2 free cores do.
-             "cpu_s_per_frame": cpu / n}]
+             "cpu_s_per_frame": cpu / n},
+            {"stage": "scans", "name": "noisy variant (Gaussian 2 mm, normals re-estimated)",
+             "wall_s": noise_wall, "throughput": len(noisy) / noise_wall, "unit": "frames/s",
+             "frames": len(noisy), "points": settings.points, "gpu": False}]
 
 
 if __name__ == "__main__":

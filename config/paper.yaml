@@ -61,7 +61,7 @@ scans:
   points: 24000
   voxel_mm: 2.0
   normal_neighbours: 16
-  train_frames: 0  # all training frames
+  train_frames: 1000  # evenly spread; SyNoRiM trains on random subsets of these scans
   quality_every: 20
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 512, height: 512, fx: 600.0, fy: 600.0, up_axis: auto}
   noise: {gaussian: [1.0, 2.0, 3.0, 4.0, 5.0], laplace: [3.0, 4.0, 5.0], reestimate_normals: true}

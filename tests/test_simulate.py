@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ import pandas as pd
 import pytest
 
 from clothreg.config import validate_config
-from clothreg.dataset import load_garment
+from clothreg.dataset import GarmentData, load_garment
 from clothreg.errors import ConfigError
 from clothreg.sim.mannequin import SUBJECTS, envelope_subject, signed_distance
 from clothreg.sim.motions import BASE_POSE, CLIPS, ORDINARY_CLIPS, RARE_CLIPS
@@ -208,10 +209,11 @@ def test_quality_thresholds(which, tiny_runs, tiny_skirt, tmp_path):
 
 def test_quality_detects_a_garment_inside_the_body(tiny_runs, tmp_path):
     """The penetration measure is real: shrinking the garment onto the body trips it."""
-    result = tiny_runs[0]
-    center = result.data.vertices.mean(axis=1, keepdims=True)
-    result.data.vertices = (center + 0.5 * (result.data.vertices - center)).astype(np.float32)
-    overall = _quality(result, tmp_path)
+    original = tiny_runs[0]
+    center = original.data.vertices.mean(axis=1, keepdims=True)
+    shrunk = (center + 0.5 * (original.data.vertices - center)).astype(np.float32)
+    data = GarmentData(original.data.template, shrunk, original.data.frames, original.data.meta)
+    overall = _quality(dataclasses.replace(original, data=data), tmp_path)
     assert overall["inside_share"] > 0.05
     assert overall["median_strain"] > 0.3
 

@@ -612,6 +612,13 @@ properties:
         minimum: 1
         default: 100
         description: steps between resumable training checkpoints (state.pt)
+      augment_deg:
+        type: number
+        minimum: 0
+        default: 0.0
+        description: >-
+          largest random rotation (degrees) applied to a training scan and its registered
+          frame together (the template stays put); more global motion than the training set
       test_passes:
         type: integer
         minimum: 1

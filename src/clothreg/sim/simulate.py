@@ -109,7 +109,6 @@ def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed
     from tqdm import tqdm
 
     cfg = resolve_settings(sim_config, pattern_name)
-    os.environ.setdefault("OMP_NUM_THREADS", str(cfg["threads"]))
     kind = cfg["kind"]
     rng = np.random.default_rng([seed, zlib.crc32(garment_name.encode())])
     envelope = envelope_subject()
@@ -126,14 +125,15 @@ def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed
     bar = tqdm(total=steps_total, desc=f"simulate {garment_name}", unit="step",
                disable=not progress, mininterval=2.0)
 
+    # A sub-millimetre jitter breaks the mirror symmetry, so folds differ per seed; it is
+    # drawn once: every subject wears the very same garment (same rest lengths).
+    sewn = garment.vertices + rng.normal(scale=2e-4, size=garment.vertices.shape)
     frames, rows, bodies, sizes = [], [], [], []
     template_vertices = rest = None
     for _s_index, subject_name in enumerate(cfg["subjects"]):
         subject = get_subject(subject_name)
-        start = garment.vertices.copy()
+        start = sewn.copy()
         start[:, 2] += _anchor_height(subject, kind) - _anchor_height(envelope, kind)
-        # A sub-millimetre jitter breaks the mirror symmetry, so folds differ per seed.
-        start += rng.normal(scale=2e-4, size=start.shape)
         _check_dressing(start, subject, DRESS_POSES[kind], subject_name)
         sim = ClothSim(garment, start, subject, DRESS_POSES[kind], material, settings)
         dress, hold = DRESS_POSES[kind], 0.4 * settings.settle_s

@@ -29,7 +29,10 @@ def import_pyrender(backend: str = "osmesa") -> ModuleType:
         raise ConfigError(f"scans.backend={backend}, but this process already loaded OpenGL "
                           f"for PYOPENGL_PLATFORM={current}")
     os.environ["PYOPENGL_PLATFORM"] = backend
-    return importlib.import_module("pyrender")
+    try:
+        return importlib.import_module("pyrender")
+    except (ImportError, OSError, AttributeError) as exc:
+        raise ConfigError(f"scans.backend={backend}: cannot import pyrender ({exc})") from exc
 
 
 class DepthRenderer:
@@ -38,7 +41,12 @@ class DepthRenderer:
     def __init__(self, rig: CameraRig, backend: str = "osmesa") -> None:
         self._pyrender = pyrender = import_pyrender(backend)
         self.rig = rig
-        self._renderer = pyrender.OffscreenRenderer(rig.width, rig.height)
+        self._renderer = None
+        try:
+            self._renderer = pyrender.OffscreenRenderer(rig.width, rig.height)
+        except Exception as exc:  # OpenGL's errors have no common base class
+            raise ConfigError(f"scans.backend={backend}: cannot start headless OpenGL ({exc}); "
+                              "OSMesa needs libosmesa6, EGL a GPU driver") from exc
         self._scene = pyrender.Scene(ambient_light=np.zeros(3))
         camera = pyrender.IntrinsicsCamera(rig.fx, rig.fy, rig.cx, rig.cy,
                                            znear=rig.znear, zfar=rig.zfar)

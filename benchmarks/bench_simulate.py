@@ -21,14 +21,22 @@ REPO = Path(__file__).resolve().parents[1]
 CORES = int(os.environ.get("CLOTHREG_BENCH_CORES", "2"))
 
 
-def _simulate(config: Path, garment: str, pattern: str, out: Path) -> float:
+def _simulate(config: Path, garment: str, pattern: str, out: Path) -> tuple[float, float]:
+    """(wall, CPU) seconds of one garment's simulation in its own process."""
     start = time.perf_counter()
     env = {**os.environ, "CLOTHREG_RUN": "bench", "CLOTHREG_RESULTS": str(out / "tracking")}
-    subprocess.run([sys.executable, "-m", "clothreg", "simulate", "--garment", garment,
-                    "--pattern", pattern, "--config", str(config), "--no-progress",
-                    "--out", str(out / garment)], check=True, env=env, cwd=REPO,
-                   capture_output=True)
-    return time.perf_counter() - start
+    # `time -f` would need GNU time; the child's own rusage comes back through wait4.
+    log = out / f"{garment}.log"
+    with open(log, "w") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "clothreg", "simulate", "--garment",
+                                 garment, "--pattern", pattern, "--config", str(config),
+                                 "--no-progress", "--out", str(out / garment)], env=env,
+                                cwd=REPO, stdout=fh, stderr=subprocess.STDOUT)
+        _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode:
+        raise RuntimeError(f"simulate {garment} failed: {log.read_text()[-2000:]}")
+    return time.perf_counter() - start, usage.ru_utime + usage.ru_stime
 
 
 def _bench(config_name: str) -> dict:
@@ -53,7 +61,10 @@ def _bench(config_name: str) -> dict:
     return {"stage": "simulate", "name": f"{config_name}: {len(sim)} garments "
             f"({CORES} in parallel)", "wall_s": wall, "throughput": frames / wall,
             "unit": "frames/s", "frames": frames, "garments": len(sim),
-            "per_garment_s": {g: round(s, 1) for (g, _), s in zip(sim, per_garment, strict=True)},
+            "per_garment_s": {g: round(s[0], 1) for (g, _), s in zip(sim, per_garment,
+                                                                      strict=True)},
+            "per_garment_cpu_s": {g: round(s[1], 1) for (g, _), s in zip(sim, per_garment,
+                                                                          strict=True)},
             "max_median_strain": float(max(q["median_strain"] for q in quality)),
             "max_inside_share": float(max(q["inside_share"] for q in quality)),
             "min_wrinkle_vs_rest": float(min(q["wrinkle_vs_rest"] for q in quality)),

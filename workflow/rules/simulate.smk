@@ -7,7 +7,7 @@ rule simulate:
     output:
         **dataset_files(f"{RESULTS}/data/{{garment}}"),
     params:
-        settings=json.dumps(config["simulation"], sort_keys=True),
+        settings=json.dumps(config.get("simulation", {}), sort_keys=True),
         pattern=lambda wc: garment_config(wc)["pattern"],
         seed=config["seed"],
         out=lambda wc: f"{RESULTS}/data/{wc.garment}",

@@ -45,14 +45,15 @@ set-resources:
   aggregate:      {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   figures:        {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   error_plot:     {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
-  report:         {mem_mb: "8000 * attempt", runtime: "60 * attempt"}
+  aggregate_table: {mem_mb: "4000 * attempt", runtime: "30 * attempt"}
   # GPU stages: one GPU each (`sbatch --gpus=1`). Add gpu_model: "a100" to ask for a
   # model, slurm_partition: "gpu" where GPUs live in their own partition.
   train_prior:    {gpu: 1, mem_mb: "32000 * attempt", runtime: "2880 * attempt"}
   train_synorim:  {gpu: 1, mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
   infer_coarse:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   register_shard: {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
-  baselines:      {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  train_baseline: {gpu: 1, mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
+  run_baseline:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
 
 # Job groups: the jobs of one group that depend on each other run in one SLURM job, in
 # order (resources: the largest of them); up to `group-components` unconnected
@@ -68,7 +69,7 @@ groups:
   aggregate: summary
   figures: summary
   error_plot: summary
-  report: summary
+  aggregate_table: summary
 group-components:
   prep: 4
   quality: 8

@@ -9,14 +9,14 @@ garments:
   tshirt2: {source: simulate, pattern: tshirt2}
   skirt1: {source: simulate, pattern: skirt1}
   skirt2: {source: simulate, pattern: skirt2}
-simulation:  # 4 subjects x (6 clips + the rare one) x 15 frames = 420 frames per garment
-  resolution: 1500
+simulation:  # 4 subjects x (6 clips + the rare one) x 16 frames = 448 frames per garment, 1.6 s clips
+  resolution: 1300
   subjects: [subject_00, subject_01, subject_02, subject_03]
   clips:
     tshirt: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk]
     skirt: [walk, kick, squat, torso_twist, torso_bend, arm_swing]
-  frames_per_clip: 15
-  fps: 12.5
+  frames_per_clip: 16
+  fps: 10.0
   dt: 0.004
   settle_s: 0.8
 normalize:

@@ -171,11 +171,12 @@ def resumed_run(case, tmp_path_factory) -> dict:
     proc.wait(timeout=60)
     assert killed_at is not None, "the run ended before it could be killed:\n" + tail(log)
     assert running_jobs(work) > 0, "the kill left no incomplete job behind"
+    killed_log_size = log.stat().st_size
     # A killed Snakemake leaves its lock: the user's way back is --unlock, then resume.
     assert run(snakemake_cmd(work, case, "--unlock"), log) == 0, tail(log)
     code = run(snakemake_cmd(work, case, "--cores", "2", "--rerun-incomplete"), log)
     assert code == 0, tail(log)
-    return {"work": work, "killed_at": killed_at, "log": log}
+    return {"work": work, "killed_at": killed_at, "log": log, "offset": killed_log_size}
 
 
 @pytest.fixture(scope="module")
@@ -245,8 +246,9 @@ def test_resumed_run_completes_and_reruns_the_killed_job(case, resumed_run):
     done, total = resumed_run["killed_at"]
     assert total > 0 and done < total
     assert running_jobs(work) == 0
-    text = log.read_text()
-    assert "Incomplete" in text or "incomplete" in text
+    # The resumed run reran the job(s) the kill interrupted, saying why.
+    resumed = log.read_text()[resumed_run["offset"]:]
+    assert "Incomplete output files" in resumed, resumed[-3000:]
     results = case.results(work)
     for target in case.targets:
         assert (work / target).is_file()

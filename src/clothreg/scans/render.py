@@ -35,6 +35,37 @@ def import_pyrender(backend: str = "osmesa") -> ModuleType:
         raise ConfigError(f"scans.backend={backend}: cannot import pyrender ({exc})") from exc
 
 
+def stable_program_cache(pyrender: ModuleType) -> object:
+    """A pyrender shader-program cache that actually hits.
+
+    pyrender keys its cache by the current OpenGL context object; with PyOpenGL >= 3.1.7
+    on OSMesa every lookup gets a new, unequal context pointer object, so every render
+    compiled a new shader program and never freed it (about 0.5 MB and a few ms per
+    view). One renderer has one context, so the context can be left out of the key.
+    """
+    from pyrender.shader_program import ShaderProgramCache
+
+    class StableProgramCache(ShaderProgramCache):
+        def __init__(self) -> None:
+            super().__init__()
+            self._by_shaders: dict[tuple, object] = {}
+
+        def get_program(self, vertex_shader, fragment_shader, geometry_shader=None,
+                        defines=None):
+            key = (vertex_shader, fragment_shader, geometry_shader,
+                   tuple(sorted((defines or {}).items())))
+            if key not in self._by_shaders:
+                self._by_shaders[key] = super().get_program(
+                    vertex_shader, fragment_shader, geometry_shader, defines)
+            return self._by_shaders[key]
+
+        def clear(self) -> None:
+            super().clear()
+            self._by_shaders = {}
+
+    return StableProgramCache()
+
+
 class DepthRenderer:
     """Z-depth images (mm along each camera's axis, 0 where nothing) of a mesh from a rig."""
 
@@ -47,6 +78,8 @@ class DepthRenderer:
         except Exception as exc:  # OpenGL's errors have no common base class
             raise ConfigError(f"scans.backend={backend}: cannot start headless OpenGL ({exc}); "
                               "OSMesa needs libosmesa6, EGL a GPU driver") from exc
+        # The renderer inside the OffscreenRenderer owns the cache (no public handle).
+        self._renderer._renderer._program_cache = stable_program_cache(pyrender)
         self._scene = pyrender.Scene(ambient_light=np.zeros(3))
         camera = pyrender.IntrinsicsCamera(rig.fx, rig.fy, rig.cx, rig.cy,
                                            znear=rig.znear, zfar=rig.zfar)

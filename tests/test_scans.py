@@ -392,3 +392,14 @@ def test_bad_rig_config_is_refused(tmp_path, monkeypatch, capsys):
     rc = main(["scans", "--data", str(tmp_path / "data"), "--splits", "x.parquet",
                "--out-dir", str(tmp_path / "out"), "--rig", "{not json"])
     assert rc == 1 and "--rig" in capsys.readouterr().err
+
+
+def test_renderer_reuses_its_shader_programs(renderer_factory):
+    """pyrender's own cache misses on OSMesa (a new program per render, never freed)."""
+    template = tube_template()
+    rig = build_rig(template.vertices, SMALL_RIG, "z")
+    renderer = renderer_factory(rig)
+    for phase in range(5):
+        renderer.render(wrinkled(template, phase), template.faces)
+    programs = renderer._renderer._renderer._program_cache._program_cache
+    assert 1 <= len(programs) <= 2  # one depth program (per primitive kind), not 5 x 7

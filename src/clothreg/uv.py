@@ -43,10 +43,27 @@ from clothreg.errors import InputError
 from clothreg.template import Template
 
 LAYOUT_VERSION = 1
-REFINE_MODES = ("none", "exact", "auto")
+REFINE_MODES = ("none", "exact", "lsq", "auto")
 # refine="auto" solves the exact bake only when there are this many baked pixels per
-# wedge: below it footprints overlap so much that the corrections blow up.
+# wedge: below it footprints overlap so much that the corrections blow up. Between
+# LSQ_PIXELS_PER_WEDGE and that, small meshes get the ridge-regularised compromise
+# ("lsq"), whose corrections stay below a few times the bake's weights; large meshes at
+# coarse R would make one huge coupled system (minutes), so they keep the plain bake.
 AUTO_PIXELS_PER_WEDGE = 4.0
+LSQ_PIXELS_PER_WEDGE = 0.75
+LSQ_MAX_WEDGES = 6000
+LSQ_RIDGE = 1e-2
+LSQ_PRUNE = 1e-4
+
+
+def auto_refine(mask_pixels: int, n_wedges: int) -> str:
+    """The refinement ``refine="auto"`` picks for a layout (see the constants above)."""
+    ratio = mask_pixels / max(n_wedges, 1)
+    if ratio >= AUTO_PIXELS_PER_WEDGE:
+        return "exact"
+    if ratio >= LSQ_PIXELS_PER_WEDGE and n_wedges <= LSQ_MAX_WEDGES:
+        return "lsq"
+    return "none"
 
 
 # --------------------------------------------------------------------------- rasterisation
@@ -220,11 +237,14 @@ def _build_operators(template: Template, resolution: int, dilation: float,
     sample = sp.coo_matrix((w, (rows, pix)), shape=(template.n_wedges, n_pix)).tocsr()
     phi = bake
     if refine == "auto":
-        refine = "exact" if mask.sum() >= AUTO_PIXELS_PER_WEDGE * template.n_wedges else "none"
+        refine = auto_refine(int(mask.sum()), template.n_wedges)
     if refine == "exact":
         phi = _refine_exact(bake, sample, template.wedge_vertex, n_vert, ridge, prune)
+    elif refine == "lsq":
+        phi = _refine_exact(bake, sample, template.wedge_vertex, n_vert, LSQ_RIDGE,
+                            max(prune, LSQ_PRUNE))
     elif refine != "none":
-        raise InputError(f"uv refine must be none, exact or auto, got {refine!r}")
+        raise InputError(f"uv refine must be one of {REFINE_MODES}, got {refine!r}")
     if refine_iterations > 0:
         phi = _refine_bake(phi, sample, template.wedge_vertex, n_vert, refine_iterations,
                            prune)
@@ -240,7 +260,7 @@ def _wedge_assignment(wedge_vertex: np.ndarray, n_vert: int) -> sp.csr_matrix:
 
 def _refine_exact(bake: sp.csr_matrix, sample: sp.csr_matrix, wedge_vertex: np.ndarray,
                   n_vert: int, ridge: float, prune: float,
-                  dense_limit: int = 2500) -> sp.csr_matrix:
+                  dense_limit: int = 2500, chunk: int = 512) -> sp.csr_matrix:
     """The smallest change of the bake that makes every wedge read its vertex's value.
 
     ``Φ = B + Sᵀ Y`` with ``(S Sᵀ + ridge I) Y = A - S B`` (entries below ``prune``
@@ -279,16 +299,15 @@ def _refine_exact(bake: sp.csr_matrix, sample: sp.csr_matrix, wedge_vertex: np.n
         touched = np.unique(block.indices)
         if len(touched) == 0:
             continue
-        rhs = block[:, touched].toarray()
         sub = gram[members][:, members]
-        if len(members) <= dense_limit:
-            y = np.linalg.solve(sub.toarray(), rhs)
-        else:
-            y = spla.splu(sub.tocsc()).solve(rhs)
-        r_idx, c_idx = np.nonzero(np.abs(y) >= prune)
-        rows.append(members[r_idx])
-        cols.append(touched[c_idx])
-        vals.append(y[r_idx, c_idx])
+        solve = (np.linalg.inv(sub.toarray()).__matmul__ if len(members) <= dense_limit
+                 else spla.splu(sub.tocsc()).solve)
+        for start in range(0, len(touched), chunk):  # bounded memory for huge groups
+            y = solve(block[:, touched[start:start + chunk]].toarray())
+            r_idx, c_idx = np.nonzero(np.abs(y) >= prune)
+            rows.append(members[r_idx])
+            cols.append(touched[start + c_idx])
+            vals.append(y[r_idx, c_idx])
     correction = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows),
                                                        np.concatenate(cols))),
                                shape=(n_wedges, n_vert)).tocsr()
@@ -457,8 +476,10 @@ class UVLayout:
         UVs. ``dilation``: how many pixels beyond the charts are filled (>= 1.5 so every
         bilinear footprint is valid). ``refine``: ``"none"`` (the plain barycentric
         bake), ``"exact"`` (the smallest correction of the bake after which every wedge
-        reads exactly its vertex's value: exact round trip and seams) or ``"auto"``
-        (exact when there are >= 4 baked pixels per wedge, else none).
+        reads exactly its vertex's value: exact round trip and seams), ``"lsq"`` (the
+        same with a ridge: a least-squares compromise where pixels are too coarse for
+        exactness) or ``"auto"`` (exact when there are >= 4 baked pixels per wedge,
+        lsq for small meshes at coarser R, else none; see :func:`auto_refine`).
         ``refine_iterations``: further Landweber steps towards the same goal (cheap,
         approximate; 0 = none). ``prune``: matrix entries below it are dropped.
         """

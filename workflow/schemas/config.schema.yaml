@@ -308,12 +308,14 @@ properties:
           pixels beyond the chart borders that are filled with the nearest triangle's value,
           so every wedge's bilinear footprint reads baked pixels
       refine:
-        enum: [none, exact, auto]
+        enum: [none, exact, lsq, auto]
         default: auto
         description: >-
           none = plain barycentric bake; exact = the smallest correction of the bake after
           which every wedge reads its vertex exactly (exact round trip and seams, idempotent
-          stitch); auto = exact when pixels are fine enough for the mesh, else none
+          stitch); lsq = the same with a ridge (least-squares compromise at coarse R);
+          auto = exact when there are >= 4 baked pixels per wedge, lsq for small meshes at
+          coarser R, else none
       previews:
         type: integer
         minimum: 1

@@ -20,9 +20,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     bake.add_argument("--resolution", type=int, required=True, help="map size R")
     bake.add_argument("--dilation", type=float, default=2.0,
                       help="pixels filled beyond the charts (default 2)")
-    bake.add_argument("--refine", choices=["none", "exact", "auto"], default="auto",
+    bake.add_argument("--refine", choices=["none", "exact", "lsq", "auto"], default="auto",
                       help="exact: correct the bake so wedges read back their vertex "
-                      "exactly; auto: exact when pixels are fine enough (default)")
+                      "exactly; lsq: the same with a ridge (coarse R); auto: exact when "
+                      "pixels are fine enough, lsq for small meshes, else none (default)")
     bake.add_argument("--previews", type=int, default=8, help="maps shown in maps.png")
     bake.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     bake.add_argument("--garment", help="garment name for tracking")

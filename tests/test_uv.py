@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import deforming_sequence, grid_template
+from conftest import REPO, deforming_sequence, grid_template
 
 from clothreg.errors import InputError
 from clothreg.uv import UVLayout, bake_garment, wedge_charts
@@ -266,3 +266,30 @@ def test_cli_bake_uv(tmp_path, monkeypatch):
     assert main(["bake-uv", "--data", str(tmp_path / "nope"), "--splits",
                  str(tmp_path / "splits.parquet"), "--out", str(tmp_path / "uv2"),
                  "--resolution", "16"]) == 1
+
+
+def test_demo_garments_round_trip_below_one_percent():
+    """The demo config's garments at its R: mean round trip < 1 % of the displacement RMS
+    (a smooth synthetic deformation of the sewn templates; the workflow's stats.json
+    reports the same figure on the simulated training frames)."""
+    import yaml
+
+    from clothreg.sim.mannequin import envelope_subject
+    from clothreg.sim.patterns import make_pattern, sew
+    from clothreg.template import Template
+
+    config = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    resolution = config["uv"]["resolution"]
+    for garment in config["garments"].values():
+        mesh = sew(make_pattern(garment["pattern"], envelope_subject()),
+                   int(config["simulation"]["resolution"]))
+        template = Template.from_arrays(mesh.vertices * 1000.0, mesh.faces, mesh.uvs,
+                                        mesh.face_uvs)
+        v = template.vertices
+        displacement = np.stack([np.sin(v[:, 2] / 80 + 1) * 20 * np.cos(v[:, 0] / 90),
+                                 np.cos(v[:, 1] / 100) * 15,
+                                 np.sin(v[:, 0] / 70) * np.sin(v[:, 2] / 90) * 25], axis=1)
+        layout = UVLayout.from_template(template, resolution, refine="auto")
+        error = _round_trip(layout, v + displacement)
+        rms = np.sqrt((displacement ** 2).sum(1).mean())
+        assert error.mean() < 0.01 * rms, garment

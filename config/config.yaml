@@ -64,9 +64,11 @@ synorim:  # SyNoRiM coarse registration: <= 3 min training per garment, <= 2 s/f
   k: 12
   source_points: 512
   target_points: 512
-  descriptor_steps: 150
-  basis_steps: 300
+  descriptor_steps: 300
+  basis_steps: 800
+  gt_align_prob: 0.3
   checkpoint_every: 100
+  test_passes: 4
 registration:  # the paper's sampler (S = 50, tau = 20); the tau = 50 row is its main ablation
   frames_per_job: 16
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 5, batch_frames: 8}

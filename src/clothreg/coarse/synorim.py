@@ -37,6 +37,7 @@ from clothreg.coarse.fmap import (
 
 IN_CHANNELS = 9  # xyz + 6 entries of n nᵀ
 FLOW_SCALE = 0.05  # refinement in/outputs in units of 5 % of the template radius
+REFINE_CHANNELS = 9  # xyz, basis flow, soft flow
 
 
 @dataclass
@@ -103,7 +104,7 @@ class Synorim(nn.Module):
         w, nl = config.width, config.layers
         self.descriptor = PointBackbone(IN_CHANNELS, config.descriptor_dim, w, nl)
         self.basis = PointBackbone(IN_CHANNELS, config.n_basis, w, nl)
-        self.refine = PointBackbone(9, 3, w, nl)
+        self.refine = PointBackbone(REFINE_CHANNELS, 3, w, nl)
         self.log_temperature = nn.Parameter(torch.tensor(math.log(config.temperature_init)))
 
     def temperature(self) -> torch.Tensor:

@@ -41,6 +41,7 @@ class TrainSettings:
     nce_temperature: float = 0.07
     basis_flow_weight: float = 0.5
     checkpoint_every: int = 200
+    augment_deg: float = 0.0
     seed: int = 0
 
 
@@ -87,19 +88,39 @@ def default_frame(mean: np.ndarray) -> tuple[list[float], float]:
     return [float(c) for c in center], scale
 
 
+def random_rotation(max_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """A rotation by a uniform angle up to ``max_deg`` about a random axis."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = np.deg2rad(rng.uniform(-max_deg, max_deg))
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
 def sample_pair(data: TrainingData, index: int, config: SynorimConfig,
-                rng: np.random.Generator) -> PairSample:
-    """Random template vertices and random scan points of one training frame."""
+                rng: np.random.Generator, augment_deg: float = 0.0) -> PairSample:
+    """Random template vertices and random scan points of one training frame.
+
+    ``augment_deg`` > 0 rotates the scan and its registered frame together about the
+    template's centre (the template stays put), so the networks see more global motion
+    than the training poses hold: it helps on the extrapolation poses.
+    """
     n_vertices = len(data.mean)
     src = rng.choice(n_vertices, size=min(config.source_points, n_vertices), replace=False)
     points, normals = data.points[index], data.normals[index]
     tgt = rng.choice(len(points), size=min(config.target_points, len(points)), replace=False)
-    source = make_cloud(data.mean[src], data.mean_normals[src], config)
-    target = make_cloud(points[tgt], normals[tgt], config)
     registered = data.gt[index][src].astype(np.float64)
+    points, normals = points[tgt].astype(np.float64), normals[tgt].astype(np.float64)
+    if augment_deg > 0:
+        rot, center = random_rotation(augment_deg, rng), np.asarray(config.center)
+        points = (points - center) @ rot.T + center
+        normals = normals @ rot.T
+        registered = (registered - center) @ rot.T + center
+    source = make_cloud(data.mean[src], data.mean_normals[src], config)
+    target = make_cloud(points, normals, config)
     gt_flow = (registered - data.mean[src]) / config.scale
-    tree = cKDTree(points[tgt])
-    spacing = float(tree.query(points[tgt], k=2)[0][:, 1].mean())
+    tree = cKDTree(points)
+    spacing = float(tree.query(points, k=2)[0][:, 1].mean())
     dist, nearest = tree.query(registered)
     visible = np.flatnonzero(dist < max(spacing, 1e-6))
     return PairSample(source, target, torch.from_numpy(gt_flow.astype(np.float32)),
@@ -196,7 +217,8 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
         for step in bar:
             # One random stream per step: a resumed run draws exactly the same pairs.
             rng = np.random.default_rng([settings.seed, stage_index, step])
-            pair = sample_pair(data, int(rng.integers(len(data.points))), config, rng)
+            pair = sample_pair(data, int(rng.integers(len(data.points))), config, rng,
+                               settings.augment_deg)
             # Cosine decay as a closed form of the step, so a resumed run matches exactly.
             for group in optimizer.param_groups:
                 group["lr"] = settings.lr * 0.5 * (1.0 + math.cos(math.pi * step / steps))

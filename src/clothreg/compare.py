@@ -247,8 +247,9 @@ IGNORED_PARTS = {"logs", "mlartifacts", ".snakemake", "__pycache__", "benchmarks
 IGNORED_NAMES = re.compile(r"(^mlflow\.db.*|\.lock$|\.log$|\.html$|^\.)")
 # Keys/columns holding measurements of the machine rather than results.
 VOLATILE_KEY = re.compile(
-    r"(wall|elapsed|duration|timestamp|seconds|hostname|run_id|runtime|(^|[._])(time|date|"
-    r"host|pid|created|started|finished)$|_s$|_sec$)", re.IGNORECASE)
+    r"(wall|elapsed|duration|timestamp|seconds|per_second|per_sec|throughput|peak_mem|"
+    r"hostname|run_id|runtime|(^|[._])(time|date|host|pid|created|started|finished)$|"
+    r"_s$|_sec$|_ms$)", re.IGNORECASE)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 TEXT_SUFFIXES = {".obj", ".txt", ".csv", ".tsv", ".yaml", ".yml", ".md", ".ply", ".mtl"}
 

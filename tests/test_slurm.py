@@ -17,6 +17,7 @@ float tolerance (another process layout). When the smoke config cannot build its
 
 from __future__ import annotations
 
+import base64
 import os
 import re
 import signal
@@ -142,10 +143,22 @@ def progress(log: Path) -> tuple[int, int]:
     return tuple(map(int, found[-1])) if found else (0, 0)
 
 
-def running_jobs(work: Path) -> int:
-    """Jobs whose outputs Snakemake has marked incomplete (started, not finished)."""
+def incomplete_outputs(work: Path) -> list[str]:
+    """Outputs Snakemake has marked incomplete (their job started, not finished)."""
     marks = work / ".snakemake" / "incomplete"
-    return sum(1 for p in marks.iterdir() if p.is_file()) if marks.is_dir() else 0
+    if not marks.is_dir():
+        return []
+    names = []
+    for mark in marks.iterdir():
+        try:
+            names.append(base64.b64decode(mark.name).decode())
+        except ValueError:  # not a marker
+            continue
+    return sorted(names)
+
+
+def running_jobs(work: Path) -> int:
+    return len(incomplete_outputs(work))
 
 
 @pytest.fixture(scope="module")
@@ -170,13 +183,15 @@ def resumed_run(case, tmp_path_factory) -> dict:
         time.sleep(0.2)
     proc.wait(timeout=60)
     assert killed_at is not None, "the run ended before it could be killed:\n" + tail(log)
-    assert running_jobs(work) > 0, "the kill left no incomplete job behind"
+    interrupted = incomplete_outputs(work)
+    assert interrupted, "the kill left no incomplete job behind"
     killed_log_size = log.stat().st_size
     # A killed Snakemake leaves its lock: the user's way back is --unlock, then resume.
     assert run(snakemake_cmd(work, case, "--unlock"), log) == 0, tail(log)
     code = run(snakemake_cmd(work, case, "--cores", "2", "--rerun-incomplete"), log)
     assert code == 0, tail(log)
-    return {"work": work, "killed_at": killed_at, "log": log, "offset": killed_log_size}
+    return {"work": work, "killed_at": killed_at, "log": log, "offset": killed_log_size,
+            "interrupted": interrupted}
 
 
 @pytest.fixture(scope="module")
@@ -246,9 +261,14 @@ def test_resumed_run_completes_and_reruns_the_killed_job(case, resumed_run):
     done, total = resumed_run["killed_at"]
     assert total > 0 and done < total
     assert running_jobs(work) == 0
-    # The resumed run reran the job(s) the kill interrupted, saying why.
+    # The resumed run reran the job(s) the kill interrupted: their outputs exist now, and
+    # their incomplete marks are gone. (Outputs are written atomically, so Snakemake sees
+    # an interrupted job's outputs as missing, or as incomplete where one was written.)
     resumed = log.read_text()[resumed_run["offset"]:]
-    assert "Incomplete output files" in resumed, resumed[-3000:]
+    for output in resumed_run["interrupted"]:
+        assert (work / output).exists(), output
+        assert output in resumed, f"{output} was not rebuilt by the resumed run"
+    assert re.search(r"(Incomplete|Missing) output files", resumed)
     results = case.results(work)
     for target in case.targets:
         assert (work / target).is_file()

@@ -4,6 +4,7 @@ bad input, and the stage end to end on a tiny garment."""
 from __future__ import annotations
 
 import os
+import re
 
 import numpy as np
 import pandas as pd
@@ -280,9 +281,14 @@ def test_rig_that_sees_nothing_is_refused(renderer_factory):
     assert not depths.any()
     with pytest.raises(InputError, match=r"frame 12: the camera rig sees nothing"):
         fuse_depths(depths, rig, 100, 3.0, np.random.default_rng(0), where="frame 12")
-    with pytest.raises(InputError, match=r"fewer than scans\.points"):
-        depths = renderer_factory(rig).render(template.vertices, template.faces)
+    depths = renderer_factory(rig).render(template.vertices, template.faces)
+    with pytest.raises(InputError, match=r"frame 1: .* under half of scans\.points") as info:
         fuse_depths(depths, rig, 10**6, 3.0, np.random.default_rng(0), where="frame 1")
+    # Between P/2 and P fused points: all of them are kept, and repeats make up P.
+    seen = int(re.search(r"sees only (\d+) points", str(info.value)).group(1))
+    points, _ = fuse_depths(depths, rig, seen * 3 // 2, 3.0, np.random.default_rng(0))
+    assert len(points) == seen * 3 // 2
+    assert len(np.unique(points, axis=0)) == seen
 
 
 def test_scan_set_round_trip(tmp_path):

@@ -183,14 +183,20 @@ def fuse_depths(depths: np.ndarray, rig: CameraRig, num_points: int, voxel_mm: f
     length = np.linalg.norm(directions, axis=1)
     # A voxel holding both sides of a thin fold averages opposite normals away: drop it.
     usable = np.flatnonzero(length > 0.5)
+    if len(usable) < num_points // 2:
+        raise InputError(f"{where}: the rig sees only {len(usable)} points after fusion, under "
+                         f"half of scans.points={num_points}: move the cameras closer, raise "
+                         "the image resolution or lower scans.voxel_mm")
     if len(usable) < num_points:
-        raise InputError(f"{where}: the rig sees only {len(usable)} points after fusion, fewer "
-                         f"than scans.points={num_points}: move the cameras closer, raise the "
-                         "image resolution or lower scans.voxel_mm")
-    # Cells holding about one of P points: the fused voxels tile the seen surface at
-    # about voxel_mm spacing, so P cells of that surface are sqrt(n / P) voxels wide.
-    cell = max(voxel_mm, 1.0) * np.sqrt(len(usable) / num_points)
-    keep = stratified_choice(points, usable, num_points, cell, rng)
+        # A frame that hides much of the garment (e.g. a high kick): keep every fused point
+        # and repeat random ones, so that every scan of a set has P points.
+        extra = rng.choice(usable, size=num_points - len(usable), replace=True)
+        keep = np.sort(np.concatenate([usable, extra]))
+    else:
+        # Cells holding about one of P points: the fused voxels tile the seen surface at
+        # about voxel_mm spacing, so P cells of that surface are sqrt(n / P) voxels wide.
+        cell = max(voxel_mm, 1.0) * np.sqrt(len(usable) / num_points)
+        keep = stratified_choice(points, usable, num_points, cell, rng)
     fused_points = points[keep]
     oriented = directions[keep] / length[keep, None]
     if normals == "knn":

@@ -28,8 +28,10 @@ test: venv
 
 # Whole-workflow runs of the smoke config: reproducibility, kill + resume, and the
 # slurm profile on a one-node SLURM cluster on localhost (installed as root when missing).
+# E2E_CASE=tiny: a tiny ingested sequence instead of the smoke config (minutes less).
+E2E_CASE ?= smoke
 test-slurm: venv
-	CLOTHREG_E2E=1 $(BIN)/python -m pytest tests/test_slurm.py
+	CLOTHREG_E2E=1 CLOTHREG_E2E_CASE=$(E2E_CASE) $(BIN)/python -m pytest tests/test_slurm.py
 
 bench: venv
 	$(BIN)/python -m benchmarks

@@ -25,6 +25,7 @@ uv:  # demo: 64x64 maps
   resolution: 64
   dilation: 2.0
   refine: auto
+  fit_box: false
   previews: 8
   threads: 1
 prior:  # slim U-Net sized for ~4 min per garment on one CPU core at 64x64

@@ -26,6 +26,7 @@ uv:  # 128x128 maps
   resolution: 128
   dilation: 2.0
   refine: auto
+  fit_box: false
   previews: 8
   threads: 1
 prior:  # 128x128 maps, a mid-size U-Net; a GPU workstation trains it in about an hour

@@ -25,6 +25,7 @@ uv:  # the paper: 256x256 maps
   resolution: 256
   dilation: 2.0
   refine: auto
+  fit_box: false
   previews: 8
   threads: 1
 prior:  # the paper: 256x256 maps, T = 1000, linear beta 1e-4..0.02, 100k iterations, S = 50, eta = 0

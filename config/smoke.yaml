@@ -21,6 +21,7 @@ uv:  # tiny maps
   resolution: 32
   dilation: 2.0
   refine: auto
+  fit_box: false
   previews: 8
   threads: 1
 prior:  # tiny: a few dozen steps of a 0.16M-parameter U-Net at 32x32 (seconds)

@@ -293,3 +293,18 @@ def test_demo_garments_round_trip_below_one_percent():
         error = _round_trip(layout, v + displacement)
         rms = np.sqrt((displacement ** 2).sum(1).mean())
         assert error.mean() < 0.01 * rms, garment
+
+
+def test_fit_box_uses_more_pixels_and_keeps_the_operators_consistent(tmp_path):
+    template = grid_template(10)  # UVs fill only [0, 0.95] x [0, 0.45]
+    frames = deforming_sequence(template, 2)
+    plain = UVLayout.from_template(template, 32, refine="none")
+    boxed = UVLayout.from_template(template, 32, refine="none", fit_box=True)
+    assert boxed.mask_flat.sum() > 1.8 * plain.mask_flat.sum()
+    uvs = boxed.layout_uvs(template.uvs)
+    np.testing.assert_allclose(uvs.min(axis=0), 0.02)
+    np.testing.assert_allclose(uvs.max(axis=0), 0.98)
+    assert _round_trip(boxed, frames[1]).mean() < 0.85 * _round_trip(plain, frames[1]).mean()
+    boxed.save(tmp_path / "boxed.safetensors")
+    np.testing.assert_allclose(UVLayout.load(tmp_path / "boxed.safetensors")
+                               .layout_uvs(template.uvs), uvs)

@@ -469,7 +469,8 @@ class UVLayout:
     def from_template(cls, template: Template | str | os.PathLike[str], resolution: int,
                       dilation: float = 2.0, refine_iterations: int = 0,
                       prune: float = 1e-7, refine: str = "none",
-                      ridge: float = 1e-8) -> UVLayout:
+                      ridge: float = 1e-8, fit_box: bool = False,
+                      box_margin: float = 0.02) -> UVLayout:
         """Build the layout of a template (its positions are the mean shape).
 
         ``template``: a :class:`Template` or the path of a template OBJ with per-corner
@@ -482,6 +483,10 @@ class UVLayout:
         lsq for small meshes at coarser R, else none; see :func:`auto_refine`).
         ``refine_iterations``: further Landweber steps towards the same goal (cheap,
         approximate; 0 = none). ``prune``: matrix entries below it are dropped.
+        ``fit_box``: stretch the UVs' bounding box (per axis) to ``[box_margin,
+        1 - box_margin]`` before baking, so a layout that leaves much of the unit square
+        empty gets more pixels per wedge; the map then no longer lines up with the
+        template's texture UVs (use :meth:`layout_uvs`, :attr:`sample`).
         """
         if not isinstance(template, Template):
             template = Template.from_obj(template)
@@ -489,12 +494,21 @@ class UVLayout:
             raise InputError(f"uv resolution must be >= 4, got {resolution}")
         if (template.uvs < 0).any() or (template.uvs > 1).any():
             raise InputError("template UVs must lie in [0, 1]")
+        uv_scale, uv_offset = np.ones(2), np.zeros(2)
+        if fit_box:
+            lo, hi = template.uvs.min(axis=0), template.uvs.max(axis=0)
+            uv_scale = (1.0 - 2.0 * box_margin) / np.maximum(hi - lo, 1e-9)
+            uv_offset = box_margin - lo * uv_scale
+            template = Template(template.vertices, template.faces,
+                                template.uvs * uv_scale + uv_offset, template.face_wedges,
+                                template.wedge_vertex)
         phi, sample, mask, coverage, applied = _build_operators(template, resolution, dilation,
                                                        refine_iterations, prune, refine,
                                                        ridge)
         settings = {"dilation": float(dilation), "refine_iterations": int(refine_iterations),
                     "prune": float(prune), "refine": refine, "ridge": float(ridge),
-                    "refine_applied": applied}
+                    "refine_applied": applied, "uv_scale": uv_scale.tolist(),
+                    "uv_offset": uv_offset.tolist()}
         return cls(resolution=resolution, phi=phi, sample=sample,
                    wedge_vertex=np.asarray(template.wedge_vertex, np.int64), mask_flat=mask,
                    coverage_flat=coverage, mean_shape=np.asarray(template.vertices, float),
@@ -508,6 +522,13 @@ class UVLayout:
     @property
     def n_wedges(self) -> int:
         return self.sample.shape[0]
+
+    def layout_uvs(self, uvs: np.ndarray) -> np.ndarray:
+        """Template UVs [.., 2] -> the UVs this layout's maps use (identity unless the
+        layout was built with ``fit_box``)."""
+        scale = np.asarray(self.settings.get("uv_scale", [1.0, 1.0]))
+        offset = np.asarray(self.settings.get("uv_offset", [0.0, 0.0]))
+        return np.asarray(uvs, dtype=np.float64) * scale + offset
 
     @cached_property
     def psi(self) -> sp.csr_matrix:
@@ -791,7 +812,7 @@ def save_maps_png(path: str | os.PathLike[str], layout: UVLayout, maps: np.ndarr
 def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
                  out_dir: str | os.PathLike[str], resolution: int, dilation: float = 2.0,
                  refine: str = "auto", previews: int = 8,
-                 layout_name: str = "layout.safetensors") -> dict:
+                 layout_name: str = "layout.safetensors", fit_box: bool = False) -> dict:
     """Stage ``bake_uv``: layout + normalised training maps of one garment.
 
     Reads the normalised garment folder (template = mean shape) and the split table
@@ -816,7 +837,7 @@ def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.P
                          f"for {normalized_dir} ({len(data.vertices)} frames)")
     started = time.perf_counter()
     layout = UVLayout.from_template(data.template, resolution, dilation=dilation,
-                                    refine=refine)
+                                    refine=refine, fit_box=fit_box)
     build_s = time.perf_counter() - started
     train_vertices = data.vertices[train]
     layout.fit_scale(train_vertices)

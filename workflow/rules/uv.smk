@@ -29,6 +29,7 @@ rule bake_uv:
         data=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         out=lambda wc: f"{RESULTS}/uv/{wc.garment}",
         uv=config["uv"],
+        fit_box="--fit-box" if config["uv"]["fit_box"] else "",
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
     threads: config["uv"]["threads"]
@@ -39,7 +40,7 @@ rule bake_uv:
     shell:
         "{CLOTHREG} bake-uv --data {params.data} --splits {input.splits} --out {params.out} "
         "--resolution {params.uv[resolution]} --dilation {params.uv[dilation]} "
-        "--refine {params.uv[refine]} --previews {params.uv[previews]} --threads {threads} "
+        "--refine {params.uv[refine]} {params.fit_box} --previews {params.uv[previews]} --threads {threads} "
         "--garment {wildcards.garment} > {log} 2>&1"
 
 

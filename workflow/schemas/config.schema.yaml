@@ -316,6 +316,14 @@ properties:
           stitch); lsq = the same with a ridge (least-squares compromise at coarse R);
           auto = exact when there are >= 4 baked pixels per wedge, lsq for small meshes at
           coarser R, else none
+      fit_box:
+        type: boolean
+        default: false
+        description: >-
+          stretch the UVs' bounding box to fill the map before baking (more pixels per wedge
+          when the template's UVs leave much of the square empty); off by default because
+          diagnostics that sample maps at the template's own UVs (prior-quality seam gaps)
+          must then use the layout's wedge sampler
       previews:
         type: integer
         minimum: 1
@@ -756,6 +764,10 @@ $defs:
         type: integer
         minimum: 1
         description: frames per network pass
+      max_points:
+        type: integer
+        minimum: 100
+        description: scan points used by the point-to-plane guidance (a seeded subset per frame)
       device:
         type: string
         description: auto, cpu or cuda[:N]

@@ -24,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                       help="exact: correct the bake so wedges read back their vertex "
                       "exactly; lsq: the same with a ridge (coarse R); auto: exact when "
                       "pixels are fine enough, lsq for small meshes, else none (default)")
+    bake.add_argument("--fit-box", action="store_true",
+                      help="stretch the UVs' bounding box to fill the map (more pixels "
+                      "per wedge when the template's UVs leave the square half empty)")
     bake.add_argument("--previews", type=int, default=8, help="maps shown in maps.png")
     bake.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     bake.add_argument("--garment", help="garment name for tracking")
@@ -38,7 +41,8 @@ def run_bake(args: argparse.Namespace) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     stats = bake_garment(args.data, args.splits, args.out, args.resolution,
-                         dilation=args.dilation, refine=args.refine, previews=args.previews)
+                         dilation=args.dilation, refine=args.refine, previews=args.previews,
+                         fit_box=args.fit_box)
     params = {k: v for k, v in vars(args).items() if k != "func"}
     with tracking.start_run("bake_uv", args.garment, params=params) as mlflow:
         mlflow.log_metrics({k: float(v) for k, v in stats.items()

@@ -108,16 +108,21 @@ def run() -> list[dict]:
                             "displacement_rms_mm": displacement_rms,
                             "phi_nnz": int(layout.phi.nnz),
                             **round_trip(layout, vertices)})
-    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    # 2 torch threads is the target setting; 1 thread is reported too because on an
+    # oversubscribed machine torch's parallel regions wait for a descheduled thread.
+    runs = [("cpu", 2), ("cpu", 1)] + ([("cuda", 2)] if torch.cuda.is_available() else [])
     for (resolution, applied), layout in layouts.items():
         if resolution != 256:
             continue
-        for device in devices:
+        for device, threads in runs:
+            torch.set_num_threads(threads)
             start = time.perf_counter()
             result = timings(layout, vertices, device)
             wall = time.perf_counter() - start
             for name, (median, best) in result.items():
-                entries.append({"stage": "uv", "name": f"{name} B={BATCH} R=256 ({applied})",
+                entries.append({"stage": "uv",
+                                "name": f"{name} B={BATCH} R=256 ({applied}, {device}, "
+                                        f"{threads} thread{'s' if threads > 1 else ''})",
                                 "wall_s": median / 1e3, "median_ms": median, "min_ms": best,
                                 "throughput": BATCH / (median / 1e3), "unit": "maps/s",
                                 "device": device, "gpu": device != "cpu",

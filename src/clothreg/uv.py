@@ -11,8 +11,12 @@ The prior lives on R×R images of the displacement of a mesh from the mean shape
   once with a sparse LU and pre-computed into the matrix) so that bilinear reads at the
   wedges give back the vertex values: the round trip becomes exact, the wedges of a seam
   vertex read the same value and stitch is idempotent. Φ is one sparse matrix [R², V].
+  At coarser R, ``refine="lsq"`` solves the same with a ridge (a least-squares
+  compromise); ``refine="auto"`` chooses (see :func:`auto_refine`).
 * **Ψ** (``to_vertices``) samples the map bilinearly at every wedge's UV and averages the
   wedges of each vertex (the paper's rule for seam vertices): a sparse matrix [V, R²].
+  A wedge ignores footprint pixels baked from another UV chart (no bleeding between
+  islands closer than a pixel).
 * **stitch** = Φ∘Ψ, applied in map space after each denoising step (Sec. 3.2).
 
 Displacements are divided by a per-channel scale (fitted on the training frames,

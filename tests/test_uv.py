@@ -202,6 +202,25 @@ def test_save_load_round_trip(tmp_path, small_exact, suffix):
         UVLayout.load(tmp_path / "missing.safetensors")
 
 
+def test_torch_backend_matches_scipy(small_exact, monkeypatch):
+    """The torch CSR path (used on GPU) gives the same maps, vertices and gradients."""
+    from clothreg.uv import SparseOperator
+
+    template, layout = small_exact
+    x = torch.from_numpy(deforming_sequence(template, 2)).requires_grad_(True)
+    maps = layout.to_map(x)
+    back = layout.to_vertices(maps)
+    (grad,) = torch.autograd.grad(back.square().sum(), x)
+    monkeypatch.setattr(SparseOperator, "backend", "torch")
+    x2 = x.detach().clone().requires_grad_(True)
+    maps2 = layout.to_map(x2)
+    back2 = layout.to_vertices(maps2)
+    (grad2,) = torch.autograd.grad(back2.square().sum(), x2)
+    torch.testing.assert_close(maps2, maps)
+    torch.testing.assert_close(back2, back)
+    torch.testing.assert_close(grad2, grad)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU")
 def test_gpu_matches_cpu(small_exact):
     template, layout = small_exact

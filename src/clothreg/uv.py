@@ -380,6 +380,10 @@ class SparseOperator:
     dtype/device and the transpose are made once, on first use.
     """
 
+    # "auto": scipy on CPU, torch CSR elsewhere; "torch": torch everywhere (tests use it
+    # to check the GPU code path on CPU).
+    backend = "auto"
+
     def __init__(self, matrix: sp.csr_matrix, transposed: SparseOperator | None = None):
         self.matrix = matrix.tocsr()
         self._transposed = transposed
@@ -399,9 +403,9 @@ class SparseOperator:
         return self._transposed
 
     def _copy(self, device: torch.device, dtype: torch.dtype) -> sp.csr_matrix | torch.Tensor:
-        key = (device, dtype)
+        key = (device, dtype, self.backend)
         if key not in self._copies:
-            if device.type == "cpu":
+            if device.type == "cpu" and self.backend == "auto":
                 np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
                 self._copies[key] = self.matrix.astype(np_dtype)
             else:
@@ -414,8 +418,8 @@ class SparseOperator:
         No autograd here; see :func:`sparse_apply`.
         """
         matrix = self._copy(x.device, x.dtype)
-        if x.device.type != "cpu":
-            return torch.sparse.mm(matrix, x.t()).t().contiguous()
+        if x.device.type != "cpu" or self.backend == "torch":
+            return torch.sparse.mm(matrix, x.t().contiguous()).t().contiguous()
         rows = x.detach().contiguous().numpy()
         if self.by_rows:
             out = np.empty((len(rows), self.shape[0]), dtype=rows.dtype)

@@ -45,6 +45,7 @@ class RegistrationSettings:
     huber_coarse_mm: float = 10.0
     huber_p2p_mm: float = 2.0
     batch_frames: int = 4  # frames per network pass
+    max_points: int = 8192  # scan points used by point-to-plane guidance (a seeded subset)
     device: str = "auto"
 
     @classmethod
@@ -79,6 +80,18 @@ def frame_noise(shape: tuple[int, ...], frames: np.ndarray, seed: int) -> torch.
     return out
 
 
+def subsample_scans(points: np.ndarray, normals: np.ndarray, frames: np.ndarray,
+                    max_points: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A seeded subset of at most ``max_points`` scan points per frame (fixed per frame)."""
+    if points.shape[1] <= max_points:
+        return points, normals
+    rows = [np.sort(np.random.default_rng([seed, int(f)]).choice(points.shape[1], max_points,
+                                                                 replace=False))
+            for f in frames]
+    return (np.stack([p[r] for p, r in zip(points, rows, strict=True)]),
+            np.stack([n[r] for n, r in zip(normals, rows, strict=True)]))
+
+
 def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
                     early_targets: np.ndarray, settings: RegistrationSettings, seed: int,
                     target_indices: np.ndarray | None = None,
@@ -90,6 +103,8 @@ def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals:
     """
     device = next(prior.unet.parameters()).device
     shape = (prior.unet.config.in_channels, prior.resolution, prior.resolution)
+    points, normals = subsample_scans(np.asarray(points), np.asarray(normals), frames,
+                                      settings.max_points, seed)
     noise = frame_noise(shape, frames, seed)
     indices = None if target_indices is None else torch.as_tensor(target_indices, device=device)
     vertices, seconds = [], []

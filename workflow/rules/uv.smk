@@ -38,7 +38,7 @@ rule bake_uv:
     conda:
         "../../envs/core.yaml"
     shell:
-        "{CLOTHREG} bake-uv --data {params.data} --splits {input.splits} --out {params.out} "
+        "python -m clothreg bake-uv --data {params.data} --splits {input.splits} --out {params.out} "
         "--resolution {params.uv[resolution]} --dilation {params.uv[dilation]} "
         "--refine {params.uv[refine]} {params.fit_box} --previews {params.uv[previews]} --threads {threads} "
         "--garment {wildcards.garment} > {log} 2>&1"

@@ -83,8 +83,8 @@ def reach(u: float) -> dict:
 
 
 def walk(u: float) -> dict:
-    w, s = _window(u), _wave(u, 3.0)
-    c = _wave(u, 3.0, 0.25)
+    w, s = _window(u), _wave(u, 2.0)
+    c = _wave(u, 2.0, 0.25)
     return _pose(hip_l=(28 * w * s, 0, 0), hip_r=(-28 * w * s, 0, 0),
                  knee_l=(-35 * w * max(c, 0.0), 0, 0), knee_r=(-35 * w * max(-c, 0.0), 0, 0),
                  shoulder_l=(-25 * w * s, 0, 0), shoulder_r=(25 * w * s, 0, 0),
@@ -119,14 +119,11 @@ def arms_crossed_overhead(u: float) -> dict:
 
 
 def high_kick(u: float) -> dict:
-    """Rare: a straight-leg kick to hip height, left then right, with a side split."""
-    left = _window(2 * u)
-    right = _window(2 * u - 1)
-    return _pose(hip_l=(100 * left, -20 * right, 0), hip_r=(100 * right, -20 * left, 0),
-                 knee_l=(-5 * left, 0, 0), knee_r=(-5 * right, 0, 0),
-                 spine=(18 * (left + right), 0, 0), shoulder_l=(0, -40 * (left + right), 0),
-                 shoulder_r=(0, -40 * (left + right), 0),
-                 root_pos=(0.0, -0.05 * (left + right), 0.0))
+    """Rare: one straight-leg kick to hip height with the torso leaning back."""
+    w = _window(u)
+    return _pose(hip_l=(95 * w, -10 * w, 0), hip_r=(-8 * w, 6 * w, 0), knee_l=(-5 * w, 0, 0),
+                 spine=(16 * w, 0, 0), shoulder_l=(0, -40 * w, 0), shoulder_r=(0, -40 * w, 0),
+                 root_pos=(0.0, -0.05 * w, 0.0))
 
 
 CLIPS: dict[str, Callable[[float], dict]] = {f.__name__: f for f in (

@@ -67,7 +67,7 @@ class GarmentMesh:
     extra: dict = field(default_factory=dict)
 
 
-def _polyline(*points: tuple[float, float], n: int = 1) -> np.ndarray:
+def _polyline(*points: tuple[float, float]) -> np.ndarray:
     return np.asarray(points, dtype=np.float64)
 
 

@@ -28,11 +28,11 @@ uv:  # demo: 64x64 maps
   fit_box: false
   previews: 8
   threads: 1
-prior:  # slim U-Net sized for ~4 min per garment on one CPU core at 64x64
+prior:  # slim 1M-parameter U-Net: ~0.55 CPU-s per step at 64x64, batch 16 (~4 min per garment)
   block_out_channels: [16, 32, 64, 64]
   layers_per_block: 1
   norm_num_groups: 8
-  steps: 600
+  steps: 400
   batch_size: 16
   lr: 2.0e-3
   lr_warmup: 50
@@ -43,7 +43,7 @@ prior:  # slim U-Net sized for ~4 min per garment on one CPU core at 64x64
   sample_steps: 50
   eta: 0.0
   grid_samples: 8
-  quality_samples: 16
+  quality_samples: 12
 splits:
   stride: 20  # paper: every 20th frame of the ordinary clips is an interpolation frame
   offset: 0

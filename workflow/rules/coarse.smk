@@ -5,7 +5,7 @@ SYNORIM = config["synorim"]
 SYNORIM_TRAIN_KEYS = (
     "n_basis", "descriptor_dim", "width", "layers", "k", "source_points", "target_points",
     "irls_iterations", "huber_k", "descriptor_steps", "basis_steps", "lr", "gt_align_prob",
-    "checkpoint_every", "augment_deg",
+    "checkpoint_every", "augment_deg", "absolute_positions", "dilation",
 )
 COARSE_ALL = ("synorim", "mean", "icp")
 

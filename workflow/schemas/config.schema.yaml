@@ -647,6 +647,17 @@ properties:
         maximum: 1
         default: 0.9
         description: fraction of closest pairs each ICP iteration keeps (scans are partial)
+      absolute_positions:
+        type: boolean
+        default: true
+        description: >-
+          descriptor and basis nets see positions in the normalised frame (true) or only as
+          offsets between neighbours (false, translation invariant; worse on our data)
+      dilation:
+        type: integer
+        minimum: 1
+        default: 1
+        description: layer l of each network links every (dilation^l)-th of k*dilation^l neighbours
   baselines:
     type: object
     description: >-

@@ -32,18 +32,43 @@ def knn_graph(points: np.ndarray | torch.Tensor, k: int) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(idx, dtype=np.int64))
 
 
-class EdgeConv(nn.Module):
-    """max_j LeakyReLU(LayerNorm(A x_i + B (x_j - x_i))) over the k neighbours j of i."""
+def dilated_knn_graphs(points: np.ndarray, k: int, layers: int,
+                       dilation: int) -> torch.Tensor:
+    """[layers, N, k]: layer l links each point to every (dilation**l)-th of its nearest
+    k * dilation**l points, so deeper layers see wider neighbourhoods at the same cost."""
+    xyz = np.asarray(points, dtype=np.float64)
+    tree = cKDTree(xyz)
+    graphs = []
+    for layer in range(layers):
+        step = dilation ** layer
+        count = min(k * step, len(xyz) - 1)
+        _, idx = tree.query(xyz, k=count + 1)
+        idx = idx[:, 1:][:, ::max(1, count // k)][:, :k]
+        if idx.shape[1] < k:
+            idx = idx[:, np.arange(k) % idx.shape[1]]
+        graphs.append(idx)
+    return torch.from_numpy(np.ascontiguousarray(np.stack(graphs), dtype=np.int64))
 
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+
+class EdgeConv(nn.Module):
+    """max_j LeakyReLU(LayerNorm(A x_i + B (x_j - x_i))) over the k neighbours j of i.
+
+    ``relative_only`` leading input channels (positions) are left out of ``A x_i``: they
+    enter only as offsets, which makes the layer translation invariant in them.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, relative_only: int = 0) -> None:
         super().__init__()
         self.center = nn.Linear(in_channels, out_channels)
         self.neighbor = nn.Linear(in_channels, out_channels, bias=False)
         self.norm = nn.LayerNorm(out_channels)
+        mask = torch.ones(in_channels)
+        mask[:relative_only] = 0.0
+        self.register_buffer("center_mask", mask, persistent=False)
 
     def forward(self, x: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
         nb = self.neighbor(x)  # [N, C]
-        edge = (self.center(x) - nb)[:, None, :] + nb[knn]  # [N, k, C]
+        edge = (self.center(x * self.center_mask) - nb)[:, None, :] + nb[knn]  # [N, k, C]
         return F.leaky_relu(self.norm(edge.max(dim=1).values), 0.2)
 
 
@@ -51,10 +76,12 @@ class PointBackbone(nn.Module):
     """Per-point features [N, in] -> [N, out] from local EdgeConvs plus one global feature."""
 
     def __init__(self, in_channels: int, out_channels: int, width: int = 64,
-                 layers: int = 3) -> None:
+                 layers: int = 3, relative_only: int = 0) -> None:
         super().__init__()
         chans = [in_channels] + [width] * layers
-        self.convs = nn.ModuleList(EdgeConv(a, b) for a, b in itertools.pairwise(chans))
+        self.convs = nn.ModuleList(
+            EdgeConv(a, b, relative_only if i == 0 else 0)
+            for i, (a, b) in enumerate(itertools.pairwise(chans)))
         local = width * layers
         self.global_mlp = nn.Sequential(nn.Linear(local, 2 * width), nn.LeakyReLU(0.2))
         self.head = nn.Sequential(
@@ -64,9 +91,10 @@ class PointBackbone(nn.Module):
         )
 
     def forward(self, x: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
+        """``knn`` [N, k] (one graph for all layers) or [layers, N, k] (one per layer)."""
         feats = []
-        for conv in self.convs:
-            x = conv(x, knn)
+        for i, conv in enumerate(self.convs):
+            x = conv(x, knn if knn.dim() == 2 else knn[min(i, len(knn) - 1)])
             feats.append(x)
         local = torch.cat(feats, dim=-1)
         glob = self.global_mlp(local.max(dim=0).values)

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from clothreg.coarse.backbone import PointBackbone, knn_graph
+from clothreg.coarse.backbone import PointBackbone, dilated_knn_graphs
 from clothreg.coarse.fmap import (
     basis_flow,
     mutual_nearest,
@@ -55,6 +55,8 @@ class SynorimConfig:
     huber_k: float = 1.5
     ridge: float = 1e-4
     match_max_dist: float = 0.7
+    absolute_positions: bool = True  # False: descriptor/basis nets see positions as offsets
+    dilation: int = 1  # > 1: layer l's kNN graph is dilated by dilation**l
     center: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # mm
     scale: float = 1.0  # mm
 
@@ -73,7 +75,7 @@ class Cloud:
 
     xyz: torch.Tensor  # [N, 3] normalised
     features: torch.Tensor  # [N, 9]
-    knn: torch.Tensor  # [N, k]
+    knn: torch.Tensor  # [layers, N, k]
 
 
 @dataclass
@@ -94,7 +96,8 @@ def make_cloud(points_mm: np.ndarray, normals: np.ndarray, config: SynorimConfig
     xyz = (np.asarray(points_mm, dtype=np.float64) - np.asarray(config.center)) / config.scale
     feats = np.concatenate([xyz, normal_features(normals)], axis=1)
     return Cloud(torch.from_numpy(xyz.astype(np.float32)),
-                 torch.from_numpy(feats.astype(np.float32)), knn_graph(xyz, config.k))
+                 torch.from_numpy(feats.astype(np.float32)),
+                 dilated_knn_graphs(xyz, config.k, config.layers, config.dilation))
 
 
 class Synorim(nn.Module):
@@ -102,8 +105,9 @@ class Synorim(nn.Module):
         super().__init__()
         self.config = config
         w, nl = config.width, config.layers
-        self.descriptor = PointBackbone(IN_CHANNELS, config.descriptor_dim, w, nl)
-        self.basis = PointBackbone(IN_CHANNELS, config.n_basis, w, nl)
+        rel = 0 if config.absolute_positions else 3
+        self.descriptor = PointBackbone(IN_CHANNELS, config.descriptor_dim, w, nl, rel)
+        self.basis = PointBackbone(IN_CHANNELS, config.n_basis, w, nl, rel)
         self.refine = PointBackbone(REFINE_CHANNELS, 3, w, nl)
         self.log_temperature = nn.Parameter(torch.tensor(math.log(config.temperature_init)))
 

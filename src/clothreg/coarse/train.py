@@ -237,7 +237,7 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
             global_step += 1
             if callback is not None:
                 callback(global_step, record)
-            bar.set_postfix(loss=f"{record['loss']:.4f}")
+            bar.set_postfix(loss=f"{record['loss']:.4f}", refresh=False)
             if state_path is not None and (step + 1) % settings.checkpoint_every == 0:
                 with atomic_path(state_path) as tmp:
                     torch.save(_state_tensors(model, optimizer, stage, step + 1, signature), tmp)

@@ -10,8 +10,15 @@ def _add_params(parser: argparse.ArgumentParser, keys: tuple[str, ...]) -> None:
 
     group = parser.add_argument_group("settings (config block `synorim`)")
     for key in keys:
-        group.add_argument(f"--{key.replace('_', '-')}", dest=key, type=type(DEFAULTS[key]),
+        kind = _boolean if isinstance(DEFAULTS[key], bool) else type(DEFAULTS[key])
+        group.add_argument(f"--{key.replace('_', '-')}", dest=key, type=kind,
                            default=DEFAULTS[key], help=f"default {DEFAULTS[key]}")
+
+
+def _boolean(text: str) -> bool:
+    if text.lower() not in {"true", "false", "1", "0", "yes", "no"}:
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return text.lower() in {"true", "1", "yes"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -85,4 +85,4 @@ baselines:  # every Table-2 row; <= 6 min for both garments on 2 cores (docs/bas
   refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, huber_mm: 2.0, correspondence_every: 10, scan_points: 8192, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}
   pca: {variance: 0.95}
   vae: {channels: [16, 32, 64, 64], latent_channels: [8, 4], steps: 500, batch_size: 16, lr: 2.0e-3, kl_weight: 1.0e-3, checkpoint_every: 100, fit_iterations: 60, keypoint_iterations: 60, scan_points: 8192}
-  coded: {latent: 256, encoder_width: 64, decoder_width: 128, input_points: 1024, decoder_vertices: 512, steps: 500, batch_size: 8, lr: 1.0e-3, checkpoint_every: 100, opt_iterations: 60, opt_points: 4096}
+  coded: {latent: 256, encoder_width: 64, decoder_width: 128, input_points: 1024, decoder_vertices: 512, steps: 500, batch_size: 8, lr: 1.0e-3, checkpoint_every: 100, opt_iterations: 50, opt_points: 2048}

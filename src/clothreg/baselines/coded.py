@@ -130,9 +130,20 @@ def input_subset(points: np.ndarray, count: int, seed: int) -> np.ndarray:
 
 
 def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Symmetric Chamfer distance (mean squared nearest distances both ways), [N,3], [M,3]."""
-    d = torch.cdist(a, b)
-    return (d.min(dim=1).values ** 2).mean() + (d.min(dim=0).values ** 2).mean()
+    """Symmetric Chamfer distance (mean squared nearest distances both ways), [N,3], [M,3].
+
+    Nearest neighbours by k-d trees, then the matched pairs' distances differentiated: the
+    same value and gradient as through ``cdist(...).min()``, whose CPU backward costs
+    ~0.5 s per call at demo size.
+    """
+    from scipy.spatial import cKDTree
+
+    a_np, b_np = a.detach().double().numpy(), b.detach().double().numpy()
+    _, a_to_b = cKDTree(b_np).query(a_np)
+    _, b_to_a = cKDTree(a_np).query(b_np)
+    forward = ((a - b[torch.as_tensor(a_to_b)]) ** 2).sum(-1).mean()
+    backward = ((b - a[torch.as_tensor(b_to_a)]) ** 2).sum(-1).mean()
+    return forward + backward
 
 
 def predict(model: Coded, points: np.ndarray, settings: CodedSettings, optimise: bool,

@@ -37,7 +37,7 @@ rule train_prior:
         "../../envs/core.yaml"
     shell:
         "{CLOTHREG} train-prior --layout {input.layout} --maps {input.maps} --out {params.out} "
-        "--settings '{params.settings}' --seed {params.seed} --garment {wildcards.garment} "
+        "--settings {params.settings:q} --seed {params.seed} --garment {wildcards.garment} "
         "--threads {threads} > {log} 2>&1"
 
 

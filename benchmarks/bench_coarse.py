@@ -50,7 +50,8 @@ def run() -> list[dict]:
     from clothreg.metrics import area_weighted_vertex_normals
 
     params, n_points = _demo_settings()
-    torch.set_num_threads(2)
+    threads = int(params["threads"])  # the demo config's threads per job
+    torch.set_num_threads(threads)
     rows = []
     for n_side, label in ((55, "demo-sized"), (101, "real-T-shirt-sized")):
         template, frames, scans = _problem(n_side, n_points)
@@ -59,7 +60,7 @@ def run() -> list[dict]:
         torch.manual_seed(0)
         model = Synorim(model_config(mean, params))
         start = time.perf_counter()
-        registrar = SynorimRegistrar(model, mean, normals)
+        registrar = SynorimRegistrar(model, mean, normals, passes=int(params["test_passes"]))
         setup_s = time.perf_counter() - start
         start = time.perf_counter()
         for points, scan_normals in scans:
@@ -68,7 +69,8 @@ def run() -> list[dict]:
         rows.append({"stage": "coarse", "name": f"synorim inference ({label})",
                      "wall_s": per_frame, "throughput": 1.0 / per_frame, "unit": "frames/s",
                      "vertices": template.n_vertices, "scan_points": n_points,
-                     "setup_s": setup_s, "gpu": False, "threads": 2})
+                     "setup_s": setup_s, "gpu": False, "threads": threads,
+                     "test_passes": int(params["test_passes"])})
         if label == "demo-sized":
             data = TrainingData(mean, normals, frames.astype(np.float32),
                                 [s[0] for s in scans], [s[1] for s in scans],
@@ -81,7 +83,7 @@ def run() -> list[dict]:
             step = (time.perf_counter() - start) / FRAMES
             rows.append({"stage": "coarse", "name": "synorim training step (stage 2)",
                          "wall_s": step, "throughput": 1.0 / step, "unit": "steps/s",
-                         "vertices": template.n_vertices, "gpu": False, "threads": 2,
+                         "vertices": template.n_vertices, "gpu": False, "threads": threads,
                          "demo_train_s_estimate": step * (params["descriptor_steps"] * 0.4
                                                           + params["basis_steps"])})
     return rows

@@ -57,9 +57,9 @@ synorim:  # tiny: a few dozen steps of 16-channel networks on 256-point subsets
   k: 10
   source_points: 256
   target_points: 256
-  descriptor_steps: 20
-  basis_steps: 30
-  checkpoint_every: 25
+  descriptor_steps: 40
+  basis_steps: 100
+  checkpoint_every: 50
 registration:  # tiny: 10 DDIM steps instead of the paper's 50
   frames_per_job: 8
   defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4}

@@ -57,21 +57,13 @@ set-resources:
 
 # Job groups: the jobs of one group that depend on each other run in one SLURM job, in
 # order (resources: the largest of them); up to `group-components` unconnected
-# ones are bundled side by side (resources summed, at most `cores` wide). GPU rules are
-# never grouped: their fan-out is bounded by registration.frames_per_job instead.
+# ones are bundled side by side (resources summed, at most `cores` wide). Only rules
+# upstream of the splits checkpoint are grouped: Snakemake 9.27 fails (KeyError in
+# dag.update_ready) on grouped jobs that a checkpoint's DAG update creates. GPU rules
+# are never grouped: their fan-out is bounded by registration.frames_per_job instead.
 groups:
   ingest: prep
   normalize: prep
   sim_quality: prep
-  prior_quality: quality
-  eval_coarse: quality
-  evaluate: evaluation
-  aggregate: summary
-  figures: summary
-  error_plot: summary
-  aggregate_table: summary
 group-components:
   prep: 4
-  quality: 8
-  evaluation: 8
-  summary: 4

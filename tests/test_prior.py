@@ -22,8 +22,8 @@ from clothreg.prior.quality import (
     edge_length_distortion,
     nearest_frame_distance,
     seam_gaps,
+    seam_gaps_from_reads,
     unique_edges,
-    wedge_sampler,
 )
 from clothreg.prior.schedule import (
     alphas_cumprod,
@@ -282,18 +282,15 @@ def test_checkpoint_loads_with_weights_only(tiny_garment, tmp_path, one_thread):
 # ----------------------------------------------------------------------------- sampling
 
 
-def test_wedge_reads_average_to_psi(tiny_garment):
-    layout, template = tiny_garment["layout"], tiny_garment["template"]
-    sampler = wedge_sampler(template, layout.resolution, layout.mask_flat)
-    maps = torch.randn(2, 3, 16, 16, generator=torch.Generator().manual_seed(0))
-    flat = maps.numpy().reshape(2, 3, -1).transpose(2, 0, 1).reshape(256, 6)
-    per_wedge = (sampler @ flat).reshape(-1, 2, 3)
-    counts = np.bincount(template.wedge_vertex)
-    averaged = np.zeros((template.n_vertices, 2, 3))
-    np.add.at(averaged, template.wedge_vertex, per_wedge)
-    averaged /= counts[:, None, None]
-    expected = layout.apply_psi(maps).numpy().transpose(1, 0, 2)
-    np.testing.assert_allclose(averaged, expected, rtol=1e-5, atol=1e-5)
+def test_seam_gaps_from_wedge_reads():
+    # vertex 0: one wedge; vertex 1: wedges 1, 2; vertex 2: wedges 3, 4, 5
+    wedge_vertex = np.array([0, 1, 1, 2, 2, 2])
+    reads = np.zeros((2, 6, 3))
+    reads[0, 2] = [3.0, 4.0, 0.0]
+    reads[1, 5] = [0.0, 0.0, 2.0]
+    reads[1, 4] = [0.0, 0.0, -1.0]
+    np.testing.assert_allclose(seam_gaps_from_reads(reads, wedge_vertex),
+                               [[5.0, 0.0], [0.0, 3.0]])
 
 
 def _untrained_prior(tiny_garment):
@@ -321,7 +318,7 @@ def test_sampler_stitches_after_every_step_and_closes_seams(tiny_garment, one_th
     from clothreg.prior.model import DiffusionPrior
     from clothreg.prior.sample import ddim_sample
 
-    template, layout = tiny_garment["template"], tiny_garment["layout"]
+    layout = tiny_garment["layout"]
     mask = layout.mask
     target = torch.from_numpy(tiny_garment["maps"][:1]).clone()
     right = torch.zeros(16, 16, dtype=torch.bool)
@@ -358,9 +355,8 @@ def test_sampler_stitches_after_every_step_and_closes_seams(tiny_garment, one_th
     assert oracle.layout.stitches == settings.sample_steps
     torch.testing.assert_close(stitched, layout.stitch(target), rtol=1e-4, atol=1e-4)
 
-    sampler = wedge_sampler(template, layout.resolution, layout.mask_flat)
-    gap_loose = seam_gaps(loose.numpy(), sampler, template, layout.scale_mm).mean()
-    gap_stitched = seam_gaps(stitched.numpy(), sampler, template, layout.scale_mm).mean()
+    gap_loose = seam_gaps(loose, layout).mean()
+    gap_stitched = seam_gaps(stitched, layout).mean()
     assert gap_loose > 0.3 * layout.scale_mm.min()
     assert gap_stitched < 0.2 * gap_loose
 
@@ -436,3 +432,19 @@ def test_cli_rejects_bad_inputs(tiny_garment, tmp_path, capsys):
     assert rc == 1
     rc = main(["sample", "--prior", str(tmp_path / "nothing"), "--out", str(tmp_path / "s")])
     assert rc == 1
+
+
+@pytest.mark.shared
+def test_seam_gap_on_the_real_tshirt(real_tshirt):
+    """Real seams (2-3 wedges per vertex): a stitched map has far smaller seam gaps than
+    the same map unstitched."""
+    from clothreg.template import Template
+    from clothreg.uv import UVLayout
+
+    template = Template.from_obj(real_tshirt / "template.obj")
+    layout = UVLayout.from_template(template, 64)
+    maps = torch.randn(2, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    loose = seam_gaps(maps * layout.mask, layout)
+    stitched = seam_gaps(layout.stitch(maps), layout)
+    assert loose.shape == (2, len(template.seam_vertices)) == (2, 373)
+    assert stitched.mean() < 0.5 * loose.mean()

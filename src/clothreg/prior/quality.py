@@ -10,10 +10,7 @@
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 import torch
-
-from clothreg.template import Template
 
 
 def unique_edges(faces: np.ndarray) -> np.ndarray:
@@ -52,37 +49,33 @@ def nearest_frame_distance(samples: np.ndarray,
     return best.numpy().astype(np.float64), best_index.numpy()
 
 
-def wedge_sampler(template: Template, resolution: int, mask: np.ndarray) -> sp.csr_matrix:
-    """[W, R²] bilinear read of every wedge's UV, the same read Ψ does before it averages
-    the wedges of a vertex (pixel centres at ``((col + .5) / R, 1 - (row + .5) / R)``,
-    footprints restricted to the mask, as in :mod:`clothreg.uv`)."""
-    from clothreg.uv import bilinear_footprints
-
-    uv = template.uvs
-    uv_px = np.stack([uv[:, 0] * resolution - 0.5, (1.0 - uv[:, 1]) * resolution - 0.5], 1)
-    rows, pixels, weights = bilinear_footprints(uv_px, np.asarray(mask).ravel(), resolution)
-    return sp.coo_matrix((weights, (rows, pixels)),
-                         shape=(template.n_wedges, resolution * resolution)).tocsr()
+def seam_vertex_wedges(wedge_vertex: np.ndarray) -> list[np.ndarray]:
+    """The wedge indices of every vertex with more than one wedge (the seam vertices),
+    in vertex order."""
+    wedge_vertex = np.asarray(wedge_vertex)
+    order = np.argsort(wedge_vertex, kind="stable")
+    counts = np.bincount(wedge_vertex)
+    groups = np.split(order, np.cumsum(counts)[:-1])
+    return [g for g in groups if len(g) > 1]
 
 
-def seam_gaps(maps: np.ndarray, sampler: sp.csr_matrix, template: Template,
-              scale_mm: np.ndarray) -> np.ndarray:
-    """[B, S] seam gap (mm) at each seam vertex: the largest distance between the
-    positions its wedges read from the (normalised) maps [B, 3, R, R]."""
-    maps = np.asarray(maps, dtype=np.float64)
-    batch, channels = maps.shape[:2]
-    flat = maps.reshape(batch, channels, -1).transpose(2, 0, 1).reshape(-1, batch * channels)
-    per_wedge = (sampler @ flat).reshape(-1, batch, channels).transpose(1, 0, 2)
-    per_wedge = per_wedge * np.asarray(scale_mm)  # [B, W, 3] mm
-    seam = template.seam_vertices
-    gaps = np.zeros((batch, len(seam)))
-    wedges_of = {v: [] for v in seam}
-    for wedge, vertex in enumerate(template.wedge_vertex):
-        if vertex in wedges_of:
-            wedges_of[vertex].append(wedge)
-    for j, vertex in enumerate(seam):
-        w = wedges_of[vertex]
-        pts = per_wedge[:, w]  # [B, k, 3]
+def seam_gaps_from_reads(reads_mm: np.ndarray, wedge_vertex: np.ndarray) -> np.ndarray:
+    """[B, S] seam gap (mm): for each seam vertex the largest distance between the
+    points its wedges read (``reads_mm`` [B, W, 3])."""
+    reads_mm = np.asarray(reads_mm, dtype=np.float64)
+    groups = seam_vertex_wedges(wedge_vertex)
+    gaps = np.zeros((len(reads_mm), len(groups)))
+    for j, wedges in enumerate(groups):
+        pts = reads_mm[:, wedges]  # [B, k, 3]
         diff = np.linalg.norm(pts[:, :, None] - pts[:, None, :], axis=-1)
-        gaps[:, j] = diff.reshape(batch, -1).max(axis=1)
+        gaps[:, j] = diff.reshape(len(reads_mm), -1).max(axis=1)
     return gaps
+
+
+def seam_gaps(maps: np.ndarray | torch.Tensor, layout) -> np.ndarray:
+    """[B, S] seam gap (mm) of normalised maps [B, 3, R, R]: the wedge reads of
+    ``layout.read_wedges`` (before Ψ averages them), times the per-channel scale."""
+    maps = torch.as_tensor(np.asarray(maps, dtype=np.float32)).to(layout.device)
+    with torch.no_grad():
+        reads = layout.read_wedges(maps).cpu().numpy()
+    return seam_gaps_from_reads(reads * np.asarray(layout.scale_mm), layout.wedge_vertex)

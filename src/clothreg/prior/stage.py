@@ -217,8 +217,8 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
                   device: str | None = None, threads: int | None = None) -> dict[str, Any]:
     """Prior-quality report of ``n`` samples with and without seam stitching.
 
-    ``template_path``: the garment's template OBJ (UV wedges for the seam gap; its
-    positions are the reference edge lengths). Nearest-frame distances are to the
+    ``template_path``: the garment's (rest) template OBJ; its edge lengths are the
+    reference of the distortion. Seam gaps use the layout's wedge reads. Distances are to the
     training maps decoded with Ψ (the training set as the prior sees it).
     """
     from clothreg.prior.quality import (
@@ -226,7 +226,6 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
         nearest_frame_distance,
         seam_gaps,
         unique_edges,
-        wedge_sampler,
     )
     from clothreg.prior.render import render_grid
     from clothreg.template import Template
@@ -240,8 +239,6 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
                          f"layout has {layout.n_vertices}")
     maps = load_maps(maps_path, layout.resolution)
     edges = unique_edges(np.asarray(layout.faces))
-    sampler = wedge_sampler(template, layout.resolution, layout.mask_flat)
-    scale = np.asarray(layout.scale_mm)
 
     rows = []
     timings = {}
@@ -252,7 +249,7 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
         timings[stitch] = (time.perf_counter() - start) / n
         decoded[stitch] = vertices
         distortion = edge_length_distortion(vertices, template.vertices, edges)
-        gaps = seam_gaps(sample_maps, sampler, template, scale)
+        gaps = seam_gaps(sample_maps, layout)
         nearest, index = nearest_frame_distance(vertices, _decoded_chunks(layout, maps))
         for i in range(n):
             rows.append({"sample": i, "stitched": stitch,
@@ -269,7 +266,7 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
     reference_maps = np.asarray(maps[np.unique(reference_index)], dtype=np.float32)
     train_vertices = next(_decoded_chunks(layout, reference_maps, chunk=len(reference_maps)))
     train_distortion = edge_length_distortion(train_vertices, template.vertices, edges)
-    train_gaps = seam_gaps(reference_maps, sampler, template, scale)
+    train_gaps = seam_gaps(reference_maps, layout)
 
     def median_of(stitched: bool, column: str) -> float:
         return float(table.loc[table.stitched == stitched, column].median())
@@ -287,7 +284,7 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
         "train_edge_distortion_median": float(np.median(np.median(train_distortion, axis=1))),
         "train_seam_gap_mean_mm": float(train_gaps.mean()),
         "seconds_per_sample": timings[True],
-        "seam_vertices": len(template.seam_vertices),
+        "seam_vertices": int(gaps.shape[1]),
     }
     out = Path(out_dir)
     save_parquet(out / "quality.parquet", table)

@@ -36,8 +36,8 @@ rule train_prior:
     conda:
         "../../envs/core.yaml"
     shell:
-        "{CLOTHREG} train-prior --layout {input.layout} --maps {input.maps} --out {params.out} "
-        "--settings {params.settings:q} --seed {params.seed} --garment {wildcards.garment} "
+        "python -m clothreg train-prior --layout {input.layout} --maps {input.maps} "
+        "--out {params.out} --settings {params.settings:q} --seed {params.seed} --garment {wildcards.garment} "
         "--threads {threads} > {log} 2>&1"
 
 
@@ -67,7 +67,7 @@ rule prior_quality:
     conda:
         "../../envs/core.yaml"
     shell:
-        "{CLOTHREG} prior-quality --prior {params.prior} --maps {input.maps} "
+        "python -m clothreg prior-quality --prior {params.prior} --maps {input.maps} "
         "--template {input.template} --out {params.out} -n {params.n} --seed {params.seed} "
         "--garment {wildcards.garment} --threads {threads} > {log} 2>&1"
 

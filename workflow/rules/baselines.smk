@@ -1,60 +1,6 @@
 # Stage 9: the baselines of the paper's Table 2 (and the sparse-keypoint variants of its
 # Table 4) on the same scans, splits and metrics as the method: SyNoRiM + Laplacian /
 # Laplacian-preconditioned / ARAP refinement, PCA, compositional VAE, 3D-CODED (+ opt.).
-import re
-
-BASELINES = config["baselines"]
-BASELINE_SETTINGS = json.dumps(BASELINES, sort_keys=True)
-BASELINE_MODELS = ("pca", "vae", "3dcoded")
-BASELINE_FIXED = ("lap_reg", "lap_precond", "arap", "pca", "vae", "3dcoded", "3dcoded_opt")
-BASELINE_KEYPOINTS = re.compile(r"^(pca|vae)_kp[0-9]+$")
-# The rows of the paper's Table 2 and Table 4, for the `table2` and `table4` targets.
-TABLE2_METHODS = ["synorim", "lap_reg", "lap_precond", "arap", "3dcoded", "3dcoded_opt", "pca",
-                  "vae", "ours"]
-TABLE4_METHODS = [f"{m}_kp{n}" for m in ("pca", "vae", "ours") for n in (50, 100, 200)]
-TABLE_METHODS = {"table2": TABLE2_METHODS, "table4": TABLE4_METHODS}
-
-
-def baseline_methods():
-    """Every baseline name this run can produce (fixed rows + keypoint variants named in
-    the config, plus the paper's N_k = 50, 100, 200)."""
-    named = [m for m in EVALUATED if BASELINE_KEYPOINTS.match(m)]
-    default = [f"{m}_kp{n}" for m in ("pca", "vae") for n in (50, 100, 200)]
-    return list(dict.fromkeys([*BASELINE_FIXED, *default, *named]))
-
-
-def baseline_model(method):
-    if method.startswith("3dcoded"):
-        return "3dcoded"
-    base = method.split("_kp")[0]
-    return base if base in ("pca", "vae") else None
-
-
-for _method in baseline_methods():
-    BASELINE_RESULTS[_method] = (
-        lambda garment, m=_method: [f"{RESULTS}/baselines/{m}/{garment}/test.npz"]
-    )
-
-
-def baseline_training_inputs(wildcards):
-    if wildcards.model == "vae":
-        return {"layout": f"{RESULTS}/uv/{wildcards.garment}/layout.safetensors",
-                "maps": f"{RESULTS}/uv/{wildcards.garment}/maps.npy"}
-    if wildcards.model == "3dcoded":
-        return {"scans": f"{RESULTS}/scans/{wildcards.garment}/train.npz"}
-    return {}
-
-
-def baseline_run_inputs(wildcards):
-    inputs = {}
-    model = baseline_model(wildcards.method)
-    if model:
-        inputs["model"] = f"{RESULTS}/models/{wildcards.garment}/{model}/model.safetensors"
-    if wildcards.method in ("lap_reg", "lap_precond", "arap", "pca", "vae"):
-        inputs["coarse"] = f"{RESULTS}/coarse/synorim/{wildcards.garment}/test.npz"
-    return inputs
-
-
 rule train_baseline:
     input:
         unpack(baseline_training_inputs),
@@ -82,7 +28,7 @@ rule train_baseline:
     conda:
         "../../envs/torch.yaml"
     shell:
-        "{CLOTHREG} train-baseline --method {wildcards.model} --normalized {params.normalized} "
+        "python -m clothreg train-baseline --method {wildcards.model} --normalized {params.normalized} "
         "--splits {input.splits} {params.extra} --out {params.out} --settings '{params.settings}' "
         "--seed {params.seed} --threads {threads} --garment {wildcards.garment} > {log} 2>&1"
 
@@ -112,20 +58,11 @@ rule run_baseline:
     conda:
         "../../envs/torch.yaml"
     shell:
-        "{CLOTHREG} run-baseline --method {wildcards.method} --normalized {params.normalized} "
+        "python -m clothreg run-baseline --method {wildcards.method} "
+        "--normalized {params.normalized} "
         "--scans {input.scans} {params.coarse} {params.model} --out {output} "
         "--settings '{params.settings}' --seed {params.seed} --threads {threads} "
         "--garment {wildcards.garment} --no-progress > {log} 2>&1"
-
-
-def table_rule_inputs(methods):
-    known = [m for m in methods if m in VARIANTS or m in COARSE_METHODS or m in BASELINE_RESULTS]
-    return expand(f"{RESULTS}/metrics/{{method}}/{{garment}}.parquet", method=known,
-                  garment=GARMENTS)
-
-
-def table_methods(methods):
-    return [m for m in methods if m in VARIANTS or m in COARSE_METHODS or m in BASELINE_RESULTS]
 
 
 # `snakemake table2` / `snakemake table4`: the paper's full Table 2 (and the keypoint
@@ -148,7 +85,7 @@ rule aggregate_table:
     conda:
         "../../envs/core.yaml"
     shell:
-        "{CLOTHREG} aggregate --tables {input} --methods {params.methods} "
+        "python -m clothreg aggregate --tables {input} --methods {params.methods} "
         "--out-dir {params.out} > {log} 2>&1"
 
 
@@ -156,13 +93,9 @@ rule table2:
     input:
         f"{RESULTS}/metrics/table2/summary.md",
     default_target: False
-    shell:
-        "cat {input}"
 
 
 rule table4:
     input:
         f"{RESULTS}/metrics/table4/summary.md",
     default_target: False
-    shell:
-        "cat {input}"

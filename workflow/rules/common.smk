@@ -120,3 +120,62 @@ def results_of(method, garment):
 
 def method_results(wildcards):
     return results_of(wildcards.method, wildcards.garment)
+
+
+# --- baselines of Table 2 / Table 4 (baselines.smk) ------------------------------
+import re
+
+BASELINES = config["baselines"]
+BASELINE_SETTINGS = json.dumps(BASELINES, sort_keys=True)
+BASELINE_MODELS = ("pca", "vae", "3dcoded")
+BASELINE_FIXED = ("lap_reg", "lap_precond", "arap", "pca", "vae", "3dcoded", "3dcoded_opt")
+BASELINE_KEYPOINTS = re.compile(r"^(pca|vae)_kp[0-9]+$")
+# The rows of the paper's Table 2 and Table 4, for the `table2` and `table4` targets.
+TABLE2_METHODS = ["synorim", "lap_reg", "lap_precond", "arap", "3dcoded", "3dcoded_opt", "pca",
+                  "vae", "ours"]
+TABLE4_METHODS = [f"{m}_kp{n}" for m in ("pca", "vae", "ours") for n in (50, 100, 200)]
+TABLE_METHODS = {"table2": TABLE2_METHODS, "table4": TABLE4_METHODS}
+
+
+def baseline_methods():
+    """Every baseline name this run can produce (fixed rows + keypoint variants named in
+    the config, plus the paper's N_k = 50, 100, 200)."""
+    named = [m for m in EVALUATED if BASELINE_KEYPOINTS.match(m)]
+    default = [f"{m}_kp{n}" for m in ("pca", "vae") for n in (50, 100, 200)]
+    return list(dict.fromkeys([*BASELINE_FIXED, *default, *named]))
+
+
+def baseline_model(method):
+    if method.startswith("3dcoded"):
+        return "3dcoded"
+    base = method.split("_kp")[0]
+    return base if base in ("pca", "vae") else None
+
+
+for _method in baseline_methods():
+    BASELINE_RESULTS[_method] = (
+        lambda garment, m=_method: [f"{RESULTS}/baselines/{m}/{garment}/test.npz"]
+    )
+
+
+def baseline_training_inputs(wildcards):
+    if wildcards.model == "vae":
+        return {"layout": f"{RESULTS}/uv/{wildcards.garment}/layout.safetensors",
+                "maps": f"{RESULTS}/uv/{wildcards.garment}/maps.npy"}
+    if wildcards.model == "3dcoded":
+        return {"scans": f"{RESULTS}/scans/{wildcards.garment}/train.npz"}
+    return {}
+
+
+def baseline_run_inputs(wildcards):
+    inputs = {}
+    model = baseline_model(wildcards.method)
+    if model:
+        inputs["model"] = f"{RESULTS}/models/{wildcards.garment}/{model}/model.safetensors"
+    if wildcards.method in ("lap_reg", "lap_precond", "arap", "pca", "vae"):
+        inputs["coarse"] = f"{RESULTS}/coarse/synorim/{wildcards.garment}/test.npz"
+    return inputs
+
+
+def table_methods(methods):
+    return [m for m in methods if m in VARIANTS or m in COARSE_METHODS or m in BASELINE_RESULTS]

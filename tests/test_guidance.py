@@ -158,3 +158,20 @@ def test_callback_sees_every_step_and_the_stage():
 
 def test_vertex_targets_type():
     assert isinstance(coarse_targets(torch.zeros(1, 2, 3)), VertexTargets)
+
+
+def test_step_cap_keeps_a_too_large_step_on_the_manifold():
+    layout, mu, truth, target_verts = make_case()
+    prior = GaussianPrior(mu, 1.0, layout)
+    noise = torch.randn_like(truth)
+    schedule = MultiStageSchedule(coarse_targets(target_verts), coarse_targets(target_verts),
+                                  tau=20)
+
+    def error(cap):
+        x = guided_sample(prior, schedule, noise,
+                          GuidanceSettings(sample_steps=50, rho=50.0, final_repeats=0,
+                                           max_step_rms=cap))
+        return (layout.to_vertices(x) - target_verts).norm(dim=-1).mean()
+
+    capped, uncapped = error(0.2), error(None)
+    assert torch.isfinite(capped) and capped < 0.1 * uncapped

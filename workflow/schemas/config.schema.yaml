@@ -761,6 +761,10 @@ $defs:
         type: number
         minimum: 0
         description: guidance step size (normalised per frame as in DPS)
+      max_step_rms:
+        type: number
+        exclusiveMinimum: 0
+        description: cap of the RMS of one guidance update of x_t (noise units; default 0.2)
       final_repeats:
         type: integer
         minimum: 0

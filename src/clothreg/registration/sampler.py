@@ -6,7 +6,10 @@ the gradient taken through the U-Net, then x_{t−1} ← Φ(Ψ(x_{t−1})). Afte
 the final denoising step is repeated with the schedule's final term.
 
 The step is normalised per frame as in DPS (Chung et al. 2023): ρ ∇d / √d, so that ρ
-does not depend on the number of targets or on their units.
+does not depend on the number of targets or on their units. Its RMS over the map is
+capped at ``max_step_rms`` (in units of the unit-variance noise): early in the reverse
+process x̂0 amplifies x_t by 1/√ᾱ_t (~160 at t = 980), and a point-to-plane gradient
+from unreliable nearest neighbours would otherwise throw the sample off the manifold.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ class GuidanceSettings:
     rho: float = 1.0
     final_repeats: int = 5
     normalize_step: bool = True
+    max_step_rms: float = 0.2
 
 
 @dataclass
@@ -51,7 +55,8 @@ class StepResult:
 
 
 def guided_step(prior: Prior, x_t: torch.Tensor, t: int, t_prev: int, term: GuidanceTerm,
-                rho: float, normalize: bool = True) -> StepResult:
+                rho: float, normalize: bool = True,
+                max_step_rms: float | None = None) -> StepResult:
     """One guided DDIM step (η = 0) from ``t`` to ``t_prev`` (−1 = the clean signal)."""
     x_t = x_t.detach().requires_grad_(True)
     alpha_t = prior.alpha_bar(t).to(x_t)
@@ -64,7 +69,12 @@ def guided_step(prior: Prior, x_t: torch.Tensor, t: int, t_prev: int, term: Guid
         scale = rho / torch.sqrt(distance.clamp_min(1e-12)) if normalize else \
             torch.full_like(distance, rho)
         x_prev = ddim_step(x_t, eps, alpha_t, alpha_prev, x0=x0)
-        x_prev = x_prev - scale.view(-1, *([1] * (x_t.dim() - 1))) * grad
+        step = scale.view(-1, *([1] * (x_t.dim() - 1))) * grad
+        if max_step_rms is not None:
+            rms = step.flatten(1).pow(2).mean(1).sqrt()
+            cap = (max_step_rms / rms.clamp_min(1e-12)).clamp(max=1.0)
+            step = step * cap.view(-1, *([1] * (x_t.dim() - 1)))
+        x_prev = x_prev - step
         x_prev = prior.layout.stitch(x_prev)
     return StepResult(x_prev.detach(), x0.detach(), distance.detach())
 
@@ -83,11 +93,11 @@ def guided_sample(prior: Prior, schedule: MultiStageSchedule, x_T: torch.Tensor,
     for i, t in iterator:
         t_prev = timesteps[i + 1] if i + 1 < steps else -1
         result = guided_step(prior, x, t, t_prev, schedule.term_at(steps - i), settings.rho,
-                             settings.normalize_step)
+                             settings.normalize_step, settings.max_step_rms)
         x = result.x_prev
         if callback is not None:
             callback(steps - i, result)
     for _ in range(settings.final_repeats):
         x = guided_step(prior, x, timesteps[-1], -1, schedule.final_term, settings.rho,
-                        settings.normalize_step).x_prev
+                        settings.normalize_step, settings.max_step_rms).x_prev
     return x

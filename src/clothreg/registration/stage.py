@@ -41,6 +41,7 @@ class RegistrationSettings:
     sample_steps: int = 50  # S
     tau: int = 20  # steps k > tau use the early targets, k <= tau point-to-plane
     rho: float = 0.3  # guidance step size (per-frame normalised, see sampler)
+    max_step_rms: float = 0.2  # cap of the guidance update's RMS (noise units)
     final_repeats: int = 5  # repeats of the final denoising step with point-to-plane
     huber_coarse_mm: float = 10.0
     huber_p2p_mm: float = 2.0
@@ -62,7 +63,8 @@ class RegistrationSettings:
 
     def guidance(self) -> GuidanceSettings:
         return GuidanceSettings(sample_steps=self.sample_steps, rho=self.rho,
-                                final_repeats=self.final_repeats)
+                                final_repeats=self.final_repeats,
+                                max_step_rms=self.max_step_rms)
 
 
 def resolve_device(name: str) -> torch.device:

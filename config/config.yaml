@@ -25,7 +25,7 @@ uv:  # demo: 64x64 maps
   resolution: 64
   dilation: 2.0
   refine: auto
-  fit_box: false
+  fit_box: true  # stretch the UV charts over the map: ~6x more pixels per wedge at 64x64
   previews: 8
   threads: 1
 prior:  # slim 1M-parameter U-Net: ~0.55 CPU-s per step at 64x64, batch 16 (~4 min per garment)

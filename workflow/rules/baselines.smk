@@ -89,6 +89,13 @@ rule aggregate_table:
         "--out-dir {params.out} > {log} 2>&1"
 
 
+# Named targets: `snakemake table2` / `snakemake table4` build the paper's full tables
+# whatever `evaluation.methods` lists.
+localrules:
+    table2,
+    table4,
+
+
 rule table2:
     input:
         f"{RESULTS}/metrics/table2/summary.md",

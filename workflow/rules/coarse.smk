@@ -1,25 +1,6 @@
 # Stage 6: coarse registration. SyNoRiM (learned bases + robust functional maps) trained
 # between the mean template and the training scans; inference of per-vertex targets for
 # every scan set, by SyNoRiM and by the simple baselines (mean shape, rigid ICP + snap).
-SYNORIM = config["synorim"]
-SYNORIM_TRAIN_KEYS = (
-    "n_basis", "descriptor_dim", "width", "layers", "k", "source_points", "target_points",
-    "irls_iterations", "huber_k", "descriptor_steps", "basis_steps", "lr", "gt_align_prob",
-    "checkpoint_every", "augment_deg", "absolute_positions", "dilation",
-)
-COARSE_ALL = ("synorim", "mean", "icp")
-
-
-def synorim_flags(keys):
-    return " ".join(f"--{key.replace('_', '-')} {SYNORIM[key]}" for key in keys)
-
-
-def coarse_model(wildcards):
-    if wildcards.method != "synorim":
-        return {}
-    return {"model": f"{RESULTS}/models/{wildcards.garment}/synorim/model.safetensors"}
-
-
 rule train_synorim:
     input:
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
@@ -41,7 +22,7 @@ rule train_synorim:
     conda:
         "../../envs/torch.yaml"
     shell:
-        "{CLOTHREG} train-synorim --normalized {params.normalized} --splits {input.splits} "
+        "python -m clothreg train-synorim --normalized {params.normalized} --splits {input.splits} "
         "--scans {input.scans} --out {params.out} --seed {params.seed} --threads {threads} "
         "{params.flags} --garment {wildcards.garment} > {log} 2>&1"
 
@@ -70,7 +51,7 @@ rule infer_coarse:
     conda:
         "../../envs/torch.yaml"
     shell:
-        "{CLOTHREG} infer-coarse --method {wildcards.method} --normalized {params.normalized} "
+        "python -m clothreg infer-coarse --method {wildcards.method} --normalized {params.normalized} "
         "--scans {input.scans} {params.model} --out {output} --seed {params.seed} "
         "--threads {threads} {params.flags} --garment {wildcards.garment} --no-progress "
         "> {log} 2>&1"
@@ -96,7 +77,7 @@ rule eval_coarse:
     conda:
         "../../envs/core.yaml"
     shell:
-        "{CLOTHREG} eval-coarse --normalized {params.normalized} --splits {input.splits} "
+        "python -m clothreg eval-coarse --normalized {params.normalized} --splits {input.splits} "
         "{params.results} --out {output} > {log} 2>&1"
 
 

@@ -12,8 +12,7 @@ REPORTS = f"reports/{RUN}"
 LOGS = f"{RESULTS}/logs"
 GARMENTS = sorted(config["garments"])
 SRC = str(Path(workflow.basedir) / "src")
-# Rules call the package through its CLI, from src/, in whatever env runs the job.
-CLOTHREG = "python -m clothreg"
+# Rules call the package through its CLI (`python -m clothreg ...`), from src/ (below).
 
 # Every job (local or on SLURM) runs with the package source on PYTHONPATH and knows
 # its run name and tracking store (see clothreg.tracking).
@@ -179,3 +178,23 @@ def baseline_run_inputs(wildcards):
 
 def table_methods(methods):
     return [m for m in methods if m in VARIANTS or m in COARSE_METHODS or m in BASELINE_RESULTS]
+
+
+# --- coarse registration (coarse.smk) ------------------------------------------------
+SYNORIM = config["synorim"]
+SYNORIM_TRAIN_KEYS = (
+    "n_basis", "descriptor_dim", "width", "layers", "k", "source_points", "target_points",
+    "irls_iterations", "huber_k", "descriptor_steps", "basis_steps", "lr", "gt_align_prob",
+    "checkpoint_every", "augment_deg", "absolute_positions", "dilation",
+)
+COARSE_ALL = ("synorim", "mean", "icp")
+
+
+def synorim_flags(keys):
+    return " ".join(f"--{key.replace('_', '-')} {SYNORIM[key]}" for key in keys)
+
+
+def coarse_model(wildcards):
+    if wildcards.method != "synorim":
+        return {}
+    return {"model": f"{RESULTS}/models/{wildcards.garment}/synorim/model.safetensors"}

@@ -708,6 +708,8 @@ class UVLayout:
             if path.suffix == ".safetensors":
                 from safetensors.numpy import save_file
 
+                # safetensors silently mis-stores non-C-contiguous arrays: make sure.
+                arrays = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
                 save_file(arrays, str(tmp), metadata={"clothreg_uv": json.dumps(meta)})
             elif path.suffix == ".npz":
                 with open(tmp, "wb") as fh:

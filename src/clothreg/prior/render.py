@@ -52,6 +52,10 @@ def render_meshes(meshes: np.ndarray, faces: np.ndarray, size: int = 256,
     side = np.cross(up, view)
     key = _look_at(centre + (view + up - side) * radius, centre, up)
     renderer = pyrender.OffscreenRenderer(size, size)
+    # pyrender's own shader cache never hits under OSMesa (a program leaked per view).
+    from clothreg.scans.render import stable_program_cache
+
+    renderer._renderer._program_cache = stable_program_cache(pyrender)
     material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[0.55, 0.6, 0.72, 1.0],
                                                   metallicFactor=0.0, roughnessFactor=0.8,
                                                   doubleSided=True)

@@ -19,6 +19,7 @@ from clothreg.atomic import atomic_path
 
 ERROR_RANGE_MM = 50.0  # the paper's colour scale: 0 mm .. > 50 mm
 SPLIT_MARKERS = {"interpolation": "o", "extrapolation": "^"}
+MAX_SHOWN_POINTS = 4000  # of a scan, in the renders (more only paints the panel black)
 
 
 def error_plot(frames: pd.DataFrame, path: str | os.PathLike[str]) -> None:
@@ -84,7 +85,9 @@ def error_renders(frames: list[int], truth: np.ndarray, faces: np.ndarray,
         gt = truth[frame][:, swap]
         ax = fig.add_subplot(len(frames), cols, r * cols + 1, projection="3d")
         points = scans[frame][:, swap]
-        ax.scatter(points[:, 0], points[:, 2], points[:, 1], s=0.3, c="k")
+        shown = np.random.default_rng(frame).permutation(len(points))[:MAX_SHOWN_POINTS]
+        ax.scatter(points[shown, 0], points[shown, 2], points[shown, 1], s=0.2, c="k",
+                   alpha=0.6, linewidths=0)
         _frame_axes(ax, gt, f"frame {frame}: input scan")
         ax = fig.add_subplot(len(frames), cols, r * cols + 2, projection="3d")
         _draw_mesh(ax, gt, faces, None)

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from clothreg.atomic import atomic_dir, save_npz
 from clothreg.errors import ConfigError, InputError
+from clothreg.prior.model import resolve_device
 from clothreg.registration.guidance import (
     GuidanceTerm,
     MultiStageSchedule,
@@ -65,12 +66,6 @@ class RegistrationSettings:
         return GuidanceSettings(sample_steps=self.sample_steps, rho=self.rho,
                                 final_repeats=self.final_repeats,
                                 max_step_rms=self.max_step_rms)
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def frame_noise(shape: tuple[int, ...], frames: np.ndarray, seed: int) -> torch.Tensor:

@@ -5,7 +5,9 @@ The Snakefile validates with the very same schema, so both paths accept the same
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +33,14 @@ def validate_config(config: dict[str, Any], schema: str | os.PathLike[str] = SCH
         raise ConfigError(f"invalid config at {key}: {error.message}")
     validate(config, str(schema))
     return config
+
+
+def refuse_unknown_keys(values: Mapping[str, Any], settings_class: type, where: str) -> None:
+    """Raise :class:`ConfigError` for keys that are not fields of the settings dataclass,
+    so that a typo never runs silently with a default."""
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(settings_class)})
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {unknown}")
 
 
 def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -14,14 +14,14 @@ inputs and outputs are of order 1.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from clothreg.errors import ConfigError
+from clothreg.config import refuse_unknown_keys
 
 
 @dataclass(frozen=True)
@@ -46,9 +46,7 @@ class CodedSettings:
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None) -> CodedSettings:
         values = dict(values or {})
-        unknown = set(values) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ConfigError(f"baselines.coded: unknown keys {sorted(unknown)}")
+        refuse_unknown_keys(values, cls, "baselines.coded")
         return cls(**values)
 
     def model_dict(self) -> dict[str, Any]:

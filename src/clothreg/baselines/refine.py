@@ -28,7 +28,7 @@ recomputed every ``correspondence_every`` iterations with a k-d tree instead of 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -37,6 +37,7 @@ import scipy.sparse.linalg as spla
 import torch
 from scipy.spatial import cKDTree
 
+from clothreg.config import refuse_unknown_keys
 from clothreg.errors import ConfigError
 from clothreg.registration.guidance import huber
 
@@ -60,9 +61,7 @@ class RefineSettings:
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None) -> RefineSettings:
         values = dict(values or {})
-        unknown = set(values) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ConfigError(f"baselines.refine: unknown keys {sorted(unknown)}")
+        refuse_unknown_keys(values, cls, "baselines.refine")
         settings = cls(**values)
         if settings.iterations < 0 or settings.correspondence_every < 1:
             raise ConfigError("baselines.refine: iterations >= 0 and correspondence_every >= 1")

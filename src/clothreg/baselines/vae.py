@@ -16,7 +16,7 @@ the scan.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from clothreg.config import refuse_unknown_keys
 from clothreg.errors import ConfigError
 
 
@@ -51,9 +52,7 @@ class VAESettings:
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None) -> VAESettings:
         values = dict(values or {})
-        unknown = set(values) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ConfigError(f"baselines.vae: unknown keys {sorted(unknown)}")
+        refuse_unknown_keys(values, cls, "baselines.vae")
         for key in ("channels", "latent_channels"):
             if key in values:
                 values[key] = tuple(int(c) for c in values[key])

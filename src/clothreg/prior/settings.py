@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from clothreg.config import refuse_unknown_keys
 from clothreg.errors import ConfigError
 
 PREDICTIONS = ("epsilon", "sample")
@@ -57,10 +58,7 @@ class PriorSettings:
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None) -> PriorSettings:
         values = dict(values or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ConfigError(f"prior: unknown setting(s) {unknown}")
+        refuse_unknown_keys(values, cls, "prior")
         for key in ("block_out_channels", "attention_levels"):
             if key in values:
                 values[key] = tuple(int(v) for v in values[key])

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 from clothreg.atomic import atomic_dir, save_npz
+from clothreg.config import refuse_unknown_keys
 from clothreg.errors import ConfigError, InputError
 from clothreg.prior.model import resolve_device
 from clothreg.registration.guidance import (
@@ -53,9 +54,7 @@ class RegistrationSettings:
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None) -> RegistrationSettings:
         values = dict(values or {})
-        unknown = set(values) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ConfigError(f"registration variant: unknown keys {sorted(unknown)}")
+        refuse_unknown_keys(values, cls, "registration variant")
         settings = cls(**values)
         if not 0 <= settings.tau <= settings.sample_steps:
             raise ConfigError(f"registration: tau={settings.tau} must lie in [0, "

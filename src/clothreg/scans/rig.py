@@ -9,11 +9,12 @@ down +z, as open3d wants). Pixel ``i`` spans [i, i+1): its centre is at ``i + 0.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from clothreg.config import refuse_unknown_keys
 from clothreg.errors import ConfigError
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -37,10 +38,7 @@ class RigSettings:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> RigSettings:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ConfigError(f"scans.rig: unknown keys {unknown}")
+        refuse_unknown_keys(values, cls, "scans.rig")
         return cls(**dict(values))
 
 

@@ -141,6 +141,33 @@ def test_diff_outputs_exact_tolerant_and_volatile_keys(tmp_path):
     assert any("meta.json: loss" in d for d in diffs)
 
 
+def write_stage_outputs(root, weights, seconds):
+    """A checkpoint, an npz with per-frame timings and a CSV table, as the stages write."""
+    import torch
+
+    root.mkdir(parents=True)
+    torch.save({"model": {"w": torch.as_tensor(weights)}, "step": 3}, root / "state.pt")
+    np.savez(root / "test.npz", targets=weights, seconds=np.full(2, seconds))
+    pd.DataFrame({"split": ["int", "ext"], "E_v": weights[:2, 0], "seconds": [seconds] * 2}) \
+        .to_csv(root / "eval.csv", index=False)
+
+
+def test_diff_outputs_reads_checkpoints_npz_and_csv_by_content(tmp_path):
+    weights = np.random.default_rng(1).normal(size=(3, 4)).astype(np.float32)
+    write_stage_outputs(tmp_path / "a", weights, seconds=0.1)
+    write_stage_outputs(tmp_path / "b", weights, seconds=0.7)
+    assert compare.diff_outputs(tmp_path / "a", tmp_path / "b") == []
+
+    changed = weights.copy()
+    changed[0, 0] += 1.0
+    write_stage_outputs(tmp_path / "c", changed, seconds=0.1)
+    diffs = compare.diff_outputs(tmp_path / "a", tmp_path / "c")
+    assert {d.split(":")[0] for d in diffs} == {"state.pt", "test.npz", "eval.csv"}
+    assert any(d.startswith("state.pt: model.w") for d in diffs)
+    assert any(d.startswith("test.npz: targets") for d in diffs)
+    assert any(d.startswith("eval.csv: column E_v") for d in diffs)
+
+
 def test_cli_outputs_exit_status(tmp_path, capsys):
     verts = np.zeros((1, 3, 3), np.float32)
     write_tree(tmp_path / "a", verts, 0.5)

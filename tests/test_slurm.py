@@ -33,7 +33,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from clothreg.compare import Tolerance, diff_outputs
+from clothreg.compare import VOLATILE_KEY, Tolerance, diff_outputs
 
 REPO = Path(__file__).resolve().parents[1]
 CLUSTER = REPO / "tests" / "slurm" / "cluster.sh"
@@ -245,8 +245,12 @@ def slurm_logs(work: Path) -> str:
 
 
 def metrics_table(results: Path) -> pd.DataFrame | None:
+    """The per-frame metrics, without the timing columns (they measure the machine)."""
     path = results / "metrics" / "frames.parquet"
-    return pd.read_parquet(path) if path.is_file() else None
+    if not path.is_file():
+        return None
+    table = pd.read_parquet(path)
+    return table[[c for c in table.columns if not VOLATILE_KEY.search(c)]]
 
 
 # --------------------------------------------------------------------------- tests

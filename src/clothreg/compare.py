@@ -251,7 +251,11 @@ VOLATILE_KEY = re.compile(
     r"hostname|run_id|runtime|(^|[._])(time|date|host|pid|created|started|finished)$|"
     r"_s$|_sec$|_ms$)", re.IGNORECASE)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
-TEXT_SUFFIXES = {".obj", ".txt", ".csv", ".tsv", ".yaml", ".yml", ".md", ".ply", ".mtl"}
+TEXT_SUFFIXES = {".obj", ".txt", ".yaml", ".yml", ".md", ".ply", ".mtl"}
+TABLE_SUFFIXES = {".csv": ",", ".tsv": "\t"}
+# torch checkpoints: compared by content, since every torch.save writes a random
+# serialization id into the archive (the bytes of two identical saves differ).
+TORCH_SUFFIXES = {".pt", ".pth", ".ckpt"}
 
 
 @dataclass(frozen=True)
@@ -315,6 +319,9 @@ def _values_differ(a: Any, b: Any, tol: Tolerance, where: str = "") -> str | Non
             if diff:
                 return diff
         return None
+    if hasattr(a, "detach") and hasattr(b, "detach"):  # torch tensors
+        diff = _arrays_differ(a.detach().cpu().numpy(), b.detach().cpu().numpy(), tol)
+        return f"{where.rstrip('.')}: {diff}" if diff else None
     numbers = (int, float)
     if (isinstance(a, numbers) and isinstance(b, numbers) and not isinstance(a, bool)
             and not isinstance(b, bool)):
@@ -389,15 +396,23 @@ def _files_differ(a: Path, b: Path, tol: Tolerance) -> str | None:
         arrays_a, arrays_b = _load_arrays(a), _load_arrays(b)
         if sorted(arrays_a) != sorted(arrays_b):
             return f"arrays {sorted(arrays_a)} vs {sorted(arrays_b)}"
-        for key in sorted(arrays_a):
+        for key in sorted(k for k in arrays_a if not VOLATILE_KEY.search(k)):
             diff = _arrays_differ(arrays_a[key], arrays_b[key], tol)
             if diff:
                 return f"{key + ': ' if key else ''}{diff}"
         return None
     if suffix == ".parquet":
         return _tables_differ(pd.read_parquet(a), pd.read_parquet(b), tol)
+    if suffix in TABLE_SUFFIXES:
+        sep = TABLE_SUFFIXES[suffix]
+        return _tables_differ(pd.read_csv(a, sep=sep), pd.read_csv(b, sep=sep), tol)
     if suffix == ".json":
         return _values_differ(json.loads(a.read_text()), json.loads(b.read_text()), tol)
+    if suffix in TORCH_SUFFIXES:
+        import torch
+
+        return _values_differ(torch.load(a, weights_only=True), torch.load(b, weights_only=True),
+                              tol)
     if suffix in IMAGE_SUFFIXES:
         from PIL import Image
 

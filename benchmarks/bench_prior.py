@@ -123,6 +123,27 @@ def time_guided_step(settings, layout, device: torch.device, batch: int = 1,
     return (time.perf_counter() - start) / repeats
 
 
+def full_config_rows(device: torch.device, template, common: dict) -> list[dict]:
+    """What the full config's prior costs here: a training step, and a guided step (what
+    registration pays per DDIM step and frame), with the implied totals of the config."""
+    from clothreg.prior.settings import PriorSettings
+    from clothreg.uv import UVLayout
+
+    full = PriorSettings.from_dict(_prior_block("full.yaml"))
+    r = _uv_resolution("full.yaml", 128)
+    per_step, params = time_training(full, r, device, steps=10 if device.type == "cuda" else 2,
+                                     warmup=1)
+    train_row = {**common, "name": f"train step, full-config U-Net, {r}x{r}, batch "
+                 f"{full.batch_size}", "wall_s": per_step, "throughput": 1 / per_step,
+                 "unit": "steps/s", "parameters": params, "peak_mem_mb": _peak_mb(device),
+                 "hours_per_garment": full.steps * per_step / 3600}
+    guided = time_guided_step(full, UVLayout.from_template(template, r), device, repeats=2)
+    guided_row = {**common, "name": f"guided step (eps + grad through U-Net), full-config "
+                  f"U-Net, {r}x{r}, batch 1", "wall_s": guided, "throughput": 1 / guided,
+                  "unit": "steps/s", "per_frame_50_steps_s": 50 * guided}
+    return [train_row, guided_row]
+
+
 def run() -> list[dict]:
     from clothreg.prior.model import resolve_device
     from clothreg.prior.settings import PriorSettings
@@ -155,6 +176,8 @@ def run() -> list[dict]:
     rows.append({**common, "name": f"train step, {label}, 256x256, batch 16",
                  "wall_s": per_step, "throughput": 1 / per_step, "unit": "steps/s",
                  "parameters": params, "peak_mem_mb": _peak_mb(device)})
+
+    rows += full_config_rows(device, template, common)
 
     seconds = time_sampling(demo, layout, device, n=8)
     rows.append({**common, "name": f"unconditional sample, demo U-Net, {demo_r}x{demo_r}, "

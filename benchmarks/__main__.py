@@ -43,8 +43,9 @@ def run_one(name: str, out: str) -> None:
 
 
 def markdown(entries: list[dict], info: dict) -> str:
-    lines = [f"# clothreg benchmarks ({info['date']})", "",
-             f"{info['cores']} cores, GPU: {info['gpu'] or 'none'}, Python {info['python']}", "",
+    lines = [f"# clothreg benchmarks (last run {info['date']})", "",
+             f"{info['cores']} cores, GPU: {info['gpu'] or 'none'}, Python {info['python']}; "
+             "each entry says when it was measured.", "",
              "| stage | benchmark | wall (s) | throughput | peak mem (MB) | notes |",
              "|---|---|---:|---:|---:|---|"]
     for e in entries:
@@ -82,13 +83,25 @@ def main() -> int:
                 entries.append({"module": name, "name": name, "error": f"exit {proc.returncode}"})
     for entry in entries:
         entry.setdefault("gpu", bool(info["gpu"]))
+        entry.setdefault("measured", info["date"])
     RESULTS.mkdir(exist_ok=True)
     from clothreg.atomic import save_json, save_text
 
-    save_json(RESULTS / "latest.json", {"machine": info, "entries": entries})
-    save_text(RESULTS / "latest.md", markdown(entries, info))
+    merged = kept_entries(RESULTS / "latest.json", set(names)) + entries
+    save_json(RESULTS / "latest.json", {"machine": info, "entries": merged})
+    save_text(RESULTS / "latest.md", markdown(merged, info))
     print(markdown(entries, info))
     return 0 if all("error" not in e for e in entries) else 1
+
+
+def kept_entries(path: Path, rerun: set[str]) -> list[dict]:
+    """Entries of the modules not rerun now: running a few modules updates only theirs."""
+    if not path.is_file():
+        return []
+    previous = json.loads(path.read_text())
+    date = previous.get("machine", {}).get("date", "")
+    return [{"measured": date, **e} for e in previous.get("entries", [])
+            if e.get("module") not in rerun]
 
 
 if __name__ == "__main__":

@@ -230,9 +230,11 @@ def max_profile_mem_mb() -> int:
 def slurm_run(case, slurm_cluster, tmp_path_factory) -> Path:
     work = tmp_path_factory.mktemp("slurm_run")
     log = work / "snakemake.log"
-    # The profile unchanged; only how many jobs this small machine takes at once.
+    # The profile unchanged; only how many jobs this small machine takes at once, and how
+    # often the one-node test cluster is polled (its jobs take seconds, not hours).
     cmd = snakemake_cmd(work, case, "--profile", str(PROFILE), "--jobs", "2",
                         "--slurm-init-seconds-before-status-checks", "2",
+                        "--seconds-between-status-checks", "2",
                         "--slurm-keep-successful-logs")
     code = run(cmd, log, env=run_env(SLURM_CONF=slurm_cluster["SLURM_CONF"]))
     assert code == 0, tail(log) + "\n" + slurm_logs(work)

@@ -58,15 +58,15 @@ scans:
   quality_every: 10
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 300.0, fy: 300.0, up_axis: auto}
   noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}
-synorim:  # SyNoRiM coarse registration: <= 3 min training per garment, <= 2 s/frame
+synorim:  # SyNoRiM coarse registration: <= 4 min training per garment, <= 2 s/frame
   threads: 1
   n_basis: 24
-  width: 32
+  width: 48
   k: 12
   source_points: 512
   target_points: 512
-  descriptor_steps: 300
-  basis_steps: 800
+  descriptor_steps: 4000  # the descriptors' matches limit the extrapolation sets
+  basis_steps: 1200
   gt_align_prob: 0.3
   checkpoint_every: 100
   test_passes: 4

@@ -246,3 +246,42 @@ def test_killed_training_resumes_to_the_same_weights(tiny_problem, tmp_path):
     for name, tensor in reference.state_dict().items():
         diff = float((tensor - resumed.state_dict()[name]).abs().max())
         assert diff < 1e-4, (name, diff)  # float rounding only
+
+
+def test_articulation_moves_frame_and_scan_together():
+    from scipy.spatial import cKDTree
+
+    from clothreg.coarse.augment import articulate
+
+    rng = np.random.default_rng(3)
+    mean = rng.uniform(-100, 100, size=(300, 3))
+    registered = mean + rng.normal(scale=5.0, size=mean.shape)
+    points, normals = registered[:120].copy(), np.tile([0.0, 0.0, 1.0], (120, 1))
+    moved, moved_points, moved_normals = articulate(mean, registered, points, normals,
+                                                    bends=2, max_deg=60.0, softness=20.0,
+                                                    rng=rng)
+    # a scan point on a registered vertex follows that vertex: ground truth stays exact
+    assert np.allclose(moved_points, moved[:120], atol=1e-6)
+    assert np.allclose(np.linalg.norm(moved_normals, axis=1), 1.0)
+    assert np.linalg.norm(moved - registered, axis=1).max() > 1.0
+    # off the vertices the scan stays on the bent surface (no tearing)
+    between = 0.5 * (registered[:60] + registered[60:120])
+    _, bent_between, _ = articulate(mean, registered, between, normals[:60], 1, 60.0, 20.0,
+                                    np.random.default_rng(4))
+    bent_frame, _, _ = articulate(mean, registered, points, normals, 1, 60.0, 20.0,
+                                  np.random.default_rng(4))
+    before = cKDTree(registered).query(between)[0].mean()
+    after = cKDTree(bent_frame).query(bent_between)[0].mean()
+    assert after < 1.5 * before + 1.0
+
+
+def test_articulation_by_zero_degrees_is_the_identity():
+    from clothreg.coarse.augment import articulate
+
+    rng = np.random.default_rng(0)
+    mean = rng.normal(size=(50, 3))
+    points, normals = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    moved, moved_points, moved_normals = articulate(mean, mean, points, normals, 3, 0.0,
+                                                    1.0, rng)
+    assert np.allclose(moved, mean) and np.allclose(moved_points, points)
+    assert np.allclose(moved_normals, normals)

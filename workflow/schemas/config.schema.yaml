@@ -629,6 +629,32 @@ properties:
         description: >-
           largest random rotation (degrees) applied to a training scan and its registered
           frame together (the template stays put); more global motion than the training set
+      articulate_prob:
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.5
+        description: >-
+          share of training pairs bent by random hinges (a training scan and its registered
+          frame together, clothreg.coarse.augment): parts turned farther than the training
+          poses turn them, as in the extrapolation poses
+      articulate_bends:
+        type: integer
+        minimum: 1
+        default: 1
+        description: successive random hinges per bent training pair
+      articulate_deg:
+        type: number
+        minimum: 0
+        default: 90.0
+        description: largest hinge angle (degrees) of the articulation augmentation
+      articulate_softness:
+        type: number
+        exclusiveMinimum: 0
+        default: 40.0
+        description: >-
+          width (mm) of the smooth step across a hinge's cutting plane on the template;
+          smaller tears the cloth, larger bends it over a longer stretch
       test_passes:
         type: integer
         minimum: 1

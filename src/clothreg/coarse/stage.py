@@ -26,13 +26,16 @@ from clothreg.errors import InputError
 MODEL_KEYS = ("n_basis", "descriptor_dim", "width", "layers", "k", "source_points",
               "target_points", "irls_iterations", "huber_k", "absolute_positions", "dilation")
 TRAIN_KEYS = ("descriptor_steps", "basis_steps", "lr", "gt_align_prob", "checkpoint_every",
-              "augment_deg")
+              "augment_deg", "articulate_prob", "articulate_bends", "articulate_deg",
+              "articulate_softness")
 DEFAULTS: dict[str, Any] = {
     "threads": 2, "absolute_positions": True, "dilation": 1, "n_basis": 24,
     "descriptor_dim": 32, "width": 32, "layers": 3, "k": 12,
     "source_points": 512, "target_points": 512, "irls_iterations": 3, "huber_k": 1.5,
     "descriptor_steps": 150, "basis_steps": 300, "lr": 1e-3, "gt_align_prob": 0.5,
-    "checkpoint_every": 100, "augment_deg": 0.0, "test_passes": 4, "icp_iterations": 30,
+    "checkpoint_every": 100, "augment_deg": 0.0,
+    "articulate_prob": 0.5, "articulate_bends": 1, "articulate_deg": 90.0,
+    "articulate_softness": 40.0, "test_passes": 4, "icp_iterations": 30,
     "icp_trim": 0.9,
 }
 METHODS = ("synorim", "mean", "icp")

@@ -26,6 +26,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from clothreg.atomic import atomic_path, save_json
+from clothreg.coarse.augment import articulate
 from clothreg.coarse.synorim import Cloud, Synorim, SynorimConfig, make_cloud
 from clothreg.errors import InputError
 
@@ -42,6 +43,10 @@ class TrainSettings:
     basis_flow_weight: float = 0.5
     checkpoint_every: int = 200
     augment_deg: float = 0.0
+    articulate_prob: float = 0.0
+    articulate_bends: int = 1
+    articulate_deg: float = 90.0
+    articulate_softness: float = 40.0  # mm
     seed: int = 0
 
 
@@ -98,19 +103,27 @@ def random_rotation(max_deg: float, rng: np.random.Generator) -> np.ndarray:
 
 
 def sample_pair(data: TrainingData, index: int, config: SynorimConfig,
-                rng: np.random.Generator, augment_deg: float = 0.0) -> PairSample:
+                rng: np.random.Generator, settings: TrainSettings | None = None) -> PairSample:
     """Random template vertices and random scan points of one training frame.
 
-    ``augment_deg`` > 0 rotates the scan and its registered frame together about the
-    template's centre (the template stays put), so the networks see more global motion
-    than the training poses hold: it helps on the extrapolation poses.
+    ``settings.augment_deg`` > 0 rotates the scan and its registered frame together about
+    the template's centre (the template stays put); ``settings.articulate_prob`` > 0 bends
+    them together (:mod:`clothreg.coarse.augment`), so the networks see parts moved
+    farther than the training poses move them, as in the extrapolation poses.
     """
+    settings = TrainSettings() if settings is None else settings
     n_vertices = len(data.mean)
     src = rng.choice(n_vertices, size=min(config.source_points, n_vertices), replace=False)
     points, normals = data.points[index], data.normals[index]
     tgt = rng.choice(len(points), size=min(config.target_points, len(points)), replace=False)
-    registered = data.gt[index][src].astype(np.float64)
+    registered = data.gt[index].astype(np.float64)
     points, normals = points[tgt].astype(np.float64), normals[tgt].astype(np.float64)
+    if settings.articulate_prob > 0 and rng.random() < settings.articulate_prob:
+        registered, points, normals = articulate(
+            data.mean, registered, points, normals, settings.articulate_bends,
+            settings.articulate_deg, settings.articulate_softness, rng)
+    registered = registered[src]
+    augment_deg = settings.augment_deg
     if augment_deg > 0:
         rot, center = random_rotation(augment_deg, rng), np.asarray(config.center)
         points = (points - center) @ rot.T + center
@@ -218,7 +231,7 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
             # One random stream per step: a resumed run draws exactly the same pairs.
             rng = np.random.default_rng([settings.seed, stage_index, step])
             pair = sample_pair(data, int(rng.integers(len(data.points))), config, rng,
-                               settings.augment_deg)
+                               settings)
             # Cosine decay as a closed form of the step, so a resumed run matches exactly.
             for group in optimizer.param_groups:
                 group["lr"] = settings.lr * 0.5 * (1.0 + math.cos(math.pi * step / steps))

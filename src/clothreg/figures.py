@@ -22,12 +22,17 @@ SPLIT_MARKERS = {"interpolation": "o", "extrapolation": "^"}
 MAX_SHOWN_POINTS = 4000  # of a scan, in the renders (more only paints the panel black)
 
 
+def method_colour(index: int) -> tuple[float, float, float, float]:
+    """One distinct colour per method for up to 20: tab20's dark shades, then its light ones
+    (sampling tab10 evenly gives two methods one colour beyond ten)."""
+    return plt.cm.tab20((2 * index) % 20 + (index // 10) % 2)
+
+
 def error_plot(frames: pd.DataFrame, path: str | os.PathLike[str]) -> None:
     """E_v against E_pt/E_ps (mean of both), one point per method and split (paper Fig. 7)."""
     garments = list(dict.fromkeys(frames["garment"]))
     methods = list(dict.fromkeys(frames["method"]))
-    colours = dict(zip(methods, plt.cm.tab10(np.linspace(0, 1, max(len(methods), 2))),
-                       strict=False))
+    colours = {method: method_colour(i) for i, method in enumerate(methods)}
     means = (frames.groupby(["garment", "method", "split"], sort=False)[["E_v", "E_pt", "E_ps"]]
              .mean().reset_index())
     fig, axes = plt.subplots(1, len(garments), figsize=(4.5 * len(garments), 4), squeeze=False)

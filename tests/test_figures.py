@@ -1,0 +1,31 @@
+"""The report's pictures: the paper's error plot tells every method apart."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from PIL import Image
+
+from clothreg.figures import error_plot, method_colour
+
+
+def test_method_colours_are_distinct_for_the_whole_table():
+    colours = [method_colour(i) for i in range(20)]  # Table 2 has 12 rows
+    assert len(set(colours)) == len(colours)
+
+
+def test_error_plot_draws_each_method_in_its_own_colour(tmp_path):
+    methods = [f"method_{i}" for i in range(12)]
+    rows = [{"method": m, "garment": g, "split": split, "frame": f, "E_v": 10.0 + i,
+             "E_pt": 1.0 + i / 4, "E_ps": 1.5 + i / 4}
+            for i, m in enumerate(methods) for g in ("tshirt1", "skirt1")
+            for split in ("interpolation", "extrapolation") for f in range(2)]
+    path = tmp_path / "error_plot.png"
+    error_plot(pd.DataFrame(rows), path)
+    pixels = np.asarray(Image.open(path).convert("RGB")).reshape(-1, 3).astype(int)
+    drawn = {tuple(p) for p in pixels}
+    for i in range(len(methods)):
+        rgb = tuple(round(255 * c) for c in method_colour(i)[:3])
+        # Marker interiors are drawn in the method's exact colour (anti-aliasing aside).
+        assert any(max(abs(a - b) for a, b in zip(rgb, p, strict=True)) <= 1 for p in drawn), i
+    assert not list(tmp_path.glob("*.tmp*"))  # written atomically

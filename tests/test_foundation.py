@@ -249,3 +249,20 @@ def test_atomic_dir_replaces_only_on_success(tmp_path):
         raise RuntimeError("killed")
     assert (target / "a.txt").read_text() == "1"
     assert [p.name for p in tmp_path.iterdir()] == ["garment"]
+
+
+def test_atomic_outputs_get_the_permissions_of_a_plain_write(tmp_path):
+    """mkstemp's private 0600 must not leak into results others on a cluster read."""
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "table.json") as tmp:
+            tmp.write_text("{}")
+        with atomic_dir(tmp_path / "model") as tmp:
+            (tmp / "w.bin").write_bytes(b"0")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "table.json").stat().st_mode) == 0o644
+    assert stat.S_IMODE((tmp_path / "model").stat().st_mode) == 0o755

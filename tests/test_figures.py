@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 from PIL import Image
 
-from clothreg.figures import error_plot, method_colour
+from clothreg.figures import error_plot, method_colour, spread_frames
 
 
 def test_method_colours_are_distinct_for_the_whole_table():
@@ -29,3 +29,11 @@ def test_error_plot_draws_each_method_in_its_own_colour(tmp_path):
         # Marker interiors are drawn in the method's exact colour (anti-aliasing aside).
         assert any(max(abs(a - b) for a, b in zip(rgb, p, strict=True)) <= 1 for p in drawn), i
     assert not list(tmp_path.glob("*.tmp*"))  # written atomically
+
+
+def test_figure_frames_are_spread_over_the_split():
+    rare_clip = range(240, 280)
+    assert spread_frames(rare_clip, 2) == [250, 270]  # mid-motion, not the rest-pose start
+    assert spread_frames([5, 3, 3, 1], 1) == [3]
+    assert spread_frames([1, 2], 5) == [1, 2]
+    assert spread_frames([], 2) == []

@@ -6,6 +6,7 @@ Drawn with matplotlib (no GL context needed, so the report builds anywhere).
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 
 import matplotlib
 
@@ -20,6 +21,15 @@ from clothreg.atomic import atomic_path
 ERROR_RANGE_MM = 50.0  # the paper's colour scale: 0 mm .. > 50 mm
 SPLIT_MARKERS = {"interpolation": "o", "extrapolation": "^"}
 MAX_SHOWN_POINTS = 4000  # of a scan, in the renders (more only paints the panel black)
+
+
+def spread_frames(frames: Iterable[int], count: int) -> list[int]:
+    """``count`` frames evenly spread over a set (centres of equal parts), so a rare clip is
+    shown mid-motion rather than by its first frames, which are near the rest pose."""
+    ordered = sorted({int(f) for f in frames})
+    if count >= len(ordered):
+        return ordered
+    return [ordered[int((k + 0.5) * len(ordered) / count)] for k in range(count)]
 
 
 def method_colour(index: int) -> tuple[float, float, float, float]:

@@ -147,7 +147,7 @@ def run_figures(args: argparse.Namespace) -> None:
 
     from clothreg.dataset import load_garment
     from clothreg.evaluation import load_result
-    from clothreg.figures import error_plot, error_renders
+    from clothreg.figures import error_plot, error_renders, spread_frames
     from clothreg.scans import load_scans
     from clothreg.scans.rig import parse_axis, resolve_up_axis
 
@@ -158,8 +158,8 @@ def run_figures(args: argparse.Namespace) -> None:
         return
     truth = load_garment(args.normalized)
     ours = table[table["garment"] == args.garment]
-    frames = [int(f) for split in ("interpolation", "extrapolation")
-              for f in sorted(set(ours.loc[ours["split"] == split, "frame"]))[:args.per_split]]
+    frames = [f for split in ("interpolation", "extrapolation")
+              for f in spread_frames(ours.loc[ours["split"] == split, "frame"], args.per_split)]
     results: dict[str, dict[int, np.ndarray]] = {}
     for path in args.results:
         method = Path(path).parent.parent.name

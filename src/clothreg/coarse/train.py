@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from clothreg.atomic import atomic_path, save_json
-from clothreg.coarse.augment import articulate
+from clothreg.coarse.augment import articulate, rotation_matrices
 from clothreg.coarse.synorim import Cloud, Synorim, SynorimConfig, make_cloud
 from clothreg.errors import InputError
 
@@ -98,8 +98,7 @@ def random_rotation(max_deg: float, rng: np.random.Generator) -> np.ndarray:
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     angle = np.deg2rad(rng.uniform(-max_deg, max_deg))
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+    return rotation_matrices(axis, np.array([angle]))[0]
 
 
 def sample_pair(data: TrainingData, index: int, config: SynorimConfig,

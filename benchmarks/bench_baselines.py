@@ -42,6 +42,14 @@ def _case():
     return template, train, test, np.stack(points), np.stack(normals)
 
 
+def training_row(model: str, begin: float, steps: int, losses: list[float]) -> dict:
+    """The entry of one learned baseline's training, timed from ``begin``."""
+    wall = time.perf_counter() - begin
+    return {"stage": "baselines", "name": f"train {model} (demo settings)", "wall_s": wall,
+            "steps": steps, "throughput": steps / wall, "unit": "steps/s",
+            "loss_first": float(np.mean(losses[:10])), "loss_last": float(np.mean(losses[-10:]))}
+
+
 def run() -> list[dict]:
     import tempfile
 
@@ -79,11 +87,7 @@ def _run(work: Path) -> list[dict]:
     begin = time.perf_counter()
     losses, _ = train_loop(model, make_vae_loss(model, maps, layout.mask, vae), vae.steps,
                            vae.lr, 0, "bench", progress=False)
-    rows.append({"stage": "baselines", "name": "train vae (demo settings)",
-                 "wall_s": time.perf_counter() - begin, "steps": vae.steps,
-                 "throughput": vae.steps / (time.perf_counter() - begin), "unit": "steps/s",
-                 "loss_first": float(np.mean(losses[:10])),
-                 "loss_last": float(np.mean(losses[-10:]))})
+    rows.append(training_row("vae", begin, vae.steps, losses))
     (work / "vae").mkdir(parents=True, exist_ok=True)
     save_weights(model, work / "vae" / "model.safetensors", "bench")
     layout.save(work / "vae" / "layout.safetensors")
@@ -97,11 +101,7 @@ def _run(work: Path) -> list[dict]:
     losses, _ = train_loop(net, make_coded_loss(net, points.repeat(15, axis=0)[:60],
                                                 np.repeat(test, 15, axis=0)[:60], coded),
                            coded.steps, coded.lr, 0, "bench", progress=False)
-    rows.append({"stage": "baselines", "name": "train 3dcoded (demo settings)",
-                 "wall_s": time.perf_counter() - begin, "steps": coded.steps,
-                 "throughput": coded.steps / (time.perf_counter() - begin), "unit": "steps/s",
-                 "loss_first": float(np.mean(losses[:10])),
-                 "loss_last": float(np.mean(losses[-10:]))})
+    rows.append(training_row("3dcoded", begin, coded.steps, losses))
     (work / "3dcoded").mkdir(parents=True, exist_ok=True)
     save_weights(net, work / "3dcoded" / "model.safetensors", "bench")
     save_json(work / "3dcoded" / "config.json", {"model": coded.model_dict(),

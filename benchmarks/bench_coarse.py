@@ -60,7 +60,9 @@ def run() -> list[dict]:
         torch.manual_seed(0)
         model = Synorim(model_config(mean, params))
         start = time.perf_counter()
-        registrar = SynorimRegistrar(model, mean, normals, passes=int(params["test_passes"]))
+        registrar = SynorimRegistrar(model, mean, template.faces,
+                                     passes=int(params["test_passes"]),
+                                     iterations=int(params["test_iterations"]))
         setup_s = time.perf_counter() - start
         start = time.perf_counter()
         for points, scan_normals in scans:
@@ -72,7 +74,7 @@ def run() -> list[dict]:
                      "setup_s": setup_s, "gpu": False, "threads": threads,
                      "test_passes": int(params["test_passes"])})
         if label == "demo-sized":
-            data = TrainingData(mean, normals, frames.astype(np.float32),
+            data = TrainingData(mean, normals, template.faces, frames.astype(np.float32),
                                 [s[0] for s in scans], [s[1] for s in scans],
                                 np.arange(FRAMES))
             rng = np.random.default_rng(0)

@@ -58,7 +58,7 @@ scans:
   quality_every: 10
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 300.0, fy: 300.0, up_axis: auto}
   noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}
-synorim:  # SyNoRiM coarse registration: <= 4 min training per garment, <= 2 s/frame
+synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/frame
   threads: 1
   n_basis: 24
   width: 48
@@ -66,10 +66,11 @@ synorim:  # SyNoRiM coarse registration: <= 4 min training per garment, <= 2 s/f
   source_points: 512
   target_points: 512
   descriptor_steps: 4000  # the descriptors' matches limit the extrapolation sets
-  basis_steps: 1200
+  basis_steps: 2400  # half of them restarted from the model's own result (bootstrap_prob)
   gt_align_prob: 0.3
   checkpoint_every: 100
   test_passes: 4
+  test_iterations: 3  # the extrapolation poses' sleeves are reached in three moves
 registration:  # the paper's sampler (S = 50, tau = 20); the tau = 50 row is its main ablation
   frames_per_job: 16
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 5, batch_frames: 8}

@@ -95,6 +95,7 @@ def _training_data(template, frames, scans, idx):
 
     mean = template.vertices
     return TrainingData(mean=mean, mean_normals=area_weighted_vertex_normals(mean, template.faces),
+                        faces=template.faces,
                         gt=frames[idx].astype(np.float32), points=[scans[i][0] for i in idx],
                         normals=[scans[i][1] for i in idx], frames=np.asarray(idx))
 
@@ -128,17 +129,54 @@ def test_training_loss_falls_on_a_tiny_set(tiny_problem, tmp_path):
 def test_scan_with_too_few_points_is_refused(tiny_problem):
     from clothreg.coarse.infer import SynorimRegistrar
     from clothreg.coarse.synorim import Synorim
-    from clothreg.metrics import area_weighted_vertex_normals
 
     template, _, scans = tiny_problem
     mean = template.vertices
-    registrar = SynorimRegistrar(Synorim(_tiny_config(mean)), mean,
-                                 area_weighted_vertex_normals(mean, template.faces))
+    registrar = SynorimRegistrar(Synorim(_tiny_config(mean)), mean, template.faces)
     points, normals = scans[0]
     targets = registrar(points, normals)
     assert targets.shape == mean.shape and np.isfinite(targets).all()
     with pytest.raises(InputError, match=r"99 points.*at least 100"):
         registrar(points[:99], normals[:99], where="scan of frame 7")
+
+
+def test_later_iterations_start_from_the_previous_targets(tiny_problem):
+    from clothreg.coarse.infer import SynorimRegistrar
+    from clothreg.coarse.synorim import Synorim
+
+    template, _, scans = tiny_problem
+    torch.manual_seed(0)
+    model = Synorim(_tiny_config(template.vertices))
+    points, normals = scans[3]
+    first = SynorimRegistrar(model, template.vertices, template.faces, passes=2)(points, normals)
+    twice = SynorimRegistrar(model, template.vertices, template.faces, passes=2,
+                             iterations=2)(points, normals)
+    # The second iteration is a registration whose template is the first one's result.
+    again = SynorimRegistrar(model, first.astype(np.float64), template.faces,
+                             passes=2)(points, normals)
+    # (up to the float32 rounding of ``first``, which the networks amplify a little)
+    moved = np.abs(twice - first).max()
+    assert moved > 1e-3 and np.abs(twice - again).max() < 0.05 * moved
+
+
+def test_bootstrapped_pairs_keep_the_ground_truth(tiny_problem):
+    from clothreg.coarse.synorim import Synorim
+    from clothreg.coarse.train import bootstrapped, sample_pair
+
+    template, frames, scans = tiny_problem
+    data = _training_data(template, frames, scans, list(range(6)))
+    torch.manual_seed(0)
+    model = Synorim(_tiny_config(template.vertices))
+    pair = sample_pair(data, 2, model.config, np.random.default_rng(0))
+    registered = data.gt[2][pair.source_index]
+    config = model.config
+    for _ in range(2):  # a restart of a restarted pair too
+        pair = bootstrapped(model, pair, data)
+        start = pair.source.xyz.numpy() * config.scale + np.asarray(config.center)
+        # Restarted anywhere, the source plus its flow is still the registered frame.
+        np.testing.assert_allclose(start + pair.gt_flow.numpy() * config.scale, registered,
+                                   atol=1e-3 * config.scale)
+        assert np.abs(start - template.vertices[pair.source_index]).max() > 1e-3
 
 
 def test_icp_baseline_recovers_a_rigid_motion_and_snaps(tiny_problem):

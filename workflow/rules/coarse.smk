@@ -39,7 +39,7 @@ rule infer_coarse:
         model=lambda wc: (
             f"--model {RESULTS}/models/{wc.garment}/synorim" if wc.method == "synorim" else ""
         ),
-        flags=synorim_flags(("test_passes", "icp_iterations", "icp_trim")),
+        flags=synorim_flags(("test_passes", "test_iterations", "icp_iterations", "icp_trim")),
         seed=config["seed"],
     wildcard_constraints:
         method=wildcard_choice(COARSE_ALL),

@@ -186,7 +186,7 @@ SYNORIM_TRAIN_KEYS = (
     "n_basis", "descriptor_dim", "width", "layers", "k", "source_points", "target_points",
     "irls_iterations", "huber_k", "descriptor_steps", "basis_steps", "lr", "gt_align_prob",
     "checkpoint_every", "augment_deg", "absolute_positions", "dilation", "articulate_prob",
-    "articulate_bends", "articulate_deg", "articulate_softness",
+    "articulate_bends", "articulate_deg", "articulate_softness", "bootstrap_prob",
 )
 COARSE_ALL = ("synorim", "mean", "icp")
 

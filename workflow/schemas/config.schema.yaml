@@ -655,6 +655,15 @@ properties:
         description: >-
           width (mm) of the smooth step across a hinge's cutting plane on the template;
           smaller tears the cloth, larger bends it over a longer stretch
+      bootstrap_prob:
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.5
+        description: >-
+          share of basis-stage training pairs restarted from the model's own registration
+          of them, as the test iterations after the first start from the previous one's
+          result
       test_passes:
         type: integer
         minimum: 1
@@ -662,6 +671,14 @@ properties:
         description: >-
           inference passes averaged per scan, each with another random scan subset and
           template partition (test-time ensembling)
+      test_iterations:
+        type: integer
+        minimum: 1
+        default: 3
+        description: >-
+          registrations per scan, each after the first starting from the template warped
+          to the previous one's targets (parts far from the template, such as sleeves
+          overhead, are reached in two moves)
       icp_iterations:
         type: integer
         minimum: 1

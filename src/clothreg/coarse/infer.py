@@ -15,6 +15,7 @@ import torch
 
 from clothreg.coarse.synorim import Encoded, Synorim, make_cloud
 from clothreg.coarse.train import check_scan
+from clothreg.metrics import area_weighted_vertex_normals
 
 
 def template_chunks(n_vertices: int, chunk_size: int, seed: int) -> list[np.ndarray]:
@@ -28,37 +29,52 @@ class SynorimRegistrar:
 
     ``passes`` > 1 averages the targets of several random scan subsets and template
     partitions (test-time ensembling: each pass sees only ``target_points`` scan points).
+    ``iterations`` > 1 registers again from the previous iteration's result (the template
+    warped to its targets), which the networks learn with ``intermediate_prob`` > 0: a
+    part moved far from the template (a sleeve overhead) is first moved partway, then,
+    starting nearer, matched to where it is.
     """
 
-    def __init__(self, model: Synorim, mean: np.ndarray, mean_normals: np.ndarray,
-                 seed: int = 0, passes: int = 1) -> None:
+    def __init__(self, model: Synorim, mean: np.ndarray, faces: np.ndarray, seed: int = 0,
+                 passes: int = 1, iterations: int = 1) -> None:
         self.model = model.eval()
         self.seed = seed
-        self.n_vertices = len(mean)
+        self.faces = np.asarray(faces)
+        self.iterations = max(1, iterations)
+        self.mean = np.asarray(mean, dtype=np.float64)
         self.partitions = [template_chunks(len(mean), model.config.source_points, seed + p)
                            for p in range(max(1, passes))]
+        self.mean_sources = self._encode_sources(self.mean)  # scan-independent: once
+
+    def _encode_sources(self, vertices: np.ndarray) -> list[list[Encoded]]:
+        normals = area_weighted_vertex_normals(vertices, self.faces)
         with torch.no_grad():
-            self.sources: list[list[Encoded]] = [
-                [model.encode(make_cloud(mean[idx], mean_normals[idx], model.config))
-                 for idx in chunks]
-                for chunks in self.partitions
-            ]
+            return [[self.model.encode(make_cloud(vertices[idx], normals[idx],
+                                                  self.model.config)) for idx in chunks]
+                    for chunks in self.partitions]
+
+    def _register_from(self, sources: list[list[Encoded]], points: np.ndarray,
+                       normals: np.ndarray) -> np.ndarray:
+        config = self.model.config
+        rng = np.random.default_rng(self.seed)
+        targets = np.zeros_like(self.mean)
+        with torch.no_grad():
+            for chunks, encoded in zip(self.partitions, sources, strict=True):
+                pick = rng.choice(len(points), size=min(config.target_points, len(points)),
+                                  replace=False)
+                target = self.model.encode(make_cloud(points[pick], normals[pick], config))
+                for idx, source in zip(chunks, encoded, strict=True):
+                    flow = self.model.flow(source, target)["final"]
+                    targets[idx] += self.model.targets_mm(source, flow)
+        return targets / len(self.partitions)
 
     def __call__(self, points: np.ndarray, normals: np.ndarray,
                  where: str = "scan") -> np.ndarray:
         check_scan(points, normals, where)
-        config = self.model.config
-        rng = np.random.default_rng(self.seed)
-        targets = np.zeros((self.n_vertices, 3), dtype=np.float64)
-        with torch.no_grad():
-            for chunks, sources in zip(self.partitions, self.sources, strict=True):
-                pick = rng.choice(len(points), size=min(config.target_points, len(points)),
-                                  replace=False)
-                target = self.model.encode(make_cloud(points[pick], normals[pick], config))
-                for idx, source in zip(chunks, sources, strict=True):
-                    flow = self.model.flow(source, target)["final"]
-                    targets[idx] += self.model.targets_mm(source, flow)
-        return (targets / len(self.partitions)).astype(np.float32)
+        targets = self._register_from(self.mean_sources, points, normals)
+        for _ in range(self.iterations - 1):
+            targets = self._register_from(self._encode_sources(targets), points, normals)
+        return targets.astype(np.float32)
 
 
 def register_scans(registrar, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,

@@ -27,7 +27,8 @@ MODEL_KEYS = ("n_basis", "descriptor_dim", "width", "layers", "k", "source_point
               "target_points", "irls_iterations", "huber_k", "absolute_positions", "dilation")
 TRAIN_KEYS = ("descriptor_steps", "basis_steps", "lr", "gt_align_prob", "checkpoint_every",
               "augment_deg", "articulate_prob", "articulate_bends", "articulate_deg",
-              "articulate_softness")
+              "articulate_softness", "bootstrap_prob")
+INFER_KEYS = ("threads", "test_passes", "test_iterations", "icp_iterations", "icp_trim")
 DEFAULTS: dict[str, Any] = {
     "threads": 2, "absolute_positions": True, "dilation": 1, "n_basis": 24,
     "descriptor_dim": 32, "width": 32, "layers": 3, "k": 12,
@@ -35,7 +36,8 @@ DEFAULTS: dict[str, Any] = {
     "descriptor_steps": 150, "basis_steps": 300, "lr": 1e-3, "gt_align_prob": 0.5,
     "checkpoint_every": 100, "augment_deg": 0.0,
     "articulate_prob": 0.5, "articulate_bends": 1, "articulate_deg": 90.0,
-    "articulate_softness": 40.0, "test_passes": 4, "icp_iterations": 30,
+    "articulate_softness": 40.0, "bootstrap_prob": 0.5, "test_passes": 4,
+    "test_iterations": 3, "icp_iterations": 30,
     "icp_trim": 0.9,
 }
 METHODS = ("synorim", "mean", "icp")
@@ -95,6 +97,7 @@ def load_training_data(normalized_dir: str | os.PathLike[str], splits_path: str 
                          f"{len(garment.vertices)} frames of {normalized_dir}")
     mean = garment.template.vertices
     return TrainingData(mean=mean, mean_normals=template_normals(mean, garment.template.faces),
+                        faces=garment.template.faces,
                         gt=np.asarray(garment.vertices[frames]), points=list(points),
                         normals=list(normals), frames=frames)
 
@@ -158,8 +161,9 @@ def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
 
         if model_dir is None:
             raise InputError("--model is required for --method synorim")
-        return SynorimRegistrar(load_model(model_dir), mean, template_normals(mean, faces),
-                                seed=seed, passes=int(params["test_passes"]))
+        return SynorimRegistrar(load_model(model_dir), mean, faces, seed=seed,
+                                passes=int(params["test_passes"]),
+                                iterations=int(params["test_iterations"]))
     if method == "mean":
         return lambda points, normals, where="scan": simple.mean_shape_targets(mean)
     if method == "icp":

@@ -4,6 +4,10 @@ Stage 1 trains the descriptor network alone with an InfoNCE loss on ground-truth
 correspondences; stage 2 freezes it and trains the basis and refinement networks (and the
 soft-correspondence temperature) end to end through the robust functional map, on the
 ground-truth flow of a fresh random subset of template vertices every step (paper, Sec. 4.1).
+A share of the stage-2 pairs (``bootstrap_prob``) is restarted from the model's own
+registration of it, the starting point of the second and later test iterations
+(:class:`clothreg.coarse.infer.SynorimRegistrar`); the networks thus learn to finish a
+registration that the first iteration left partway, such as a sleeve raised overhead.
 
 Ground truth: a template vertex's flow is its registered position in the frame minus its
 mean position; its corresponding scan point is the scan point nearest to that registered
@@ -29,6 +33,7 @@ from clothreg.atomic import atomic_path, save_json
 from clothreg.coarse.augment import articulate, rotation_matrices
 from clothreg.coarse.synorim import Cloud, Synorim, SynorimConfig, make_cloud
 from clothreg.errors import InputError
+from clothreg.metrics import area_weighted_vertex_normals
 
 MIN_SCAN_POINTS = 100
 
@@ -47,6 +52,7 @@ class TrainSettings:
     articulate_bends: int = 1
     articulate_deg: float = 90.0
     articulate_softness: float = 40.0  # mm
+    bootstrap_prob: float = 0.0
     seed: int = 0
 
 
@@ -56,6 +62,7 @@ class TrainingData:
 
     mean: np.ndarray  # [V, 3]
     mean_normals: np.ndarray  # [V, 3]
+    faces: np.ndarray  # [F, 3] of the template
     gt: np.ndarray  # [S, V, 3] registered vertices of the scanned frames
     points: list[np.ndarray]  # S x [P, 3]
     normals: list[np.ndarray]  # S x [P, 3]
@@ -69,6 +76,7 @@ class PairSample:
     gt_flow: torch.Tensor  # [Ns, 3] normalised units
     corr_source: torch.Tensor  # [K] indices into source
     corr_target: torch.Tensor  # [K] indices into target
+    source_index: np.ndarray  # [Ns] template vertices of the source
 
 
 def check_scan(points: np.ndarray, normals: np.ndarray | None, where: str) -> None:
@@ -121,22 +129,37 @@ def sample_pair(data: TrainingData, index: int, config: SynorimConfig,
         registered, points, normals = articulate(
             data.mean, registered, points, normals, settings.articulate_bends,
             settings.articulate_deg, settings.articulate_softness, rng)
-    registered = registered[src]
-    augment_deg = settings.augment_deg
-    if augment_deg > 0:
-        rot, center = random_rotation(augment_deg, rng), np.asarray(config.center)
+    if settings.augment_deg > 0:
+        rot, center = random_rotation(settings.augment_deg, rng), np.asarray(config.center)
         points = (points - center) @ rot.T + center
         normals = normals @ rot.T
         registered = (registered - center) @ rot.T + center
     source = make_cloud(data.mean[src], data.mean_normals[src], config)
     target = make_cloud(points, normals, config)
-    gt_flow = (registered - data.mean[src]) / config.scale
+    gt_flow = (registered[src] - data.mean[src]) / config.scale
     tree = cKDTree(points)
     spacing = float(tree.query(points, k=2)[0][:, 1].mean())
-    dist, nearest = tree.query(registered)
+    dist, nearest = tree.query(registered[src])
     visible = np.flatnonzero(dist < max(spacing, 1e-6))
     return PairSample(source, target, torch.from_numpy(gt_flow.astype(np.float32)),
-                      torch.from_numpy(visible), torch.from_numpy(nearest[visible]))
+                      torch.from_numpy(visible), torch.from_numpy(nearest[visible]), src)
+
+
+def bootstrapped(model: Synorim, pair: PairSample, data: TrainingData) -> PairSample:
+    """The pair restarted from the model's own registration of it, as every test
+    iteration after the first starts from the previous one's result."""
+    with torch.no_grad():
+        flow = model.flow(model.encode(pair.source), model.encode(pair.target))["final"]
+    config, src = model.config, pair.source_index
+    moved = (pair.source.xyz + flow).numpy().astype(np.float64) * config.scale \
+        + np.asarray(config.center)
+    # The other template vertices take the displacement of their nearest sampled one:
+    # a whole warped mesh, for the normals.
+    _, nearest = cKDTree(data.mean[src]).query(data.mean)
+    start = data.mean + (moved - data.mean[src])[nearest]
+    normals = area_weighted_vertex_normals(start, data.faces)
+    return PairSample(make_cloud(moved, normals[src], config), pair.target,
+                      pair.gt_flow - flow, pair.corr_source, pair.corr_target, src)
 
 
 def descriptor_loss(model: Synorim, pair: PairSample, temperature: float) -> torch.Tensor:
@@ -239,6 +262,8 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
                 record = {}
             else:
                 use_gt = bool(rng.random() < settings.gt_align_prob)
+                if rng.random() < settings.bootstrap_prob:
+                    pair = bootstrapped(model, pair, data)
                 loss, record = flow_loss(model, pair, use_gt, settings.basis_flow_weight)
             optimizer.zero_grad()
             loss.backward()

@@ -22,7 +22,7 @@ def _boolean(text: str) -> bool:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from clothreg.coarse.stage import METHODS, MODEL_KEYS, TRAIN_KEYS
+    from clothreg.coarse.stage import INFER_KEYS, METHODS, MODEL_KEYS, TRAIN_KEYS
 
     train = sub.add_parser("train-synorim", help="train SyNoRiM (mean template -> scans)",
                            description="Train the pairwise SyNoRiM coarse registration between "
@@ -52,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     infer.add_argument("--seed", type=int, default=0)
     infer.add_argument("--garment", help="garment name for tracking")
     infer.add_argument("--no-progress", action="store_true")
-    _add_params(infer, ("threads", "test_passes", "icp_iterations", "icp_trim"))
+    _add_params(infer, INFER_KEYS)
     infer.set_defaults(func=run_infer)
 
     ev = sub.add_parser("eval-coarse", help="E_v of coarse results per split",
@@ -76,10 +76,9 @@ def run_train(args: argparse.Namespace) -> None:
 
 
 def run_infer(args: argparse.Namespace) -> None:
-    from clothreg.coarse.stage import infer_coarse_stage
+    from clothreg.coarse.stage import INFER_KEYS, infer_coarse_stage
 
-    params = {"threads": args.threads, "test_passes": args.test_passes,
-              "icp_iterations": args.icp_iterations, "icp_trim": args.icp_trim}
+    params = {key: getattr(args, key) for key in INFER_KEYS}
     infer_coarse_stage(args.method, args.normalized, args.scans, args.out, params,
                        model_dir=args.model, seed=args.seed, garment=args.garment,
                        progress=not args.no_progress)

@@ -3,7 +3,8 @@
 Inference cost does not depend on the trained weights, so an untrained model with the demo
 config's architecture is timed on a demo-sized template (~3k vertices) and on one the
 real T-shirt's size (~10k), each against a scan of the demo's ``scans.points`` points.
-One training step (stage 2, the costlier one) is timed too.
+One training step (stage 2, the costlier one), plain and restarted from the model's own
+result (``bootstrap_prob``), is timed too.
 """
 
 from __future__ import annotations
@@ -42,11 +43,26 @@ def _problem(n_side: int, n_points: int):
     return template, frames, scans
 
 
+def _step_seconds(model, data, bootstrap: bool) -> float:
+    """Seconds of one stage-2 step, plain or restarted from the model's own result."""
+    from clothreg.coarse.train import bootstrapped, flow_loss, sample_pair
+
+    rng = np.random.default_rng(0)
+    start = time.perf_counter()
+    for i in range(FRAMES):
+        pair = sample_pair(data, i, model.config, rng)
+        if bootstrap:
+            pair = bootstrapped(model, pair, data)
+        loss, _ = flow_loss(model, pair, False, 0.5)
+        loss.backward()
+    return (time.perf_counter() - start) / FRAMES
+
+
 def run() -> list[dict]:
     from clothreg.coarse.infer import SynorimRegistrar
     from clothreg.coarse.stage import model_config
     from clothreg.coarse.synorim import Synorim
-    from clothreg.coarse.train import TrainingData, flow_loss, sample_pair
+    from clothreg.coarse.train import TrainingData
     from clothreg.metrics import area_weighted_vertex_normals
 
     params, n_points = _demo_settings()
@@ -72,22 +88,21 @@ def run() -> list[dict]:
                      "wall_s": per_frame, "throughput": 1.0 / per_frame, "unit": "frames/s",
                      "vertices": template.n_vertices, "scan_points": n_points,
                      "setup_s": setup_s, "gpu": False, "threads": threads,
-                     "test_passes": int(params["test_passes"])})
+                     "test_passes": int(params["test_passes"]),
+                     "test_iterations": int(params["test_iterations"])})
         if label == "demo-sized":
             data = TrainingData(mean, normals, template.faces, frames.astype(np.float32),
                                 [s[0] for s in scans], [s[1] for s in scans],
                                 np.arange(FRAMES))
-            rng = np.random.default_rng(0)
-            start = time.perf_counter()
-            for i in range(FRAMES):
-                loss, _ = flow_loss(model, sample_pair(data, i, model.config, rng), False, 0.5)
-                loss.backward()
-            step = (time.perf_counter() - start) / FRAMES
+            step = _step_seconds(model, data, bootstrap=False)
+            restarted = _step_seconds(model, data, bootstrap=True)
+            basis_s = params["basis_steps"] * (step + params["bootstrap_prob"] * (restarted - step))
             rows.append({"stage": "coarse", "name": "synorim training step (stage 2)",
                          "wall_s": step, "throughput": 1.0 / step, "unit": "steps/s",
                          "vertices": template.n_vertices, "gpu": False, "threads": threads,
-                         "demo_train_s_estimate": step * (params["descriptor_steps"] * 0.4
-                                                          + params["basis_steps"])})
+                         "bootstrapped_step_s": restarted,
+                         "demo_train_s_estimate": step * params["descriptor_steps"] * 0.4
+                         + basis_s})
     return rows
 
 

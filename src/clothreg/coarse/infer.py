@@ -30,8 +30,8 @@ class SynorimRegistrar:
     ``passes`` > 1 averages the targets of several random scan subsets and template
     partitions (test-time ensembling: each pass sees only ``target_points`` scan points).
     ``iterations`` > 1 registers again from the previous iteration's result (the template
-    warped to its targets), which the networks learn with ``intermediate_prob`` > 0: a
-    part moved far from the template (a sleeve overhead) is first moved partway, then,
+    warped to its targets), which the networks learn with ``bootstrap_prob`` > 0: a part
+    moved far from the template (a sleeve overhead) is first moved partway, then,
     starting nearer, matched to where it is.
     """
 

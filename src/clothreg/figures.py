@@ -115,7 +115,7 @@ def error_renders(frames: list[int], truth: np.ndarray, faces: np.ndarray,
                 continue
             error = np.linalg.norm(verts - truth[frame], axis=1)
             _draw_mesh(ax, verts[:, swap], faces, error)
-            _frame_axes(ax, gt, f"{method}: E_v {error.mean():.1f} mm")
+            _frame_axes(ax, gt, f"{method}\nE_v {error.mean():.1f} mm")  # 2 lines: no overlap
     mappable = plt.cm.ScalarMappable(cmap="jet", norm=plt.Normalize(0, ERROR_RANGE_MM))
     fig.colorbar(mappable, ax=fig.axes, shrink=0.5, label="vertex error (mm)")
     _save(fig, path)

@@ -63,7 +63,6 @@ def run() -> list[dict]:
     from clothreg.coarse.stage import model_config
     from clothreg.coarse.synorim import Synorim
     from clothreg.coarse.train import TrainingData
-    from clothreg.metrics import area_weighted_vertex_normals
 
     params, n_points = _demo_settings()
     threads = int(params["threads"])  # the demo config's threads per job
@@ -72,7 +71,6 @@ def run() -> list[dict]:
     for n_side, label in ((55, "demo-sized"), (101, "real-T-shirt-sized")):
         template, frames, scans = _problem(n_side, n_points)
         mean = template.vertices
-        normals = area_weighted_vertex_normals(mean, template.faces)
         torch.manual_seed(0)
         model = Synorim(model_config(mean, params))
         start = time.perf_counter()
@@ -91,7 +89,7 @@ def run() -> list[dict]:
                      "test_passes": int(params["test_passes"]),
                      "test_iterations": int(params["test_iterations"])})
         if label == "demo-sized":
-            data = TrainingData(mean, normals, template.faces, frames.astype(np.float32),
+            data = TrainingData(mean, template.faces, frames.astype(np.float32),
                                 [s[0] for s in scans], [s[1] for s in scans],
                                 np.arange(FRAMES))
             step = _step_seconds(model, data, bootstrap=False)

@@ -91,11 +91,8 @@ def tiny_problem():
 
 def _training_data(template, frames, scans, idx):
     from clothreg.coarse.train import TrainingData
-    from clothreg.metrics import area_weighted_vertex_normals
 
-    mean = template.vertices
-    return TrainingData(mean=mean, mean_normals=area_weighted_vertex_normals(mean, template.faces),
-                        faces=template.faces,
+    return TrainingData(mean=template.vertices, faces=template.faces,
                         gt=frames[idx].astype(np.float32), points=[scans[i][0] for i in idx],
                         normals=[scans[i][1] for i in idx], frames=np.asarray(idx))
 

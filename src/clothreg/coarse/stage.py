@@ -73,12 +73,6 @@ def read_split_table(path: str | os.PathLike[str]) -> pd.DataFrame:
     return table
 
 
-def template_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    from clothreg.metrics import area_weighted_vertex_normals
-
-    return area_weighted_vertex_normals(vertices, faces)
-
-
 def load_training_data(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
                        scans_path: str | os.PathLike[str]):
     """The mean template, and each training scan with its registered frame."""
@@ -96,8 +90,7 @@ def load_training_data(normalized_dir: str | os.PathLike[str], splits_path: str 
         raise InputError(f"{scans_path}: frame {frames.max()} is beyond the "
                          f"{len(garment.vertices)} frames of {normalized_dir}")
     mean = garment.template.vertices
-    return TrainingData(mean=mean, mean_normals=template_normals(mean, garment.template.faces),
-                        faces=garment.template.faces,
+    return TrainingData(mean=mean, faces=garment.template.faces,
                         gt=np.asarray(garment.vertices[frames]), points=list(points),
                         normals=list(normals), frames=frames)
 

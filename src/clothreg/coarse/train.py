@@ -21,6 +21,7 @@ import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -61,12 +62,15 @@ class TrainingData:
     """Everything a step needs, in mm in the normalised frame."""
 
     mean: np.ndarray  # [V, 3]
-    mean_normals: np.ndarray  # [V, 3]
     faces: np.ndarray  # [F, 3] of the template
     gt: np.ndarray  # [S, V, 3] registered vertices of the scanned frames
     points: list[np.ndarray]  # S x [P, 3]
     normals: list[np.ndarray]  # S x [P, 3]
     frames: np.ndarray  # [S] frame indices (for messages)
+
+    @cached_property
+    def mean_normals(self) -> np.ndarray:
+        return area_weighted_vertex_normals(self.mean, self.faces)
 
 
 @dataclass

@@ -53,16 +53,23 @@ class SynorimRegistrar:
                                                   self.model.config)) for idx in chunks]
                     for chunks in self.partitions]
 
-    def _register_from(self, sources: list[list[Encoded]], points: np.ndarray,
-                       normals: np.ndarray) -> np.ndarray:
+    def _encode_scan(self, points: np.ndarray, normals: np.ndarray) -> list[Encoded]:
+        """One random subset of ``target_points`` scan points per pass, encoded."""
         config = self.model.config
         rng = np.random.default_rng(self.seed)
-        targets = np.zeros_like(self.mean)
+        encoded = []
         with torch.no_grad():
-            for chunks, encoded in zip(self.partitions, sources, strict=True):
+            for _ in self.partitions:
                 pick = rng.choice(len(points), size=min(config.target_points, len(points)),
                                   replace=False)
-                target = self.model.encode(make_cloud(points[pick], normals[pick], config))
+                encoded.append(self.model.encode(make_cloud(points[pick], normals[pick],
+                                                            config)))
+        return encoded
+
+    def _register_from(self, sources: list[list[Encoded]], scan: list[Encoded]) -> np.ndarray:
+        targets = np.zeros_like(self.mean)
+        with torch.no_grad():
+            for chunks, encoded, target in zip(self.partitions, sources, scan, strict=True):
                 for idx, source in zip(chunks, encoded, strict=True):
                     flow = self.model.flow(source, target)["final"]
                     targets[idx] += self.model.targets_mm(source, flow)
@@ -71,9 +78,10 @@ class SynorimRegistrar:
     def __call__(self, points: np.ndarray, normals: np.ndarray,
                  where: str = "scan") -> np.ndarray:
         check_scan(points, normals, where)
-        targets = self._register_from(self.mean_sources, points, normals)
+        scan = self._encode_scan(points, normals)  # the same for every iteration: once
+        targets = self._register_from(self.mean_sources, scan)
         for _ in range(self.iterations - 1):
-            targets = self._register_from(self._encode_sources(targets), points, normals)
+            targets = self._register_from(self._encode_sources(targets), scan)
         return targets.astype(np.float32)
 
 

@@ -153,10 +153,10 @@ def bootstrapped(model: Synorim, pair: PairSample, data: TrainingData) -> PairSa
     """The pair restarted from the model's own registration of it, as every test
     iteration after the first starts from the previous one's result."""
     with torch.no_grad():
-        flow = model.flow(model.encode(pair.source), model.encode(pair.target))["final"]
+        source = model.encode(pair.source)
+        flow = model.flow(source, model.encode(pair.target))["final"]
     config, src = model.config, pair.source_index
-    moved = (pair.source.xyz + flow).numpy().astype(np.float64) * config.scale \
-        + np.asarray(config.center)
+    moved = model.targets_mm(source, flow).astype(np.float64)
     # The other template vertices take the displacement of their nearest sampled one:
     # a whole warped mesh, for the normals.
     _, nearest = cKDTree(data.mean[src]).query(data.mean)

@@ -48,6 +48,8 @@ splits:
   stride: 20  # paper: every 20th frame of the ordinary clips is an interpolation frame
   offset: 0
   extrapolation_clips: []  # besides frames flagged 'extrapolation' by the simulator
+  validation_offset: -1  # interpolation validation frames half a stride after the test ones
+  validation_clips: []  # besides frames flagged 'validation' by the simulator
 scans:
   backend: osmesa
   normals: image

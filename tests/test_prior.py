@@ -199,6 +199,64 @@ def test_x0_prediction_trains_and_converts_to_eps(tiny_garment, one_thread):
                                rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("recipe", [{"prediction": "v_prediction"},
+                                    {"prediction": "epsilon", "loss_weighting": "min_snr"},
+                                    {"prediction": "v_prediction", "loss_weighting": "min_snr"}])
+def test_other_recipes_learn_to_denoise_and_sample(tiny_garment, one_thread, recipe):
+    """Trained, the network's x̂0 at a mid noise level is much closer to the data than an
+    untrained network's (a test that fails when the training loop does nothing), and the
+    model samples finite maps."""
+    from clothreg.prior.model import DiffusionPrior
+    from clothreg.prior.sample import ddim_sample
+
+    settings = PriorSettings.from_dict({**TINY, **recipe, "steps": 150, "lr": 3e-3})
+    layout = tiny_garment["layout"]
+    maps = torch.as_tensor(tiny_garment["maps"])
+    scheduler = make_noise_scheduler(prediction=settings.prediction)
+    noise = torch.randn(maps.shape, generator=torch.Generator().manual_seed(5))
+    t = 300
+    x_t = scheduler.add_noise(maps, noise, torch.full((len(maps),), t))
+
+    def x0_error(steps: int) -> float:
+        result = train(tiny_garment["maps"], layout.mask, PriorSettings.from_dict(
+            {**settings.to_dict(), "steps": steps}), seed=0, progress=False)
+        prior = DiffusionPrior(result.ema_unet(settings, 16), layout, settings).eval()
+        with torch.no_grad():
+            return float(masked_mse(prior.x0(x_t, t), maps, layout.mask)), prior
+
+    untrained, _ = x0_error(1)
+    trained, prior = x0_error(settings.steps)
+    assert trained < 0.5 * untrained
+    assert torch.isfinite(ddim_sample(prior, 2, seed=0)).all()
+
+
+def test_velocity_conversion_inverts_the_forward_process():
+    from clothreg.prior.schedule import eps_x0_from_velocity
+
+    scheduler = make_noise_scheduler(prediction="v_prediction")
+    g = torch.Generator().manual_seed(2)
+    x0, eps = torch.randn(3, 3, 4, 4, generator=g), torch.randn(3, 3, 4, 4, generator=g)
+    t = torch.tensor([5, 400, 990])
+    x_t = scheduler.add_noise(x0, eps, t)
+    v = scheduler.get_velocity(x0, eps, t)
+    got_eps, got_x0 = eps_x0_from_velocity(x_t, v, alphas_cumprod()[t].view(-1, 1, 1, 1))
+    torch.testing.assert_close(got_eps, eps, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got_x0, x0, rtol=1e-4, atol=1e-4)
+
+
+def test_min_snr_weights_clip_the_x0_weight_at_gamma():
+    from clothreg.prior.schedule import snr_loss_weight
+
+    alphas = alphas_cumprod()[torch.tensor([0, 500, 999])]
+    snr = alphas / (1 - alphas)
+    x0_weight = snr_loss_weight(alphas, "sample", 5.0)
+    torch.testing.assert_close(x0_weight, torch.clamp(snr, max=5.0))
+    # ε and v losses are the x0 loss scaled by SNR and SNR + 1: the same effective weight.
+    torch.testing.assert_close(snr_loss_weight(alphas, "epsilon", 5.0) * snr, x0_weight)
+    torch.testing.assert_close(snr_loss_weight(alphas, "v_prediction", 5.0) * (snr + 1),
+                               x0_weight)
+
+
 CHILD = textwrap.dedent("""
     import sys, time, json
     import numpy as np, torch

@@ -14,7 +14,7 @@ from clothreg.config import validate_config
 from clothreg.dataset import GarmentData, load_garment
 from clothreg.errors import ConfigError
 from clothreg.sim.mannequin import SUBJECTS, envelope_subject, signed_distance
-from clothreg.sim.motions import BASE_POSE, CLIPS, ORDINARY_CLIPS, RARE_CLIPS
+from clothreg.sim.motions import BASE_POSE, CLIPS, ORDINARY_CLIPS, RARE_CLIPS, VALIDATION_CLIPS
 from clothreg.sim.patterns import PATTERNS, make_pattern, sew
 from clothreg.sim.quality import unique_edges, write_quality
 from clothreg.sim.simulate import resolve_settings, simulate, write_simulation
@@ -151,11 +151,16 @@ def test_clips_are_smooth_start_at_base_pose_and_rare_ones_are_outside():
         assert step < 0.05, name  # metres per 1/200 of a clip: no jumps
         samples[name] = positions.reshape(len(u), -1)
     ordinary = np.concatenate([samples[c] for c in ORDINARY_CLIPS])
+    def farthest(clip, others):
+        return np.linalg.norm(samples[clip][:, None] - others[None], axis=-1).min(1).max()
+
     for kind, rare in RARE_CLIPS.items():
-        distance = np.linalg.norm(samples[rare][:, None] - ordinary[None], axis=-1).min(1)
-        # The rare clip's extreme poses are far (> 0.5 m summed geom motion) from any
-        # ordinary pose.
-        assert distance.max() > 0.5, kind
+        held = VALIDATION_CLIPS[kind]
+        # The rare clips' extreme poses are far (> 0.5 m summed geom motion) from any
+        # ordinary pose, and the validation clip is not the test clip again.
+        assert farthest(rare, ordinary) > 0.5, kind
+        assert farthest(held, ordinary) > 0.5, kind
+        assert farthest(held, samples[rare]) > 0.3, kind
 
 
 # ------------------------------------------------------------------------- simulation

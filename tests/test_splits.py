@@ -8,12 +8,14 @@ import pytest
 
 from clothreg.errors import InputError
 from clothreg.splits import (
+    SPLITS,
     cross_subject_folds,
     evenly_spread,
     frames_of,
     held_out_frames,
     load_splits,
     make_splits,
+    validation_frames,
     write_splits,
 )
 
@@ -27,17 +29,37 @@ def frame_table(clip_lengths: dict[str, int], subject: str = "subject_00",
 
 
 def test_sets_are_disjoint_and_cover_every_frame():
-    frames = frame_table({"walk": 130, "rare": 35, "jump": 77})
-    table = make_splits(frames, stride=20, extrapolation_clips=["rare"])
+    frames = frame_table({"walk": 130, "rare": 35, "jump": 77, "rare2": 21})
+    table = make_splits(frames, stride=20, extrapolation_clips=["rare"],
+                        validation_clips=["rare2"])
     assert len(table) == len(frames)
     assert not table["frame"].duplicated().any()
-    assert set(table["split"]) == {"train", "interpolation", "extrapolation"}
-    sets = [set(frames_of(table, s)) for s in ("train", "interpolation", "extrapolation")]
+    assert set(table["split"]) == set(SPLITS)
+    sets = [set(frames_of(table, s)) for s in SPLITS]
     assert sum(len(s) for s in sets) == len(frames)
     assert set.union(*sets) == set(frames["frame"])
-    for i in range(3):
-        for j in range(i + 1, 3):
+    for i in range(len(sets)):
+        for j in range(i + 1, len(sets)):
             assert not sets[i] & sets[j]
+
+
+def test_validation_frames_are_held_out_and_not_test_frames():
+    frames = frame_table({"walk": 130, "rare": 35, "jump": 77, "rare2": 21})
+    frames["extrapolation"] = frames["clip"] == "rare"
+    frames["validation"] = frames["clip"] == "rare2"
+    table = make_splits(frames, stride=20)
+    ordinary = frames.loc[~frames["clip"].isin(["rare", "rare2"]), "frame"].to_numpy()
+    np.testing.assert_array_equal(frames_of(table, "validation_interpolation"), ordinary[10::20])
+    np.testing.assert_array_equal(frames_of(table, "interpolation"), ordinary[::20])
+    assert set(frames_of(table, "validation_extrapolation")) == set(
+        frames.loc[frames["clip"] == "rare2", "frame"])
+    train = set(frames_of(table, "train"))
+    assert not train & set(validation_frames(table))
+    assert not set(validation_frames(table)) & set(held_out_frames(table))
+    none = make_splits(frames, stride=20, validation_offset=None)
+    assert not len(frames_of(none, "validation_interpolation"))
+    with pytest.raises(InputError, match="validation_offset must differ"):
+        make_splits(frames, stride=20, offset=3, validation_offset=3)
 
 
 def test_extrapolation_clip_never_in_training():
@@ -62,7 +84,8 @@ def test_every_20th_ordinary_frame_exactly():
     ordinary = frames.loc[frames["clip"] != "rare", "frame"].to_numpy()  # in frame order
     np.testing.assert_array_equal(frames_of(table, "interpolation"), ordinary[::20])
     assert len(frames_of(table, "interpolation")) == int(np.ceil(len(ordinary) / 20))
-    shifted = make_splits(frames, stride=20, offset=19, extrapolation_clips=["rare"])
+    shifted = make_splits(frames, stride=20, offset=19, extrapolation_clips=["rare"],
+                          validation_offset=9)
     np.testing.assert_array_equal(frames_of(shifted, "interpolation"), ordinary[19::20])
 
 
@@ -132,6 +155,7 @@ def test_write_splits_and_cli(tmp_path, monkeypatch):
     written = load_splits(tmp_path / "g.parquet")
     pd.testing.assert_frame_equal(written, table)
     assert set(held_out_frames(written)) == set(range(0, 60, 20)) | set(range(60, 75))
+    assert set(validation_frames(written)) == set(range(10, 60, 20))
     assert len(pd.read_parquet(tmp_path / "g_x.parquet")) == 0
     rc = main(["splits", "--frames", str(tmp_path / "frames.parquet"),
                "--out", str(tmp_path / "bad.parquet"), "--extrapolation-clip", "nope"])

@@ -38,6 +38,53 @@ def method_colour(index: int) -> tuple[float, float, float, float]:
     return plt.cm.tab20((2 * index) % 20 + (index // 10) % 2)
 
 
+FLOOR_LABELS = {"uv": "UV round trip", "prior": "prior (GT-guided)",
+                "coarse": "coarse (SyNoRiM)", "nearest_train": "nearest training frame"}
+
+
+def floors_plot(table: pd.DataFrame, method: str, path: str | os.PathLike[str]) -> None:
+    """Bars of each error floor beside ``method``'s and the best other row's E_v, per cell."""
+    cells = [f"{g}\n{s}" for g, s in zip(table["garment"], table["split"], strict=True)]
+    bars = [(FLOOR_LABELS[c], table[c]) for c in FLOOR_LABELS if c in table]
+    bars += [(method, table[method]), ("best other row", table["best_other_E_v"])]
+    fig, ax = plt.subplots(figsize=(1.9 * len(cells) + 2.5, 4))
+    width = 0.8 / len(bars)
+    x = np.arange(len(cells))
+    for i, (label, values) in enumerate(bars):
+        ax.bar(x + (i - (len(bars) - 1) / 2) * width, values, width, label=label,
+               color=method_colour(i))
+    ax.set_xticks(x, cells)
+    ax.set_ylabel("E_v (mm)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    ax.set_title("Error floors: the error left when all but one source is removed")
+    _save(fig, path)
+
+
+def sweep_curves(summary: pd.DataFrame, path: str | os.PathLike[str]) -> None:
+    """One panel per swept setting: validation E_v against the value, a line per
+    garment × validation split (the base settings are the 'base' row of each)."""
+    sweeps = [s for s in dict.fromkeys(summary["setting"]) if s != "base"]
+    base = summary[summary["setting"] == "base"]
+    fig, axes = plt.subplots(1, max(len(sweeps), 1), figsize=(4.2 * max(len(sweeps), 1), 3.6),
+                             squeeze=False)
+    for ax, setting in zip(axes[0], sweeps, strict=False):
+        rows = summary[summary["setting"] == setting]
+        for i, ((garment, split), line) in enumerate(rows.groupby(["garment", "split"],
+                                                                  sort=False)):
+            label = f"{garment} {split.removeprefix('validation_')[:3]}."
+            ax.plot(line["value"].astype(str), line["E_v"], "o-", color=method_colour(i),
+                    label=label)
+            here = base[(base["garment"] == garment) & (base["split"] == split)]
+            if len(here):
+                ax.axhline(float(here["E_v"].iloc[0]), color=method_colour(i), ls=":", lw=1)
+        ax.set(title=setting, xlabel="value", ylabel="validation E_v (mm)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("Validation sweeps (dotted: the base settings)")
+    _save(fig, path)
+
+
 def error_plot(frames: pd.DataFrame, path: str | os.PathLike[str]) -> None:
     """E_v against E_pt/E_ps (mean of both), one point per method and split (paper Fig. 7)."""
     garments = list(dict.fromkeys(frames["garment"]))

@@ -5,7 +5,15 @@
 * interpolation: every ``stride``-th frame (20 in the paper) of the remaining, ordinary
   frames, counted over the whole sequence in frame order (the paper samples it
   "uniformly from the entire sequence"): positions ``offset, offset + stride, ...``;
+* validation_interpolation: every ``stride``-th ordinary frame at a second offset
+  (``validation_offset``, by default half a stride after ``offset``), disjoint from the
+  interpolation test frames;
+* validation_extrapolation: a second rare clip (frames whose ``validation`` column is
+  True, or whose clip is listed), simulated like the rare test clip but different;
 * train: the rest.
+
+The validation sets are held out of every training and are the only frames on which
+settings are chosen; the test sets are evaluated once with the chosen settings.
 
 Cross-subject folds (supplementary "Cross-subject generalization"): one fold per
 subject; fold k trains on *all* frames of the other subjects and validates on every
@@ -25,22 +33,34 @@ import pandas as pd
 from clothreg.atomic import save_parquet
 from clothreg.errors import InputError
 
-SPLITS = ("train", "interpolation", "extrapolation")
+TEST_SPLITS = ("interpolation", "extrapolation")
+VALIDATION_SPLITS = ("validation_interpolation", "validation_extrapolation")
+SPLITS = ("train", *TEST_SPLITS, *VALIDATION_SPLITS)
 FOLD_SPLITS = ("train", "validation")
+
+
+def flagged_mask(frames: pd.DataFrame, column: str, clips: Sequence[str] = ()) -> np.ndarray:
+    """[F] bool: frames flagged in a bool ``column`` (e.g. ``extrapolation``) or of listed clips."""
+    mask = np.zeros(len(frames), dtype=bool)
+    if column in frames.columns:
+        mask |= frames[column].fillna(False).to_numpy(dtype=bool)
+    if clips:
+        unknown = sorted(set(clips) - set(frames["clip"].astype(str)))
+        if unknown:
+            raise InputError(f"splits: {column} clip(s) {unknown} not in the frames table "
+                             f"(clips: {sorted(set(frames['clip'].astype(str)))})")
+        mask |= frames["clip"].astype(str).isin(list(clips)).to_numpy()
+    return mask
 
 
 def extrapolation_mask(frames: pd.DataFrame, clips: Sequence[str] = ()) -> np.ndarray:
     """[F] bool: frames of the extrapolation set (``extrapolation`` column or listed clips)."""
-    mask = np.zeros(len(frames), dtype=bool)
-    if "extrapolation" in frames.columns:
-        mask |= frames["extrapolation"].fillna(False).to_numpy(dtype=bool)
-    if clips:
-        unknown = sorted(set(clips) - set(frames["clip"].astype(str)))
-        if unknown:
-            raise InputError(f"splits: extrapolation clip(s) {unknown} not in the frames table "
-                             f"(clips: {sorted(set(frames['clip'].astype(str)))})")
-        mask |= frames["clip"].astype(str).isin(list(clips)).to_numpy()
-    return mask
+    return flagged_mask(frames, "extrapolation", clips)
+
+
+def default_validation_offset(stride: int, offset: int) -> int | None:
+    """Half a stride after the test offset; None when the stride leaves no other position."""
+    return None if stride < 2 else (offset + stride // 2) % stride
 
 
 def every_nth(n: int, stride: int, offset: int) -> np.ndarray:
@@ -61,14 +81,31 @@ def _sorted_frames(frames: pd.DataFrame) -> pd.DataFrame:
 
 
 def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
-                extrapolation_clips: Sequence[str] = ()) -> pd.DataFrame:
-    """One row per frame: frame, clip, subject, split (train/interpolation/extrapolation)."""
+                extrapolation_clips: Sequence[str] = (), validation_offset: int | None = -1,
+                validation_clips: Sequence[str] = ()) -> pd.DataFrame:
+    """One row per frame: frame, clip, subject, split (one of :data:`SPLITS`).
+
+    ``validation_offset``: -1 = :func:`default_validation_offset`, None = no
+    interpolation validation frames.
+    """
     table = _sorted_frames(frames)
     extra = extrapolation_mask(table, extrapolation_clips)
+    held = flagged_mask(table, "validation", validation_clips)
+    if (extra & held).any():
+        raise InputError("splits: some frames are marked both extrapolation and validation")
+    if validation_offset == -1:
+        validation_offset = default_validation_offset(stride, offset)
+    if validation_offset == offset:
+        raise InputError(f"splits: validation_offset must differ from offset ({offset}), "
+                         "or the validation frames would be the test frames")
     split = np.full(len(table), "train", dtype=object)
     split[extra] = "extrapolation"
-    ordinary = np.flatnonzero(~extra)
+    split[held] = "validation_extrapolation"
+    ordinary = np.flatnonzero(~extra & ~held)
     split[ordinary[every_nth(len(ordinary), stride, offset)]] = "interpolation"
+    if validation_offset is not None:
+        chosen = ordinary[every_nth(len(ordinary), stride, validation_offset)]
+        split[chosen] = "validation_interpolation"
     return pd.DataFrame({"frame": table["frame"].to_numpy(dtype=np.int64),
                          "clip": table["clip"].astype(str).to_numpy(),
                          "subject": table["subject"].astype(str).to_numpy(),
@@ -112,8 +149,13 @@ def frames_of(split_table: pd.DataFrame, split: str | Sequence[str]) -> np.ndarr
 
 
 def held_out_frames(split_table: pd.DataFrame) -> np.ndarray:
-    """Every interpolation and extrapolation frame, sorted."""
-    return frames_of(split_table, ("interpolation", "extrapolation"))
+    """Every interpolation and extrapolation test frame, sorted."""
+    return frames_of(split_table, TEST_SPLITS)
+
+
+def validation_frames(split_table: pd.DataFrame) -> np.ndarray:
+    """Every validation frame (interpolation and extrapolation), sorted."""
+    return frames_of(split_table, VALIDATION_SPLITS)
 
 
 def evenly_spread(frames: np.ndarray, count: int | None) -> np.ndarray:
@@ -137,7 +179,8 @@ def load_splits(path: str | os.PathLike[str]) -> pd.DataFrame:
 
 def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str],
                  cross_out: str | os.PathLike[str] | None = None, stride: int = 20,
-                 offset: int = 0, extrapolation_clips: Sequence[str] = ()
+                 offset: int = 0, extrapolation_clips: Sequence[str] = (),
+                 validation_offset: int | None = -1, validation_clips: Sequence[str] = ()
                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Stage: split table (and cross-subject folds) from a garment's ``frames.parquet``."""
     try:
@@ -146,7 +189,8 @@ def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str
         raise InputError(f"{frames_path}: cannot read frames table ({exc})") from exc
     if len(frames) == 0:
         raise InputError(f"{frames_path}: no frames")
-    splits = make_splits(frames, stride, offset, extrapolation_clips)
+    splits = make_splits(frames, stride, offset, extrapolation_clips, validation_offset,
+                         validation_clips)
     folds = cross_subject_folds(frames, stride, offset)
     if not (splits["split"] == "train").any():
         raise InputError(f"{frames_path}: the split leaves no training frame "

@@ -44,7 +44,7 @@ rule infer_coarse:
     wildcard_constraints:
         method=wildcard_choice(COARSE_ALL),
         garment=wildcard_choice(GARMENTS),
-        scanset=r"test(_(gaussian|laplace)_[0-9]+(\.[0-9]+)?)?",
+        scanset=r"validation|test(_(gaussian|laplace)_[0-9]+(\.[0-9]+)?)?",
     threads: SYNORIM["threads"]
     log:
         f"{LOGS}/infer_coarse/{{method}}_{{garment}}_{{scanset}}.log",
@@ -82,7 +82,7 @@ rule eval_coarse:
 
 
 FINAL_TARGETS.extend(
-    expand(f"{RESULTS}/coarse/{{method}}/{{garment}}/test.npz", method=COARSE_ALL,
-           garment=GARMENTS)
+    expand(f"{RESULTS}/coarse/{{method}}/{{garment}}/{{scanset}}.npz", method=COARSE_ALL,
+           garment=GARMENTS, scanset=["test", "validation"])
     + expand(f"{RESULTS}/coarse/{{garment}}_eval.csv", garment=GARMENTS)
 )

@@ -12,6 +12,7 @@ rule scans:
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
     output:
         test=f"{SCANS}/test.npz",
+        validation=f"{SCANS}/validation.npz",
         train=f"{SCANS}/train.npz",
         quality=f"{SCANS}/quality.parquet",
         preview=report(

@@ -1,4 +1,4 @@
-# Stage 3: train / interpolation / extrapolation splits (paper, supp. "Dataset") and
+# Stage 3: train / validation / test (interpolation, extrapolation) splits (paper, supp. "Dataset") and
 # cross-subject folds (supp. "Cross-subject generalization"), from the frames table.
 import shlex
 
@@ -14,8 +14,14 @@ checkpoint splits:
         stride=config["splits"]["stride"],
         offset=config["splits"]["offset"],
         clips=" ".join(
-            f"--extrapolation-clip {shlex.quote(c)}"
-            for c in config["splits"]["extrapolation_clips"]
+            [f"--extrapolation-clip {shlex.quote(c)}"
+             for c in config["splits"]["extrapolation_clips"]]
+            + [f"--validation-clip {shlex.quote(c)}"
+               for c in config["splits"]["validation_clips"]]
+        ),
+        validation_offset=(
+            "none" if config["splits"]["validation_offset"] is None
+            else config["splits"]["validation_offset"]
         ),
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
@@ -26,7 +32,7 @@ checkpoint splits:
     shell:
         "python -m clothreg splits --frames {input.frames} --out {output.splits} "
         "--cross-out {output.cross} --stride {params.stride} --offset {params.offset} "
-        "{params.clips} --garment {wildcards.garment} > {log} 2>&1"
+        "--validation-offset {params.validation_offset} {params.clips} --garment {wildcards.garment} > {log} 2>&1"
 
 
 FINAL_TARGETS.extend(

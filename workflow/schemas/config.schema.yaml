@@ -74,6 +74,20 @@ properties:
           skirt:
             anyOf: [{$ref: "#/$defs/clip"}, {type: "null"}]
             default: high_kick
+      validation_clip:
+        type: object
+        additionalProperties: false
+        default: {}
+        description: >-
+          a second rare clip of each garment kind (frames marked validation), the
+          extrapolation validation set on which settings are chosen; null = none
+        properties:
+          tshirt:
+            anyOf: [{$ref: "#/$defs/clip"}, {type: "null"}]
+            default: arms_diagonal_overhead
+          skirt:
+            anyOf: [{$ref: "#/$defs/clip"}, {type: "null"}]
+            default: high_knee
       frames_per_clip:
         type: integer
         minimum: 2
@@ -164,6 +178,18 @@ properties:
         items: {type: string}
         default: []
         description: clips of the extrapolation set, besides frames flagged 'extrapolation' in frames.parquet
+      validation_offset:
+        anyOf: [{type: integer, minimum: -1}, {type: "null"}]
+        default: -1
+        description: >-
+          position of the first interpolation validation frame among the ordinary frames
+          (< stride, != offset); -1 = half a stride after offset; null = none. Validation
+          frames are held out of every training and are where settings are chosen
+      validation_clips:
+        type: array
+        items: {type: string}
+        default: []
+        description: clips of the extrapolation validation set, besides frames flagged 'validation' in frames.parquet
   scans:
     type: object
     description: >-
@@ -379,9 +405,22 @@ properties:
         default: 0.0
         description: dropout in the ResNet blocks
       prediction:
-        enum: [epsilon, sample]
+        enum: [epsilon, sample, v_prediction]
         default: epsilon
-        description: what the network predicts; epsilon = the paper's noise prediction, sample = x0 (ablation)
+        description: >-
+          what the network predicts; epsilon = the paper's noise prediction, sample = x0
+          (the supplementary's ablation), v_prediction = the velocity √ᾱ ε − √(1−ᾱ) x0
+      loss_weighting:
+        enum: [none, min_snr]
+        default: none
+        description: >-
+          per-timestep loss weights; none = the paper's plain loss, min_snr = min(SNR, γ)
+          weighting of the implied x0 error (Hang et al. 2023)
+      snr_gamma:
+        type: number
+        exclusiveMinimum: 0
+        default: 5.0
+        description: γ of the min-SNR weighting
       train_timesteps:
         type: integer
         minimum: 2
@@ -537,6 +576,42 @@ properties:
         minimum: 0
         default: 2
         description: frames per split and garment shown as error-coloured renders in the report
+      floor_frames:
+        type: integer
+        minimum: 0
+        default: 8
+        description: >-
+          test frames per split and garment (evenly spread; 0 = all) of the error floors
+          (UV round trip, GT-guided prior, coarse targets, nearest training frame)
+      floor_method:
+        type: string
+        default: ours
+        description: the registration variant whose settings the prior floor uses, shown beside the floors
+  tune:
+    type: object
+    description: >-
+      the `tune` target: sweeps of settings on the validation frames only (never the test
+      sets); the curves that the config's settings are read from
+    additionalProperties: false
+    default: {}
+    properties:
+      frames_per_split:
+        type: integer
+        minimum: 0
+        default: 8
+        description: validation frames per split and garment (evenly spread; 0 = all)
+      registration:
+        type: object
+        default: {rho: [0.1, 0.3, 1.0], final_repeats: [0, 5, 10]}
+        description: >-
+          registration setting -> values, each varied alone around the variant
+          `evaluation.floor_method` (ours)
+        additionalProperties: {type: array, minItems: 1}
+      coarse_iterations:
+        type: array
+        items: {type: integer, minimum: 1}
+        default: [1, 2, 3, 4]
+        description: SyNoRiM test_iterations evaluated on the validation frames
   synorim:
     type: object
     description: >-
@@ -831,7 +906,7 @@ $defs:
         description: auto, cpu or cuda[:N]
   clip:
     enum: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk, squat, kick,
-           arms_crossed_overhead, high_kick]
+           arms_crossed_overhead, high_kick, arms_diagonal_overhead, high_knee]
     description: a motion clip of clothreg.sim.motions
   garment:
     type: object

@@ -63,6 +63,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     agg.add_argument("--out-dir", required=True)
     agg.set_defaults(func=run_aggregate)
     register_figures(sub)
+    register_floors(sub)
+    register_tune(sub)
 
 
 def run_register(args: argparse.Namespace) -> None:
@@ -170,3 +172,136 @@ def run_figures(args: argparse.Namespace) -> None:
     up = int(np.abs(parse_axis(resolve_up_axis("auto", truth.meta)[0])).argmax())
     error_renders(frames, np.asarray(truth.vertices, dtype=np.float64), truth.template.faces,
                   {f: scans.get(f)[0] for f in frames}, results, args.renders, up_axis=up)
+
+
+def register_floors(sub: argparse._SubParsersAction) -> None:
+    floors = sub.add_parser("floors", help="error floors of one garment's test frames",
+                            description="Per test frame: the UV round trip of the ground "
+                            "truth, the prior guided by every ground-truth vertex, the coarse "
+                            "targets, and the nearest training frame (beside that of "
+                            "unconditional samples): where a registration's error comes from.")
+    floors.add_argument("--prior", required=True)
+    floors.add_argument("--splits", required=True)
+    floors.add_argument("--normalized", required=True, help="normalized/<garment>/ folder")
+    floors.add_argument("--coarse", required=True, help="coarse/<method>/<garment>/test.npz")
+    floors.add_argument("--maps", required=True, help="uv/<garment>/maps.npy (training maps)")
+    floors.add_argument("--quality", required=True, help="the prior's quality/quality.parquet")
+    floors.add_argument("--settings", help="JSON of the registration settings (ours)")
+    floors.add_argument("--per-split", type=int, default=0, help="test frames per split (0: all)")
+    floors.add_argument("--seed", type=int, default=0)
+    floors.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    floors.add_argument("--garment", required=True)
+    floors.add_argument("--out", required=True, help="output parquet")
+    floors.set_defaults(func=run_floors)
+
+    table = sub.add_parser("floors-table", help="the floors of every garment beside the rows")
+    table.add_argument("--floors", nargs="+", required=True, help="per-garment floor tables")
+    table.add_argument("--summary", required=True, help="metrics/summary.parquet")
+    table.add_argument("--method", default="ours")
+    table.add_argument("--out-md", required=True)
+    table.add_argument("--out-png", required=True)
+    table.set_defaults(func=run_floors_table)
+
+
+def run_floors(args: argparse.Namespace) -> None:
+    import torch
+
+    from clothreg.registration.floors import floors_stage
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    table = floors_stage(args.prior, args.splits, args.normalized, args.coarse, args.maps,
+                         args.quality, _settings(args.settings), args.seed, args.garment,
+                         args.out, args.per_split or None)
+    means = table.groupby(["split", "floor"])["E_v"].mean()
+    with tracking.start_run("floors", args.garment) as mlflow:
+        mlflow.log_metrics({f"{floor}.{split}.E_v": float(v)
+                            for (split, floor), v in means.items()})
+    print(means.to_string())
+
+
+def run_floors_table(args: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from clothreg.atomic import save_text
+    from clothreg.figures import floors_plot
+    from clothreg.registration.floors import floors_markdown, floors_summary
+
+    floors = pd.concat([pd.read_parquet(p) for p in args.floors], ignore_index=True)
+    table = floors_summary(floors, pd.read_parquet(args.summary), args.method)
+    save_text(args.out_md, "# Error floors (E_v, mm)\n\n" + floors_markdown(table))
+    floors_plot(table, args.method, args.out_png)
+
+
+def register_tune(sub: argparse._SubParsersAction) -> None:
+    tune = sub.add_parser("tune-registration", help="sweep registration settings on validation",
+                          description="Register the validation frames with the base settings "
+                          "and with each swept value of one setting at a time; writes the "
+                          "per-frame errors (the curves settings are chosen from). Test "
+                          "frames are never read.")
+    tune.add_argument("--prior", required=True)
+    tune.add_argument("--scans", required=True, help="scans/<garment>/validation.npz")
+    tune.add_argument("--coarse", required=True, help="coarse/<method>/<garment>/validation.npz")
+    tune.add_argument("--splits", required=True)
+    tune.add_argument("--normalized", required=True)
+    tune.add_argument("--settings", help="JSON of the base settings (the ours variant)")
+    tune.add_argument("--sweep", required=True,
+                      help='JSON {setting: [values]}, e.g. \'{"rho": [0.1, 0.3, 1.0]}\'')
+    tune.add_argument("--per-split", type=int, default=0, help="frames per split (0: all)")
+    tune.add_argument("--seed", type=int, default=0)
+    tune.add_argument("--threads", type=int, default=0)
+    tune.add_argument("--garment")
+    tune.add_argument("--out", required=True, help="output parquet")
+    tune.set_defaults(func=run_tune)
+
+    summary = sub.add_parser("tune-summary", help="tables and curves of the validation sweeps")
+    summary.add_argument("--registration", nargs="+", required=True,
+                         help="tune-registration tables, one per garment")
+    summary.add_argument("--coarse", nargs="*", default=[],
+                         help="eval-coarse CSVs of SyNoRiM iteration counts, one per garment")
+    summary.add_argument("--garments", nargs="+", required=True, help="in the order of the files")
+    summary.add_argument("--out-md", required=True)
+    summary.add_argument("--out-png", required=True)
+    summary.set_defaults(func=run_tune_summary)
+
+
+def run_tune(args: argparse.Namespace) -> None:
+    import torch
+
+    from clothreg.errors import ConfigError
+    from clothreg.registration.tune import sweep_summary, tune_stage
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    sweep = json.loads(args.sweep)
+    if not isinstance(sweep, dict) or not all(isinstance(v, list) for v in sweep.values()):
+        raise ConfigError("--sweep must be a JSON object of setting -> list of values")
+    table = tune_stage(args.prior, args.scans, args.coarse, args.splits, args.normalized,
+                       _settings(args.settings), sweep, args.seed, args.out,
+                       args.per_split or None)
+    summary = sweep_summary(table)
+    with tracking.start_run("tune_registration", args.garment) as mlflow:
+        mlflow.log_metrics({f"{r.setting}={r.value}.{r.split}.E_v": float(r.E_v)
+                            for r in summary.itertuples()})
+    print(summary.to_string(index=False))
+
+
+def run_tune_summary(args: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from clothreg.atomic import save_text
+    from clothreg.errors import InputError
+    from clothreg.figures import sweep_curves
+    from clothreg.registration.tune import coarse_sweep, sweep_summary, sweeps_markdown
+
+    if len(args.registration) != len(args.garments) or \
+            (args.coarse and len(args.coarse) != len(args.garments)):
+        raise InputError("tune-summary: give one --registration (and --coarse) file per garment")
+    parts = []
+    for i, garment in enumerate(args.garments):
+        parts.append(sweep_summary(pd.read_parquet(args.registration[i])).assign(garment=garment))
+        if args.coarse:
+            parts.append(coarse_sweep(pd.read_csv(args.coarse[i])).assign(garment=garment))
+    summary = pd.concat(parts, ignore_index=True)
+    save_text(args.out_md, sweeps_markdown(summary))
+    sweep_curves(summary, args.out_png)

@@ -9,12 +9,15 @@ from clothreg import tracking
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    splits = sub.add_parser("splits", help="train / interpolation / extrapolation split tables",
+    splits = sub.add_parser("splits", help="train / validation / test split tables",
                             description="Split a garment's frames: extrapolation = the rare "
                             "clip(s) (frames flagged 'extrapolation' or clips given here), "
-                            "interpolation = every STRIDE-th of the other frames, train = the "
-                            "rest; plus cross-subject folds (train on all frames of the other "
-                            "subjects, validate on every STRIDE-th frame of one).")
+                            "validation_extrapolation = a second rare clip (flagged "
+                            "'validation' or given here), interpolation = every STRIDE-th of "
+                            "the other frames from OFFSET, validation_interpolation = the "
+                            "same from VALIDATION_OFFSET, train = the rest; plus cross-subject "
+                            "folds (train on all frames of the other subjects, validate on "
+                            "every STRIDE-th frame of one).")
     splits.add_argument("--frames", required=True, help="the garment's frames.parquet")
     splits.add_argument("--out", required=True, help="output split table (.parquet)")
     splits.add_argument("--cross-out", help="output cross-subject folds (.parquet)")
@@ -23,6 +26,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="position of the first interpolation frame (0 <= offset < stride)")
     splits.add_argument("--extrapolation-clip", action="append", default=[],
                         help="a clip of the extrapolation set (repeatable)")
+    splits.add_argument("--validation-offset", type=_optional_offset, default=-1,
+                        help="position of the first interpolation validation frame "
+                        "(-1 = half a stride after OFFSET, 'none' = no such frames)")
+    splits.add_argument("--validation-clip", action="append", default=[],
+                        help="a clip of the extrapolation validation set (repeatable)")
     splits.add_argument("--garment", help="garment name for tracking")
     splits.set_defaults(func=run_splits)
 
@@ -30,8 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                            description="Render depth images of every test frame (and of an "
                            "evenly spread subset of training frames) from a camera rig with "
                            "pyrender, fuse them with open3d into P points with normals, and "
-                           "write test.npz, train.npz and quality.parquet. Nothing is written "
-                           "when a frame fails.")
+                           "write test.npz, validation.npz, train.npz and quality.parquet. "
+                           "Nothing is written when a frame fails.")
     scans.add_argument("--data", required=True, help="normalised garment folder")
     scans.add_argument("--splits", required=True, help="split table of the garment")
     scans.add_argument("--out-dir", required=True, help="output folder (scans/<garment>)")
@@ -69,18 +77,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     noise.set_defaults(func=run_noise)
 
 
+def _optional_offset(text: str) -> int | None:
+    return None if text.lower() == "none" else int(text)
+
+
 def run_splits(args: argparse.Namespace) -> None:
-    from clothreg.splits import write_splits
+    from clothreg.splits import SPLITS, write_splits
 
     splits, folds = write_splits(args.frames, args.out, args.cross_out, args.stride,
-                                 args.offset, args.extrapolation_clip)
+                                 args.offset, args.extrapolation_clip, args.validation_offset,
+                                 args.validation_clip)
     counts = splits["split"].value_counts()
     with tracking.start_run("splits", args.garment, params=vars_of(args)) as mlflow:
-        mlflow.log_metrics({f"frames_{name}": int(counts.get(name, 0))
-                            for name in ("train", "interpolation", "extrapolation")}
+        mlflow.log_metrics({f"frames_{name}": int(counts.get(name, 0)) for name in SPLITS}
                            | {"cross_subject_folds": int(folds["fold"].nunique())})
-    print(", ".join(f"{name}: {int(counts.get(name, 0))}"
-                    for name in ("train", "interpolation", "extrapolation")))
+    print(", ".join(f"{name}: {int(counts.get(name, 0))}" for name in SPLITS))
 
 
 def run_scans(args: argparse.Namespace) -> None:

@@ -24,6 +24,7 @@ from clothreg.prior.schedule import (
     alpha_bar_at,
     alphas_cumprod,
     ddim_timesteps,
+    eps_x0_from_velocity,
     predict_eps,
     predict_x0,
 )
@@ -101,7 +102,7 @@ class DiffusionPrior:
         return alpha_bar_at(self.alphas, int(t))
 
     def network(self, x_t: torch.Tensor, t: int | torch.Tensor) -> torch.Tensor:
-        """The raw network output (ε or x0, see ``settings.prediction``)."""
+        """The raw network output (ε, x0 or v, see ``settings.prediction``)."""
         if not torch.is_tensor(t):
             t = torch.full((x_t.shape[0],), int(t), device=x_t.device, dtype=torch.long)
         return self.unet(x_t * self._mask.to(x_t.dtype), t).sample
@@ -109,16 +110,22 @@ class DiffusionPrior:
     def eps(self, x_t: torch.Tensor, t: int) -> torch.Tensor:
         """ε_θ(x_t, t); differentiable in ``x_t`` (guided sampling needs the gradient)."""
         out = self.network(x_t, t)
+        alpha = self.alpha_bar(t).to(x_t.dtype)
         if self.settings.prediction == "epsilon":
             return out
-        return predict_eps(x_t, out, self.alpha_bar(t).to(x_t.dtype))
+        if self.settings.prediction == "v_prediction":
+            return eps_x0_from_velocity(x_t, out, alpha)[0]
+        return predict_eps(x_t, out, alpha)
 
     def x0(self, x_t: torch.Tensor, t: int) -> torch.Tensor:
         """x̂0(x_t, t) (paper Eq. 6 for ε prediction; the output itself for x0 prediction)."""
         out = self.network(x_t, t)
+        alpha = self.alpha_bar(t).to(x_t.dtype)
         if self.settings.prediction == "sample":
             return out
-        return predict_x0(x_t, out, self.alpha_bar(t).to(x_t.dtype))
+        if self.settings.prediction == "v_prediction":
+            return eps_x0_from_velocity(x_t, out, alpha)[1]
+        return predict_x0(x_t, out, alpha)
 
     def eval(self) -> DiffusionPrior:
         self.unet.eval()

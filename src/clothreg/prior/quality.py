@@ -9,6 +9,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -26,6 +29,14 @@ def edge_length_distortion(vertices: np.ndarray, reference: np.ndarray,
     ref = np.linalg.norm(reference[edges[:, 0]] - reference[edges[:, 1]], axis=-1)
     length = np.linalg.norm(vertices[:, edges[:, 0]] - vertices[:, edges[:, 1]], axis=-1)
     return np.abs(length - ref) / np.maximum(ref, 1e-9)
+
+
+def decoded_chunks(layout: Any, maps: np.ndarray, chunk: int = 64) -> Iterator[np.ndarray]:
+    """Ψ of maps [N, 3, R, R] in chunks of vertices [n, V, 3] (a large set stays on disk)."""
+    for start in range(0, len(maps), chunk):
+        batch = torch.from_numpy(np.array(maps[start:start + chunk], dtype=np.float32))
+        with torch.no_grad():
+            yield layout.to_vertices(batch.to(layout.device)).cpu().numpy()
 
 
 def nearest_frame_distance(samples: np.ndarray,

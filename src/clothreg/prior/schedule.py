@@ -69,6 +69,25 @@ def predict_eps(x_t: torch.Tensor, x0: torch.Tensor,
     return (x_t - torch.sqrt(a) * x0) / torch.sqrt(1 - a)
 
 
+def eps_x0_from_velocity(x_t: torch.Tensor, v: torch.Tensor,
+                         alpha_bar_t: torch.Tensor | float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(ε, x0) of a v-prediction v = √ᾱ_t ε − √(1−ᾱ_t) x0 (Salimans & Ho 2022)."""
+    a = _as_tensor(alpha_bar_t, x_t)
+    return torch.sqrt(1 - a) * x_t + torch.sqrt(a) * v, torch.sqrt(a) * x_t - torch.sqrt(1 - a) * v
+
+
+def snr_loss_weight(alpha_bar_t: torch.Tensor, prediction: str, gamma: float) -> torch.Tensor:
+    """Min-SNR-γ weights (Hang et al. 2023) for a loss on the given prediction target.
+
+    The weight of the x0 loss is min(SNR, γ); the ε and v losses are that loss scaled by
+    SNR and SNR + 1, so their weights divide by those.
+    """
+    snr = alpha_bar_t / (1 - alpha_bar_t)
+    clipped = torch.clamp(snr, max=gamma)
+    divisor = {"epsilon": snr, "sample": torch.ones_like(snr), "v_prediction": snr + 1}
+    return clipped / divisor[prediction]
+
+
 def ddim_sigma(alpha_bar_t: torch.Tensor | float, alpha_bar_prev: torch.Tensor | float,
                eta: float, like: torch.Tensor) -> torch.Tensor:
     """σ_t(η) of DDIM (Song et al. 2021, Eq. 16); 0 for η = 0 (deterministic)."""

@@ -16,7 +16,8 @@ from typing import Any
 from clothreg.config import refuse_unknown_keys
 from clothreg.errors import ConfigError
 
-PREDICTIONS = ("epsilon", "sample")
+PREDICTIONS = ("epsilon", "sample", "v_prediction")  # diffusers' prediction_type names
+LOSS_WEIGHTINGS = ("none", "min_snr")
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,8 @@ class PriorSettings:
     dropout: float = 0.0
     # diffusion
     prediction: str = "epsilon"
+    loss_weighting: str = "none"  # "min_snr": Hang et al. 2023, min(SNR, γ) per timestep
+    snr_gamma: float = 5.0
     train_timesteps: int = 1000
     beta_start: float = 1e-4
     beta_end: float = 0.02
@@ -70,6 +73,11 @@ class PriorSettings:
         if self.prediction not in PREDICTIONS:
             raise ConfigError(f"prior.prediction must be one of {PREDICTIONS}, "
                               f"got {self.prediction!r}")
+        if self.loss_weighting not in LOSS_WEIGHTINGS:
+            raise ConfigError(f"prior.loss_weighting must be one of {LOSS_WEIGHTINGS}, "
+                              f"got {self.loss_weighting!r}")
+        if not self.snr_gamma > 0:
+            raise ConfigError(f"prior.snr_gamma must be > 0, got {self.snr_gamma}")
         if not self.block_out_channels:
             raise ConfigError("prior.block_out_channels must not be empty")
         bad = [c for c in self.block_out_channels if c % self.norm_num_groups]

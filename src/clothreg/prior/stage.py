@@ -203,14 +203,6 @@ def sample_stage(prior_dir: str | os.PathLike[str], out_dir: str | os.PathLike[s
     return paths
 
 
-def _decoded_chunks(layout: Any, maps: np.ndarray, chunk: int = 64):
-    for start in range(0, len(maps), chunk):
-        batch = np.array(maps[start:start + chunk], dtype=np.float32)
-        batch = torch.from_numpy(batch).to(layout.device)
-        with torch.no_grad():
-            yield layout.to_vertices(batch).cpu().numpy()
-
-
 def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLike[str],
                   template_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                   n: int = 16, seed: int = 0, garment: str | None = None,
@@ -222,6 +214,7 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
     training maps decoded with Ψ (the training set as the prior sees it).
     """
     from clothreg.prior.quality import (
+        decoded_chunks,
         edge_length_distortion,
         nearest_frame_distance,
         seam_gaps,
@@ -250,7 +243,7 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
         decoded[stitch] = vertices
         distortion = edge_length_distortion(vertices, template.vertices, edges)
         gaps = seam_gaps(sample_maps, layout)
-        nearest, index = nearest_frame_distance(vertices, _decoded_chunks(layout, maps))
+        nearest, index = nearest_frame_distance(vertices, decoded_chunks(layout, maps))
         for i in range(n):
             rows.append({"sample": i, "stitched": stitch,
                          "nearest_train_mm": nearest[i], "nearest_train_index": int(index[i]),
@@ -264,7 +257,7 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
     # The training frames through the same measures: the floor a perfect prior reaches.
     reference_index = np.linspace(0, len(maps) - 1, min(len(maps), 32)).round().astype(int)
     reference_maps = np.asarray(maps[np.unique(reference_index)], dtype=np.float32)
-    train_vertices = next(_decoded_chunks(layout, reference_maps, chunk=len(reference_maps)))
+    train_vertices = next(decoded_chunks(layout, reference_maps, chunk=len(reference_maps)))
     train_distortion = edge_length_distortion(train_vertices, template.vertices, edges)
     train_gaps = seam_gaps(reference_maps, layout)
 

@@ -1,4 +1,5 @@
-"""Training of the diffusion prior: masked ε- (or x0-) prediction loss, AdamW, EMA.
+"""Training of the diffusion prior: masked ε-, x0- or v-prediction loss (optionally
+min-SNR weighted), AdamW, EMA.
 
 Resumable: every ``checkpoint_every`` steps the whole state (weights, EMA, optimiser,
 the random generator, the loss history) is written atomically to one checkpoint that
@@ -23,7 +24,7 @@ from tqdm import tqdm
 from clothreg.atomic import atomic_path
 from clothreg.errors import InputError
 from clothreg.prior.model import build_unet
-from clothreg.prior.schedule import make_noise_scheduler
+from clothreg.prior.schedule import make_noise_scheduler, snr_loss_weight
 from clothreg.prior.settings import PriorSettings
 
 CHECKPOINT_VERSION = 1
@@ -45,10 +46,23 @@ class TrainResult:
         return unet.eval()
 
 
-def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error over the valid UV pixels only (mask [R, R] of 0/1)."""
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+               sample_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean squared error over the valid UV pixels only (mask [R, R] of 0/1), each sample
+    of the batch weighted by ``sample_weight`` [B] (None: 1)."""
     weight = mask.to(pred.dtype).expand_as(pred)
-    return ((pred - target) ** 2 * weight).sum() / weight.sum().clamp(min=1.0)
+    squared = (pred - target) ** 2 * weight
+    if sample_weight is not None:
+        squared = squared * sample_weight.to(pred.dtype).view(-1, 1, 1, 1)
+    return squared.sum() / weight.sum().clamp(min=1.0)
+
+
+def training_target(scheduler: object, x0: torch.Tensor, noise: torch.Tensor,
+                    t: torch.Tensor, prediction: str) -> torch.Tensor:
+    """What the network learns to output: ε, x0, or diffusers' velocity v."""
+    if prediction == "v_prediction":
+        return scheduler.get_velocity(x0, noise, t)
+    return noise if prediction == "epsilon" else x0
 
 
 def learning_rate(step: int, settings: PriorSettings) -> float:
@@ -194,11 +208,15 @@ def _train_step(unet: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler:
     x0 = data[index.to(device)]
     t, noise = t.to(device), noise.to(device)
     x_t = scheduler.add_noise(x0, noise, t)
-    target = noise if settings.prediction == "epsilon" else x0
+    target = training_target(scheduler, x0, noise, t, settings.prediction)
+    weight = None
+    if settings.loss_weighting == "min_snr":
+        alphas = scheduler.alphas_cumprod.to(device=device, dtype=torch.float32)[t]
+        weight = snr_loss_weight(alphas, settings.prediction, settings.snr_gamma)
     with torch.autocast(device.type, dtype=amp_dtype or torch.float32,
                         enabled=amp_dtype is not None):
         pred = unet(x_t * mask, t).sample
-    loss = masked_mse(pred.float(), target, mask)
+    loss = masked_mse(pred.float(), target, mask, weight)
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(loss).backward()
     if settings.grad_clip > 0:

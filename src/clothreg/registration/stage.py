@@ -30,8 +30,7 @@ from clothreg.registration.guidance import (
     VertexTargets,
 )
 from clothreg.registration.sampler import GuidanceSettings, guided_sample
-
-TEST_SPLITS = ("interpolation", "extrapolation")
+from clothreg.splits import TEST_SPLITS
 
 
 @dataclass(frozen=True)
@@ -90,12 +89,14 @@ def subsample_scans(points: np.ndarray, normals: np.ndarray, frames: np.ndarray,
 
 def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
                     early_targets: np.ndarray, settings: RegistrationSettings, seed: int,
-                    target_indices: np.ndarray | None = None,
-                    progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                    target_indices: np.ndarray | None = None, progress: bool = True,
+                    targets_throughout: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Register a batch of scans; returns vertices [N, V, 3] (mm, normalised) and seconds [N].
 
     ``early_targets`` [N, K, 3] are target positions of all template vertices (K = V) or
-    of ``target_indices`` (sparse keypoints).
+    of ``target_indices`` (sparse keypoints). ``targets_throughout``: the targets guide
+    every step, the final repeats too, and the scans none (the prior floor: how close
+    the sampler gets to known vertex positions).
     """
     device = next(prior.unet.parameters()).device
     shape = (prior.unet.config.in_channels, prior.resolution, prior.resolution)
@@ -109,9 +110,12 @@ def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals:
         stop = min(start + settings.batch_frames, len(frames))
         batch = [torch.as_tensor(np.asarray(a[start:stop]), dtype=torch.float32, device=device)
                  for a in (points, normals, early_targets)]
-        late = PointToPlane(batch[0], batch[1], delta=settings.huber_p2p_mm)
         early: GuidanceTerm = VertexTargets(batch[2], settings.huber_coarse_mm, indices)
-        schedule = MultiStageSchedule(early=early, late=late, tau=settings.tau)
+        if targets_throughout:
+            schedule = MultiStageSchedule(early=early, late=early, tau=0, final=early)
+        else:
+            late = PointToPlane(batch[0], batch[1], delta=settings.huber_p2p_mm)
+            schedule = MultiStageSchedule(early=early, late=late, tau=settings.tau)
         begin = time.perf_counter()
         x0 = guided_sample(prior, schedule, noise[start:stop].to(device), settings.guidance())
         with torch.no_grad():

@@ -25,7 +25,13 @@ from clothreg.scans.noise import add_noise, noise_rng
 from clothreg.scans.quality import scan_quality
 from clothreg.scans.rig import RigSettings, build_rig, resolve_up_axis
 from clothreg.scans.storage import ScanSet, load_scans, save_scans
-from clothreg.splits import evenly_spread, frames_of, held_out_frames, load_splits
+from clothreg.splits import (
+    evenly_spread,
+    frames_of,
+    held_out_frames,
+    load_splits,
+    validation_frames,
+)
 
 log = logging.getLogger(__name__)
 
@@ -52,10 +58,11 @@ class ScanResult:
     quality: pd.DataFrame
     up_axis: str
     seconds: float
+    validation: ScanSet | None = None
 
     @property
     def frames_per_second(self) -> float:
-        n = len(self.test) + len(self.train)
+        n = len(self.test) + len(self.train) + (len(self.validation) if self.validation else 0)
         return n / self.seconds if self.seconds > 0 else float("inf")
 
 
@@ -71,9 +78,14 @@ def border_pixels(depths: np.ndarray) -> int:
     return int(seen[:, [0, -1], :].sum() + seen[:, 1:-1, [0, -1]].sum())
 
 
-def select_frames(splits: pd.DataFrame, train_count: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """(test frames: every interpolation + extrapolation frame, training frames to scan)."""
-    return held_out_frames(splits), evenly_spread(frames_of(splits, "train"), train_count)
+SCAN_SETS = ("test", "validation", "train")
+
+
+def select_frames(splits: pd.DataFrame, train_count: int | None) -> dict[str, np.ndarray]:
+    """The frames of each scan set: every test and validation frame, and an evenly spread
+    subset of the training frames."""
+    return {"test": held_out_frames(splits), "validation": validation_frames(splits),
+            "train": evenly_spread(frames_of(splits, "train"), train_count)}
 
 
 def scan_frames(vertices: np.ndarray, faces: np.ndarray, frames: np.ndarray,
@@ -129,7 +141,8 @@ def scan_frames(vertices: np.ndarray, faces: np.ndarray, frames: np.ndarray,
 def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
                      out_dir: str | os.PathLike[str], settings: ScanSettings, seed: int = 0,
                      up_axis: str | None = None, preview: bool = False) -> ScanResult:
-    """Stage: ``test.npz``, ``train.npz`` and ``quality.parquet`` under ``out_dir``.
+    """Stage: ``test.npz``, ``validation.npz``, ``train.npz`` and ``quality.parquet`` under
+    ``out_dir``.
 
     Everything is computed before anything is written: a bad frame leaves no output.
     """
@@ -139,14 +152,14 @@ def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | 
     unknown = sorted(set(splits["frame"].astype(int)) - known)
     if unknown:
         raise InputError(f"{splits_path}: frame {unknown[0]} is not in {normalized_dir}")
-    test, train = select_frames(splits, settings.train_frames)
-    if len(test) == 0:
+    chosen = select_frames(splits, settings.train_frames)
+    if len(chosen["test"]) == 0:
         raise InputError(f"{splits_path}: no interpolation or extrapolation frame to scan")
     axis, source = resolve_up_axis(up_axis or settings.rig.up_axis, data.meta)
     log.info("up axis %s (from %s)", axis, source)
     # frames.parquet maps frame numbers to rows of vertices.npy.
     row_of = pd.Series(np.arange(len(data.frames)), index=data.frames["frame"].astype(int))
-    order = np.concatenate([test, train])
+    order = np.concatenate([chosen[name] for name in SCAN_SETS])
     start = time.perf_counter()
     points, normals, rows = scan_frames(
         data.vertices, data.template.faces, order, data.template.vertices, settings, seed,
@@ -154,20 +167,23 @@ def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | 
     seconds = time.perf_counter() - start
     rig_arrays = build_rig(data.template.vertices, settings.rig, axis).storage_arrays()
     split_of = splits.set_index("frame")["split"]
-    sets = []
-    for chosen, part in ((test, slice(0, len(test))), (train, slice(len(test), None))):
-        sets.append(ScanSet(chosen, points[part], normals[part],
-                            {"split": split_of.loc[chosen].to_numpy().astype(str),
-                             "up_axis": np.array(axis), **rig_arrays}))
+    sets, start_row = {}, 0
+    for name in SCAN_SETS:
+        frames = chosen[name]
+        part = slice(start_row, start_row + len(frames))
+        start_row += len(frames)
+        sets[name] = ScanSet(frames, points[part], normals[part],
+                             {"split": split_of.loc[frames].to_numpy().astype(str),
+                              "up_axis": np.array(axis), **rig_arrays})
     quality = pd.DataFrame(rows, columns=["frame", "seen_pixels", "border_pixels", "coverage",
                                           "within_1mm", "median_distance_mm", "p99_distance_mm"])
     out_dir = Path(out_dir)
-    save_scans(out_dir / "test.npz", sets[0])
-    save_scans(out_dir / "train.npz", sets[1])
+    for name in SCAN_SETS:
+        save_scans(out_dir / f"{name}.npz", sets[name])
     save_parquet(out_dir / "quality.parquet", quality)
     if preview:
-        save_preview(out_dir / "preview.png", sets[0], quality, Path(normalized_dir).name)
-    return ScanResult(sets[0], sets[1], quality, axis, seconds)
+        save_preview(out_dir / "preview.png", sets["test"], quality, Path(normalized_dir).name)
+    return ScanResult(sets["test"], sets["train"], quality, axis, seconds, sets["validation"])
 
 
 def save_preview(path: str | os.PathLike[str], scans: ScanSet, quality: pd.DataFrame,

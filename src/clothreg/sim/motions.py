@@ -4,7 +4,8 @@ A clip maps its phase ``u`` in [0, 1] to a pose (see :mod:`clothreg.sim.mannequi
 Every clip starts and ends in the base pose (arms lowered, "A-pose") at rest, with a
 ``sin²`` window, so clips can be played back to back without a jump. The rare clips
 (``arms_crossed_overhead`` for T-shirts, ``high_kick`` for skirts) reach poses no
-ordinary clip comes near: they are the extrapolation sets.
+ordinary clip comes near: they are the extrapolation test sets. A second rare clip per
+kind (``arms_diagonal_overhead``, ``high_knee``) is the extrapolation validation set.
 """
 
 from __future__ import annotations
@@ -126,11 +127,33 @@ def high_kick(u: float) -> dict:
                  root_pos=(0.0, -0.05 * w, 0.0))
 
 
+def arms_diagonal_overhead(u: float) -> dict:
+    """Rare, for validation only: the arms raised forward-sideways past the head, one after
+    the other, the chest turning with them (not crossed, unlike the test clip)."""
+    w = _window(u)
+    left, right = _window(1.6 * u), _window(1.6 * u - 0.6)
+    return _pose(shoulder_l=(95 * left, -120 * left, 0), shoulder_r=(95 * right, -120 * right, 0),
+                 elbow_l=(0, 0, 25 * left), elbow_r=(0, 0, 25 * right),
+                 chest=(0, 0, 15 * (left - right)), spine=(-6 * w, 0, 0))
+
+
+def high_knee(u: float) -> dict:
+    """Rare, for validation only: the right knee pulled up to the chest, the torso leaning
+    forward over it (a bent leg, unlike the test clip's straight kick)."""
+    w = _window(u)
+    return _pose(hip_r=(105 * w, 8 * w, 0), knee_r=(-115 * w, 0, 0), hip_l=(-6 * w, 0, 0),
+                 spine=(-14 * w, 0, 0), shoulder_l=(20 * w, -30 * w, 0),
+                 shoulder_r=(-10 * w, -30 * w, 0), root_pos=(0.0, -0.03 * w, 0.0))
+
+
 CLIPS: dict[str, Callable[[float], dict]] = {f.__name__: f for f in (
     arm_swing, arm_raise, torso_twist, torso_bend, reach, walk, squat, kick,
-    arms_crossed_overhead, high_kick)}
+    arms_crossed_overhead, high_kick, arms_diagonal_overhead, high_knee)}
 RARE_CLIPS = {"tshirt": "arms_crossed_overhead", "skirt": "high_kick"}
-ORDINARY_CLIPS = tuple(c for c in CLIPS if c not in RARE_CLIPS.values())
+# A second rare motion per kind, simulated like the rare test clip, for validation only.
+VALIDATION_CLIPS = {"tshirt": "arms_diagonal_overhead", "skirt": "high_knee"}
+ORDINARY_CLIPS = tuple(c for c in CLIPS
+                       if c not in {*RARE_CLIPS.values(), *VALIDATION_CLIPS.values()})
 
 
 def get_clip(name: str) -> Callable[[float], dict]:

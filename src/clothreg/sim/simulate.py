@@ -24,6 +24,7 @@ from clothreg.sim.motions import (
     DRESS_POSES,
     ORDINARY_CLIPS,
     RARE_CLIPS,
+    VALIDATION_CLIPS,
     blend_poses,
     get_clip,
 )
@@ -45,6 +46,7 @@ DEFAULT_MATERIALS = {
 DEFAULTS = {
     "resolution": 1600, "subjects": ["subject_00"], "clips": None,
     "extrapolation_clip": {"tshirt": RARE_CLIPS["tshirt"], "skirt": RARE_CLIPS["skirt"]},
+    "validation_clip": dict(VALIDATION_CLIPS),
     "frames_per_clip": 40, "fps": 25.0, "dt": 0.004, "settle_s": 1.0,
     "solver_iterations": 8, "amplitude_jitter": 0.1, "threads": 1, "materials": {},
 }
@@ -78,15 +80,19 @@ def resolve_settings(sim_config: dict | None, pattern: str) -> dict:
         clips = clips.get(kind)
     clips = list(clips) if clips is not None else list(ORDINARY_CLIPS)
     rare = dict(DEFAULTS["extrapolation_clip"], **(cfg.get("extrapolation_clip") or {}))[kind]
-    for name in [*clips, *([rare] if rare else [])]:
+    held = dict(DEFAULTS["validation_clip"], **(cfg.get("validation_clip") or {}))[kind]
+    if rare and held == rare:
+        raise ConfigError(f"simulation: the {kind} validation clip must differ from its "
+                          f"extrapolation clip {rare!r}")
+    for name in [*clips, *([rare] if rare else []), *([held] if held else [])]:
         get_clip(name)
     for name in cfg["subjects"]:
         get_subject(name)
     if not cfg["subjects"]:
         raise ConfigError("simulation.subjects is empty")
     material = {**DEFAULT_MATERIALS[pattern], **(cfg["materials"].get(pattern) or {})}
-    return {**cfg, "kind": kind, "clip_list": [c for c in clips if c != rare],
-            "rare_clip": rare, "material": material}
+    return {**cfg, "kind": kind, "clip_list": [c for c in clips if c not in (rare, held)],
+            "rare_clip": rare, "validation_clip": held, "material": material}
 
 
 def _anchor_height(subject: Subject, kind: str) -> float:
@@ -117,7 +123,7 @@ def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed
     settings = SimSettings(dt=float(cfg["dt"]), fps=float(cfg["fps"]),
                            settle_s=float(cfg["settle_s"]),
                            solver_iterations=int(cfg["solver_iterations"]))
-    clips = [*cfg["clip_list"], *([cfg["rare_clip"]] if cfg["rare_clip"] else [])]
+    clips = [*cfg["clip_list"], *[c for c in (cfg["validation_clip"], cfg["rare_clip"]) if c]]
     n_frames = int(cfg["frames_per_clip"])
     duration = n_frames / settings.fps
     steps_total = len(cfg["subjects"]) * round(
@@ -158,6 +164,7 @@ def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed
                 rows.append({"clip": clip_name, "subject": subject_name,
                              "source": f"sim:{clip_name}:{subject_name}",
                              "extrapolation": clip_name == cfg["rare_clip"],
+                             "validation": clip_name == cfg["validation_clip"],
                              "clip_frame": k, "time_s": (k + 1) / settings.fps})
             bar.update(round(duration / settings.dt))
             _check_finite(np.asarray(frames[before:]), garment_name, subject_name, clip_name)
@@ -171,7 +178,8 @@ def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed
     meta = {"garment": garment_name, "source": "clothreg.sim mujoco", "pattern": pattern_name,
             "kind": kind, "fps": settings.fps, "dt": settings.dt, "seed": seed,
             "subjects": list(cfg["subjects"]), "clips": clips,
-            "extrapolation_clip": cfg["rare_clip"], "material": cfg["material"],
+            "extrapolation_clip": cfg["rare_clip"], "validation_clip": cfg["validation_clip"],
+            "material": cfg["material"],
             "panels": list(garment.panel_names), "attached_vertices": len(garment.attached),
             "frames_per_clip": n_frames, "axes": "z up, body faces +y"}
     data = GarmentData(template, np.asarray(frames, dtype=np.float32), table, meta)

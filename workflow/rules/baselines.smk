@@ -25,6 +25,8 @@ rule train_baseline:
     threads: BASELINES["threads"]
     log:
         f"{LOGS}/train_baseline/{{model}}_{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/train_baseline/{{model}}_{{garment}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:
@@ -55,6 +57,8 @@ rule run_baseline:
     threads: BASELINES["threads"]
     log:
         f"{LOGS}/run_baseline/{{method}}_{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/run_baseline/{{method}}_{{garment}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:
@@ -82,6 +86,8 @@ rule aggregate_table:
         table="table2|table4",
     log:
         f"{LOGS}/aggregate/{{table}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/aggregate/{{table}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

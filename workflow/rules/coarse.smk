@@ -19,6 +19,8 @@ rule train_synorim:
     threads: SYNORIM["threads"]
     log:
         f"{LOGS}/train_synorim/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/train_synorim/{{garment}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:
@@ -48,6 +50,8 @@ rule infer_coarse:
     threads: SYNORIM["threads"]
     log:
         f"{LOGS}/infer_coarse/{{method}}_{{garment}}_{{scanset}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/infer_coarse/{{method}}_{{garment}}_{{scanset}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:
@@ -74,6 +78,8 @@ rule eval_coarse:
         garment=wildcard_choice(GARMENTS),
     log:
         f"{LOGS}/eval_coarse/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/eval_coarse/{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

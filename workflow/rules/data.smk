@@ -18,6 +18,8 @@ rule ingest:
         garment=wildcard_choice(garments_with_source("ingest")),
     log:
         f"{LOGS}/ingest/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/ingest/{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

@@ -25,6 +25,8 @@ rule error_floors:
     threads: config["registration"]["threads"]
     log:
         f"{LOGS}/floors/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/floors/{{garment}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:
@@ -48,6 +50,8 @@ rule floors_table:
         method=FLOOR_METHOD,
     log:
         f"{LOGS}/floors/table.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/floors/table.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

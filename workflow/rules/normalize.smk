@@ -15,6 +15,8 @@ rule normalize:
         max_iter=config["normalize"]["max_iter"],
     log:
         f"{LOGS}/normalize/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/normalize/{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

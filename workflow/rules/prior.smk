@@ -33,6 +33,8 @@ rule train_prior:
     threads: config["prior"]["threads"]
     log:
         f"{LOGS}/train_prior/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/train_prior/{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:
@@ -64,6 +66,8 @@ rule prior_quality:
     threads: config["prior"]["threads"]
     log:
         f"{LOGS}/prior_quality/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/prior_quality/{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

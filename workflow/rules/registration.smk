@@ -27,6 +27,8 @@ rule register_shard:
         gpu=1 if config["registration"]["defaults"].get("device", "auto").startswith("cuda") else 0,
     log:
         f"{LOGS}/register/{{method}}_{{garment}}_{{shard}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/register/{{method}}_{{garment}}_{{shard}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:
@@ -51,6 +53,8 @@ rule evaluate:
         garment=wildcard_choice(GARMENTS),
     log:
         f"{LOGS}/evaluate/{{method}}_{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/evaluate/{{method}}_{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:
@@ -73,6 +77,8 @@ rule aggregate:
         out=lambda wc, output: os.path.dirname(output.frames),
     log:
         f"{LOGS}/aggregate/aggregate.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/aggregate/aggregate.tsv",
     conda:
         "../../envs/core.yaml"
     shell:
@@ -102,6 +108,8 @@ rule figures:
         garment=wildcard_choice(GARMENTS),
     log:
         f"{LOGS}/figures/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/figures/{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:
@@ -118,6 +126,8 @@ rule error_plot:
                category="Results"),
     log:
         f"{LOGS}/figures/error_plot.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/figures/error_plot.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

@@ -36,6 +36,8 @@ rule scans:
         garment=wildcard_choice(GARMENTS),
     log:
         f"{LOGS}/scans/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/scans/{{garment}}.tsv",
     conda:
         "../../envs/render.yaml"
     shell:
@@ -62,6 +64,8 @@ rule scan_noise:
         level=r"[0-9]+(\.[0-9]+)?",
     log:
         f"{LOGS}/scan_noise/{{garment}}_{{kind}}_{{level}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/scan_noise/{{garment}}_{{kind}}_{{level}}.tsv",
     conda:
         "../../envs/render.yaml"
     shell:

@@ -16,6 +16,8 @@ rule simulate:
     threads: 1
     log:
         f"{LOGS}/simulate/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/simulate/{{garment}}.tsv",
     conda:
         "../../envs/sim.yaml"
     shell:
@@ -51,6 +53,8 @@ rule sim_quality:
         garment=wildcard_choice(garments_with_source("simulate")),
     log:
         f"{LOGS}/sim_quality/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/sim_quality/{{garment}}.tsv",
     conda:
         "../../envs/sim.yaml"
     shell:

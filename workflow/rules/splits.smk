@@ -27,6 +27,8 @@ checkpoint splits:
         garment=wildcard_choice(GARMENTS),
     log:
         f"{LOGS}/splits/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/splits/{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

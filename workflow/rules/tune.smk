@@ -23,6 +23,8 @@ rule tune_coarse:
     threads: SYNORIM["threads"]
     log:
         f"{LOGS}/tune/coarse_{{garment}}_{{iterations}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/tune/coarse_{{garment}}_{{iterations}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:
@@ -48,6 +50,8 @@ rule tune_coarse_eval:
         garment=wildcard_choice(GARMENTS),
     log:
         f"{LOGS}/tune/coarse_eval_{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/tune/coarse_eval_{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:
@@ -76,6 +80,8 @@ rule tune_registration:
     threads: config["registration"]["threads"]
     log:
         f"{LOGS}/tune/registration_{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/tune/registration_{{garment}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:
@@ -97,6 +103,8 @@ rule tune_summary:
         garments=" ".join(GARMENTS),
     log:
         f"{LOGS}/tune/summary.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/tune/summary.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

@@ -35,6 +35,8 @@ rule bake_uv:
     threads: config["uv"]["threads"]
     log:
         f"{LOGS}/bake_uv/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/bake_uv/{{garment}}.tsv",
     conda:
         "../../envs/core.yaml"
     shell:

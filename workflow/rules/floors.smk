@@ -13,7 +13,7 @@ rule error_floors:
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
     output:
-        f"{RESULTS}/metrics/floors/{{garment}}.parquet",
+        f"{RESULTS}/floors/{{garment}}.parquet",
     params:
         prior=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
@@ -39,7 +39,7 @@ rule error_floors:
 
 rule floors_table:
     input:
-        floors=expand(f"{RESULTS}/metrics/floors/{{garment}}.parquet", garment=GARMENTS),
+        floors=expand(f"{RESULTS}/floors/{{garment}}.parquet", garment=GARMENTS),
         summary=f"{RESULTS}/metrics/summary.parquet",
     output:
         table=report(f"{RESULTS}/metrics/floors.md", caption="../report/floors.rst",

@@ -68,6 +68,12 @@ registration:  # tiny: 10 DDIM steps instead of the paper's 50
 evaluation:
   methods: [mean, icp, synorim, lap_reg, pca, ours]
   figure_frames: 1
+  floor_frames: 2
+tune:  # the wiring only: one swept value, two iteration counts, two frames per split
+  in_all: true
+  frames_per_split: 2
+  registration: {rho: [0.1]}
+  coarse_iterations: [1, 2]
 baselines:  # tiny: only lap_reg and pca are evaluated in the smoke run (seconds)
   threads: 1
   refine: {iterations: 200, scan_points: 2048}

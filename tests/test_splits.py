@@ -160,3 +160,16 @@ def test_write_splits_and_cli(tmp_path, monkeypatch):
     rc = main(["splits", "--frames", str(tmp_path / "frames.parquet"),
                "--out", str(tmp_path / "bad.parquet"), "--extrapolation-clip", "nope"])
     assert rc == 1 and not (tmp_path / "bad.parquet").exists()
+
+
+def test_splits_markdown_lists_every_set_with_its_frames():
+    from clothreg.splits import frame_ranges, splits_markdown
+
+    assert frame_ranges(np.array([5, 0, 1, 2, 9, 10])) == "0-2, 5, 9-10"
+    frames = frame_table({"walk": 60, "rare": 5, "rare2": 4})
+    frames["extrapolation"] = frames["clip"] == "rare"
+    frames["validation"] = frames["clip"] == "rare2"
+    text = splits_markdown({"g": make_splits(frames)})
+    assert "| g | extrapolation | 5 | rare | 60-64 |" in text
+    assert "| g | validation_extrapolation | 4 | rare2 | 65-68 |" in text
+    assert "| g | validation_interpolation | 3 | walk | 10, 30, 50 |" in text

@@ -199,3 +199,30 @@ def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str
     if cross_out is not None:
         save_parquet(cross_out, folds)
     return splits, folds
+
+
+def frame_ranges(frames: np.ndarray) -> str:
+    """Sorted frame numbers as compact ranges: 0-39, 60, 80-83."""
+    frames = np.sort(np.asarray(frames, dtype=np.int64))
+    if not len(frames):
+        return ""
+    breaks = np.flatnonzero(np.diff(frames) != 1)
+    starts = np.r_[frames[0], frames[breaks + 1]]
+    ends = np.r_[frames[breaks], frames[-1]]
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in zip(starts, ends, strict=True))
+
+
+def splits_markdown(tables: dict[str, pd.DataFrame]) -> str:
+    """Which frames are in which set, per garment: counts, clips and frame numbers."""
+    lines = ["# Frames of each set", "",
+             "Validation frames are held out of every training and are the only frames on "
+             "which settings are chosen; the test sets are evaluated once.", "",
+             "| garment | set | frames | clips | frame numbers |", "|---|---|---:|---|---|"]
+    for garment, table in tables.items():
+        for split in SPLITS:
+            rows = table[table["split"] == split]
+            clips = ", ".join(sorted(set(rows["clip"].astype(str)))) if "clip" in rows else ""
+            numbers = frame_ranges(rows["frame"].to_numpy()) if split != "train" else \
+                "the rest"
+            lines.append(f"| {garment} | {split} | {len(rows)} | {clips} | {numbers} |")
+    return "\n".join(lines) + "\n"

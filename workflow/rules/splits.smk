@@ -37,7 +37,26 @@ checkpoint splits:
         "--validation-offset {params.validation_offset} {params.clips} --garment {wildcards.garment} > {log} 2>&1"
 
 
+rule splits_table:
+    input:
+        expand(f"{RESULTS}/splits/{{garment}}.parquet", garment=GARMENTS),
+    output:
+        report(f"{RESULTS}/splits/sets.md", caption="../report/splits.rst", category="Data"),
+    params:
+        garments=" ".join(GARMENTS),
+    log:
+        f"{LOGS}/splits/table.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/splits/table.tsv",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "python -m clothreg splits-table --splits {input} --garments {params.garments} "
+        "--out {output} > {log} 2>&1"
+
+
 FINAL_TARGETS.extend(
     expand(f"{RESULTS}/splits/{{garment}}{{suffix}}.parquet", garment=GARMENTS,
            suffix=["", "_cross_subject"])
+    + [f"{RESULTS}/splits/sets.md"]
 )

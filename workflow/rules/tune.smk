@@ -117,3 +117,7 @@ rule tune:
     input:
         f"{TUNE}/summary.md",
         f"{TUNE}/curves.png",
+
+
+if config["tune"]["in_all"]:
+    FINAL_TARGETS.extend([f"{TUNE}/summary.md", f"{TUNE}/curves.png"])

@@ -595,6 +595,12 @@ properties:
     additionalProperties: false
     default: {}
     properties:
+      in_all:
+        type: boolean
+        default: false
+        description: >-
+          build the tune target with the default target too (the smoke config, so that CI
+          runs its wiring); otherwise run it as `snakemake tune`
       frames_per_split:
         type: integer
         minimum: 0

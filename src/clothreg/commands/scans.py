@@ -34,6 +34,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     splits.add_argument("--garment", help="garment name for tracking")
     splits.set_defaults(func=run_splits)
 
+    table = sub.add_parser("splits-table", help="which frames are in which set (markdown)")
+    table.add_argument("--splits", nargs="+", required=True, help="splits/<garment>.parquet")
+    table.add_argument("--garments", nargs="+", required=True, help="in the order of the files")
+    table.add_argument("--out", required=True, help="output markdown")
+    table.set_defaults(func=run_splits_table)
+
     scans = sub.add_parser("scans", help="render and fuse partial scans of test/train frames",
                            description="Render depth images of every test frame (and of an "
                            "evenly spread subset of training frames) from a camera rig with "
@@ -92,6 +98,17 @@ def run_splits(args: argparse.Namespace) -> None:
         mlflow.log_metrics({f"frames_{name}": int(counts.get(name, 0)) for name in SPLITS}
                            | {"cross_subject_folds": int(folds["fold"].nunique())})
     print(", ".join(f"{name}: {int(counts.get(name, 0))}" for name in SPLITS))
+
+
+def run_splits_table(args: argparse.Namespace) -> None:
+    from clothreg.atomic import save_text
+    from clothreg.errors import InputError
+    from clothreg.splits import load_splits, splits_markdown
+
+    if len(args.splits) != len(args.garments):
+        raise InputError("splits-table: give one --splits file per garment")
+    tables = {g: load_splits(p) for g, p in zip(args.garments, args.splits, strict=True)}
+    save_text(args.out, splits_markdown(tables))
 
 
 def run_scans(args: argparse.Namespace) -> None:

@@ -266,6 +266,8 @@ def register_tune(sub: argparse._SubParsersAction) -> None:
 
 
 def run_tune(args: argparse.Namespace) -> None:
+    import re
+
     import torch
 
     from clothreg.errors import ConfigError
@@ -281,8 +283,9 @@ def run_tune(args: argparse.Namespace) -> None:
                        args.per_split or None)
     summary = sweep_summary(table)
     with tracking.start_run("tune_registration", args.garment) as mlflow:
-        mlflow.log_metrics({f"{r.setting}={r.value}.{r.split}.E_v": float(r.E_v)
-                            for r in summary.itertuples()})
+        # MLflow names allow alphanumerics, _ - . space : / only.
+        mlflow.log_metrics({re.sub(r"[^\w.\- :/]", "_", f"{r.setting}:{r.value}.{r.split}.E_v"):
+                            float(r.E_v) for r in summary.itertuples()})
     print(summary.to_string(index=False))
 
 

@@ -112,6 +112,8 @@ def sweeps_markdown(summary: pd.DataFrame) -> str:
     for setting, rows in summary.groupby("setting", sort=False):
         pivot = rows.pivot_table(index="value", columns=["garment", "split"], values="E_v",
                                  sort=False)
+        order = {split: i for i, split in enumerate(VALIDATION_SPLITS)}
+        pivot = pivot[sorted(pivot.columns, key=lambda c: (c[0], order.get(c[1], 9)))]
         header = " | ".join(f"{g} {s.removeprefix('validation_')[:3]}." for g, s in pivot.columns)
         lines = [f"## {setting}", "", f"| value | {header} | mean |",
                  "|---|" + "---:|" * (len(pivot.columns) + 1)]

@@ -1,5 +1,9 @@
 # clothreg: wrinkle-accurate cloth registration with a diffusion shape prior.
 # Run `make run` (demo config) or `snakemake --cores all --configfile config/<name>.yaml`.
+import sys
+from pathlib import Path
+
+from snakemake.exceptions import WorkflowError
 from snakemake.utils import min_version, validate
 
 min_version("9.0")
@@ -13,6 +17,16 @@ if not workflow.overwrite_configfiles:
 
 
 validate(config, "workflow/schemas/config.schema.yaml")
+# Checks across keys that a schema cannot express (tau <= sample_steps, offset < stride),
+# by the package's own code from this checkout, as every job imports it.
+sys.path.insert(0, str(Path(workflow.basedir) / "src"))
+from clothreg.config import check_config_values
+from clothreg.errors import ConfigError
+
+try:
+    check_config_values(config)
+except ConfigError as exc:
+    raise WorkflowError(f"invalid config: {exc}") from None
 
 
 include: "workflow/rules/common.smk"

@@ -2,6 +2,10 @@
 
 A killed job therefore never leaves a half-written file (or folder) that looks
 complete to Snakemake or to a later stage.
+
+Output folders carry a marker file (:data:`OUTPUT_MARKER`): a folder the tool made is
+replaced on a rerun, but a folder of the user's that holds anything is never deleted
+unless ``overwrite`` is asked for, and an output is never an input or a folder around one.
 """
 
 from __future__ import annotations
@@ -17,6 +21,11 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+
+from clothreg.errors import InputError
+
+OUTPUT_MARKER = ".clothreg-output"
+MARKER_TEXT = "Made by clothreg; a rerun replaces this folder and everything in it.\n"
 
 
 def _umask_mode(base: int) -> int:
@@ -48,21 +57,77 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         tmp.unlink(missing_ok=True)
 
 
+def _contains(folder: Path, path: Path) -> bool:
+    return folder == path or folder in path.parents
+
+
+def check_output_dir(path: str | os.PathLike[str],
+                     inputs: tuple[str | os.PathLike[str] | None, ...] = (),
+                     overwrite: bool = False) -> Path:
+    """Refuse, before any work, an output folder whose replacement would lose what the
+    tool did not make; returns its absolute path.
+
+    Refused always: an existing file, a symbolic link, the working directory or a folder
+    around it, an input or a folder inside or around one. Refused unless ``overwrite``:
+    an existing folder that holds anything and has no :data:`OUTPUT_MARKER`.
+    """
+    given = path
+    path = Path(os.path.abspath(path))
+    if path.is_symlink():
+        raise InputError(f"{given}: output folder is a symbolic link; give the folder itself")
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{given}: exists and is not a folder")
+    real = path.resolve()
+    for source in (Path(p) for p in inputs if p is not None):
+        source_real = source.resolve()
+        if _contains(real, source_real):
+            raise InputError(f"{given}: the output folder would replace the input {source}")
+        if _contains(source_real, real):
+            raise InputError(f"{given}: the output folder lies inside the input {source}")
+    if _contains(real, Path.cwd().resolve()):
+        raise InputError(f"{given}: the output folder is (or holds) the working directory; "
+                         "give a new folder")
+    if (not overwrite and path.is_dir() and not (path / OUTPUT_MARKER).is_file()
+            and any(path.iterdir())):
+        raise InputError(f"{given}: folder exists, is not empty and was not made by "
+                         "clothreg; give a new folder, or --overwrite to replace it")
+    return path
+
+
 @contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary sibling folder; it replaces ``path`` only on success."""
-    path = Path(path)
+def atomic_dir(path: str | os.PathLike[str], overwrite: bool = False) -> Iterator[Path]:
+    """Yield a temporary sibling folder; it replaces ``path`` only on success.
+
+    ``path`` must pass :func:`check_output_dir` (an existing folder is replaced only if
+    the tool made it, or with ``overwrite``); the new folder carries the marker.
+    """
+    path = check_output_dir(path, overwrite=overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
+        (tmp / OUTPUT_MARKER).write_text(MARKER_TEXT)
         os.chmod(tmp, _umask_mode(0o777))
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
+        _replace_dir(tmp, path)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _replace_dir(new: Path, path: Path) -> None:
+    """Rename ``new`` onto ``path``; an old folder there is moved aside first and deleted
+    only once the new one is in place."""
+    if not path.exists():
+        os.replace(new, path)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+    os.replace(path, old)
+    try:
+        os.replace(new, path)
+    except OSError:
+        os.replace(old, path)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def save_npy(path: str | os.PathLike[str], array: np.ndarray) -> None:

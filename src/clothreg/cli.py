@@ -1,13 +1,24 @@
-"""The ``clothreg`` command: one subcommand per stage, the same functions the rules call."""
+"""The ``clothreg`` command: one subcommand per stage, the same functions the rules call.
+
+The error boundary: an expected failure (a :class:`ClothregError`, raised where bad
+input is found, or an ``OSError`` of the file system) ends in one line
+``clothreg <command>: error: <file>: <problem>`` and exit status 1. Anything else is a
+bug and keeps its traceback; ``--debug`` (or ``CLOTHREG_DEBUG=1``) shows the traceback
+of an expected failure too.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
+import warnings
+from collections.abc import Iterator
 
 from clothreg import __version__
-from clothreg.errors import ClothregError
+from clothreg.errors import ClothregError, ClothregWarning
 
 # Each module defines register(subparsers); a new stage adds its module here.
 COMMAND_MODULES = (
@@ -21,24 +32,62 @@ COMMAND_MODULES = (
     "clothreg.commands.coarse",
     "clothreg.commands.baselines",
 )
+DEBUG_HELP = "show the traceback of an error (also CLOTHREG_DEBUG=1)"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="clothreg", description=__doc__)
+    parser = argparse.ArgumentParser(prog="clothreg", description=__doc__.split("\n\n")[0])
     parser.add_argument("--version", action="version", version=f"clothreg {__version__}")
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    for command in sub.choices.values():  # `clothreg CMD ... --debug` works as well
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                             help=DEBUG_HELP)
     return parser
+
+
+def describe_os_error(exc: OSError) -> str:
+    """``<file>: <problem>`` for an error of the file system."""
+    if exc.filename is not None and exc.strerror:
+        target = f" -> {exc.filename2}" if exc.filename2 is not None else ""
+        return f"{exc.filename}{target}: {exc.strerror}"
+    return str(exc)
+
+
+@contextlib.contextmanager
+def _warnings_as_lines(command: str) -> Iterator[None]:
+    """Print each :class:`ClothregWarning` as one line, every time it is raised."""
+    original = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, ClothregWarning):
+            print(f"clothreg {command}: warning: {message}", file=sys.stderr)
+        else:
+            original(message, category, filename, lineno, file, line)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", ClothregWarning)
+        warnings.showwarning = show
+        yield
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    debug = args.debug or os.environ.get("CLOTHREG_DEBUG", "") not in ("", "0")
     try:
-        args.func(args)
-    except ClothregError as exc:
-        print(f"clothreg {args.command}: error: {exc}", file=sys.stderr)
+        with _warnings_as_lines(args.command):
+            args.func(args)
+    except (ClothregError, OSError) as exc:
+        if debug:
+            raise
+        message = describe_os_error(exc) if isinstance(exc, OSError) else str(exc)
+        print(f"clothreg {args.command}: error: {message}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"clothreg {args.command}: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -68,30 +68,21 @@ def default_uri(ref: str, cwd: str | os.PathLike[str] = ".") -> str:
     """Where the runs of ``ref`` are stored when no ``--tracking-uri`` is given.
 
     ``$MLFLOW_TRACKING_URI``, else ``results/<config>/mlflow.db`` of the working directory
-    (where ``snakemake`` ran), else the same under the checkout; for a run id, the one
-    ``results/*/mlflow.db`` of the working directory that holds it is found by
-    :func:`resolve_runs`.
+    (where ``snakemake`` ran); for a run id, the one ``results/*/mlflow.db`` of the
+    working directory that holds it is found by :func:`resolve_runs`.
     """
-    from clothreg import tracking
-
     if os.environ.get("MLFLOW_TRACKING_URI"):
         return os.environ["MLFLOW_TRACKING_URI"]
-    local = Path(cwd).resolve() / "results" / ref / "mlflow.db"
-    if local.is_file():
-        return f"sqlite:///{local}"
-    return f"sqlite:///{tracking.REPO_ROOT / 'results' / ref / 'mlflow.db'}"
-
-
-def _sqlite_exists(uri: str) -> bool:
-    return not uri.startswith("sqlite:///") or Path(uri.removeprefix("sqlite:///")).is_file()
+    return f"sqlite:///{Path(cwd).resolve() / 'results' / ref / 'mlflow.db'}"
 
 
 def _client(uri: str) -> Any:
     from mlflow.tracking import MlflowClient
 
-    if not _sqlite_exists(uri):
-        # MLflow would silently create an empty store there.
-        raise InputError(f"no MLflow store at {uri.removeprefix('sqlite:///')}")
+    from clothreg.tracking import check_sqlite_store
+
+    # MLflow would silently turn a missing or empty file into a new store.
+    check_sqlite_store(uri, must_exist=True)
     return MlflowClient(tracking_uri=uri)
 
 

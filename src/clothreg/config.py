@@ -1,12 +1,20 @@
-"""Loading and validating a workflow config outside Snakemake (CLI, tests).
+"""Loading and validating a workflow config outside Snakemake (CLI, tests), and the
+helpers every settings class uses to check its values.
 
-The Snakefile validates with the very same schema, so both paths accept the same files.
+The Snakefile validates with the very same schema and calls :func:`check_config_values`
+for the checks a schema cannot express, so both paths accept the same files.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
+import numbers
 import os
+import re
+import types
+import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -16,23 +24,70 @@ import yaml
 from clothreg.errors import ConfigError
 
 SCHEMA = Path(__file__).resolve().parents[2] / "workflow" / "schemas" / "config.schema.yaml"
+# Torch devices a setting may name (the schema's `device` pattern says the same).
+DEVICE_PATTERN = re.compile(r"auto|cpu|mps|cuda(:[0-9]+)?")
+
+
+def _schema_error(spec: dict, value: Any, prefix: str) -> None:
+    import jsonschema
+
+    error = jsonschema.exceptions.best_match(
+        jsonschema.Draft202012Validator(spec).iter_errors(value))
+    if error is not None:
+        key = "/".join(str(p) for p in (prefix, *error.absolute_path) if p != "") \
+            or "<top level>"
+        raise ConfigError(f"invalid config at {key}: {error.message}")
 
 
 def validate_config(config: dict[str, Any], schema: str | os.PathLike[str] = SCHEMA) -> dict:
     """Validate in place (defaults filled in); raise :class:`ConfigError` naming the key."""
-    import jsonschema
     from snakemake.utils import validate
 
     # Plain jsonschema first, for a message that names the key; then Snakemake's own
     # validation, which also fills in the defaults exactly as the workflow does.
-    spec = yaml.safe_load(Path(schema).read_text())
-    error = jsonschema.exceptions.best_match(
-        jsonschema.Draft202012Validator(spec).iter_errors(config))
-    if error is not None:
-        key = "/".join(str(p) for p in error.absolute_path) or "<top level>"
-        raise ConfigError(f"invalid config at {key}: {error.message}")
+    _schema_error(yaml.safe_load(Path(schema).read_text()), config, "")
     validate(config, str(schema))
+    check_config_values(config)
     return config
+
+
+def validate_section(name: str, values: Any, schema: str | os.PathLike[str] = SCHEMA) -> None:
+    """Validate one top-level block (e.g. ``simulation``) given on its own, as JSON."""
+    spec = yaml.safe_load(Path(schema).read_text())
+    _schema_error({**spec["properties"][name], "$defs": spec["$defs"]}, values, name)
+
+
+def check_config_values(config: Mapping[str, Any]) -> None:
+    """The checks across keys that the schema cannot express (``tau <= sample_steps``,
+    ``offset < stride``, ...); the Snakefile runs them right after the schema."""
+    from clothreg.prior.settings import PriorSettings
+    from clothreg.registration.settings import RegistrationSettings
+
+    splits = config.get("splits", {})
+    if splits.get("offset", 0) >= splits.get("stride", 20):
+        raise ConfigError(f"splits/offset: {splits['offset']} must be less than "
+                          f"splits/stride ({splits.get('stride', 20)})")
+    prior = PriorSettings.from_dict(config.get("prior", {}))  # cross-key checks of its own
+    registration = config.get("registration", {})
+    defaults = registration.get("defaults", {})
+    for name, variant in registration.get("variants", {}).items():
+        where = f"registration/variants/{name}"
+        settings = RegistrationSettings.from_dict({**defaults, **variant}, where=where)
+        if settings.sample_steps > prior.train_timesteps:
+            raise ConfigError(f"{where}: sample_steps={settings.sample_steps} exceeds "
+                              f"prior/train_timesteps={prior.train_timesteps}")
+
+
+def parse_json_object(text: str, where: str) -> dict[str, Any]:
+    """A JSON object given on the command line (``--settings``), or :class:`ConfigError`."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{where}: not valid JSON ({exc})") from exc
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: must be a JSON object {{...}}, got a "
+                          f"{type(value).__name__}")
+    return value
 
 
 def refuse_unknown_keys(values: Mapping[str, Any], settings_class: type, where: str) -> None:
@@ -43,6 +98,94 @@ def refuse_unknown_keys(values: Mapping[str, Any], settings_class: type, where: 
         raise ConfigError(f"{where}: unknown keys {unknown}")
 
 
+def typed_values(values: Any, settings_class: type, where: str) -> dict[str, Any]:
+    """``values`` checked against the fields of a settings dataclass: unknown keys and
+    values of the wrong type (``"tau": "2"``, a NaN rate) raise :class:`ConfigError`.
+
+    Lists become tuples for ``tuple[...]`` fields; nothing else is converted, so that a
+    string is never silently read as a number.
+    """
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{where}: must be a mapping of settings, got {values!r}")
+    refuse_unknown_keys(values, settings_class, where)
+    hints = typing.get_type_hints(settings_class)
+    return {name: _typed(value, hints[name], f"{where}.{name}") for name, value in values.items()}
+
+
+def _typed(value: Any, hint: Any, where: str) -> Any:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (types.UnionType, typing.Union):
+        if value is None and type(None) in args:
+            return None
+        (hint,) = [a for a in args if a is not type(None)]
+        return _typed(value, hint, where)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(_typed(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+    expected = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    if hint not in expected:
+        return value
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is str:
+        ok = isinstance(value, str)
+    else:
+        kind = numbers.Integral if hint is int else numbers.Real
+        ok = isinstance(value, kind) and not isinstance(value, bool)
+        if ok and not math.isfinite(value):
+            raise ConfigError(f"{where}: {value!r} is not a finite number")
+    if not ok:
+        raise ConfigError(f"{where}: expected {expected[hint]}, got {value!r} "
+                          f"({type(value).__name__})")
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """Allowed values of a numeric setting, in the terms of the JSON schema (minimum,
+    maximum, exclusiveMinimum, exclusiveMaximum), so that a test can compare the two."""
+
+    minimum: float | None = None
+    maximum: float | None = None
+    exclusive_minimum: float | None = None
+    exclusive_maximum: float | None = None
+
+    def problem(self, value: float) -> str | None:
+        if self.minimum is not None and value < self.minimum:
+            return f"must be >= {self.minimum}"
+        if self.maximum is not None and value > self.maximum:
+            return f"must be <= {self.maximum}"
+        if self.exclusive_minimum is not None and value <= self.exclusive_minimum:
+            return f"must be > {self.exclusive_minimum}"
+        if self.exclusive_maximum is not None and value >= self.exclusive_maximum:
+            return f"must be < {self.exclusive_maximum}"
+        return None
+
+    def schema_keywords(self) -> dict[str, float]:
+        names = {"minimum": "minimum", "maximum": "maximum",
+                 "exclusive_minimum": "exclusiveMinimum",
+                 "exclusive_maximum": "exclusiveMaximum"}
+        return {names[k]: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+
+def check_ranges(settings: Any, ranges: Mapping[str, Range], where: str) -> None:
+    """Raise :class:`ConfigError` for the first field outside its :class:`Range` (every
+    entry of a tuple field is checked)."""
+    for name, allowed in ranges.items():
+        value = getattr(settings, name)
+        for item in value if isinstance(value, tuple) else (value,):
+            problem = allowed.problem(item)
+            if problem:
+                raise ConfigError(f"{where}.{name}: {value!r} {problem}")
+
+
+def check_device(name: str, where: str) -> None:
+    if not DEVICE_PATTERN.fullmatch(name):
+        raise ConfigError(f"{where}: device {name!r} is not one of auto, cpu, cuda, cuda:N, "
+                          "mps")
+
+
 def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         config = yaml.safe_load(Path(path).read_text())
@@ -50,4 +193,7 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise ConfigError(f"{path}: cannot read config ({exc})") from exc
     if not isinstance(config, dict):
         raise ConfigError(f"{path}: config must be a mapping")
-    return validate_config(config)
+    try:
+        return validate_config(config)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc

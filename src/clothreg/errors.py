@@ -11,3 +11,8 @@ class InputError(ClothregError):
 
 class ConfigError(ClothregError):
     """The configuration is invalid."""
+
+
+class ClothregWarning(UserWarning):
+    """Something the user should know that does not stop the command (the CLI prints it
+    as ``clothreg <command>: warning: ...``)."""

@@ -2,7 +2,9 @@
 
 Tracking URI: ``mlflow.tracking_uri`` of the config (exported by the Snakefile as
 ``MLFLOW_TRACKING_URI``), else the ``MLFLOW_TRACKING_URI`` of the environment, else a
-SQLite store ``results/<run>/mlflow.db``. Every run is tagged with the config name,
+SQLite store ``results/<run>/mlflow.db`` (the workflow's results folder; for an ad-hoc
+command, ``./results/adhoc/mlflow.db`` under the working directory, never inside the
+package). Every run is tagged with the config name,
 the stage, the garment and the git commit, so runs can be compared (``clothreg compare``).
 """
 
@@ -17,9 +19,12 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from clothreg.errors import InputError
+
 RUN_ENV = "CLOTHREG_RUN"
 RESULTS_ENV = "CLOTHREG_RESULTS"
 REPO_ROOT = Path(__file__).resolve().parents[2]
+SQLITE_HEADER = b"SQLite format 3\x00"
 
 
 def run_name() -> str:
@@ -28,7 +33,7 @@ def run_name() -> str:
 
 
 def default_tracking_uri(run: str) -> str:
-    results = Path(os.environ.get(RESULTS_ENV, REPO_ROOT / "results" / run)).resolve()
+    results = Path(os.environ.get(RESULTS_ENV) or Path.cwd() / "results" / run).resolve()
     return f"sqlite:///{results / 'mlflow.db'}"
 
 
@@ -47,6 +52,43 @@ def git_commit() -> str:
     except (OSError, subprocess.CalledProcessError):
         return os.environ.get("CLOTHREG_GIT_COMMIT", "unknown")
     return commit + ("-dirty" if dirty else "")
+
+
+def check_sqlite_store(uri: str, must_exist: bool = False) -> None:
+    """Refuse a ``sqlite:///`` store that is a folder or another kind of file; with
+    ``must_exist`` also a missing or empty one (MLflow would quietly make a new store)."""
+    if not uri.startswith("sqlite:///"):
+        return
+    db = Path(uri.removeprefix("sqlite:///"))
+    if not db.exists() or (db.is_file() and db.stat().st_size == 0):
+        if must_exist:
+            what = "an empty file" if db.exists() else "no such file"
+            raise InputError(f"{db}: no MLflow store there ({what})")
+        return
+    try:
+        with open(db, "rb") as fh:
+            header = fh.read(len(SQLITE_HEADER))
+    except OSError as exc:
+        raise InputError(f"{db}: cannot read the MLflow store ({exc.strerror})") from exc
+    if header != SQLITE_HEADER:
+        raise InputError(f"{db}: not an SQLite database, so not an MLflow store")
+
+
+@contextlib.contextmanager
+def _store_errors(uri: str) -> Iterator[None]:
+    """Errors of a broken store (corrupt database, wrong schema) as :class:`InputError`."""
+    import sqlite3
+
+    from mlflow.exceptions import MlflowException
+    from sqlalchemy.exc import SQLAlchemyError
+
+    check_sqlite_store(uri)
+    try:
+        yield
+    except (MlflowException, SQLAlchemyError, sqlite3.DatabaseError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{uri.removeprefix('sqlite:///')}: unusable MLflow store ({first})") \
+            from exc
 
 
 @contextlib.contextmanager
@@ -87,20 +129,24 @@ def start_run(stage: str, garment: str | None = None, params: Mapping[str, Any] 
 
     run = run or run_name()
     uri = tracking_uri(run)
-    with _store_lock(uri):
-        mlflow.set_tracking_uri(uri)
-        experiment = f"clothreg-{run}"
-        if mlflow.get_experiment_by_name(experiment) is None:
-            location = None
-            if uri.startswith("sqlite:///"):
-                location = (Path(uri.removeprefix("sqlite:///")).parent / "mlartifacts").as_uri()
-            mlflow.create_experiment(experiment, artifact_location=location)
-        mlflow.set_experiment(experiment)
     tags = {"clothreg.config": run, "clothreg.stage": stage,
             "clothreg.garment": garment or "", "mlflow.source.git.commit": git_commit(),
             "clothreg.git_commit": git_commit()}
     name = f"{stage}/{garment}" if garment else stage
-    with mlflow.start_run(run_name=name, tags=tags):
+    with _store_errors(uri):
+        with _store_lock(uri):
+            mlflow.set_tracking_uri(uri)
+            experiment = f"clothreg-{run}"
+            if mlflow.get_experiment_by_name(experiment) is None:
+                location = None
+                if uri.startswith("sqlite:///"):
+                    location = (Path(uri.removeprefix("sqlite:///")).parent
+                                / "mlartifacts").as_uri()
+                mlflow.create_experiment(experiment, artifact_location=location)
+            mlflow.set_experiment(experiment)
+        active = mlflow.start_run(run_name=name, tags=tags)
         if params:
             mlflow.log_params({k: str(v)[:500] for k, v in _flatten(params).items()})
+    # Only the store's own errors are translated; those of the caller's block pass as raised.
+    with active:
         yield mlflow

@@ -2,6 +2,7 @@
 import json
 import math
 import os
+import shlex
 from pathlib import Path
 
 import pandas as pd
@@ -17,14 +18,23 @@ SRC = str(Path(workflow.basedir) / "src")
 # Every job (local or on SLURM) runs with the package source on PYTHONPATH and knows
 # its run name and tracking store (see clothreg.tracking).
 _exports = {
-    "PYTHONPATH": f"{SRC}:${{{{PYTHONPATH:-}}}}",  # braces doubled for shell formatting
     "CLOTHREG_RUN": RUN,
     "CLOTHREG_RESULTS": str(Path(RESULTS).resolve()),
 }
 if config["mlflow"]["tracking_uri"]:
     _exports["MLFLOW_TRACKING_URI"] = config["mlflow"]["tracking_uri"]
+
+
+def _shell_word(value):
+    """A value as one shell word, with its braces doubled: Snakemake formats the prefix."""
+    return shlex.quote(str(value)).replace("{", "{{").replace("}", "}}")
+
+
 shell.prefix(
-    "set -euo pipefail; " + " ".join(f'export {k}="{v}";' for k, v in _exports.items()) + " "
+    "set -euo pipefail; "
+    + f'export PYTHONPATH={_shell_word(SRC)}"${{{{PYTHONPATH:+:$PYTHONPATH}}}}"; '
+    + " ".join(f"export {k}={_shell_word(v)};" for k, v in _exports.items())
+    + " "
 )
 
 # Files of a garment folder in the dataset format (see README, "Dataset format").

@@ -395,6 +395,7 @@ properties:
       beta_end:
         type: number
         exclusiveMinimum: 0
+        exclusiveMaximum: 1
         default: 0.02
         description: last beta of the linear variance schedule
       steps:
@@ -460,6 +461,7 @@ properties:
         description: CPU threads per training job (Snakemake threads and torch.set_num_threads)
       device:
         type: string
+        pattern: "^(auto|cpu|mps|cuda(:[0-9]+)?)$"
         default: auto
         description: torch device of training and sampling (auto = cuda when available)
       sample_steps:
@@ -802,7 +804,7 @@ $defs:
         description: steps k > tau are guided by the coarse targets, k <= tau by point-to-plane (paper 20)
       rho:
         type: number
-        minimum: 0
+        exclusiveMinimum: 0
         description: guidance step size (normalised per frame as in DPS)
       max_step_rms:
         type: number
@@ -828,6 +830,7 @@ $defs:
         description: scan points used by the point-to-plane guidance (a seeded subset per frame)
       device:
         type: string
+        pattern: "^(auto|cpu|mps|cuda(:[0-9]+)?)$"
         description: auto, cpu or cuda[:N]
   clip:
     enum: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk, squat, kick,

@@ -21,7 +21,18 @@ import numpy as np
 import torch
 from torch import nn
 
-from clothreg.config import refuse_unknown_keys
+from clothreg.config import Range, check_ranges, typed_values
+
+# The schema's `baselines.coded` block carries the same bounds (a test compares them).
+RANGES = {
+    "latent": Range(minimum=1), "encoder_width": Range(minimum=1),
+    "decoder_width": Range(minimum=4), "input_points": Range(minimum=1),
+    "decoder_vertices": Range(minimum=1), "steps": Range(minimum=1),
+    "batch_size": Range(minimum=1), "lr": Range(exclusive_minimum=0),
+    "checkpoint_every": Range(minimum=1), "log_every": Range(minimum=1),
+    "opt_iterations": Range(minimum=0), "opt_lr": Range(exclusive_minimum=0),
+    "opt_points": Range(minimum=1), "threads": Range(minimum=1),
+}
 
 
 @dataclass(frozen=True)
@@ -45,9 +56,9 @@ class CodedSettings:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None) -> CodedSettings:
-        values = dict(values or {})
-        refuse_unknown_keys(values, cls, "baselines.coded")
-        return cls(**values)
+        settings = cls(**typed_values(dict(values or {}), cls, "baselines.coded"))
+        check_ranges(settings, RANGES, "baselines.coded")
+        return settings
 
     def model_dict(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items()

@@ -37,11 +37,21 @@ import scipy.sparse.linalg as spla
 import torch
 from scipy.spatial import cKDTree
 
-from clothreg.config import refuse_unknown_keys
+from clothreg.config import Range, check_ranges, typed_values
 from clothreg.errors import ConfigError
 from clothreg.registration.guidance import huber
 
 REFINEMENTS = ("lap_reg", "lap_precond", "arap")
+
+
+# The schema's `baselines.refine` block carries the same bounds (a test compares them).
+RANGES = {
+    "iterations": Range(minimum=0), "lr": Range(exclusive_minimum=0),
+    "unit_mm": Range(exclusive_minimum=0), "huber_mm": Range(exclusive_minimum=0),
+    "correspondence_every": Range(minimum=1), "scan_points": Range(minimum=0),
+    "lambda_lap": Range(minimum=0), "lambda_precond": Range(minimum=0),
+    "lambda_arap": Range(minimum=0),
+}
 
 
 @dataclass(frozen=True)
@@ -60,11 +70,8 @@ class RefineSettings:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None) -> RefineSettings:
-        values = dict(values or {})
-        refuse_unknown_keys(values, cls, "baselines.refine")
-        settings = cls(**values)
-        if settings.iterations < 0 or settings.correspondence_every < 1:
-            raise ConfigError("baselines.refine: iterations >= 0 and correspondence_every >= 1")
+        settings = cls(**typed_values(dict(values or {}), cls, "baselines.refine"))
+        check_ranges(settings, RANGES, "baselines.refine")
         return settings
 
 

@@ -24,8 +24,20 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clothreg.config import refuse_unknown_keys
+from clothreg.config import Range, check_ranges, typed_values
 from clothreg.errors import ConfigError
+
+# The schema's `baselines.vae` block carries the same bounds (a test compares them).
+RANGES = {
+    "channels": Range(minimum=1), "latent_channels": Range(minimum=1),
+    "groups": Range(minimum=1), "steps": Range(minimum=1), "batch_size": Range(minimum=1),
+    "lr": Range(exclusive_minimum=0), "kl_weight": Range(minimum=0),
+    "checkpoint_every": Range(minimum=1), "log_every": Range(minimum=1),
+    "fit_iterations": Range(minimum=0), "fit_lr": Range(exclusive_minimum=0),
+    "keypoint_iterations": Range(minimum=0), "huber_mm": Range(exclusive_minimum=0),
+    "scan_points": Range(minimum=0), "correspondence_every": Range(minimum=1),
+    "threads": Range(minimum=1),
+}
 
 
 @dataclass(frozen=True)
@@ -51,12 +63,8 @@ class VAESettings:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None) -> VAESettings:
-        values = dict(values or {})
-        refuse_unknown_keys(values, cls, "baselines.vae")
-        for key in ("channels", "latent_channels"):
-            if key in values:
-                values[key] = tuple(int(c) for c in values[key])
-        settings = cls(**values)
+        settings = cls(**typed_values(dict(values or {}), cls, "baselines.vae"))
+        check_ranges(settings, RANGES, "baselines.vae")
         if not 1 <= len(settings.latent_channels) <= len(settings.channels):
             raise ConfigError("baselines.vae: 1 <= len(latent_channels) <= len(channels)")
         return settings

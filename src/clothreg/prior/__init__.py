@@ -6,16 +6,24 @@ a trained prior: :func:`load_prior` -> :class:`DiffusionPrior` with ``.eps(x_t, 
 ``.x0(x_t, t)``, ``.layout``, ``.timesteps(S)``, ``.alpha_bar(t)``.
 """
 
-from clothreg.prior.model import DiffusionPrior, build_unet, load_prior
-from clothreg.prior.schedule import (
-    alpha_bar_at,
-    alphas_cumprod,
-    ddim_step,
-    ddim_timesteps,
-    predict_eps,
-    predict_x0,
-)
-from clothreg.prior.settings import PriorSettings
+import importlib
+from typing import Any
+
+# Imported on first use, so that the light settings module (which the workflow loads to
+# check a config when it starts) does not pull in torch and diffusers.
+_HOMES = {
+    "DiffusionPrior": "model", "build_unet": "model", "load_prior": "model",
+    "PriorSettings": "settings",
+    **dict.fromkeys(("alpha_bar_at", "alphas_cumprod", "ddim_step", "ddim_timesteps",
+                     "predict_eps", "predict_x0"), "schedule"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_HOMES[name]}"), name)
+
 
 __all__ = [
     "DiffusionPrior",

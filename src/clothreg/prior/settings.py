@@ -13,10 +13,25 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from clothreg.config import refuse_unknown_keys
+from clothreg.config import Range, check_device, check_ranges, typed_values
 from clothreg.errors import ConfigError
 
 PREDICTIONS = ("epsilon", "sample")
+# The schema's `prior` block carries the same bounds (a test compares them).
+RANGES = {
+    "block_out_channels": Range(minimum=1), "layers_per_block": Range(minimum=1),
+    "attention_levels": Range(minimum=0), "attention_head_dim": Range(minimum=1),
+    "norm_num_groups": Range(minimum=1), "dropout": Range(minimum=0, maximum=1),
+    "train_timesteps": Range(minimum=2), "beta_start": Range(exclusive_minimum=0),
+    "beta_end": Range(exclusive_minimum=0, exclusive_maximum=1), "steps": Range(minimum=1),
+    "batch_size": Range(minimum=1), "lr": Range(exclusive_minimum=0),
+    "lr_warmup": Range(minimum=0), "lr_min_ratio": Range(minimum=0, maximum=1),
+    "weight_decay": Range(minimum=0), "grad_clip": Range(minimum=0),
+    "ema_decay": Range(minimum=0, exclusive_maximum=1), "checkpoint_every": Range(minimum=1),
+    "log_every": Range(minimum=1), "threads": Range(minimum=1),
+    "sample_steps": Range(minimum=1), "eta": Range(minimum=0),
+    "grid_samples": Range(minimum=1), "quality_samples": Range(minimum=1),
+}
 
 
 @dataclass(frozen=True)
@@ -57,16 +72,16 @@ class PriorSettings:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None) -> PriorSettings:
-        values = dict(values or {})
-        refuse_unknown_keys(values, cls, "prior")
-        for key in ("block_out_channels", "attention_levels"):
-            if key in values:
-                values[key] = tuple(int(v) for v in values[key])
-        settings = cls(**values)
+        settings = cls(**typed_values(dict(values or {}), cls, "prior"))
         settings.check()
         return settings
 
     def check(self) -> None:
+        check_ranges(self, RANGES, "prior")
+        check_device(self.device, "prior.device")
+        if self.beta_start >= self.beta_end:
+            raise ConfigError(f"prior.beta_start={self.beta_start} must be below "
+                              f"beta_end={self.beta_end}")
         if self.prediction not in PREDICTIONS:
             raise ConfigError(f"prior.prediction must be one of {PREDICTIONS}, "
                               f"got {self.prediction!r}")

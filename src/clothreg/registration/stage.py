@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,6 @@ import torch
 from tqdm import tqdm
 
 from clothreg.atomic import atomic_dir, save_npz
-from clothreg.config import refuse_unknown_keys
 from clothreg.errors import ConfigError, InputError
 from clothreg.prior.model import resolve_device
 from clothreg.registration.guidance import (
@@ -29,42 +28,10 @@ from clothreg.registration.guidance import (
     PointToPlane,
     VertexTargets,
 )
-from clothreg.registration.sampler import GuidanceSettings, guided_sample
+from clothreg.registration.sampler import guided_sample
+from clothreg.registration.settings import RegistrationSettings
 
 TEST_SPLITS = ("interpolation", "extrapolation")
-
-
-@dataclass(frozen=True)
-class RegistrationSettings:
-    """One variant of the method (the ``registration.variants.<name>`` config block)."""
-
-    coarse: str = "synorim"  # source of the early-stage targets: a coarse method
-    keypoints: int = 0  # > 0: N_k ground-truth vertices replace the coarse targets
-    sample_steps: int = 50  # S
-    tau: int = 20  # steps k > tau use the early targets, k <= tau point-to-plane
-    rho: float = 0.3  # guidance step size (per-frame normalised, see sampler)
-    max_step_rms: float = 0.2  # cap of the guidance update's RMS (noise units)
-    final_repeats: int = 5  # repeats of the final denoising step with point-to-plane
-    huber_coarse_mm: float = 10.0
-    huber_p2p_mm: float = 2.0
-    batch_frames: int = 4  # frames per network pass
-    max_points: int = 8192  # scan points used by point-to-plane guidance (a seeded subset)
-    device: str = "auto"
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any] | None) -> RegistrationSettings:
-        values = dict(values or {})
-        refuse_unknown_keys(values, cls, "registration variant")
-        settings = cls(**values)
-        if not 0 <= settings.tau <= settings.sample_steps:
-            raise ConfigError(f"registration: tau={settings.tau} must lie in [0, "
-                              f"sample_steps={settings.sample_steps}]")
-        return settings
-
-    def guidance(self) -> GuidanceSettings:
-        return GuidanceSettings(sample_steps=self.sample_steps, rho=self.rho,
-                                final_repeats=self.final_repeats,
-                                max_step_rms=self.max_step_rms)
 
 
 def frame_noise(shape: tuple[int, ...], frames: np.ndarray, seed: int) -> torch.Tensor:

@@ -14,13 +14,20 @@ from typing import Any
 
 import numpy as np
 
-from clothreg.config import refuse_unknown_keys
+from clothreg.config import Range, check_ranges, typed_values
 from clothreg.errors import ConfigError
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 AXES = {"x": 0, "y": 1, "z": 2}
 # Where no config and no dataset meta say otherwise: the simulator's (MuJoCo) z-up.
 DEFAULT_UP = "z"
+# The schema's `scans.rig` block carries the same bounds (a test compares them).
+RANGES = {
+    "side_cameras": Range(minimum=0), "top_cameras": Range(minimum=0, maximum=1),
+    "distance_mm": Range(exclusive_minimum=0), "width": Range(minimum=1),
+    "height": Range(minimum=1), "fx": Range(exclusive_minimum=0),
+    "fy": Range(exclusive_minimum=0),
+}
 
 
 @dataclass(frozen=True)
@@ -38,8 +45,11 @@ class RigSettings:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> RigSettings:
-        refuse_unknown_keys(values, cls, "scans.rig")
-        return cls(**dict(values))
+        settings = cls(**typed_values(values, cls, "scans.rig"))
+        check_ranges(settings, RANGES, "scans.rig")
+        if settings.up_axis != "auto":
+            parse_axis(settings.up_axis)
+        return settings
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,78 @@
+"""Reading a file the user (or an earlier stage) gave: the errors a corrupt, truncated
+or unreadable file raises become one :class:`InputError` naming the file.
+
+Only the families that reading raises are converted (OSError, truncated archives,
+malformed JSON, numpy/pyarrow/safetensors parse errors, missing keys of a stored
+format), and only inside the ``with`` block around the read itself.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pickle
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clothreg.errors import ClothregError, InputError
+
+
+def _read_errors() -> tuple[type[BaseException], ...]:
+    errors: list[type[BaseException]] = [OSError, EOFError, ValueError, KeyError,
+                                         zipfile.BadZipFile, pickle.UnpicklingError]
+    try:
+        from safetensors import SafetensorError
+
+        errors.append(SafetensorError)
+    except ImportError:  # safetensors is a dependency; keep the reader usable without it
+        pass
+    return tuple(errors)
+
+
+def describe(exc: BaseException) -> str:
+    """A short, one-line description of a read error."""
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
+    if isinstance(exc, KeyError):
+        return f"no entry {exc}"
+    text = " ".join(str(exc).split())
+    return text[:300] or type(exc).__name__
+
+
+@contextlib.contextmanager
+def reading(path: str | os.PathLike[str], what: str = "file") -> Iterator[None]:
+    """Turn the errors of reading ``path`` inside the block into :class:`InputError`."""
+    try:
+        yield
+    except ClothregError:
+        raise
+    except _read_errors() as exc:
+        raise InputError(f"{path}: cannot read {what} ({describe(exc)})") from exc
+
+
+def read_json(path: str | os.PathLike[str], what: str = "JSON file") -> Any:
+    with reading(path, what):
+        return json.loads(Path(path).read_text())
+
+
+def load_npy(path: str | os.PathLike[str], what: str = "array", **kwargs: Any) -> np.ndarray:
+    with reading(path, what):
+        return np.load(path, allow_pickle=False, **kwargs)
+
+
+def load_npz(path: str | os.PathLike[str], what: str = "archive") -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` file, read at once (a truncated member fails here)."""
+    with reading(path, what), np.load(path, allow_pickle=False) as data:
+        return {name: data[name] for name in data.files}
+
+
+def read_parquet(path: str | os.PathLike[str], what: str = "table", **kwargs: Any) -> Any:
+    import pandas as pd
+
+    with reading(path, what):
+        return pd.read_parquet(path, **kwargs)

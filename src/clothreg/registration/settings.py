@@ -1,0 +1,65 @@
+"""Settings of one registration variant: the ``registration.variants.<name>`` config block.
+
+Kept free of torch so that the workflow can check every variant when it starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from clothreg.config import Range, check_device, check_ranges, typed_values
+from clothreg.errors import ConfigError
+
+# The schema's `$defs/registration_variant` carries the same bounds (a test compares them).
+RANGES = {
+    "keypoints": Range(minimum=0),
+    "sample_steps": Range(minimum=1),
+    "tau": Range(minimum=0),
+    "rho": Range(exclusive_minimum=0),
+    "max_step_rms": Range(exclusive_minimum=0),
+    "final_repeats": Range(minimum=0),
+    "huber_coarse_mm": Range(exclusive_minimum=0),
+    "huber_p2p_mm": Range(exclusive_minimum=0),
+    "batch_frames": Range(minimum=1),
+    "max_points": Range(minimum=100),
+}
+
+
+@dataclass(frozen=True)
+class RegistrationSettings:
+    """One variant of the method (the ``registration.variants.<name>`` config block)."""
+
+    coarse: str = "synorim"  # source of the early-stage targets: a coarse method
+    keypoints: int = 0  # > 0: N_k ground-truth vertices replace the coarse targets
+    sample_steps: int = 50  # S
+    tau: int = 20  # steps k > tau use the early targets, k <= tau point-to-plane
+    rho: float = 0.3  # guidance step size (per-frame normalised, see sampler)
+    max_step_rms: float = 0.2  # cap of the guidance update's RMS (noise units)
+    final_repeats: int = 5  # repeats of the final denoising step with point-to-plane
+    huber_coarse_mm: float = 10.0
+    huber_p2p_mm: float = 2.0
+    batch_frames: int = 4  # frames per network pass
+    max_points: int = 8192  # scan points used by point-to-plane guidance (a seeded subset)
+    device: str = "auto"
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any] | None,
+                  where: str = "registration variant") -> RegistrationSettings:
+        settings = cls(**typed_values(dict(values or {}), cls, where))
+        settings.check(where)
+        return settings
+
+    def check(self, where: str = "registration variant") -> None:
+        check_ranges(self, RANGES, where)
+        if self.tau > self.sample_steps:
+            raise ConfigError(f"{where}: tau={self.tau} must lie in [0, "
+                              f"sample_steps={self.sample_steps}]")
+        check_device(self.device, f"{where}.device")
+
+    def guidance(self) -> Any:
+        from clothreg.registration.sampler import GuidanceSettings
+
+        return GuidanceSettings(sample_steps=self.sample_steps, rho=self.rho,
+                                final_repeats=self.final_repeats,
+                                max_step_rms=self.max_step_rms)

@@ -94,6 +94,28 @@ def check_output_dir(path: str | os.PathLike[str],
     return path
 
 
+def check_output_file(path: str | os.PathLike[str], suffixes: tuple[str, ...],
+                      inputs: tuple[str | os.PathLike[str] | None, ...] = ()) -> Path:
+    """Refuse, before any work, an output file of the wrong type or place: another
+    suffix than ``suffixes``, an existing folder, an input, or a folder that cannot be made
+    or written. Returns its absolute path."""
+    given = path
+    path = Path(os.path.abspath(path))
+    if path.suffix.lower() not in suffixes:
+        raise InputError(f"{given}: the output must be a {' or '.join(suffixes)} file")
+    if path.is_dir():
+        raise InputError(f"{given}: is a folder; give the output file's name")
+    for source in (Path(p) for p in inputs if p is not None):
+        if _contains(source.resolve(), path.resolve()):
+            raise InputError(f"{given}: the output would overwrite the input {source}")
+    parent = next(p for p in path.parents if p.exists())
+    if not parent.is_dir():
+        raise InputError(f"{given}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{given}: cannot write in {parent} (permission denied)")
+    return path
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike[str], overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary sibling folder; it replaces ``path`` only on success.

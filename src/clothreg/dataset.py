@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ import pandas as pd
 
 from clothreg.atomic import atomic_dir, save_json, save_npy, save_parquet
 from clothreg.errors import InputError
+from clothreg.io.read import load_npy, read_json, read_parquet
 from clothreg.template import Template
 
 FORMAT_VERSION = 1
@@ -57,19 +57,23 @@ def load_garment(folder: str | os.PathLike[str]) -> GarmentData:
     for name in ("template.obj", "vertices.npy", "frames.parquet", "meta.json"):
         if not (folder / name).is_file():
             raise InputError(f"{folder}: missing {name} (not a clothreg dataset folder)")
+    meta = read_json(folder / "meta.json", "dataset meta")
+    if not isinstance(meta, dict):
+        raise InputError(f"{folder / 'meta.json'}: must hold a JSON object")
     return GarmentData(
         template=Template.from_obj(folder / "template.obj"),
-        vertices=np.load(folder / "vertices.npy", mmap_mode="r"),
-        frames=pd.read_parquet(folder / "frames.parquet"),
-        meta=json.loads((folder / "meta.json").read_text()),
+        vertices=load_npy(folder / "vertices.npy", "vertices", mmap_mode="r"),
+        frames=read_parquet(folder / "frames.parquet", "frames table"),
+        meta=meta,
     )
 
 
 def write_garment(folder: str | os.PathLike[str], data: GarmentData,
-                  extra: dict[str, np.ndarray] | None = None) -> None:
+                  extra: dict[str, np.ndarray] | None = None, overwrite: bool = False) -> None:
     """Write a garment folder atomically: it appears complete or not at all.
 
     ``extra`` arrays (e.g. Procrustes transforms) are stored beside as ``<name>.npy``.
+    An existing folder is replaced only if clothreg made it, or with ``overwrite``.
     """
     meta = {
         "format_version": FORMAT_VERSION,
@@ -79,7 +83,7 @@ def write_garment(folder: str | os.PathLike[str], data: GarmentData,
         "num_wedges": data.template.n_wedges,
         **data.meta,
     }
-    with atomic_dir(folder) as tmp:
+    with atomic_dir(folder, overwrite=overwrite) as tmp:
         data.template.to_obj(tmp / "template.obj")
         save_npy(tmp / "vertices.npy", np.ascontiguousarray(data.vertices, dtype=np.float32))
         save_parquet(tmp / "frames.parquet", data.frames.reset_index(drop=True))

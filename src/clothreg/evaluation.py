@@ -16,6 +16,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from clothreg.errors import InputError
+from clothreg.io.read import load_npz, read_parquet, reading
 from clothreg.metrics import frame_metrics
 
 FRAME_COLUMNS = ["method", "garment", "split", "frame", "E_v", "E_pt", "E_ps", "seconds"]
@@ -24,12 +25,13 @@ SPLIT_ORDER = ["interpolation", "extrapolation"]
 
 def load_result(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frames, vertices [N,V,3], seconds [N]) of one result file."""
-    with np.load(path, allow_pickle=False) as data:
-        key = "vertices" if "vertices" in data.files else "targets"
-        if key not in data.files or "frames" not in data.files:
+    data = load_npz(path, "registration result")
+    with reading(path, "registration result"):
+        key = "vertices" if "vertices" in data else "targets"
+        if key not in data or "frames" not in data:
             raise InputError(f"{path}: not a registration result (needs frames and vertices)")
         frames = data["frames"].astype(np.int64)
-        seconds = data["seconds"] if "seconds" in data.files else np.full(len(frames), np.nan)
+        seconds = data["seconds"] if "seconds" in data else np.full(len(frames), np.nan)
         return frames, data[key].astype(np.float64), np.asarray(seconds, dtype=np.float64)
 
 
@@ -86,7 +88,7 @@ def table2_markdown(summary: pd.DataFrame, methods: list[str] | None = None) -> 
 
 
 def read_tables(paths: Iterable[str | os.PathLike[str]]) -> pd.DataFrame:
-    tables = [pd.read_parquet(Path(p)) for p in paths]
+    tables = [read_parquet(Path(p), "metrics table") for p in paths]
     if not tables:
         raise InputError("no per-method metrics to aggregate")
     return pd.concat(tables, ignore_index=True)[FRAME_COLUMNS]

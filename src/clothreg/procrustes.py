@@ -6,12 +6,16 @@ A rigid transform (R, t) maps a point p to ``p @ R.T + t``.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
+from clothreg.atomic import check_output_dir
 from clothreg.dataset import GarmentData, load_garment, write_garment
+from clothreg.errors import ConfigError
+from clothreg.io.read import load_npy
 
 
 def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,8 +86,14 @@ def generalized_procrustes(frames: np.ndarray, reference: np.ndarray | None = No
 
 
 def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
-                      tol: float = 1e-4, max_iter: int = 100) -> ProcrustesResult:
+                      tol: float = 1e-4, max_iter: int = 100,
+                      overwrite: bool = False) -> ProcrustesResult:
     """Stage: Procrustes-normalise a garment folder; the template becomes the mean shape."""
+    if not (isinstance(max_iter, int) and max_iter >= 1):
+        raise ConfigError(f"normalize: max_iter={max_iter} must be an integer >= 1")
+    if not (math.isfinite(tol) and tol > 0):
+        raise ConfigError(f"normalize: tol_mm={tol} must be a finite number > 0")
+    check_output_dir(out_dir, inputs=(data_dir,), overwrite=overwrite)
     data = load_garment(data_dir)
     result = generalized_procrustes(data.vertices, reference=data.template.vertices,
                                     tol=tol, max_iter=max_iter)
@@ -94,11 +104,12 @@ def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLi
         meta={**data.meta, "normalized": True, "procrustes_iterations": result.iterations},
     )
     write_garment(out_dir, normalized, extra={"rotations": result.rotations,
-                                              "translations": result.translations})
+                                              "translations": result.translations},
+                  overwrite=overwrite)
     return result
 
 
 def load_transforms(normalized_dir: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame normalised -> world transforms written by :func:`normalize_garment`."""
-    return (np.load(os.path.join(normalized_dir, "rotations.npy")),
-            np.load(os.path.join(normalized_dir, "translations.npy")))
+    return (load_npy(os.path.join(normalized_dir, "rotations.npy"), "rotations"),
+            load_npy(os.path.join(normalized_dir, "translations.npy"), "translations"))

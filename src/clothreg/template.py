@@ -33,6 +33,11 @@ class Template:
             raise InputError(f"{path}: template has no UV coordinates (faces need v/vt indices)")
         if len(obj.faces) == 0:
             raise InputError(f"{path}: template has no faces")
+        bad = int((~np.isfinite(obj.vertices)).any(axis=1).sum())
+        if bad:
+            raise InputError(f"{path}: {bad} template vertices have NaN or inf coordinates")
+        if not np.isfinite(obj.uvs).all():
+            raise InputError(f"{path}: template UV coordinates contain NaN or inf")
         return cls.from_arrays(obj.vertices, obj.faces, obj.uvs, obj.face_uvs)
 
     @classmethod

@@ -44,6 +44,7 @@ import torch
 
 from clothreg.atomic import atomic_path
 from clothreg.errors import InputError
+from clothreg.io.read import reading
 from clothreg.template import Template
 
 LAYOUT_VERSION = 1
@@ -723,7 +724,7 @@ class UVLayout:
         path = Path(path)
         if not path.is_file():
             raise InputError(f"{path}: no such UV layout file")
-        try:
+        with reading(path, "UV layout"):
             if path.suffix == ".safetensors":
                 from safetensors import safe_open
                 from safetensors.numpy import load_file
@@ -735,8 +736,6 @@ class UVLayout:
                 with np.load(path, allow_pickle=False) as npz:
                     arrays = {k: npz[k] for k in npz.files}
                 meta = json.loads(str(arrays.pop("meta")))
-        except (OSError, KeyError, ValueError) as exc:
-            raise InputError(f"{path}: not a clothreg UV layout ({exc})") from exc
         r, n_vert = int(meta["resolution"]), int(meta["n_vertices"])
         phi = sp.csr_matrix((arrays["phi_data"], arrays["phi_indices"], arrays["phi_indptr"]),
                             shape=(r * r, n_vert))

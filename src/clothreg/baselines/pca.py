@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from clothreg.errors import InputError
+from clothreg.io.read import reading
 
 
 @dataclass
@@ -64,7 +65,8 @@ class PCAPrior:
 
         if not Path(path).is_file():
             raise InputError(f"{path}: no PCA model (run train-baseline --method pca)")
-        return cls(**load_file(str(path)))
+        with reading(path, "PCA model"):
+            return cls(**load_file(str(path)))
 
 
 def fit_pca(vertices: np.ndarray, mean_shape: np.ndarray, variance: float = 0.95,

@@ -29,6 +29,7 @@ from tqdm import tqdm
 from clothreg import tracking
 from clothreg.atomic import save_json, save_npz, save_parquet
 from clothreg.errors import ConfigError, InputError
+from clothreg.io.read import read_json
 
 TRAINED = ("pca", "vae", "3dcoded")
 REFINED = ("lap_reg", "lap_precond", "arap")
@@ -230,7 +231,6 @@ def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_d
 
 def load_vae(model_dir: str | os.PathLike[str], settings: dict[str, Any] | None):
     """(model, layout, VAESettings) of a trained VAE folder."""
-    import json
 
     from clothreg.baselines.train import load_weights
     from clothreg.baselines.vae import VAESettings, build_vae
@@ -239,7 +239,7 @@ def load_vae(model_dir: str | os.PathLike[str], settings: dict[str, Any] | None)
     folder = Path(model_dir)
     if not (folder / "config.json").is_file():
         raise InputError(f"{folder}: no trained VAE (config.json missing)")
-    config = json.loads((folder / "config.json").read_text())
+    config = read_json(folder / "config.json", "model config")
     vae = VAESettings.from_dict({**_sub(settings, "vae"), **config["model"]})
     model = load_weights(build_vae(vae, int(config["resolution"])), folder / MODEL_FILE)
     return model, load_layout(folder / "layout.safetensors"), vae
@@ -247,7 +247,6 @@ def load_vae(model_dir: str | os.PathLike[str], settings: dict[str, Any] | None)
 
 def load_coded(model_dir: str | os.PathLike[str], template: np.ndarray,
                settings: dict[str, Any] | None):
-    import json
 
     from clothreg.baselines.coded import CodedSettings, build_coded
     from clothreg.baselines.train import load_weights
@@ -255,7 +254,7 @@ def load_coded(model_dir: str | os.PathLike[str], template: np.ndarray,
     folder = Path(model_dir)
     if not (folder / "config.json").is_file():
         raise InputError(f"{folder}: no trained 3D-CODED (config.json missing)")
-    config = json.loads((folder / "config.json").read_text())
+    config = read_json(folder / "config.json", "model config")
     coded = CodedSettings.from_dict({**_sub(settings, "coded"), **config["model"]})
     model = build_coded(coded, template, float(config["scale_mm"]))
     return load_weights(model, folder / MODEL_FILE), coded

@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from clothreg.atomic import atomic_path
 from clothreg.errors import InputError
+from clothreg.io.read import reading
 
 CHECKPOINT_VERSION = 1
 
@@ -93,5 +94,7 @@ def load_weights(model: torch.nn.Module, path: str | Path) -> torch.nn.Module:
 
     if not Path(path).is_file():
         raise InputError(f"{path}: no trained weights (run train-baseline first)")
-    model.load_state_dict(load_file(str(path)))
+    with reading(path, "model weights"):
+        state = load_file(str(path))
+    model.load_state_dict(state)
     return model.eval()

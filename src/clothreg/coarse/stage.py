@@ -21,6 +21,7 @@ from clothreg import tracking
 from clothreg.atomic import save_npz
 from clothreg.dataset import load_garment
 from clothreg.errors import InputError
+from clothreg.io.read import load_npz, read_parquet, reading
 
 # Defaults of the ``synorim`` config block (the schema repeats them with descriptions).
 MODEL_KEYS = ("n_basis", "descriptor_dim", "width", "layers", "k", "source_points",
@@ -48,13 +49,13 @@ def read_scans(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: scan set not found")
-    with np.load(path) as npz:
-        missing = [k for k in ("frames", "points", "normals") if k not in npz]
-        if missing:
-            raise InputError(f"{path}: scan set lacks arrays {missing}")
-        frames = np.asarray(npz["frames"], dtype=np.int64)
-        points = np.asarray(npz["points"], dtype=np.float32)
-        normals = np.asarray(npz["normals"], dtype=np.float32)
+    npz = load_npz(path, "scan set")
+    missing = [k for k in ("frames", "points", "normals") if k not in npz]
+    if missing:
+        raise InputError(f"{path}: scan set lacks arrays {missing}")
+    frames = np.asarray(npz["frames"], dtype=np.int64)
+    points = np.asarray(npz["points"], dtype=np.float32)
+    normals = np.asarray(npz["normals"], dtype=np.float32)
     if points.ndim != 3 or points.shape[-1] != 3 or normals.shape != points.shape \
             or len(frames) != len(points):
         raise InputError(f"{path}: expected frames [N], points and normals [N,P,3]; got "
@@ -66,7 +67,7 @@ def read_split_table(path: str | os.PathLike[str]) -> pd.DataFrame:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: split table not found")
-    table = pd.read_parquet(path)
+    table = read_parquet(path, "split table")
     missing = [c for c in ("frame", "split") if c not in table.columns]
     if missing:
         raise InputError(f"{path}: split table lacks columns {missing}")
@@ -195,7 +196,8 @@ def evaluate_coarse(coarse_path: str | os.PathLike[str], normalized_dir: str | o
     """Per-frame E_v (mm, ``clothreg.metrics.vertex_error``) of a coarse result, with split."""
     from clothreg.metrics import vertex_error
 
-    with np.load(coarse_path) as npz:
+    npz = load_npz(coarse_path, "coarse result")
+    with reading(coarse_path, "coarse result"):
         frames, targets, seconds = npz["frames"], npz["targets"], npz["seconds"]
     gt = load_garment(normalized_dir).vertices
     rows = [{"frame": int(f), "E_v": vertex_error(targets[i], gt[f]),

@@ -34,6 +34,7 @@ from clothreg.atomic import atomic_path, save_json
 from clothreg.coarse.augment import articulate, rotation_matrices
 from clothreg.coarse.synorim import Cloud, Synorim, SynorimConfig, make_cloud
 from clothreg.errors import InputError
+from clothreg.io.read import read_json, reading
 from clothreg.metrics import area_weighted_vertex_normals
 
 MIN_SCAN_POINTS = 100
@@ -306,9 +307,12 @@ def load_model(folder: str | os.PathLike[str]) -> Synorim:
     for name in ("model.safetensors", "config.json"):
         if not (folder / name).is_file():
             raise InputError(f"{folder}: missing {name} (train SyNoRiM first)")
-    config = SynorimConfig.from_dict(json.loads((folder / "config.json").read_text())["model"])
+    with reading(folder / "config.json", "SyNoRiM config"):
+        config = SynorimConfig.from_dict(read_json(folder / "config.json")["model"])
     model = Synorim(config)
-    model.load_state_dict(load_file(str(folder / "model.safetensors")))
+    with reading(folder / "model.safetensors", "SyNoRiM weights"):
+        state = load_file(str(folder / "model.safetensors"))
+    model.load_state_dict(state)
     model.eval()
     return model
 

@@ -5,17 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 
-from clothreg.errors import ConfigError
+from clothreg.config import parse_json_object
 
 
 def _settings(text: str | None) -> dict:
-    try:
-        settings = json.loads(text) if text else {}
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"--settings is not valid JSON ({exc})") from exc
-    if not isinstance(settings, dict):
-        raise ConfigError("--settings must be a JSON object (the baselines config block)")
-    return settings
+    """The baselines config block, as JSON (its sub-blocks are checked by their settings)."""
+    return parse_json_object(text, "--settings") if text else {}
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -19,8 +19,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     ingest.add_argument("--table", help="optional CSV/parquet: source (file name), clip, subject")
     ingest.add_argument("--units", default="mm", choices=["mm", "cm", "m"],
                         help="units of the input meshes (default mm)")
+    ingest.add_argument("--pattern", help="glob of the frame files in --frames (default: "
+                        "every .obj/.ply), e.g. 'frame_*.ply' when other meshes lie there")
+    ingest.add_argument("--strict", action="store_true",
+                        help="refuse duplicated frames (default: a warning names them)")
     ingest.add_argument("--garment", help="garment name (default: name of --out)")
     ingest.add_argument("--out", required=True, help="output garment folder")
+    add_overwrite_arg(ingest)
     ingest.set_defaults(func=run_ingest)
 
     norm = sub.add_parser("normalize", help="Procrustes-normalise a garment folder",
@@ -29,17 +34,27 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "with per-frame transforms back to world coordinates.")
     norm.add_argument("--data", required=True, help="garment folder in the dataset format")
     norm.add_argument("--out", required=True, help="output folder")
-    norm.add_argument("--tol-mm", type=float, default=1e-4, help="convergence threshold (mm)")
-    norm.add_argument("--max-iter", type=int, default=100)
+    norm.add_argument("--tol-mm", type=float, default=1e-4,
+                      help="convergence threshold (mm, > 0)")
+    norm.add_argument("--max-iter", type=int, default=100, help="at most this many iterations "
+                      "(>= 1)")
     norm.add_argument("--garment", help="garment name for tracking")
+    add_overwrite_arg(norm)
     norm.set_defaults(func=run_normalize)
+
+
+def add_overwrite_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out folder that clothreg did not make "
+                        "(one it made is replaced anyway)")
 
 
 def run_ingest(args: argparse.Namespace) -> None:
     from clothreg.ingest import ingest
 
     data = ingest(args.frames, args.template, args.out, table=args.table, units=args.units,
-                  garment=args.garment)
+                  garment=args.garment, pattern=args.pattern, strict=args.strict,
+                  overwrite=args.overwrite)
     with tracking.start_run("ingest", data.meta["garment"], params=vars_of(args)) as mlflow:
         mlflow.log_metrics({"frames": len(data.vertices), "vertices": data.template.n_vertices,
                             "wedges": data.template.n_wedges})
@@ -48,7 +63,8 @@ def run_ingest(args: argparse.Namespace) -> None:
 def run_normalize(args: argparse.Namespace) -> None:
     from clothreg.procrustes import normalize_garment
 
-    result = normalize_garment(args.data, args.out, tol=args.tol_mm, max_iter=args.max_iter)
+    result = normalize_garment(args.data, args.out, tol=args.tol_mm, max_iter=args.max_iter,
+                               overwrite=args.overwrite)
     residual = np.linalg.norm(result.aligned - result.mean, axis=-1).mean()
     with tracking.start_run("normalize", args.garment, params=vars_of(args)) as mlflow:
         mlflow.log_metrics({"iterations": result.iterations,

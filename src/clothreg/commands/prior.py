@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 
-from clothreg.errors import ConfigError
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     train = sub.add_parser("train-prior", help="train the diffusion shape prior of a garment",
@@ -63,20 +61,14 @@ def _add_settings_args(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace):
-    from clothreg.config import load_config
+    from clothreg.config import load_config, parse_json_object
     from clothreg.prior.settings import PriorSettings
 
     values: dict = {}
     if args.config:
         values.update(load_config(args.config).get("prior", {}))
     if args.settings:
-        try:
-            extra = json.loads(args.settings)
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"--settings is not valid JSON ({exc})") from exc
-        if not isinstance(extra, dict):
-            raise ConfigError("--settings must be a JSON object")
-        values.update(extra)
+        values.update(parse_json_object(args.settings, "--settings"))
     return PriorSettings.from_dict(values)
 
 

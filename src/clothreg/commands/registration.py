@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from clothreg import tracking
+from clothreg.commands.data import add_overwrite_arg
+
+MESH_SUFFIXES = (".ply", ".obj")
 
 
 def _settings(text: str | None):
-    from clothreg.registration.stage import RegistrationSettings
+    from clothreg.config import parse_json_object
+    from clothreg.registration.settings import RegistrationSettings
 
-    return RegistrationSettings.from_dict(json.loads(text) if text else {})
+    return RegistrationSettings.from_dict(parse_json_object(text, "--settings") if text else {},
+                                          where="--settings")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      "are estimated when missing")
     one.add_argument("--targets", help="coarse targets: a mesh in the template's topology or "
                      "a [V,3] .npy (default: the rigidly aligned mean shape)")
-    one.add_argument("--out", required=True, help="output PLY mesh")
+    one.add_argument("--out", required=True, help="output mesh (.ply or .obj)")
     one.add_argument("--no-align", action="store_true",
                      help="the scan is already in the prior's normalised frame")
     one.add_argument("--settings", help="JSON of registration settings (tau, rho, ...)")
@@ -46,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     shard.add_argument("--garment")
     shard.add_argument("--out", required=True, help="shard .npz (frames, vertices, seconds)")
     shard.add_argument("--meshes", required=True, help="folder for the PLY meshes")
+    add_overwrite_arg(shard)
     shard.set_defaults(func=run_register_shard)
 
     ev = sub.add_parser("evaluate", help="E_v, E_pt, E_ps of one method on one garment")
@@ -66,9 +71,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_register(args: argparse.Namespace) -> None:
+    from clothreg.atomic import check_output_file
     from clothreg.registration.stage import register_scan_stage
 
-    register_scan_stage(args.prior, args.scan, args.out, _settings(args.settings),
+    settings = _settings(args.settings)
+    check_output_file(args.out, MESH_SUFFIXES, inputs=(args.prior, args.scan, args.targets))
+    register_scan_stage(args.prior, args.scan, args.out, settings,
                         targets_path=args.targets, align=not args.no_align, seed=args.seed)
     print(f"wrote {args.out}")
 
@@ -76,13 +84,19 @@ def run_register(args: argparse.Namespace) -> None:
 def run_register_shard(args: argparse.Namespace) -> None:
     import torch
 
+    from clothreg.atomic import check_output_dir, check_output_file
     from clothreg.registration.stage import register_shard_stage
 
+    settings = _settings(args.settings)
+    inputs = (args.prior, args.scans, args.splits, args.normalized, args.coarse)
+    check_output_file(args.out, (".npz",), inputs)
+    check_output_dir(args.meshes, inputs, overwrite=args.overwrite)
     if args.threads:
         torch.set_num_threads(args.threads)
     info = register_shard_stage(args.prior, args.scans, args.splits, args.normalized,
-                                args.shard, args.frames_per_job, _settings(args.settings),
-                                args.seed, args.out, args.meshes, coarse_path=args.coarse)
+                                args.shard, args.frames_per_job, settings, args.seed,
+                                args.out, args.meshes, coarse_path=args.coarse,
+                                overwrite=args.overwrite)
     with tracking.start_run(f"register/{args.method}", args.garment,
                             params={"shard": args.shard, **info}) as mlflow:
         mlflow.log_metric("seconds_per_frame", info["seconds_per_frame"])

@@ -84,14 +84,11 @@ def run_splits(args: argparse.Namespace) -> None:
 
 
 def run_scans(args: argparse.Namespace) -> None:
-    from clothreg.errors import ConfigError
+    from clothreg.config import parse_json_object
     from clothreg.scans.rig import RigSettings
     from clothreg.scans.stage import ScanSettings, synthesize_scans
 
-    try:
-        rig = RigSettings.from_mapping(json.loads(args.rig))
-    except (json.JSONDecodeError, TypeError) as exc:
-        raise ConfigError(f"--rig: not a JSON object of rig settings ({exc})") from exc
+    rig = RigSettings.from_mapping(parse_json_object(args.rig, "--rig"))
     settings = ScanSettings(points=args.points, voxel_mm=args.voxel_mm,
                             normal_neighbours=args.normal_neighbours, normals=args.normals,
                             train_frames=args.train_frames or None, backend=args.backend,

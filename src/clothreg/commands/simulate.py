@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 from clothreg import tracking
-from clothreg.errors import ConfigError
+from clothreg.commands.data import add_overwrite_arg
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,6 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--seed", type=int, help="seed (default: the config's `seed`, else 0)")
     sim.add_argument("--out", required=True, help="output garment folder")
     sim.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_overwrite_arg(sim)
     sim.set_defaults(func=run_simulate)
 
     qual = sub.add_parser("sim-quality", help="quality report of a simulated garment",
@@ -44,10 +44,11 @@ def _settings(args: argparse.Namespace) -> tuple[dict, int]:
         config = load_config(args.config)
         block, seed = config.get("simulation", {}), config.get("seed", 0)
     elif args.settings:
-        try:
-            block = json.loads(args.settings)
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"--settings is not valid JSON ({exc})") from exc
+        from clothreg.config import parse_json_object, validate_section
+
+        block = parse_json_object(args.settings, "--settings")
+        # The schema's own `simulation` block: unknown keys, types and ranges, as in a config.
+        validate_section("simulation", block)
     if args.seed is not None:
         seed = args.seed
     return block, seed
@@ -56,14 +57,18 @@ def _settings(args: argparse.Namespace) -> tuple[dict, int]:
 def run_simulate(args: argparse.Namespace) -> None:
     import time
 
-    from clothreg.sim.simulate import resolve_settings, simulate, write_simulation
+    from clothreg.atomic import check_output_dir
+    from clothreg.dataset import write_garment
+    from clothreg.sim.simulate import resolve_settings, simulate
 
     block, seed = _settings(args)
     resolved = resolve_settings(block, args.pattern)  # fails before any work
+    check_output_dir(args.out, overwrite=args.overwrite)
     start = time.perf_counter()
     result = simulate(args.garment, args.pattern, block, seed, progress=not args.no_progress)
     seconds = time.perf_counter() - start
-    write_simulation(args.out, result)
+    # As sim.simulate.write_simulation, with the user's --overwrite.
+    write_garment(args.out, result.data, extra=result.extras(), overwrite=args.overwrite)
     params = {"pattern": args.pattern, "seed": seed,
               **{k: v for k, v in resolved.items() if k not in ("clips", "kind")}}
     with tracking.start_run("simulate", args.garment, params=params) as mlflow:

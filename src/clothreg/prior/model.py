@@ -19,7 +19,9 @@ from typing import Any
 import torch
 
 from clothreg.atomic import save_json
+from clothreg.config import check_device
 from clothreg.errors import InputError
+from clothreg.io.read import reading
 from clothreg.prior.schedule import (
     alpha_bar_at,
     alphas_cumprod,
@@ -149,18 +151,18 @@ def load_prior(folder: str | os.PathLike[str], device: str | torch.device = "cpu
     for name in (CONFIG_FILE, MODEL_FILE):
         if not (folder / name).is_file():
             raise InputError(f"{folder}: missing {name} (not a trained prior folder)")
-    try:
+    with reading(folder / CONFIG_FILE, "prior config"):
         config = json.loads((folder / CONFIG_FILE).read_text())
         settings = PriorSettings.from_dict(config["settings"])
-    except (ValueError, KeyError) as exc:
-        raise InputError(f"{folder / CONFIG_FILE}: unreadable prior config ({exc})") from exc
     if layout is None:
         layout = UVLayout.load(folder / config.get("layout_file", LAYOUT_FILE))
     if int(layout.resolution) != int(config["resolution"]):
         raise InputError(f"{folder}: layout is {layout.resolution}px, prior was trained at "
                          f"{config['resolution']}px")
     unet = build_unet(settings, int(config["resolution"]))
-    state = load_file(str(folder / config.get("model_file", MODEL_FILE)))
+    weights = folder / config.get("model_file", MODEL_FILE)
+    with reading(weights, "prior weights"):
+        state = load_file(str(weights))
     missing, unexpected = unet.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise InputError(f"{folder}: weights do not match the config (missing {missing[:3]}, "
@@ -169,6 +171,7 @@ def load_prior(folder: str | os.PathLike[str], device: str | torch.device = "cpu
 
 
 def resolve_device(name: str) -> torch.device:
+    check_device(name, "device")
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from clothreg.atomic import atomic_dir, save_npz
 from clothreg.errors import ConfigError, InputError
+from clothreg.io.read import load_npy, load_npz, read_parquet, reading
 from clothreg.prior.model import resolve_device
 from clothreg.registration.guidance import (
     GuidanceTerm,
@@ -112,7 +113,8 @@ def keypoint_indices(n_vertices: int, count: int, seed: int) -> np.ndarray:
 
 def load_coarse(path: str | os.PathLike[str], frames: np.ndarray) -> np.ndarray:
     """Coarse targets [N, V, 3] of the given frames from ``coarse/<method>/<garment>/test.npz``."""
-    with np.load(path, allow_pickle=False) as data:
+    data = load_npz(path, "coarse targets")
+    with reading(path, "coarse targets"):
         stored = {int(f): i for i, f in enumerate(data["frames"])}
         missing = [int(f) for f in frames if int(f) not in stored]
         if missing:
@@ -121,13 +123,14 @@ def load_coarse(path: str | os.PathLike[str], frames: np.ndarray) -> np.ndarray:
 
 
 def write_meshes(folder: str | os.PathLike[str], frames: np.ndarray, vertices: np.ndarray,
-                 faces: np.ndarray, rotations: np.ndarray, translations: np.ndarray) -> None:
+                 faces: np.ndarray, rotations: np.ndarray, translations: np.ndarray,
+                 overwrite: bool = False) -> None:
     """PLY meshes in the template's topology, normalised and in world coordinates."""
     import trimesh
 
     from clothreg.procrustes import apply_rigid
 
-    with atomic_dir(folder) as tmp:
+    with atomic_dir(folder, overwrite=overwrite) as tmp:
         for frame, verts in zip(frames, vertices, strict=True):
             world = apply_rigid(verts.astype(np.float64), rotations[frame], translations[frame])
             for name, points in (("normalized", verts), ("world", world)):
@@ -140,14 +143,15 @@ def register_shard_stage(prior_dir: str | os.PathLike[str], scans_path: str | os
                          normalized_dir: str | os.PathLike[str], shard: int,
                          frames_per_job: int, settings: RegistrationSettings, seed: int,
                          out: str | os.PathLike[str], mesh_dir: str | os.PathLike[str],
-                         coarse_path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+                         coarse_path: str | os.PathLike[str] | None = None,
+                         overwrite: bool = False) -> dict[str, Any]:
     """Stage: register one shard of a garment's test frames; writes npz + PLY meshes."""
     from clothreg.dataset import load_garment
     from clothreg.prior.model import load_prior
     from clothreg.procrustes import load_transforms
     from clothreg.scans import load_scans
 
-    frames = shard_frames(pd.read_parquet(split_path), shard, frames_per_job)
+    frames = shard_frames(read_parquet(split_path, "split table"), shard, frames_per_job)
     truth = load_garment(normalized_dir)
     scans = load_scans(scans_path)
     rows = [scans.row(f) for f in frames]
@@ -163,7 +167,8 @@ def register_shard_stage(prior_dir: str | os.PathLike[str], scans_path: str | os
     vertices, seconds = register_frames(prior, frames, scans.points[rows], scans.normals[rows],
                                         early, settings, seed, indices)
     rotations, translations = load_transforms(normalized_dir)
-    write_meshes(mesh_dir, frames, vertices, truth.template.faces, rotations, translations)
+    write_meshes(mesh_dir, frames, vertices, truth.template.faces, rotations, translations,
+                 overwrite)
     save_npz(out, frames=frames, vertices=vertices, seconds=seconds)
     return {"frames": len(frames), "seconds_per_frame": float(np.mean(seconds)) if len(frames)
             else 0.0, **asdict(settings)}
@@ -177,6 +182,7 @@ def with_overrides(settings: RegistrationSettings, **overrides: Any) -> Registra
 
 MIN_SCAN_POINTS = 100
 MIN_EXTENT_MM = 5.0
+MAX_COORDINATE_MM = 1e7  # 10 km from the origin: beyond, the units or the file are wrong
 
 
 def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
@@ -193,12 +199,19 @@ def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
         raise InputError(f"{path}: the scan is empty (no points could be read)")
     if not np.isfinite(points).all():
         raise InputError(f"{path}: the scan has NaN or inf coordinates")
+    largest = float(np.abs(points).max())
+    if largest > MAX_COORDINATE_MM:
+        raise InputError(f"{path}: a coordinate of {largest:.3g} mm, beyond "
+                         f"{MAX_COORDINATE_MM:.0e} mm (10 km): wrong units or a corrupt file")
     extent = float(np.ptp(points, axis=0).max())
     if extent < MIN_EXTENT_MM:
         raise InputError(f"{path}: the scan is {extent:.3g} units across; clothreg expects "
                          "millimetres (a garment is hundreds of mm): convert the scan from metres")
     if len(points) < MIN_SCAN_POINTS:
         raise InputError(f"{path}: only {len(points)} points; at least {MIN_SCAN_POINTS} needed")
+    variances = np.linalg.eigvalsh(np.cov(points.T))  # ascending
+    if variances[1] < 1e-6 * variances[2]:
+        raise InputError(f"{path}: the scan's points lie on a line, not on a surface")
     if not cloud.has_normals():
         spacing = float(np.mean(cloud.compute_nearest_neighbor_distance()))
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8 * spacing,
@@ -233,11 +246,11 @@ def read_targets(path: str | os.PathLike[str], n_vertices: int) -> np.ndarray:
     """Per-vertex coarse targets: a mesh in the template's topology or an [V, 3] .npy."""
     path = Path(path)
     if path.suffix == ".npy":
-        targets = np.load(path, allow_pickle=False)
+        targets = load_npy(path, "coarse targets")
     else:
-        import trimesh
+        from clothreg.ingest import read_frame
 
-        targets = np.asarray(trimesh.load(path, process=False).vertices)
+        targets = read_frame(path)[0]
     if targets.shape != (n_vertices, 3):
         raise InputError(f"{path}: targets have shape {targets.shape}, the template has "
                          f"{n_vertices} vertices")

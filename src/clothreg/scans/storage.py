@@ -16,6 +16,7 @@ import numpy as np
 
 from clothreg.atomic import atomic_path, save_npz
 from clothreg.errors import InputError
+from clothreg.io.read import load_npz
 
 REQUIRED = ("frames", "points", "normals")
 
@@ -83,11 +84,7 @@ def save_scans(path: str | os.PathLike[str], scans: ScanSet, compress: bool = Fa
 
 def load_scans(path: str | os.PathLike[str]) -> ScanSet:
     """Read a scan set written by :func:`save_scans`."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {name: data[name] for name in data.files}
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot read scan set ({exc})") from exc
+    arrays = load_npz(path, "scan set")
     missing = [name for name in REQUIRED if name not in arrays]
     if missing:
         raise InputError(f"{path}: scan set lacks arrays {missing}")

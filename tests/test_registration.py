@@ -11,6 +11,7 @@ import torch
 import trimesh
 from conftest import deforming_sequence, grid_template
 
+from clothreg.atomic import OUTPUT_MARKER
 from clothreg.cli import main
 from clothreg.dataset import GarmentData, write_garment
 from clothreg.evaluation import evaluate
@@ -92,7 +93,7 @@ def test_sharded_run_gives_the_same_metrics(tiny_prior, garment_case):
     for column in ("E_v", "E_pt", "E_ps"):
         np.testing.assert_allclose(whole[column], sharded[column], atol=1e-3)
     meshes = sorted(p.name for p in (work / "sharded_meshes_0").iterdir())
-    assert meshes == ["frame_000001_normalized.ply", "frame_000001_world.ply",
+    assert meshes == [OUTPUT_MARKER, "frame_000001_normalized.ply", "frame_000001_world.ply",
                       "frame_000002_normalized.ply", "frame_000002_world.ply"]
 
 
@@ -132,7 +133,8 @@ def test_register_a_users_scan(tiny_prior, tmp_path):
 
 
 @pytest.mark.parametrize("case,words", [
-    ("empty", "empty"), ("nan", "NaN"), ("metres", "millimetres"), ("few", "at least")])
+    ("empty", "empty"), ("nan", "NaN"), ("metres", "millimetres"), ("few", "at least"),
+    ("scaled_1e30", "10 km"), ("line", "on a line")])
 def test_register_refuses_bad_scans(tiny_prior, tmp_path, capsys, case, words):
     prior_dir, template = tiny_prior
     points = deforming_sequence(template, n_frames=1)[0]
@@ -148,6 +150,10 @@ def test_register_refuses_bad_scans(tiny_prior, tmp_path, capsys, case, words):
             points = points / 1000.0
         elif case == "few":
             points = points[:50]
+        elif case == "scaled_1e30":
+            points = points * 1e30
+        elif case == "line":
+            points = np.outer(np.linspace(0.0, 500.0, 400), [1.0, 0.5, 0.2])
         write_scan(tmp_path / "scan.ply", points)
     rc = main(["register", "--prior", str(prior_dir), "--scan", str(tmp_path / "scan.ply"),
                "--out", str(tmp_path / "mesh.ply")])

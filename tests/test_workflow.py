@@ -96,3 +96,36 @@ def test_stages_are_tracked_in_mlflow(ingest_run):
     assert set(runs["tags.clothreg.config"]) == {"tiny"}
     assert set(runs["tags.clothreg.garment"]) == {"grid"}
     assert runs["tags.clothreg.git_commit"].str.len().min() >= 7
+
+
+@pytest.mark.parametrize("change,words", [
+    (lambda c: c["registration"]["variants"].update(ours={"tau": 999}), "tau=999"),
+    (lambda c: c["splits"].update(offset=c["splits"]["stride"]), "splits/offset"),
+    (lambda c: c["registration"]["defaults"].update(rho=0), "rho"),
+])
+def test_dry_run_refuses_bad_values(tmp_path, change, words):
+    """Values a job would fail on, hours into a run, stop `snakemake -n` at once."""
+    config = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
+    change(config)
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(config))
+    result = snakemake("-n", "--configfile", str(tmp_path / "bad.yaml"))
+    assert result.returncode != 0
+    assert words in result.stdout + result.stderr
+
+
+def test_rerun_replaces_the_tools_folder_and_quotes_the_tracking_uri(ingest_run):
+    """Snakemake deletes a job's declared outputs before rerunning it; the folder keeps the
+    marker of atomic_dir, so the rerun replaces it. The tracking URI reaches the shell
+    quoted: a path with a space, a quote and a `$` is taken literally."""
+    from clothreg.atomic import OUTPUT_MARKER
+
+    work, _ = ingest_run
+    odd = work / "odd dir 'q' $HOME"
+    config = yaml.safe_load((work / "tiny.yaml").read_text())
+    config["mlflow"] = {"tracking_uri": f"sqlite:///{odd / 'mlflow.db'}"}
+    (work / "odd.yaml").write_text(yaml.safe_dump(config))
+    result = snakemake("--cores", "1", "--configfile", str(work / "odd.yaml"), "-d", str(work),
+                       "--forcerun", "ingest", "results/tiny/data/grid/meta.json")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert (work / "results/tiny/data/grid" / OUTPUT_MARKER).is_file()
+    assert (odd / "mlflow.db").is_file()

@@ -1,0 +1,545 @@
+"""Issue 18: nothing of the user's is deleted, one line per expected failure, values are
+checked as well as types, and ad-hoc MLflow stores land under the working directory."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import trimesh
+import yaml
+from conftest import REPO, deforming_sequence, grid_template
+
+from clothreg import tracking
+from clothreg.atomic import OUTPUT_MARKER, atomic_dir, check_output_dir
+from clothreg.cli import main
+from clothreg.config import Range, validate_config
+from clothreg.dataset import load_garment
+from clothreg.errors import ClothregWarning, ConfigError, InputError
+from clothreg.io.obj import write_obj
+from clothreg.prior.settings import PriorSettings
+from clothreg.registration.settings import RegistrationSettings
+
+DATASET_FILES = ("template.obj", "vertices.npy", "frames.parquet", "meta.json")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> str:
+    """One MLflow store for the module: creating a SQLite store takes seconds."""
+    return f"sqlite:///{tmp_path_factory.mktemp('store') / 'mlflow.db'}"
+
+
+@pytest.fixture
+def case(tmp_path, monkeypatch, store):
+    """A valid tiny ingest input (frames/, template.obj) in the working directory."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
+    template = grid_template()
+    write_obj(tmp_path / "template.obj", template.vertices, template.faces, template.uvs,
+              template.face_wedges)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i, verts in enumerate(deforming_sequence(template, n_frames=3)):
+        trimesh.Trimesh(verts, template.faces, process=False).export(frames / f"f{i:03d}.ply")
+    return tmp_path, template
+
+
+def ingest_cli(root: Path, out: str | Path, *extra: str, frames: str = "frames") -> int:
+    return main(["ingest", "--frames", str(root / frames), "--template",
+                 str(root / "template.obj"), "--out", str(out), *extra])
+
+
+def one_error_line(capsys, *words: str) -> str:
+    """The command's stderr is one error line that holds every word, and no traceback."""
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [line for line in err if ": error: " in line]
+    assert len(errors) == 1, err
+    assert "Traceback" not in "\n".join(err)
+    for word in words:
+        assert word in errors[0], errors[0]
+    return errors[0]
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+# --- 2. nothing of the user's is ever deleted ---------------------------------------------
+
+def test_a_users_folder_survives_and_is_replaced_only_with_overwrite(case, capsys):
+    root, _ = case
+    mine = root / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("my thesis")
+    assert ingest_cli(root, mine) == 1
+    one_error_line(capsys, "mine", "not made by clothreg", "--overwrite")
+    assert snapshot(mine) == {"notes.txt": b"my thesis"}
+    assert ingest_cli(root, mine, "--overwrite") == 0
+    assert not (mine / "notes.txt").exists() and (mine / OUTPUT_MARKER).is_file()
+
+
+def test_a_folder_the_tool_made_is_replaced_on_a_rerun(case):
+    root, _ = case
+    assert ingest_cli(root, "out") == 0
+    assert (root / "out" / OUTPUT_MARKER).is_file()
+    # As Snakemake before a rerun: the declared outputs go, the marker (undeclared) stays.
+    for name in DATASET_FILES:
+        (root / "out" / name).unlink()
+    (root / "out" / "leftover.npy").write_bytes(b"x")
+    assert ingest_cli(root, "out") == 0
+    assert sorted(p.name for p in (root / "out").iterdir()) == sorted(
+        [OUTPUT_MARKER, *DATASET_FILES])
+    assert load_garment(root / "out").vertices.shape[0] == 3
+
+
+def test_an_empty_folder_is_used(case):
+    root, _ = case
+    (root / "empty").mkdir()
+    assert ingest_cli(root, "empty") == 0
+
+
+@pytest.mark.parametrize("out,words", [
+    ("frames", "would replace the input"),  # the issue's `--out caps`
+    ("frames/sub", "inside the input"),
+    (".", "would replace the input"),  # the issue's `--out .`: the frames lie in it
+    ("template.obj", "not a folder"),
+])
+def test_an_input_is_never_an_output(case, capsys, out, words):
+    root, _ = case
+    before = snapshot(root)
+    assert ingest_cli(root, out, "--overwrite") == 1
+    one_error_line(capsys, words)
+    assert snapshot(root) == before
+
+
+def test_the_working_directory_is_never_replaced(case, capsys, monkeypatch):
+    root, _ = case
+    work = root / "elsewhere"
+    work.mkdir()
+    (work / "keep.txt").write_text("1")
+    monkeypatch.chdir(work)
+    assert ingest_cli(root, ".", "--overwrite") == 1
+    one_error_line(capsys, "working directory")
+    assert (work / "keep.txt").read_text() == "1"
+
+
+def test_normalize_refuses_its_input_as_output(case, capsys):
+    root, _ = case
+    assert ingest_cli(root, "data") == 0
+    before = snapshot(root / "data")
+    assert main(["normalize", "--data", "data", "--out", "data"]) == 1
+    one_error_line(capsys, "would replace the input")
+    assert snapshot(root / "data") == before
+
+
+def test_atomic_dir_marks_its_folders_and_refuses_unmarked_ones(tmp_path):
+    with atomic_dir(tmp_path / "made") as tmp:
+        (tmp / "a").write_text("1")
+    assert (tmp_path / "made" / OUTPUT_MARKER).is_file()
+    (tmp_path / "user").mkdir()
+    (tmp_path / "user" / "b").write_text("2")
+    with pytest.raises(InputError, match="not made by clothreg"), \
+            atomic_dir(tmp_path / "user") as tmp:
+        pytest.fail("the body must not run")
+    assert (tmp_path / "user" / "b").read_text() == "2"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["made", "user"]  # no temporaries
+
+
+def test_check_output_dir_refuses_a_symlink(tmp_path):
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    with pytest.raises(InputError, match="symbolic link"):
+        check_output_dir(tmp_path / "link", overwrite=True)
+
+
+# --- 3. one error boundary in the CLI ------------------------------------------------------
+
+BAD_REGISTRATION_SETTINGS = [
+    ("{tau: 2", "not valid JSON"),
+    ("[1, 2]", "must be a JSON object"),
+    ('{"tau": "2"}', "expected an integer"),
+    ('{"device": "tpu"}', "tpu"),
+    ('{"rho": NaN}', "finite"),
+    ('{"tua": 3}', "unknown keys"),
+]
+
+
+@pytest.mark.parametrize("settings,words", BAD_REGISTRATION_SETTINGS)
+def test_register_settings_are_one_line_errors(tmp_path, capsys, settings, words):
+    rc = main(["register", "--prior", str(tmp_path / "prior"), "--scan", str(tmp_path / "s.ply"),
+               "--out", str(tmp_path / "r.ply"), "--settings", settings])
+    assert rc == 1
+    one_error_line(capsys, "--settings", words)
+
+
+def test_register_checks_its_output_type_before_any_work(tmp_path, capsys):
+    # Neither the prior nor the scan exists: the output is checked first.
+    rc = main(["register", "--prior", str(tmp_path / "prior"), "--scan", str(tmp_path / "s.ply"),
+               "--out", str(tmp_path / "r.txt")])
+    assert rc == 1
+    one_error_line(capsys, "r.txt", ".ply or .obj")
+    (tmp_path / "folder.ply").mkdir()
+    assert main(["register", "--prior", "p", "--scan", "s.ply", "--out",
+                 str(tmp_path / "folder.ply")]) == 1
+    one_error_line(capsys, "is a folder")
+
+
+def test_register_refuses_to_overwrite_its_scan(tmp_path, capsys):
+    (tmp_path / "s.ply").write_text("mine")
+    assert main(["register", "--prior", "p", "--scan", str(tmp_path / "s.ply"), "--out",
+                 str(tmp_path / "s.ply")]) == 1
+    one_error_line(capsys, "overwrite the input")
+    assert (tmp_path / "s.ply").read_text() == "mine"
+
+
+def test_train_prior_refuses_a_string_for_an_integer(tmp_path, capsys):
+    rc = main(["train-prior", "--layout", "l.safetensors", "--maps", "m.npy", "--out",
+               str(tmp_path / "p"), "--settings", '{"steps": "5"}'])
+    assert rc == 1
+    one_error_line(capsys, "prior.steps", "expected an integer", "'5'")
+
+
+def test_a_duplicated_row_of_the_ingest_table(case, capsys):
+    root, _ = case
+    pd.DataFrame({"source": ["f000.ply", "f001.ply", "f001.ply", "f002.ply"],
+                  "clip": ["a", "a", "b", "b"]}).to_csv(root / "table.csv", index=False)
+    assert ingest_cli(root, "out", "--table", str(root / "table.csv")) == 1
+    one_error_line(capsys, "table.csv", "2 rows for frame file f001.ply")
+    assert not (root / "out").exists()
+
+
+@pytest.mark.parametrize("name,content,words", [
+    ("meta.json", b"{not json", "meta.json"),
+    ("meta.json", b"[1, 2]", "JSON object"),
+    ("vertices.npy", b"\x93NUMPY garbage", "vertices.npy"),
+    ("frames.parquet", b"PAR1 truncated", "frames.parquet"),
+])
+def test_a_corrupt_dataset_file_is_named(case, capsys, name, content, words):
+    root, _ = case
+    assert ingest_cli(root, "data") == 0
+    (root / "data" / name).write_bytes(content)
+    assert main(["normalize", "--data", "data", "--out", "norm"]) == 1
+    one_error_line(capsys, words)
+    assert not (root / "norm").exists()
+
+
+def _tiny_layout(path: Path) -> None:
+    from clothreg.uv import UVLayout
+
+    UVLayout.from_template(grid_template(), 16, refine="none").save(path)
+
+
+def test_a_truncated_safetensors_file_is_named(tmp_path, capsys):
+    _tiny_layout(tmp_path / "layout.safetensors")
+    data = (tmp_path / "layout.safetensors").read_bytes()
+    (tmp_path / "cut.safetensors").write_bytes(data[: len(data) // 2])
+    np.save(tmp_path / "maps.npy", np.zeros((2, 3, 16, 16), dtype=np.float32))
+    assert main(["train-prior", "--layout", str(tmp_path / "cut.safetensors"), "--maps",
+                 str(tmp_path / "maps.npy"), "--out", str(tmp_path / "p")]) == 1
+    one_error_line(capsys, "cut.safetensors", "UV layout")
+
+
+def test_truncated_prior_weights_are_named(tmp_path, capsys):
+    from clothreg.prior.model import LAYOUT_FILE, MODEL_FILE, write_prior_config
+
+    prior = tmp_path / "prior"
+    prior.mkdir()
+    _tiny_layout(prior / LAYOUT_FILE)
+    write_prior_config(prior, PriorSettings(), 16)
+    (prior / MODEL_FILE).write_bytes(b"\x40\x00\x00\x00\x00\x00\x00\x00{")  # cut short
+    assert main(["sample", "--prior", str(prior), "--out", str(tmp_path / "s"),
+                 "--device", "cpu"]) == 1
+    one_error_line(capsys, MODEL_FILE, "prior weights")
+
+
+def test_a_corrupt_mlflow_store_is_named(case, capsys, monkeypatch):
+    root, _ = case
+    store = root / "store.db"
+    store.write_bytes(b"SQLite format 3\x00" + b"\xff" * 600)  # a header, then garbage
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{store}")
+    assert ingest_cli(root, "out") == 1
+    one_error_line(capsys, "store.db", "MLflow store")
+    store.write_bytes(b"this is a text file")
+    assert ingest_cli(root, "out") == 1
+    one_error_line(capsys, "store.db", "not an SQLite database")
+
+
+def test_a_file_system_error_is_one_line(monkeypatch, capsys):
+    import clothreg.commands.data as data
+
+    def denied(args):
+        raise PermissionError(13, "Permission denied", "/data/capture")
+
+    monkeypatch.setattr(data, "run_normalize", denied)
+    assert main(["normalize", "--data", "d", "--out", "o"]) == 1
+    assert one_error_line(capsys).endswith("error: /data/capture: Permission denied")
+
+
+def test_debug_shows_the_traceback():
+    with pytest.raises(ConfigError, match="expected an integer"):
+        main(["--debug", "register", "--prior", "p", "--scan", "s.ply", "--out", "r.ply",
+              "--settings", '{"tau": "2"}'])
+    with pytest.raises(ConfigError):
+        main(["register", "--prior", "p", "--scan", "s.ply", "--out", "r.ply",
+              "--settings", "[]", "--debug"])
+
+
+def test_the_command_line_prints_one_line_and_exits_1(tmp_path):
+    """Through a real process: exactly one line on stderr, and a traceback with --debug."""
+    command = [sys.executable, "-m", "clothreg", "register", "--prior", "p", "--scan", "s.ply",
+               "--out", "r.ply", "--settings", '{"tau": "2"}']
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    plain = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert plain.returncode == 1
+    assert plain.stderr.splitlines() == [
+        "clothreg register: error: --settings.tau: expected an integer, got '2' (str)"]
+    debug = subprocess.run([*command, "--debug"], capture_output=True, text=True, env=env,
+                           cwd=tmp_path)
+    assert debug.returncode == 1 and "Traceback" in debug.stderr
+
+
+# --- 4. values are checked, not only types ---------------------------------------------------
+
+@pytest.mark.parametrize("values,words", [
+    ({"sample_steps": 0}, "sample_steps"),
+    ({"tau": -1}, "tau"),
+    ({"tau": 51}, "sample_steps=50"),
+    ({"tau": 999}, "tau=999"),
+    ({"rho": 0.0}, "rho"),
+    ({"rho": -1.0}, "rho"),
+    ({"max_step_rms": 0}, "max_step_rms"),
+    ({"huber_p2p_mm": 0}, "huber_p2p_mm"),
+    ({"batch_frames": 0}, "batch_frames"),
+    ({"max_points": 10}, "max_points"),
+    ({"device": "tpu"}, "tpu"),
+    ({"device": "cuda:x"}, "cuda:x"),
+    ({"tau": 2.0}, "expected an integer"),
+    ({"rho": float("inf")}, "finite"),
+    ({"rho": True}, "expected a number"),
+])
+def test_registration_settings_refuse_bad_values(values, words):
+    with pytest.raises(ConfigError, match=words.replace("(", r"\(")):
+        RegistrationSettings.from_dict(values)
+
+
+@pytest.mark.parametrize("device", ["auto", "cpu", "cuda", "cuda:1", "mps"])
+def test_registration_settings_accept_every_device(device):
+    assert RegistrationSettings.from_dict({"device": device}).device == device
+
+
+@pytest.mark.parametrize("values,words", [
+    ({"steps": 0}, "prior.steps"),
+    ({"steps": "5"}, "expected an integer"),
+    ({"lr": 0.0}, "prior.lr"),
+    ({"beta_start": 0.03}, "beta_start"),
+    ({"ema_decay": 1.0}, "ema_decay"),
+    ({"device": "tpu"}, "tpu"),
+    ({"block_out_channels": [16, 0]}, "block_out_channels"),
+])
+def test_prior_settings_refuse_bad_values(values, words):
+    with pytest.raises(ConfigError, match=words):
+        PriorSettings.from_dict(values)
+
+
+def _schema() -> dict:
+    return yaml.safe_load((REPO / "workflow" / "schemas" / "config.schema.yaml").read_text())
+
+
+def _settings_blocks():
+    from clothreg.baselines.coded import RANGES as CODED
+    from clothreg.baselines.refine import RANGES as REFINE
+    from clothreg.baselines.vae import RANGES as VAE
+    from clothreg.prior.settings import RANGES as PRIOR
+    from clothreg.registration.settings import RANGES as REGISTRATION
+    from clothreg.scans.rig import RANGES as RIG
+
+    props = _schema()["properties"]
+    baselines = props["baselines"]["properties"]
+    return {
+        "registration": (REGISTRATION, _schema()["$defs"]["registration_variant"]),
+        "prior": (PRIOR, props["prior"]),
+        "scans.rig": (RIG, props["scans"]["properties"]["rig"]),
+        "baselines.vae": (VAE, baselines["vae"]),
+        "baselines.coded": (CODED, baselines["coded"]),
+        "baselines.refine": (REFINE, baselines["refine"]),
+    }
+
+
+BOUND_KEYWORDS = ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum")
+
+
+@pytest.mark.parametrize("block", list(_settings_blocks()))
+def test_settings_classes_and_schema_bound_the_same_values(block):
+    ranges, section = _settings_blocks()[block]
+    in_schema = {}
+    for name, spec in section["properties"].items():
+        spec = spec.get("items", spec) if spec.get("type") == "array" else spec
+        bounds = {k: spec[k] for k in BOUND_KEYWORDS if k in spec}
+        if bounds:
+            in_schema[name] = bounds
+    in_class = {name: r.schema_keywords() for name, r in ranges.items()}
+    assert in_class == in_schema
+
+
+def test_range_describes_the_violation():
+    assert Range(minimum=1).problem(0) == "must be >= 1"
+    assert Range(exclusive_minimum=0).problem(0) == "must be > 0"
+    assert Range(minimum=0, maximum=1).problem(0.5) is None
+
+
+def _smoke_config() -> dict:
+    return yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
+
+
+@pytest.mark.parametrize("change,words", [
+    (lambda c: c["registration"]["variants"].update(ours={"tau": 999}), "tau=999"),
+    (lambda c: c["splits"].update(offset=c["splits"]["stride"]), "splits/offset"),
+    (lambda c: c["registration"]["defaults"].update(rho=0), "rho"),
+    (lambda c: c["registration"]["defaults"].update(device="tpu"), "device"),
+    (lambda c: c["prior"].update(device="tpu"), "device"),
+    (lambda c: c["prior"].update(beta_end=1.5), "beta_end"),
+    (lambda c: c.setdefault("normalize", {}).update(max_iter=0), "max_iter"),
+])
+def test_a_bad_config_value_is_refused_before_any_job(change, words):
+    config = _smoke_config()
+    change(config)
+    with pytest.raises(ConfigError, match=words):
+        validate_config(config)
+
+
+def test_the_shipped_configs_pass_the_value_checks():
+    for name in ("config", "smoke", "full", "paper"):
+        validate_config(yaml.safe_load((REPO / "config" / f"{name}.yaml").read_text()))
+
+
+@pytest.mark.parametrize("settings,words", [
+    ('{"resolutoin": 800}', "resolutoin"),
+    ('{"fps": "fast"}', "simulation/fps"),
+    ('{"frames_per_clip": 1}', "frames_per_clip"),
+])
+def test_simulate_settings_refuse_unknown_keys_and_bad_values(tmp_path, capsys, settings,
+                                                             words):
+    rc = main(["simulate", "--garment", "g", "--pattern", "tshirt1", "--settings", settings,
+               "--out", str(tmp_path / "g")])
+    assert rc == 1
+    one_error_line(capsys, words)
+    assert not (tmp_path / "g").exists()
+
+
+def test_ingest_refuses_a_template_with_a_nan_vertex(case, capsys):
+    root, template = case
+    bad = template.vertices.copy()
+    bad[4, 1] = np.nan
+    write_obj(root / "template.obj", bad, template.faces, template.uvs, template.face_wedges)
+    assert ingest_cli(root, "out") == 1
+    one_error_line(capsys, "template.obj", "NaN")
+
+
+def test_ingest_refuses_absurd_coordinates(case, capsys):
+    root, template = case
+    huge = deforming_sequence(template, n_frames=1)[0] * 1e30
+    trimesh.Trimesh(huge, template.faces, process=False).export(root / "frames" / "f001.ply")
+    assert ingest_cli(root, "out") == 1
+    one_error_line(capsys, "f001.ply", "10 km")
+    assert not (root / "out").exists()
+
+
+def test_ingest_warns_about_duplicated_frames_and_strict_refuses_them(case, capsys):
+    root, _ = case
+    (root / "frames" / "f003.ply").write_bytes((root / "frames" / "f001.ply").read_bytes())
+    assert ingest_cli(root, "out") == 0
+    err = capsys.readouterr().err
+    assert "clothreg ingest: warning:" in err and "f003.ply" in err and "f001.ply" in err
+    assert ingest_cli(root, "strict", "--strict") == 1
+    one_error_line(capsys, "f003.ply", "duplicated frame")
+    assert not (root / "strict").exists()
+
+
+def test_ingest_warning_is_a_clothreg_warning(case):
+    from clothreg.ingest import ingest
+
+    root, _ = case
+    (root / "frames" / "f003.ply").write_bytes((root / "frames" / "f000.ply").read_bytes())
+    with pytest.warns(ClothregWarning, match="f003.ply"):
+        ingest(root / "frames", root / "template.obj", root / "out")
+
+
+def test_ingest_refuses_the_template_lying_in_the_frames_folder(case, capsys):
+    root, template = case
+    write_obj(root / "frames" / "template.obj", template.vertices, template.faces,
+              template.uvs, template.face_wedges)
+    assert main(["ingest", "--frames", "frames", "--template", "frames/template.obj",
+                 "--out", "out"]) == 1
+    one_error_line(capsys, "template.obj", "the template, not a frame", "--pattern")
+    assert main(["ingest", "--frames", "frames", "--template", "frames/template.obj",
+                 "--pattern", "f*.ply", "--out", "out"]) == 0
+    assert load_garment(root / "out").vertices.shape[0] == 3
+
+
+def test_ingest_names_a_stray_mesh_and_suggests_pattern(case, capsys):
+    root, _ = case
+    trimesh.creation.box().export(root / "frames" / "scan_raw.ply")
+    assert ingest_cli(root, "out") == 1
+    one_error_line(capsys, "scan_raw.ply", "--pattern")
+
+
+@pytest.mark.parametrize("flags,words", [
+    (["--max-iter", "0"], "max_iter=0"),
+    (["--max-iter", "-3"], "max_iter=-3"),
+    (["--tol-mm", "nan"], "tol_mm=nan"),
+    (["--tol-mm", "0"], "tol_mm=0"),
+])
+def test_normalize_refuses_iterations_and_tolerances_that_cannot_align(case, capsys, flags,
+                                                                      words):
+    root, _ = case
+    assert ingest_cli(root, "data") == 0
+    assert main(["normalize", "--data", "data", "--out", "norm", *flags]) == 1
+    one_error_line(capsys, words)
+    assert not (root / "norm").exists()
+
+
+@pytest.mark.parametrize("content,words", [
+    (b"", "no MLflow store"), (b"not a database at all", "not an SQLite database")])
+def test_compare_refuses_a_file_that_is_not_a_store(tmp_path, capsys, content, words):
+    db = tmp_path / "mlflow.db"
+    db.write_bytes(content)
+    assert main(["compare", "demo", "smoke", "--tracking-uri", f"sqlite:///{db}"]) == 1
+    one_error_line(capsys, str(db), words)
+    assert db.read_bytes() == content  # not turned into a store
+
+
+# --- 5. MLflow for ad-hoc commands -----------------------------------------------------------
+
+def test_adhoc_store_is_under_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.delenv(tracking.RESULTS_ENV, raising=False)
+    monkeypatch.delenv(tracking.RUN_ENV, raising=False)
+    monkeypatch.chdir(tmp_path)
+    uri = tracking.tracking_uri()
+    assert uri == f"sqlite:///{tmp_path.resolve() / 'results' / 'adhoc' / 'mlflow.db'}"
+    assert not uri.removeprefix("sqlite:///").startswith(str(tracking.REPO_ROOT))
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "file:///elsewhere")
+    assert tracking.tracking_uri() == "file:///elsewhere"
+
+
+def test_compare_looks_for_stores_under_the_working_directory_only(tmp_path, monkeypatch):
+    from clothreg.compare import default_uri
+
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    assert default_uri("demo", cwd=tmp_path) == \
+        f"sqlite:///{tmp_path.resolve() / 'results' / 'demo' / 'mlflow.db'}"
+
+
+def test_an_adhoc_command_logs_to_the_working_directory(case, monkeypatch):
+    root, _ = case
+    monkeypatch.delenv("MLFLOW_TRACKING_URI")
+    monkeypatch.delenv(tracking.RESULTS_ENV, raising=False)
+    monkeypatch.delenv(tracking.RUN_ENV, raising=False)
+    assert ingest_cli(root, "out") == 0
+    assert (root / "results" / "adhoc" / "mlflow.db").is_file()

@@ -251,6 +251,6 @@ def test_cli_bad_clip_is_one_line_error(tmp_path):
                            "--pattern", "tshirt1", "--settings", '{"clips": ["moonwalk"]}',
                            "--out", str(out)], capture_output=True, text=True)
     assert proc.returncode == 1
-    assert "unknown motion clip 'moonwalk'" in proc.stderr
+    assert "simulation/clips" in proc.stderr and "'moonwalk'" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out.exists()

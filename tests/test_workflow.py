@@ -125,7 +125,7 @@ def test_rerun_replaces_the_tools_folder_and_quotes_the_tracking_uri(ingest_run)
     config["mlflow"] = {"tracking_uri": f"sqlite:///{odd / 'mlflow.db'}"}
     (work / "odd.yaml").write_text(yaml.safe_dump(config))
     result = snakemake("--cores", "1", "--configfile", str(work / "odd.yaml"), "-d", str(work),
-                       "--forcerun", "ingest", "results/tiny/data/grid/meta.json")
+                       "results/tiny/data/grid/meta.json", "--forcerun", "ingest")
     assert result.returncode == 0, result.stdout + result.stderr
     assert (work / "results/tiny/data/grid" / OUTPUT_MARKER).is_file()
     assert (odd / "mlflow.db").is_file()

@@ -198,6 +198,23 @@ def test_register_refuses_to_overwrite_its_scan(tmp_path, capsys):
     assert (tmp_path / "s.ply").read_text() == "mine"
 
 
+def test_register_keeps_an_existing_file_without_overwrite(tmp_path, capsys):
+    (tmp_path / "r.ply").write_text("mine")
+    assert main(["register", "--prior", "p", "--scan", "s.ply", "--out",
+                 str(tmp_path / "r.ply")]) == 1
+    one_error_line(capsys, "r.ply", "exists", "--overwrite")
+    assert (tmp_path / "r.ply").read_text() == "mine"
+
+
+@pytest.mark.parametrize("command", [
+    ["sample", "--prior", "p", "--out", "o"],
+    ["train-prior", "--layout", "l.safetensors", "--maps", "m.npy", "--out", "o"],
+])
+def test_a_device_that_torch_cannot_name_is_one_line(tmp_path, capsys, command):
+    assert main([*command, "--device", "tpu"]) == 1
+    one_error_line(capsys, "'tpu'", "cuda:N")
+
+
 def test_train_prior_refuses_a_string_for_an_integer(tmp_path, capsys):
     rc = main(["train-prior", "--layout", "l.safetensors", "--maps", "m.npy", "--out",
                str(tmp_path / "p"), "--settings", '{"steps": "5"}'])

@@ -95,10 +95,11 @@ def check_output_dir(path: str | os.PathLike[str],
 
 
 def check_output_file(path: str | os.PathLike[str], suffixes: tuple[str, ...],
-                      inputs: tuple[str | os.PathLike[str] | None, ...] = ()) -> Path:
+                      inputs: tuple[str | os.PathLike[str] | None, ...] = (),
+                      overwrite: bool = False) -> Path:
     """Refuse, before any work, an output file of the wrong type or place: another
-    suffix than ``suffixes``, an existing folder, an input, or a folder that cannot be made
-    or written. Returns its absolute path."""
+    suffix than ``suffixes``, an existing folder, an input, an existing file (unless
+    ``overwrite``), or a folder that cannot be made or written. Returns its absolute path."""
     given = path
     path = Path(os.path.abspath(path))
     if path.suffix.lower() not in suffixes:
@@ -108,6 +109,8 @@ def check_output_file(path: str | os.PathLike[str], suffixes: tuple[str, ...],
     for source in (Path(p) for p in inputs if p is not None):
         if _contains(source.resolve(), path.resolve()):
             raise InputError(f"{given}: the output would overwrite the input {source}")
+    if path.exists() and not overwrite:
+        raise InputError(f"{given}: exists; give a new file name, or --overwrite to replace it")
     parent = next(p for p in path.parents if p.exists())
     if not parent.is_dir():
         raise InputError(f"{given}: {parent} is a file, not a folder")

@@ -145,8 +145,12 @@ def start_run(stage: str, garment: str | None = None, params: Mapping[str, Any] 
                 mlflow.create_experiment(experiment, artifact_location=location)
             mlflow.set_experiment(experiment)
         active = mlflow.start_run(run_name=name, tags=tags)
-        if params:
-            mlflow.log_params({k: str(v)[:500] for k, v in _flatten(params).items()})
+        try:
+            if params:
+                mlflow.log_params({k: str(v)[:500] for k, v in _flatten(params).items()})
+        except BaseException:
+            mlflow.end_run("FAILED")
+            raise
     # Only the store's own errors are translated; those of the caller's block pass as raised.
     with active:
         yield mlflow

@@ -45,8 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def add_overwrite_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing --out folder that clothreg did not make "
-                        "(one it made is replaced anyway)")
+                        help="replace an existing --out that clothreg did not make (a "
+                        "folder it made is replaced anyway)")
 
 
 def run_ingest(args: argparse.Namespace) -> None:

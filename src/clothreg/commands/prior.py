@@ -72,9 +72,18 @@ def settings_from_args(args: argparse.Namespace):
     return PriorSettings.from_dict(values)
 
 
+def _check_device(args: argparse.Namespace) -> None:
+    """A device torch cannot name stops the command before any file is read."""
+    from clothreg.config import check_device
+
+    if args.device is not None:
+        check_device(args.device, "--device")
+
+
 def run_train(args: argparse.Namespace) -> None:
     from clothreg.prior.stage import train_prior_stage
 
+    _check_device(args)
     train_prior_stage(args.layout, args.maps, args.out, settings_from_args(args), seed=args.seed,
                       garment=args.garment, device=args.device, threads=args.threads)
 
@@ -82,6 +91,7 @@ def run_train(args: argparse.Namespace) -> None:
 def run_sample(args: argparse.Namespace) -> None:
     from clothreg.prior.stage import sample_stage
 
+    _check_device(args)
     paths = sample_stage(args.prior, args.out, n=args.n, seed=args.seed, steps=args.steps,
                          eta=args.eta, stitch=not args.no_stitch, device=args.device,
                          threads=args.threads)
@@ -91,6 +101,7 @@ def run_sample(args: argparse.Namespace) -> None:
 def run_quality(args: argparse.Namespace) -> None:
     from clothreg.prior.stage import quality_stage
 
+    _check_device(args)
     summary = quality_stage(args.prior, args.maps, args.template, args.out, n=args.n,
                             seed=args.seed, garment=args.garment, device=args.device,
                             threads=args.threads)

@@ -33,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="the scan is already in the prior's normalised frame")
     one.add_argument("--settings", help="JSON of registration settings (tau, rho, ...)")
     one.add_argument("--seed", type=int, default=0)
+    one.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     one.set_defaults(func=run_register)
 
     shard = sub.add_parser("register-shard", help="register one shard of a garment's test frames")
@@ -75,7 +76,8 @@ def run_register(args: argparse.Namespace) -> None:
     from clothreg.registration.stage import register_scan_stage
 
     settings = _settings(args.settings)
-    check_output_file(args.out, MESH_SUFFIXES, inputs=(args.prior, args.scan, args.targets))
+    check_output_file(args.out, MESH_SUFFIXES, inputs=(args.prior, args.scan, args.targets),
+                      overwrite=args.overwrite)
     register_scan_stage(args.prior, args.scan, args.out, settings,
                         targets_path=args.targets, align=not args.no_align, seed=args.seed)
     print(f"wrote {args.out}")
@@ -89,7 +91,7 @@ def run_register_shard(args: argparse.Namespace) -> None:
 
     settings = _settings(args.settings)
     inputs = (args.prior, args.scans, args.splits, args.normalized, args.coarse)
-    check_output_file(args.out, (".npz",), inputs)
+    check_output_file(args.out, (".npz",), inputs, overwrite=args.overwrite)
     check_output_dir(args.meshes, inputs, overwrite=args.overwrite)
     if args.threads:
         torch.set_num_threads(args.threads)

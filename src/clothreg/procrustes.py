@@ -90,9 +90,9 @@ def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLi
                       overwrite: bool = False) -> ProcrustesResult:
     """Stage: Procrustes-normalise a garment folder; the template becomes the mean shape."""
     if not (isinstance(max_iter, int) and max_iter >= 1):
-        raise ConfigError(f"normalize: max_iter={max_iter} must be an integer >= 1")
+        raise ConfigError(f"normalize: max_iter={max_iter} (--max-iter) must be an integer >= 1")
     if not (math.isfinite(tol) and tol > 0):
-        raise ConfigError(f"normalize: tol_mm={tol} must be a finite number > 0")
+        raise ConfigError(f"normalize: tol_mm={tol} (--tol-mm) must be a finite number > 0")
     check_output_dir(out_dir, inputs=(data_dir,), overwrite=overwrite)
     data = load_garment(data_dir)
     result = generalized_procrustes(data.vertices, reference=data.template.vertices,

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 
-from clothreg.errors import ConfigError
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     train = sub.add_parser("train-prior", help="train the diffusion shape prior of a garment",
@@ -63,26 +61,29 @@ def _add_settings_args(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace):
-    from clothreg.config import load_config
+    from clothreg.config import load_config, parse_json_object
     from clothreg.prior.settings import PriorSettings
 
     values: dict = {}
     if args.config:
         values.update(load_config(args.config).get("prior", {}))
     if args.settings:
-        try:
-            extra = json.loads(args.settings)
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"--settings is not valid JSON ({exc})") from exc
-        if not isinstance(extra, dict):
-            raise ConfigError("--settings must be a JSON object")
-        values.update(extra)
+        values.update(parse_json_object(args.settings, "--settings"))
     return PriorSettings.from_dict(values)
+
+
+def _check_device(args: argparse.Namespace) -> None:
+    """A device torch cannot name stops the command before any file is read."""
+    from clothreg.config import check_device
+
+    if args.device is not None:
+        check_device(args.device, "--device")
 
 
 def run_train(args: argparse.Namespace) -> None:
     from clothreg.prior.stage import train_prior_stage
 
+    _check_device(args)
     train_prior_stage(args.layout, args.maps, args.out, settings_from_args(args), seed=args.seed,
                       garment=args.garment, device=args.device, threads=args.threads)
 
@@ -90,6 +91,7 @@ def run_train(args: argparse.Namespace) -> None:
 def run_sample(args: argparse.Namespace) -> None:
     from clothreg.prior.stage import sample_stage
 
+    _check_device(args)
     paths = sample_stage(args.prior, args.out, n=args.n, seed=args.seed, steps=args.steps,
                          eta=args.eta, stitch=not args.no_stitch, device=args.device,
                          threads=args.threads)
@@ -99,6 +101,7 @@ def run_sample(args: argparse.Namespace) -> None:
 def run_quality(args: argparse.Namespace) -> None:
     from clothreg.prior.stage import quality_stage
 
+    _check_device(args)
     summary = quality_stage(args.prior, args.maps, args.template, args.out, n=args.n,
                             seed=args.seed, garment=args.garment, device=args.device,
                             threads=args.threads)

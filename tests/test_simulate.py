@@ -177,13 +177,16 @@ def test_written_dataset_format(tiny_runs, tmp_path):
     write_simulation(tmp_path / "tshirt1", result)
     data = load_garment(tmp_path / "tshirt1")
     assert data.vertices.dtype == np.float32
-    assert data.vertices.shape == (12, data.template.n_vertices, 3)
+    assert data.vertices.shape == (18, data.template.n_vertices, 3)
     assert data.template.n_wedges > data.template.n_vertices  # seams survive the OBJ
     frames = data.frames
-    assert list(frames["frame"]) == list(range(12))
-    assert set(frames["clip"]) == {"arm_raise", "arms_crossed_overhead"}
+    assert list(frames["frame"]) == list(range(18))
+    # The ordinary clip, the validation clip, then the rare test clip.
+    assert list(dict.fromkeys(frames["clip"])) == ["arm_raise", "arms_diagonal_overhead",
+                                                   "arms_crossed_overhead"]
     assert frames["extrapolation"].dtype == bool
-    assert frames["extrapolation"].tolist() == [False] * 6 + [True] * 6
+    assert frames["extrapolation"].tolist() == [False] * 12 + [True] * 6
+    assert frames["validation"].tolist() == [False] * 6 + [True] * 6 + [False] * 6
     assert frames["source"].iloc[0] == "sim:arm_raise:subject_00"
     assert data.meta["units"] == "mm" and data.meta["source"] == "clothreg.sim mujoco"
     # Millimetres: a T-shirt is some 500-900 mm wide with its sleeves.

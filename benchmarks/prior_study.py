@@ -17,8 +17,9 @@ share the two cores)::
     python -m benchmarks.prior_study --config config/config.yaml --report
 
 Each recipe's rows land in ``benchmarks/results/prior_study/<garment>/<recipe>.json``
-(a recipe already there is skipped); ``--report`` writes ``study.md`` and ``study.png``
-beside them. The test sets are never read.
+(a recipe already there is skipped; delete it to score again: the trained prior is kept
+in ``results/<run>/prior_study/<garment>/<recipe>/``); ``--report`` writes ``study.md``
+and ``study.png`` beside them. The test sets are never read.
 """
 
 from __future__ import annotations
@@ -73,8 +74,12 @@ def registration_settings(config: dict):
     return RegistrationSettings.from_dict({**block["defaults"], **block["variants"]["ours"]})
 
 
-def train_recipe(config: dict, paths: dict[str, Path], overrides: dict):
-    from clothreg.prior.model import DiffusionPrior
+def train_recipe(config: dict, paths: dict[str, Path], overrides: dict, folder: Path):
+    """Train one recipe (or load it from ``folder``, a prior folder of an earlier run)."""
+    from safetensors.torch import save_file
+
+    from clothreg.atomic import save_json
+    from clothreg.prior.model import MODEL_FILE, load_prior, write_prior_config
     from clothreg.prior.settings import PriorSettings
     from clothreg.prior.stage import load_layout, load_maps
     from clothreg.prior.train import train
@@ -82,13 +87,22 @@ def train_recipe(config: dict, paths: dict[str, Path], overrides: dict):
     settings = PriorSettings.from_dict({**config.get("prior", {}), **overrides})
     torch.set_num_threads(settings.threads)
     layout = load_layout(paths["layout"])
-    maps = load_maps(paths["maps"], layout.resolution)
-    start = time.process_time()
-    result = train(maps, layout.mask, settings, int(config["seed"]), progress=False)
-    seconds = time.process_time() - start
-    unet = result.ema_unet(settings, layout.resolution)
-    prior = DiffusionPrior(unet, layout, settings).eval().requires_grad_(False)
-    return prior, seconds, float(np.mean(result.losses[-20:]))
+    if not (folder / "study.json").is_file():
+        maps = load_maps(paths["maps"], layout.resolution)
+        start = time.process_time()
+        result = train(maps, layout.mask, settings, int(config["seed"]), progress=False)
+        seconds = time.process_time() - start
+        unet = result.ema_unet(settings, layout.resolution)
+        folder.mkdir(parents=True, exist_ok=True)
+        save_file({k: v.contiguous() for k, v in unet.state_dict().items()},
+                  str(folder / MODEL_FILE))
+        layout.save(folder / "layout.safetensors")
+        write_prior_config(folder, settings, layout.resolution)
+        save_json(folder / "study.json", {"train_cpu_s": seconds,
+                                          "final_loss": float(np.mean(result.losses[-20:]))})
+    trained = json.loads((folder / "study.json").read_text())
+    prior = load_prior(folder, layout=layout).requires_grad_(False)
+    return prior, trained["train_cpu_s"], trained["final_loss"]
 
 
 def score(prior, config: dict, paths: dict[str, Path], per_split: int) -> list[dict]:
@@ -135,7 +149,8 @@ def run_recipes(config: dict, garment: str, names: list[str], per_split: int) ->
         target = out / f"{name}.json"
         if target.exists():
             continue
-        prior, seconds, loss = train_recipe(config, paths, RECIPES[name])
+        models = REPO / "results" / config["run"] / "prior_study" / garment / name
+        prior, seconds, loss = train_recipe(config, paths, RECIPES[name], models)
         rows = [{"recipe": name, "train_cpu_s": seconds, "final_loss": loss, **row}
                 for row in score(prior, config, paths, per_split)]
         target.write_text(json.dumps(rows, indent=1))

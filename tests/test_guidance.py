@@ -175,3 +175,28 @@ def test_step_cap_keeps_a_too_large_step_on_the_manifold():
 
     capped, uncapped = error(0.2), error(None)
     assert torch.isfinite(capped) and capped < 0.1 * uncapped
+
+
+def test_late_step_size_applies_to_the_late_stage_and_final_repeats_only():
+    layout, mu, truth, target_verts = make_case()
+    prior = GaussianPrior(mu, 1.0, layout)
+    noise = torch.randn_like(truth)
+    early = coarse_targets(target_verts)
+    late = coarse_targets(target_verts + 30.0)  # pulls elsewhere
+    schedule = MultiStageSchedule(early, late, tau=10)
+    base = GuidanceSettings(sample_steps=30, rho=0.3, final_repeats=3)
+    same = guided_sample(prior, schedule, noise, base)
+    explicit = guided_sample(prior, schedule, noise,
+                             GuidanceSettings(sample_steps=30, rho=0.3, rho_late=0.3,
+                                              final_repeats=3))
+    torch.testing.assert_close(same, explicit)
+    # A vanishing late step: the late terms no longer move the sample, so it ends nearer
+    # the early targets than with the late stage at full strength.
+    quiet = guided_sample(prior, schedule, noise,
+                          GuidanceSettings(sample_steps=30, rho=0.3, rho_late=1e-9,
+                                           final_repeats=3))
+
+    def error(x):
+        return (layout.to_vertices(x) - target_verts).norm(dim=-1).mean()
+
+    assert error(quiet) < 0.5 * error(same)

@@ -44,7 +44,8 @@ rule scans:
         "python -m clothreg scans --data {params.data} --splits {input.splits} --out-dir {params.out} "
         "--points {params.s[points]} --voxel-mm {params.s[voxel_mm]} "
         "--normal-neighbours {params.s[normal_neighbours]} --normals {params.s[normals]} "
-        "--train-frames {params.s[train_frames]} --backend {params.s[backend]} "
+        "--train-frames {params.s[train_frames]} "
+        "--validation-frames {params.s[validation_frames]} --backend {params.s[backend]} "
         "--quality-every {params.s[quality_every]} --rig '{params.rig}' --seed {params.seed} "
         "--preview --garment {wildcards.garment} > {log} 2>&1"
 

@@ -228,6 +228,13 @@ properties:
         minimum: 0
         default: 200
         description: training frames scanned for the coarse-registration training, evenly spread (0 = all)
+      validation_frames:
+        type: integer
+        minimum: 0
+        default: 0
+        description: >-
+          validation frames scanned per validation split, evenly spread (0 = all); the tune
+          target reads these
       quality_every:
         type: integer
         minimum: 0
@@ -887,6 +894,11 @@ $defs:
         type: number
         exclusiveMinimum: 0
         description: guidance step size (normalised per frame as in DPS)
+      rho_late:
+        type: number
+        minimum: 0
+        description: >-
+          step size of the point-to-plane stage (k <= tau) and the final repeats; 0 = rho
       max_step_rms:
         type: number
         exclusiveMinimum: 0

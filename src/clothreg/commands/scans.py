@@ -57,6 +57,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="normals from the depth images (fast) or open3d's knn estimate")
     scans.add_argument("--train-frames", type=int, default=200,
                        help="at most this many training frames, evenly spread (0 = all)")
+    scans.add_argument("--validation-frames", type=int, default=0,
+                       help="at most this many frames per validation split, evenly spread "
+                       "(0 = all)")
     scans.add_argument("--backend", default="osmesa", choices=["osmesa", "egl"])
     scans.add_argument("--quality-every", type=int, default=10,
                        help="measure coverage/accuracy on every N-th scan (0 = never)")
@@ -119,11 +122,14 @@ def run_scans(args: argparse.Namespace) -> None:
     rig = RigSettings.from_mapping(parse_json_object(args.rig, "--rig"))
     settings = ScanSettings(points=args.points, voxel_mm=args.voxel_mm,
                             normal_neighbours=args.normal_neighbours, normals=args.normals,
-                            train_frames=args.train_frames or None, backend=args.backend,
+                            train_frames=args.train_frames or None,
+                            validation_frames=args.validation_frames or None,
+                            backend=args.backend,
                             quality_every=args.quality_every, rig=rig)
     result = synthesize_scans(args.data, args.splits, args.out_dir, settings, seed=args.seed,
                               preview=args.preview)
     metrics = {"test_frames": len(result.test), "train_frames": len(result.train),
+               "validation_frames": len(result.validation or []),
                "seconds": result.seconds, "frames_per_second": result.frames_per_second}
     if len(result.quality):
         q = result.quality

@@ -117,8 +117,11 @@ class MultiStageSchedule:
     tau: int
     final: GuidanceTerm | None = None
 
+    def is_early(self, step: int) -> bool:
+        return step > self.tau
+
     def term_at(self, step: int) -> GuidanceTerm:
-        return self.early if step > self.tau else self.late
+        return self.early if self.is_early(step) else self.late
 
     @property
     def final_term(self) -> GuidanceTerm:

@@ -42,6 +42,7 @@ class Prior(Protocol):
 class GuidanceSettings:
     sample_steps: int = 50
     rho: float = 1.0
+    rho_late: float | None = None  # the late stage's and final repeats' step (None: rho)
     final_repeats: int = 5
     normalize_step: bool = True
     max_step_rms: float = 0.2
@@ -85,6 +86,7 @@ def guided_sample(prior: Prior, schedule: MultiStageSchedule, x_T: torch.Tensor,
                   progress: bool = False) -> torch.Tensor:
     """Register by guided reverse diffusion from the noise ``x_T`` [B, C, R, R]; returns x0."""
     timesteps = prior.timesteps(settings.sample_steps)
+    late_rho = settings.rho if settings.rho_late is None else settings.rho_late
     x = prior.layout.stitch(x_T)
     steps = len(timesteps)
     iterator = enumerate(timesteps)
@@ -92,12 +94,13 @@ def guided_sample(prior: Prior, schedule: MultiStageSchedule, x_T: torch.Tensor,
         iterator = tqdm(iterator, total=steps, desc="guided DDIM", unit="step", leave=False)
     for i, t in iterator:
         t_prev = timesteps[i + 1] if i + 1 < steps else -1
-        result = guided_step(prior, x, t, t_prev, schedule.term_at(steps - i), settings.rho,
+        rho = settings.rho if schedule.is_early(steps - i) else late_rho
+        result = guided_step(prior, x, t, t_prev, schedule.term_at(steps - i), rho,
                              settings.normalize_step, settings.max_step_rms)
         x = result.x_prev
         if callback is not None:
             callback(steps - i, result)
     for _ in range(settings.final_repeats):
-        x = guided_step(prior, x, timesteps[-1], -1, schedule.final_term, settings.rho,
+        x = guided_step(prior, x, timesteps[-1], -1, schedule.final_term, late_rho,
                         settings.normalize_step, settings.max_step_rms).x_prev
     return x

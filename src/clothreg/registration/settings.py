@@ -17,6 +17,7 @@ RANGES = {
     "sample_steps": Range(minimum=1),
     "tau": Range(minimum=0),
     "rho": Range(exclusive_minimum=0),
+    "rho_late": Range(minimum=0),
     "max_step_rms": Range(exclusive_minimum=0),
     "final_repeats": Range(minimum=0),
     "huber_coarse_mm": Range(exclusive_minimum=0),
@@ -35,6 +36,7 @@ class RegistrationSettings:
     sample_steps: int = 50  # S
     tau: int = 20  # steps k > tau use the early targets, k <= tau point-to-plane
     rho: float = 0.3  # guidance step size (per-frame normalised, see sampler)
+    rho_late: float = 0.0  # step size of the point-to-plane stage and final repeats; 0 = rho
     max_step_rms: float = 0.2  # cap of the guidance update's RMS (noise units)
     final_repeats: int = 5  # repeats of the final denoising step with point-to-plane
     huber_coarse_mm: float = 10.0
@@ -61,5 +63,6 @@ class RegistrationSettings:
         from clothreg.registration.sampler import GuidanceSettings
 
         return GuidanceSettings(sample_steps=self.sample_steps, rho=self.rho,
+                                rho_late=self.rho_late or self.rho,
                                 final_repeats=self.final_repeats,
                                 max_step_rms=self.max_step_rms)

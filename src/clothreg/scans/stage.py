@@ -26,11 +26,11 @@ from clothreg.scans.quality import scan_quality
 from clothreg.scans.rig import RigSettings, build_rig, resolve_up_axis
 from clothreg.scans.storage import ScanSet, load_scans, save_scans
 from clothreg.splits import (
+    VALIDATION_SPLITS,
     evenly_spread,
     frames_of,
     held_out_frames,
     load_splits,
-    validation_frames,
 )
 
 log = logging.getLogger(__name__)
@@ -43,6 +43,7 @@ class ScanSettings:
     normal_neighbours: int = 12
     normals: str = "image"
     train_frames: int | None = 200
+    validation_frames: int | None = None  # per validation split
     backend: str = "osmesa"
     quality_every: int = 10
     rig: RigSettings = field(default_factory=RigSettings)
@@ -81,10 +82,12 @@ def border_pixels(depths: np.ndarray) -> int:
 SCAN_SETS = ("test", "validation", "train")
 
 
-def select_frames(splits: pd.DataFrame, train_count: int | None) -> dict[str, np.ndarray]:
-    """The frames of each scan set: every test and validation frame, and an evenly spread
-    subset of the training frames."""
-    return {"test": held_out_frames(splits), "validation": validation_frames(splits),
+def select_frames(splits: pd.DataFrame, train_count: int | None,
+                  validation_count: int | None = None) -> dict[str, np.ndarray]:
+    """The frames of each scan set: every test frame, and evenly spread subsets of each
+    validation split and of the training frames."""
+    held = [evenly_spread(frames_of(splits, s), validation_count) for s in VALIDATION_SPLITS]
+    return {"test": held_out_frames(splits), "validation": np.sort(np.concatenate(held)),
             "train": evenly_spread(frames_of(splits, "train"), train_count)}
 
 
@@ -152,7 +155,7 @@ def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | 
     unknown = sorted(set(splits["frame"].astype(int)) - known)
     if unknown:
         raise InputError(f"{splits_path}: frame {unknown[0]} is not in {normalized_dir}")
-    chosen = select_frames(splits, settings.train_frames)
+    chosen = select_frames(splits, settings.train_frames, settings.validation_frames)
     if len(chosen["test"]) == 0:
         raise InputError(f"{splits_path}: no interpolation or extrapolation frame to scan")
     axis, source = resolve_up_axis(up_axis or settings.rig.up_axis, data.meta)

@@ -54,6 +54,10 @@ RECIPES: dict[str, dict] = {
     "eps_lr1e-3_400": {"steps": 400, "lr": 1e-3},
     "eps_lr4e-3_400": {"steps": 400, "lr": 4e-3},
     "eps_wide_400": {"steps": 400, **WIDE},
+    # bf16 autocast (AMX / AVX512-BF16 CPUs): more steps in the same CPU time
+    "eps_bf16_800": {"steps": 800, "cpu_bf16": True},
+    "eps_bf16_1200": {"steps": 1200, "cpu_bf16": True},
+    "eps_minsnr_bf16_800": {"steps": 800, "cpu_bf16": True, "loss_weighting": "min_snr"},
 }
 
 

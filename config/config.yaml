@@ -57,6 +57,7 @@ scans:
   voxel_mm: 3.0
   normal_neighbours: 12
   train_frames: 150
+  validation_frames: 12  # per validation split: what the tune target reads
   quality_every: 10
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 300.0, fy: 300.0, up_axis: auto}
   noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}
@@ -83,6 +84,18 @@ evaluation:
   methods: [mean, icp, synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours,
             ours_tau50]
   figure_frames: 2
+  floor_frames: 8  # test frames per split of the error floors (report)
+tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
+  frames_per_split: 12
+  registration:
+    rho: [0.1, 0.2, 0.5, 1.0]
+    rho_late: [0.1, 0.6, 1.0]
+    final_repeats: [0, 10, 20, 40]
+    max_points: [4096, 16384]
+    max_step_rms: [0.1, 0.5]
+    huber_p2p_mm: [1.0, 5.0]
+    huber_coarse_mm: [3.0, 5.0, 20.0]
+  coarse_iterations: [1, 2, 3, 4]
 baselines:  # every Table-2 row; <= 6 min for both garments on 2 cores (docs/baselines.md)
   threads: 1
   refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, huber_mm: 2.0, correspondence_every: 10, scan_points: 8192, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}

@@ -201,7 +201,8 @@ def test_x0_prediction_trains_and_converts_to_eps(tiny_garment, one_thread):
 
 @pytest.mark.parametrize("recipe", [{"prediction": "v_prediction"},
                                     {"prediction": "epsilon", "loss_weighting": "min_snr"},
-                                    {"prediction": "v_prediction", "loss_weighting": "min_snr"}])
+                                    {"prediction": "v_prediction", "loss_weighting": "min_snr"},
+                                    {"prediction": "epsilon", "cpu_bf16": True}])
 def test_other_recipes_learn_to_denoise_and_sample(tiny_garment, one_thread, recipe):
     """Trained, the network's x̂0 at a mid noise level is much closer to the data than an
     untrained network's (a test that fails when the training loop does nothing), and the

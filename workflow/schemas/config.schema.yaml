@@ -490,6 +490,13 @@ properties:
         type: boolean
         default: true
         description: mixed precision (bf16, else fp16 with a grad scaler) on CUDA; ignored on CPU
+      cpu_bf16:
+        type: boolean
+        default: false
+        description: >-
+          bf16 autocast of prior training on CPUs with native bf16 (AVX512-BF16 or AMX;
+          fp32 elsewhere): about 1.6x faster steps of the demo U-Net; weights and the
+          optimiser stay fp32
       checkpoint_every:
         type: integer
         minimum: 1

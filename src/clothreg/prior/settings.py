@@ -63,6 +63,7 @@ class PriorSettings:
     grad_clip: float = 1.0
     ema_decay: float = 0.999
     amp: bool = True
+    cpu_bf16: bool = False  # bf16 autocast of training on CPUs with AVX512-BF16 or AMX
     checkpoint_every: int = 200
     log_every: int = 10
     threads: int = 1

@@ -46,6 +46,10 @@ set-resources:
   figures:        {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   error_plot:     {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   aggregate_table: {mem_mb: "4000 * attempt", runtime: "30 * attempt"}
+  splits_table:   {mem_mb: "2000 * attempt", runtime: "15 * attempt"}
+  floors_table:   {mem_mb: "4000 * attempt", runtime: "15 * attempt"}
+  tune_coarse_eval: {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
+  tune_summary:   {mem_mb: "4000 * attempt", runtime: "15 * attempt"}
   # GPU stages: one GPU each (`sbatch --gpus=1`). Add gpu_model: "a100" to ask for a
   # model, slurm_partition: "gpu" where GPUs live in their own partition.
   train_prior:    {gpu: 1, mem_mb: "32000 * attempt", runtime: "2880 * attempt"}
@@ -54,6 +58,9 @@ set-resources:
   register_shard: {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   train_baseline: {gpu: 1, mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
   run_baseline:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  error_floors:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "120 * attempt"}
+  tune_registration: {gpu: 1, mem_mb: "16000 * attempt", runtime: "480 * attempt"}
+  tune_coarse:    {mem_mb: "16000 * attempt", runtime: "240 * attempt"}  # SyNoRiM runs on CPU
 
 # Job groups: the jobs of one group that depend on each other run in one SLURM job, in
 # order (resources: the largest of them); up to `group-components` unconnected

@@ -28,11 +28,13 @@ uv:  # demo: 64x64 maps
   fit_box: true  # stretch the UV charts over the map: ~6x more pixels per wedge at 64x64
   previews: 8
   threads: 1
-prior:  # slim 1M-parameter U-Net: ~0.55 CPU-s per step at 64x64, batch 16 (~4 min per garment)
+prior:  # slim 1M-parameter U-Net at 64x64, batch 16; recipe from the validation study (docs/prior.md)
   block_out_channels: [16, 32, 64, 64]
   layers_per_block: 1
   norm_num_groups: 8
-  steps: 400
+  loss_weighting: min_snr  # the paper's epsilon-prediction, min-SNR-5 weighted
+  cpu_bf16: true  # bf16 autocast where the CPU has it: 800 steps in ~4 CPU-min
+  steps: 800
   batch_size: 16
   lr: 2.0e-3
   lr_warmup: 50
@@ -75,7 +77,7 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   test_passes: 4
   test_iterations: 3  # the extrapolation poses' sleeves are reached in three moves
 registration:  # the paper's sampler (S = 50, tau = 20); the tau = 50 row is its main ablation
-  frames_per_job: 16
+  frames_per_job: 32  # two shards per variant and garment (fewer job start-ups)
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 5, batch_frames: 8}
   variants:
     ours: {}
@@ -86,15 +88,13 @@ evaluation:
   figure_frames: 2
   floor_frames: 8  # test frames per split of the error floors (report)
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
-  frames_per_split: 12
+  frames_per_split: 8
   registration:
-    rho: [0.1, 0.2, 0.5, 1.0]
-    rho_late: [0.1, 0.6, 1.0]
-    final_repeats: [0, 10, 20, 40]
-    max_points: [4096, 16384]
-    max_step_rms: [0.1, 0.5]
-    huber_p2p_mm: [1.0, 5.0]
-    huber_coarse_mm: [3.0, 5.0, 20.0]
+    rho: [0.15, 0.6]
+    rho_late: [0.1, 1.0]
+    final_repeats: [0, 20]
+    huber_coarse_mm: [3.0, 30.0]
+    max_step_rms: [0.5]
   coarse_iterations: [1, 2, 3, 4]
 baselines:  # every Table-2 row; <= 6 min for both garments on 2 cores (docs/baselines.md)
   threads: 1

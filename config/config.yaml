@@ -75,10 +75,12 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   gt_align_prob: 0.3
   checkpoint_every: 100
   test_passes: 4
-  test_iterations: 3  # the extrapolation poses' sleeves are reached in three moves
+  test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
 registration:  # the paper's sampler (S = 50, tau = 20); the tau = 50 row is its main ablation
   frames_per_job: 32  # two shards per variant and garment (fewer job start-ups)
-  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 5, batch_frames: 8}
+  # S = 50 and tau = 20 are the paper's; rho and final_repeats from the validation sweeps
+  # (docs/registration.md: benchmarks/results/tune_demo/)
+  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 40, batch_frames: 8}
   variants:
     ours: {}
     ours_tau50: {tau: 50}

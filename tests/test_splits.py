@@ -173,3 +173,19 @@ def test_splits_markdown_lists_every_set_with_its_frames():
     assert "| g | extrapolation | 5 | rare | 60-64 |" in text
     assert "| g | validation_extrapolation | 4 | rare2 | 65-68 |" in text
     assert "| g | validation_interpolation | 3 | walk | 10, 30, 50 |" in text
+
+
+def test_scan_sets_cap_the_validation_frames_per_set():
+    from clothreg.scans.stage import select_frames
+
+    frames = frame_table({"walk": 200, "rare": 30, "rare2": 30})
+    frames["extrapolation"] = frames["clip"] == "rare"
+    frames["validation"] = frames["clip"] == "rare2"
+    table = make_splits(frames)
+    chosen = select_frames(table, train_count=20, validation_count=4)
+    assert set(chosen["test"]) == set(held_out_frames(table))
+    held = set(chosen["validation"])
+    assert len(held & set(frames_of(table, "validation_interpolation"))) == 4
+    assert len(held & set(frames_of(table, "validation_extrapolation"))) == 4
+    assert not held & set(chosen["test"]) and not held & set(chosen["train"])
+    assert len(select_frames(table, None)["validation"]) == len(validation_frames(table))

@@ -67,3 +67,26 @@ def deforming_sequence(template, n_frames: int = 6, seed: int = 0) -> np.ndarray
         bend = np.sin(v[:, 0] / 100.0 + i) * 15.0 * rng.uniform(0.5, 1.5)
         frames.append(v + np.stack([np.zeros_like(bend), 0.2 * bend, bend], axis=1))
     return np.stack(frames)
+
+
+@pytest.fixture(scope="module")
+def tiny_prior(tmp_path_factory):
+    """An untrained (random) prior on a small sheet: enough to exercise the machinery."""
+    import torch
+    from safetensors.torch import save_file
+
+    from clothreg.prior.model import LAYOUT_FILE, MODEL_FILE, build_unet, write_prior_config
+    from clothreg.prior.settings import PriorSettings
+    from clothreg.uv import UVLayout
+
+    folder = tmp_path_factory.mktemp("prior")
+    template = grid_template(10)
+    layout = UVLayout.from_template(template, 16)
+    settings = PriorSettings(block_out_channels=(8, 16), norm_num_groups=4, sample_steps=6)
+    torch.manual_seed(0)
+    unet = build_unet(settings, 16)
+    save_file({k: v.contiguous() for k, v in unet.state_dict().items()},
+              str(folder / MODEL_FILE))
+    layout.save(folder / LAYOUT_FILE)
+    write_prior_config(folder, settings, 16)
+    return folder, template

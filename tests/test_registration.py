@@ -7,9 +7,8 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 import trimesh
-from conftest import deforming_sequence, grid_template
+from conftest import deforming_sequence
 
 from clothreg.atomic import OUTPUT_MARKER
 from clothreg.cli import main
@@ -21,28 +20,6 @@ from clothreg.registration.stage import RegistrationSettings, register_shard_sta
 from clothreg.scans import ScanSet, save_scans
 
 SETTINGS = {"sample_steps": 6, "tau": 3, "final_repeats": 1, "batch_frames": 2}
-
-
-@pytest.fixture(scope="module")
-def tiny_prior(tmp_path_factory):
-    """An untrained (random) prior on a small sheet: enough to exercise the machinery."""
-    from safetensors.torch import save_file
-
-    from clothreg.prior.model import LAYOUT_FILE, MODEL_FILE, build_unet, write_prior_config
-    from clothreg.prior.settings import PriorSettings
-    from clothreg.uv import UVLayout
-
-    folder = tmp_path_factory.mktemp("prior")
-    template = grid_template(10)
-    layout = UVLayout.from_template(template, 16)
-    settings = PriorSettings(block_out_channels=(8, 16), norm_num_groups=4, sample_steps=6)
-    torch.manual_seed(0)
-    unet = build_unet(settings, 16)
-    save_file({k: v.contiguous() for k, v in unet.state_dict().items()},
-              str(folder / MODEL_FILE))
-    layout.save(folder / LAYOUT_FILE)
-    write_prior_config(folder, settings, 16)
-    return folder, template
 
 
 @pytest.fixture(scope="module")

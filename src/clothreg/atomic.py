@@ -139,6 +139,19 @@ def atomic_dir(path: str | os.PathLike[str], overwrite: bool = False) -> Iterato
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def open_output_dir(path: str | os.PathLike[str],
+                    inputs: tuple[str | os.PathLike[str] | None, ...] = (),
+                    overwrite: bool = False) -> Path:
+    """An output folder filled file by file (each written with :func:`atomic_path`), so
+    that a killed run keeps what it finished: checked by :func:`check_output_dir`, made
+    with the marker when new, never emptied."""
+    path = check_output_dir(path, inputs, overwrite=overwrite)
+    path.mkdir(parents=True, exist_ok=True)
+    if not (path / OUTPUT_MARKER).is_file():
+        (path / OUTPUT_MARKER).write_text(MARKER_TEXT)
+    return path
+
+
 def _replace_dir(new: Path, path: Path) -> None:
     """Rename ``new`` onto ``path``; an old folder there is moved aside first and deleted
     only once the new one is in place."""

@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "clothreg.commands.uv",
     "clothreg.commands.coarse",
     "clothreg.commands.baselines",
+    "clothreg.commands.bundle",
 )
 DEBUG_HELP = "show the traceback of an error (also CLOTHREG_DEBUG=1)"
 

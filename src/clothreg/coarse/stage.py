@@ -144,20 +144,27 @@ def load_mean(normalized_dir: str | os.PathLike[str]) -> tuple[np.ndarray, np.nd
     return template.vertices, template.faces
 
 
+def synorim_registrar(model: Any, mean: np.ndarray, faces: np.ndarray,
+                      params: dict[str, Any], seed: int):
+    """SyNoRiM targets of a loaded model with the inference settings of ``params``."""
+    from clothreg.coarse.infer import SynorimRegistrar
+
+    params = {**DEFAULTS, **params}
+    return SynorimRegistrar(model, mean, faces, seed=seed, passes=int(params["test_passes"]),
+                            iterations=int(params["test_iterations"]))
+
+
 def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
                 model_dir: str | os.PathLike[str] | None, params: dict[str, Any], seed: int):
     """A callable (points, normals, where) -> [V, 3] targets for one method."""
     from clothreg.coarse import simple
 
     if method == "synorim":
-        from clothreg.coarse.infer import SynorimRegistrar
         from clothreg.coarse.train import load_model
 
         if model_dir is None:
             raise InputError("--model is required for --method synorim")
-        return SynorimRegistrar(load_model(model_dir), mean, faces, seed=seed,
-                                passes=int(params["test_passes"]),
-                                iterations=int(params["test_iterations"]))
+        return synorim_registrar(load_model(model_dir), mean, faces, params, seed)
     if method == "mean":
         return lambda points, normals, where="scan": simple.mean_shape_targets(mean)
     if method == "icp":

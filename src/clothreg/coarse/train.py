@@ -206,12 +206,16 @@ def _state_tensors(model: Synorim, optimizer: torch.optim.Optimizer, stage: str,
             "stage": stage, "step": step, "signature": signature}
 
 
+def data_fingerprint(data: TrainingData) -> list:
+    """The training frames and cheap checksums of their vertices and scans."""
+    return [int(f) for f in data.frames] + [float(np.asarray(data.gt).sum()),
+                                            float(np.sum([p.sum() for p in data.points]))]
+
+
 def run_signature(data: TrainingData, config: SynorimConfig, settings: TrainSettings) -> str:
     """What a checkpoint must match to be resumed: settings, architecture and data."""
-    fingerprint = [int(f) for f in data.frames] + [float(np.asarray(data.gt).sum()),
-                                                   float(np.sum([p.sum() for p in data.points]))]
     return json.dumps({"model": config.to_dict(), "train": asdict(settings),
-                       "data": fingerprint}, sort_keys=True)
+                       "data": data_fingerprint(data)}, sort_keys=True)
 
 
 def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,

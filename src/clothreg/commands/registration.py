@@ -19,21 +19,47 @@ def _settings(text: str | None):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    one = sub.add_parser("register", help="register the template to one scan",
-                         description="Register a trained prior's template to a scan (PLY "
-                         "point cloud or mesh, millimetres) by multi-stage manifold guidance; "
-                         "writes a PLY mesh in the template's topology.")
-    one.add_argument("--prior", required=True, help="trained prior folder (train-prior)")
-    one.add_argument("--scan", required=True, help="scan: .ply/.pcd/.xyz points, mm; normals "
-                     "are estimated when missing")
-    one.add_argument("--targets", help="coarse targets: a mesh in the template's topology or "
-                     "a [V,3] .npy (default: the rigidly aligned mean shape)")
-    one.add_argument("--out", required=True, help="output mesh (.ply or .obj)")
+    one = sub.add_parser("register", help="register the template to a user's scans",
+                         description="Register a garment to scans (PLY point clouds or "
+                         "meshes, millimetres) with the whole method: rigid alignment, "
+                         "SyNoRiM coarse targets, then multi-stage manifold guidance of the "
+                         "prior. With --model BUNDLE (clothreg export-model), --scan may be "
+                         "a file, folders or globs (a sequence, registered in order and "
+                         "resumable) and --out is a folder of <scan>.obj (with the "
+                         "template's UVs) and <scan>.ply meshes and frames.parquet (fit "
+                         "residuals, seconds, failed). The older --prior form registers one "
+                         "scan to one mesh file, with the aligned mean shape as targets.")
+    source = one.add_mutually_exclusive_group(required=True)
+    source.add_argument("--model", help="garment bundle folder (clothreg export-model)")
+    source.add_argument("--prior", help="trained prior folder (train-prior; one scan only)")
+    one.add_argument("--scan", required=True, nargs="+", help="scan file(s), folder(s) of "
+                     "scans or quoted globs: .ply/.pcd/.xyz points, mm; normals are "
+                     "estimated when missing")
+    one.add_argument("--out", required=True, help="with --model: output folder; with "
+                     "--prior: output mesh (.ply or .obj)")
+    one.add_argument("--coarse", default="synorim", metavar="synorim|none|MESH",
+                     help="early-stage targets (--model): the bundle's SyNoRiM (default), "
+                     "none (point-to-plane guidance at every step), or a mesh in the "
+                     "template's topology, in the scans' coordinates")
+    one.add_argument("--keypoints", help="CSV of sparse keypoints (vertex, x, y, z[, scan]) "
+                     "in the scans' coordinates: the early-stage targets instead of coarse "
+                     "ones (with --coarse none)")
+    one.add_argument("--targets", help="--prior form: coarse targets, a mesh in the template's "
+                     "topology or a [V,3] .npy (default: the rigidly aligned mean shape)")
+    one.add_argument("--keep-going", action="store_true",
+                     help="exit 0 even when fits failed (they stay flagged in the table)")
     one.add_argument("--no-align", action="store_true",
-                     help="the scan is already in the prior's normalised frame")
-    one.add_argument("--settings", help="JSON of registration settings (tau, rho, ...)")
-    one.add_argument("--seed", type=int, default=0)
-    one.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+                     help="the scans are already in the prior's normalised frame")
+    one.add_argument("--settings", help="JSON of registration settings over the bundle's "
+                     "(tau, rho, device, ...)")
+    one.add_argument("--seed", type=int, help="seed (default: the bundle's, else 0)")
+    one.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    one.add_argument("--no-progress", action="store_true")
+    one.add_argument("--shard", type=int, default=0, help="with --frames-per-job: register "
+                     "only scans [shard * n, (shard + 1) * n) of the sequence")
+    one.add_argument("--frames-per-job", type=int, default=0, help="scans per shard")
+    one.add_argument("--overwrite", action="store_true", help="register every scan again "
+                     "and replace existing outputs, also in a folder clothreg did not make")
     one.set_defaults(func=run_register)
 
     shard = sub.add_parser("register-shard", help="register one shard of a garment's test frames")
@@ -74,14 +100,28 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_register(args: argparse.Namespace) -> None:
+    if args.model is None:
+        run_register_prior(args)
+        return
+    from clothreg.commands.bundle import run_register_model
+
+    run_register_model(args)
+
+
+def run_register_prior(args: argparse.Namespace) -> None:
     from clothreg.atomic import check_output_file
+    from clothreg.errors import ConfigError
     from clothreg.registration.stage import register_scan_stage
 
+    if len(args.scan) != 1 or args.keypoints or args.coarse != "synorim":
+        raise ConfigError("--prior registers one --scan, with --targets; sequences, "
+                          "--coarse and --keypoints need --model BUNDLE")
     settings = _settings(args.settings)
-    check_output_file(args.out, MESH_SUFFIXES, inputs=(args.prior, args.scan, args.targets),
+    check_output_file(args.out, MESH_SUFFIXES, inputs=(args.prior, args.scan[0], args.targets),
                       overwrite=args.overwrite)
-    register_scan_stage(args.prior, args.scan, args.out, settings,
-                        targets_path=args.targets, align=not args.no_align, seed=args.seed)
+    register_scan_stage(args.prior, args.scan[0], args.out, settings,
+                        targets_path=args.targets, align=not args.no_align,
+                        seed=args.seed or 0)
     print(f"wrote {args.out}")
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -246,6 +246,36 @@ def rigid_icp(source: np.ndarray, target: np.ndarray,
     return result.transformation[:3, :3].copy(), result.transformation[:3, 3].copy()
 
 
+@dataclass(frozen=True)
+class AlignedScan:
+    """A scan in the prior's normalised frame, with the rigid map back to its own."""
+
+    points: np.ndarray  # [P, 3] normalised frame, mm
+    normals: np.ndarray  # [P, 3]
+    rotation: np.ndarray  # normalised -> scan coordinates
+    translation: np.ndarray
+
+    def to_world(self, vertices: np.ndarray) -> np.ndarray:
+        from clothreg.procrustes import apply_rigid
+
+        return apply_rigid(np.asarray(vertices, dtype=np.float64), self.rotation,
+                           self.translation)
+
+    def to_normalized(self, points: np.ndarray) -> np.ndarray:
+        from clothreg.procrustes import apply_rigid, invert_rigid
+
+        return apply_rigid(np.asarray(points, dtype=np.float64),
+                           *invert_rigid(self.rotation, self.translation))
+
+
+def align_scan(mean: np.ndarray, points: np.ndarray, normals: np.ndarray,
+               align: bool = True) -> AlignedScan:
+    """Bring a scan into the normalised frame by rigid ICP of the mean shape onto it."""
+    rotation, translation = rigid_icp(mean, points) if align else (np.eye(3), np.zeros(3))
+    frame = AlignedScan(points, normals, rotation, translation)
+    return AlignedScan(frame.to_normalized(points), normals @ rotation, rotation, translation)
+
+
 def read_targets(path: str | os.PathLike[str], n_vertices: int) -> np.ndarray:
     """Per-vertex coarse targets: a mesh in the template's topology or an [V, 3] .npy."""
     path = Path(path)
@@ -275,22 +305,18 @@ def register_scan_stage(prior_dir: str | os.PathLike[str], scan_path: str | os.P
 
     from clothreg.atomic import atomic_path
     from clothreg.prior.model import load_prior
-    from clothreg.procrustes import apply_rigid, invert_rigid
 
     prior = load_prior(prior_dir, device=resolve_device(settings.device)).requires_grad_(False)
     mean = prior.layout.mean.cpu().numpy().astype(np.float64)
-    points, normals = read_scan(scan_path, seed=seed)
-    rotation, translation = rigid_icp(mean, points) if align else (np.eye(3), np.zeros(3))
-    to_norm = invert_rigid(rotation, translation)
-    points_n = apply_rigid(points, *to_norm)
-    normals_n = normals @ to_norm[0].T
+    scan = align_scan(mean, *read_scan(scan_path, seed=seed), align=align)
     if targets_path is not None:
-        targets = apply_rigid(read_targets(targets_path, len(mean)), *to_norm)
+        targets = scan.to_normalized(read_targets(targets_path, len(mean)))
     else:
         targets = mean
-    vertices, _ = register_frames(prior, np.zeros(1, dtype=np.int64), points_n[None],
-                                  normals_n[None], targets[None], settings, seed, progress=False)
-    world = apply_rigid(vertices[0].astype(np.float64), rotation, translation)
+    vertices, _ = register_frames(prior, np.zeros(1, dtype=np.int64), scan.points[None],
+                                  scan.normals[None], targets[None], settings, seed,
+                                  progress=False)
+    world = scan.to_world(vertices[0])
     with atomic_path(out_path) as tmp:
         trimesh.Trimesh(world, prior.layout.faces, process=False).export(tmp)
     return world

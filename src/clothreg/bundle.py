@@ -1,0 +1,172 @@
+"""A garment bundle: everything ``clothreg register --model`` needs, without a results tree.
+
+A folder ``<garment>.clothreg/`` (safetensors and JSON only, nothing pickled)::
+
+    bundle.json           format, version, garment, fingerprint of the training data,
+                          registration settings (the run's ``ours`` variant), SyNoRiM
+                          inference settings, seed, and the SHA-256 of every file below
+    prior/                the prior folder (model.safetensors, config.json,
+                          layout.safetensors: the UV layout Φ/Ψ and the mean shape)
+    synorim/              the SyNoRiM model folder (model.safetensors, config.json)
+    template.safetensors  the normalised template: mean shape, faces and UV wedges
+
+The model folders keep their own format (config JSON + safetensors), so the loaders of
+the prior and of SyNoRiM read them unchanged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clothreg.atomic import atomic_dir, atomic_path
+from clothreg.errors import InputError
+from clothreg.io.read import read_json, reading
+from clothreg.registration.settings import RegistrationSettings
+from clothreg.template import Template
+
+BUNDLE_FORMAT = "clothreg-bundle"
+BUNDLE_VERSION = 1
+BUNDLE_FILE = "bundle.json"
+TEMPLATE_FILE = "template.safetensors"
+PRIOR_FILES = ("config.json", "model.safetensors", "layout.safetensors")
+SYNORIM_FILES = ("config.json", "model.safetensors")
+TEMPLATE_ARRAYS = ("vertices", "faces", "uvs", "face_wedges", "wedge_vertex")
+
+
+@dataclass(frozen=True, eq=False)
+class Bundle:
+    """A loaded garment bundle (see the module docstring)."""
+
+    path: Path
+    garment: str
+    fingerprint: str
+    prior: Any  # clothreg.prior.model.DiffusionPrior
+    synorim: Any  # clothreg.coarse.synorim.Synorim
+    template: Template  # normalised mean shape with the template's UV wedges
+    settings: RegistrationSettings
+    synorim_params: dict[str, Any]
+    seed: int
+    meta: dict[str, Any]
+
+
+def sha256(path: str | os.PathLike[str]) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def training_fingerprint(run_dir: str | os.PathLike[str], garment: str) -> str:
+    """A hash of the data the prior (maps) and SyNoRiM (scans, frames) were trained on."""
+    from clothreg.coarse.stage import load_training_data
+    from clothreg.coarse.train import data_fingerprint as synorim_data
+    from clothreg.prior.stage import load_layout, load_maps
+    from clothreg.prior.train import data_fingerprint as prior_data
+
+    run = Path(run_dir)
+    layout = load_layout(run / "uv" / garment / "layout.safetensors")
+    maps = load_maps(run / "uv" / garment / "maps.npy", layout.resolution)
+    data = load_training_data(run / "normalized" / garment, run / "splits" / f"{garment}.parquet",
+                              run / "scans" / garment / "train.npz")
+    text = json.dumps({"prior": prior_data(maps), "synorim": synorim_data(data)},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def save_template(path: str | os.PathLike[str], template: Template) -> None:
+    from safetensors.numpy import save_file
+
+    arrays = {name: np.ascontiguousarray(getattr(template, name)) for name in TEMPLATE_ARRAYS}
+    with atomic_path(path) as tmp:
+        save_file(arrays, str(tmp), metadata={"clothreg": "bundle template"})
+
+
+def load_template(path: str | os.PathLike[str]) -> Template:
+    from safetensors.numpy import load_file
+
+    with reading(path, "bundle template"):
+        arrays = load_file(str(path))
+        return Template(**{name: arrays[name] for name in TEMPLATE_ARRAYS})
+
+
+def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.PathLike[str],
+                  settings: RegistrationSettings, synorim_params: dict[str, Any], seed: int,
+                  overwrite: bool = False) -> dict[str, Any]:
+    """Write the bundle of one garment of a finished run; returns its ``bundle.json``."""
+    from clothreg.coarse.train import load_model
+    from clothreg.prior.model import load_prior
+
+    run = Path(run_dir)
+    models = run / "models" / garment
+    template = Template.from_obj(run / "normalized" / garment / "template.obj")
+    prior = load_prior(models / "prior")  # refuse a broken run before writing anything
+    load_model(models / "synorim")
+    if prior.layout.n_vertices != template.n_vertices:
+        raise InputError(f"{models / 'prior'}: {prior.layout.n_vertices} vertices, the "
+                         f"template has {template.n_vertices}")
+    meta = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "garment": garment,
+            "run": run.name, "fingerprint": training_fingerprint(run, garment),
+            "registration": asdict(settings), "synorim": dict(synorim_params), "seed": seed}
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        for part, names in (("prior", PRIOR_FILES), ("synorim", SYNORIM_FILES)):
+            (tmp / part).mkdir()
+            for name in names:
+                shutil.copyfile(models / part / name, tmp / part / name)
+        save_template(tmp / TEMPLATE_FILE, template)
+        files = [f"prior/{n}" for n in PRIOR_FILES] + [f"synorim/{n}" for n in SYNORIM_FILES]
+        meta["files"] = {name: sha256(tmp / name) for name in [*files, TEMPLATE_FILE]}
+        (tmp / BUNDLE_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    return meta
+
+
+def read_bundle_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """``bundle.json`` of a bundle folder, its format, version and file hashes checked."""
+    path = Path(path)
+    if not (path / BUNDLE_FILE).is_file():
+        raise InputError(f"{path}: not a clothreg bundle (no {BUNDLE_FILE}; make one with "
+                         "clothreg export-model)")
+    meta = read_json(path / BUNDLE_FILE, "bundle description")
+    if not isinstance(meta, dict) or meta.get("format") != BUNDLE_FORMAT:
+        raise InputError(f"{path / BUNDLE_FILE}: not a clothreg bundle description")
+    if meta.get("version") != BUNDLE_VERSION:
+        raise InputError(f"{path / BUNDLE_FILE}: bundle version {meta.get('version')!r}; this "
+                         f"clothreg reads version {BUNDLE_VERSION} (export the model again)")
+    for name, digest in dict(meta.get("files", {})).items():
+        if not (path / name).is_file():
+            raise InputError(f"{path / name}: missing from the bundle")
+        if sha256(path / name) != digest:
+            raise InputError(f"{path / name}: corrupt (its SHA-256 differs from "
+                             f"{BUNDLE_FILE}'s)")
+    return meta
+
+
+def load_bundle(path: str | os.PathLike[str], device: str | None = None) -> Bundle:
+    """Load a bundle folder; ``device`` overrides that of its registration settings."""
+    from clothreg.coarse.train import load_model
+    from clothreg.prior.model import load_prior, resolve_device
+
+    path = Path(path)
+    meta = read_bundle_meta(path)
+    with reading(path / BUNDLE_FILE, "bundle description"):
+        settings = RegistrationSettings.from_dict(meta["registration"],
+                                                  where=f"{path / BUNDLE_FILE}: registration")
+        garment, fingerprint = str(meta["garment"]), str(meta["fingerprint"])
+        synorim_params, seed = dict(meta["synorim"]), int(meta["seed"])
+    prior = load_prior(path / "prior", device=resolve_device(device or settings.device))
+    template = load_template(path / TEMPLATE_FILE)
+    if template.n_vertices != prior.layout.n_vertices:
+        raise InputError(f"{path / TEMPLATE_FILE}: {template.n_vertices} vertices, the "
+                         f"prior's layout has {prior.layout.n_vertices}")
+    return Bundle(path=path, garment=garment, fingerprint=fingerprint,
+                  prior=prior.requires_grad_(False), synorim=load_model(path / "synorim"),
+                  template=template, settings=settings, synorim_params=synorim_params,
+                  seed=seed, meta=meta)

@@ -1,0 +1,179 @@
+"""``clothreg export-model``, ``register --model`` (a user's scans) and its helpers
+``export-scans``, ``list-scans`` and ``register-table``."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from clothreg import tracking
+
+SYNORIM_INFER_KEYS = ("test_passes", "test_iterations")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    export = sub.add_parser("export-model", help="a garment bundle of a finished run",
+                            description="Write <garment>.clothreg/: the prior, SyNoRiM, the UV "
+                            "layout, the normalised template (mean shape, UV wedges) and the "
+                            "registration settings of the run's variant, as safetensors and "
+                            "JSON with a version and a fingerprint of the training data; "
+                            "clothreg register --model reads it without the results tree.")
+    export.add_argument("--run", required=True, help="results/<run> folder of a finished run")
+    export.add_argument("--garment", required=True)
+    export.add_argument("--out", required=True, help="output bundle folder (G.clothreg)")
+    export.add_argument("--config", help="the run's config file (its registration variant, "
+                        "synorim inference settings and seed)")
+    export.add_argument("--variant", default="ours", help="registration variant of --config")
+    export.add_argument("--settings", help="instead of --config: JSON of the registration "
+                        "settings")
+    export.add_argument("--synorim", help="instead of --config: JSON of SyNoRiM's inference "
+                        "settings (test_passes, test_iterations)")
+    export.add_argument("--seed", type=int, default=0, help="with --settings (default 0)")
+    export.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out folder that clothreg did not make")
+    export.set_defaults(func=run_export)
+
+    scans = sub.add_parser("export-scans", help="scans of a scan set as PLY files (world)",
+                           description="Write frame_<f>.ply point clouds with normals, in "
+                           "world coordinates, of a scan set: a user's capture with a ground "
+                           "truth, for register --model.")
+    scans.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
+    scans.add_argument("--normalized", required=True, help="normalized/<garment>/ (transforms)")
+    scans.add_argument("--count", type=int, default=0, help="evenly spread scans (0: all)")
+    scans.add_argument("--out", required=True, help="output folder")
+    scans.add_argument("--overwrite", action="store_true")
+    scans.set_defaults(func=run_export_scans)
+
+    listing = sub.add_parser("list-scans", help="the scans register --model would read")
+    listing.add_argument("--scan", required=True, nargs="+", help="files, folders or globs")
+    listing.add_argument("--out", required=True, help="output text file, one scan a line")
+    listing.set_defaults(func=run_list_scans)
+
+    table = sub.add_parser("register-table", help="one frames table of register --model shards")
+    table.add_argument("--shards", nargs="+", required=True, help="register --model folders")
+    table.add_argument("--out", required=True, help="output parquet")
+    table.set_defaults(func=run_register_table)
+
+
+def bundle_settings(args: argparse.Namespace) -> tuple[Any, dict[str, Any], int]:
+    """(registration settings, SyNoRiM inference settings, seed) of --config or the JSONs."""
+    from clothreg.coarse.stage import DEFAULTS
+    from clothreg.config import load_config, parse_json_object
+    from clothreg.errors import ConfigError
+    from clothreg.registration.settings import RegistrationSettings
+
+    if args.config:
+        config = load_config(args.config)
+        registration = config.get("registration", {})
+        variants = registration.get("variants", {})
+        if args.variant not in variants:
+            raise ConfigError(f"{args.config}: no registration variant {args.variant!r} "
+                              f"(has {sorted(variants)})")
+        values = {**registration.get("defaults", {}), **variants[args.variant]}
+        synorim, seed = config.get("synorim", {}), int(config.get("seed", 0))
+        where = f"{args.config}: registration/variants/{args.variant}"
+    elif args.settings:
+        values = parse_json_object(args.settings, "--settings")
+        synorim = parse_json_object(args.synorim, "--synorim") if args.synorim else {}
+        seed, where = args.seed, "--settings"
+    else:
+        raise ConfigError("give --config (the run's config file) or --settings")
+    settings = RegistrationSettings.from_dict(values, where=where)
+    return settings, {k: synorim.get(k, DEFAULTS[k]) for k in SYNORIM_INFER_KEYS}, seed
+
+
+def run_export(args: argparse.Namespace) -> None:
+    from clothreg.atomic import check_output_dir
+    from clothreg.bundle import export_bundle
+
+    settings, synorim, seed = bundle_settings(args)
+    check_output_dir(args.out, (args.run, args.config), overwrite=args.overwrite)
+    meta = export_bundle(args.run, args.garment, args.out, settings, synorim, seed,
+                         overwrite=args.overwrite)
+    with tracking.start_run("export_model", args.garment,
+                            params={"fingerprint": meta["fingerprint"], "seed": seed,
+                                    **meta["registration"]}) as mlflow:
+        mlflow.log_artifacts(args.out, artifact_path="bundle")
+    print(f"wrote {args.out} (fingerprint {meta['fingerprint']})")
+
+
+def run_export_scans(args: argparse.Namespace) -> None:
+    from clothreg.atomic import check_output_dir
+    from clothreg.scans.export import export_scans_ply
+
+    check_output_dir(args.out, (args.scans, args.normalized), overwrite=args.overwrite)
+    frames = export_scans_ply(args.scans, args.normalized, args.out, args.count, args.overwrite)
+    print(f"wrote {len(frames)} scans to {args.out}")
+
+
+def run_list_scans(args: argparse.Namespace) -> None:
+    from clothreg.atomic import save_text
+    from clothreg.registration.user_scans import scan_files
+
+    save_text(args.out, "".join(f"{p}\n" for p in scan_files(args.scan)))
+
+
+def run_register_model(args: argparse.Namespace) -> None:
+    """``register --model``: a sequence of scans; failed fits end with exit status 1."""
+    from dataclasses import asdict
+    from pathlib import Path
+
+    import torch
+
+    from clothreg.atomic import check_output_dir
+    from clothreg.bundle import load_bundle
+    from clothreg.config import parse_json_object
+    from clothreg.errors import InputError
+    from clothreg.registration.settings import RegistrationSettings
+    from clothreg.registration.user_scans import (
+        COARSE_CHOICES,
+        ScanOptions,
+        register_scans,
+        scan_files,
+    )
+
+    if args.targets:
+        raise InputError("--targets belongs to the --prior form; with --model give "
+                         "--coarse MESH")
+    if args.coarse not in COARSE_CHOICES and not Path(args.coarse).is_file():
+        raise InputError(f"{args.coarse}: --coarse is synorim, none or a mesh file")
+    files = scan_files(args.scan)
+    first = 0
+    if args.frames_per_job:
+        first = args.shard * args.frames_per_job
+        files = files[first:first + args.frames_per_job]
+    check_output_dir(args.out, (args.model, *files, args.keypoints), overwrite=args.overwrite)
+    overrides = parse_json_object(args.settings, "--settings") if args.settings else {}
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    bundle = load_bundle(args.model, device=overrides.get("device"))
+    settings = RegistrationSettings.from_dict({**asdict(bundle.settings), **overrides},
+                                              where="--settings")
+    options = ScanOptions(coarse=args.coarse, keypoints=args.keypoints,
+                          align=not args.no_align,
+                          seed=bundle.seed if args.seed is None else args.seed,
+                          overwrite=args.overwrite, progress=not args.no_progress)
+    table = register_scans(bundle, files, args.out, settings, options, first_frame=first)
+    failed = table[table["failed"]]
+    print(f"registered {len(table)} scans into {args.out}: median point-to-plane RMS "
+          f"{table['p2p_rms_mm'].median():.2f} mm, {len(failed)} failed "
+          f"({Path(args.out) / 'frames.parquet'})")
+    if len(failed) and not args.keep_going:
+        raise InputError(f"{failed['scan'].iloc[0]}: {len(failed)} of {len(table)} scans "
+                         "failed the fit (flagged in frames.parquet; --keep-going exits 0)")
+
+
+def run_register_table(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    import pandas as pd
+
+    from clothreg.atomic import save_parquet
+    from clothreg.io.read import read_parquet
+    from clothreg.registration.user_scans import TABLE_FILE
+
+    parts = [read_parquet(Path(d) / TABLE_FILE, "frames table").assign(shard=Path(d).name)
+             for d in args.shards]
+    table = pd.concat(parts, ignore_index=True)
+    save_parquet(args.out, table)
+    print(f"{len(table)} scans, {int(table['failed'].sum())} failed fits")

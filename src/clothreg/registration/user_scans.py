@@ -1,0 +1,281 @@
+"""A user's scans registered with a garment bundle: one scan, a folder or a glob (a sequence).
+
+Per scan, the whole method: rigid alignment of the mean shape (ICP), early-stage targets
+(SyNoRiM of the bundle, as ``infer-coarse`` makes them; a mesh; sparse keypoints; or
+none), then the multi-stage guided sampler with the bundle's settings. Written per scan
+``<name>.obj`` (the template's UV wedges) and ``<name>.ply``, in the scan's coordinates,
+and one row of ``frames.parquet``: fit residuals, seconds and the failed-fit flag.
+Scans whose two meshes and row exist are skipped, so a killed sequence resumes.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import re
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from clothreg.atomic import atomic_path, open_output_dir, save_parquet
+from clothreg.errors import ClothregWarning, ConfigError, InputError
+from clothreg.io.obj import write_obj
+from clothreg.io.read import read_parquet, reading
+from clothreg.registration.residuals import FitThresholds, fit_problem, fit_residuals
+from clothreg.registration.settings import RegistrationSettings
+from clothreg.registration.stage import AlignedScan, align_scan, read_scan, read_targets
+
+SCAN_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts")
+TABLE_FILE = "frames.parquet"
+COLUMNS = ["frame", "name", "scan", "p2p_rms_mm", "within_5mm", "seconds", "coarse_seconds",
+           "sampler_seconds", "failed", "problem"]
+COARSE_CHOICES = ("synorim", "none")
+
+
+@dataclass(frozen=True)
+class ScanOptions:
+    """How ``register --model`` treats a sequence (see the CLI's help)."""
+
+    coarse: str = "synorim"  # synorim | none | path of a mesh in the template's topology
+    keypoints: str | None = None  # CSV: vertex, x, y, z [, scan]
+    align: bool = True
+    seed: int = 0
+    overwrite: bool = False
+    progress: bool = True
+    thresholds: FitThresholds = field(default_factory=FitThresholds)
+
+
+def _natural(path: Path) -> list:
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", path.name)]
+
+
+def scan_files(specs: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """The scans of ``--scan`` values (files, folders, globs), each group in natural order."""
+    files: list[Path] = []
+    for spec in map(str, specs):
+        path = Path(spec)
+        if path.is_dir():
+            found = [p for p in path.iterdir() if p.is_file()
+                     and p.suffix.lower() in SCAN_SUFFIXES]
+            if not found:
+                raise InputError(f"{path}: no scan files ({', '.join(SCAN_SUFFIXES)}) in it")
+        elif path.is_file():
+            found = [path]
+        elif glob.has_magic(spec):
+            found = [Path(p) for p in glob.glob(spec) if Path(p).is_file()]
+            if not found:
+                raise InputError(f"{spec}: no scan file matches")
+        else:
+            raise InputError(f"{spec}: no such scan file or folder")
+        files += sorted(found, key=_natural)
+    names = [p.stem for p in files]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise InputError(f"{twice[0]}: two scans of this name would write the same mesh")
+    return files
+
+
+def read_keypoints(path: str | os.PathLike[str], names: list[str],
+                   n_vertices: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Vertex ids [K] and positions [K, 3] per scan name of a keypoint CSV (vertex, x, y, z,
+    and ``scan`` when they differ per scan; every scan tracks the same vertices)."""
+    with reading(path, "keypoints"):
+        table = pd.read_csv(path)
+    missing = [c for c in ("vertex", "x", "y", "z") if c not in table.columns]
+    if missing:
+        raise InputError(f"{path}: keypoint table lacks columns {missing}")
+    if "scan" not in table.columns:
+        table = pd.concat([table.assign(scan=n) for n in names], ignore_index=True)
+    table["scan"] = table["scan"].astype(str).map(lambda s: Path(s).stem)
+    vertex = pd.to_numeric(table["vertex"], errors="coerce")
+    if (vertex.isna().any() or (vertex % 1 != 0).any()
+            or not vertex.between(0, n_vertices - 1).all()):
+        raise InputError(f"{path}: vertex ids must be integers in [0, {n_vertices - 1}]")
+    xyz = table[["x", "y", "z"]].apply(pd.to_numeric, errors="coerce").to_numpy(np.float64)
+    if not np.isfinite(xyz).all():
+        raise InputError(f"{path}: keypoint positions must be finite numbers (mm)")
+    table = table.assign(vertex=vertex.astype(np.int64), x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2])
+    indices, positions = None, {}
+    for name in names:
+        rows = table[table["scan"] == name].sort_values("vertex")
+        if rows.empty or rows["vertex"].duplicated().any():
+            raise InputError(f"{path}: {'no' if rows.empty else 'duplicated'} keypoints for "
+                             f"scan {name}")
+        ids = rows["vertex"].to_numpy()
+        if indices is not None and not np.array_equal(ids, indices):
+            raise InputError(f"{path}: scan {name} tracks other vertices than the first scan")
+        indices, positions[name] = ids, rows[["x", "y", "z"]].to_numpy(np.float64)
+    return indices, positions
+
+
+def previous_rows(out: Path, names: set[str], overwrite: bool) -> pd.DataFrame:
+    """Rows of an earlier run whose meshes are all there (those scans are skipped)."""
+    table_path = out / TABLE_FILE
+    if overwrite or not table_path.is_file():
+        return pd.DataFrame(columns=COLUMNS)
+    table = read_parquet(table_path, "frames table")
+    done = table["name"].isin(names) & table["name"].map(
+        lambda n: (out / f"{n}.obj").is_file() and (out / f"{n}.ply").is_file())
+    return table[done].reset_index(drop=True)
+
+
+class EarlyTargets:
+    """Early-stage targets of one scan in the normalised frame, for the chosen source."""
+
+    def __init__(self, bundle: Any, options: ScanOptions, names: list[str]) -> None:
+        from clothreg.coarse.stage import synorim_registrar
+
+        template = bundle.template
+        self.mean = template.vertices
+        self.indices = None
+        self.keypoints: dict[str, np.ndarray] = {}
+        self.mesh = None
+        self.registrar = None
+        if options.keypoints is not None:
+            if options.coarse != "none":
+                raise ConfigError("--keypoints replaces the coarse targets in the early stage "
+                                  "(the paper's tracking application): give --coarse none")
+            self.indices, self.keypoints = read_keypoints(options.keypoints, names,
+                                                          template.n_vertices)
+        elif options.coarse == "synorim":
+            self.registrar = synorim_registrar(bundle.synorim, self.mean, template.faces,
+                                               bundle.synorim_params, options.seed)
+        elif options.coarse != "none":
+            self.mesh = read_targets(options.coarse, template.n_vertices)
+
+    @property
+    def guided(self) -> bool:
+        """Whether the early stage has targets (else point-to-plane guides every step)."""
+        return self.registrar is not None or self.mesh is not None or bool(self.keypoints)
+
+    def __call__(self, name: str, scan: AlignedScan, where: str) -> np.ndarray:
+        if self.registrar is not None:
+            return self.registrar(scan.points, scan.normals, where=where)
+        if self.mesh is not None:
+            return scan.to_normalized(self.mesh)
+        if self.keypoints:
+            return scan.to_normalized(self.keypoints[name])
+        return self.mean
+
+
+@dataclass
+class Prepared:
+    frame: int
+    path: Path
+    scan: AlignedScan
+    world_points: np.ndarray
+    early: np.ndarray
+    seconds: float
+    coarse_seconds: float
+
+
+def _padded(arrays: list[np.ndarray], seed: int) -> np.ndarray:
+    """Stack point sets of unequal size, the smaller ones topped up by a seeded resample."""
+    size = max(len(a) for a in arrays)
+    rng = np.random.default_rng(seed)
+    return np.stack([a if len(a) == size else
+                     np.concatenate([a, a[rng.choice(len(a), size - len(a))]]) for a in arrays])
+
+
+def prepare(frame: int, path: Path, bundle: Any, early: EarlyTargets,
+            settings: RegistrationSettings, options: ScanOptions) -> Prepared:
+    begin = time.perf_counter()
+    points, normals = read_scan(path, settings.max_points, options.seed)
+    scan = align_scan(bundle.template.vertices, points, normals, options.align)
+    start = time.perf_counter()
+    targets = early(path.stem, scan, where=str(path))
+    done = time.perf_counter()
+    return Prepared(frame, path, scan, points, np.asarray(targets, np.float32), done - begin,
+                    done - start)
+
+
+def write_meshes(out: Path, name: str, vertices: np.ndarray, template: Any) -> None:
+    import trimesh
+
+    write_obj(out / f"{name}.obj", vertices, template.faces, template.uvs,
+              template.face_wedges)
+    with atomic_path(out / f"{name}.ply") as tmp:
+        trimesh.Trimesh(vertices, template.faces, process=False).export(tmp)
+
+
+def register_batch(batch: list[Prepared], bundle: Any, early: EarlyTargets,
+                   settings: RegistrationSettings, options: ScanOptions,
+                   out: Path) -> list[dict[str, Any]]:
+    """Guided sampling of a batch of prepared scans; meshes written, one row per scan."""
+    from clothreg.registration.stage import register_frames
+
+    seed = options.seed
+    vertices, sampler = register_frames(
+        bundle.prior, np.array([p.frame for p in batch]),
+        _padded([p.scan.points for p in batch], seed),
+        _padded([p.scan.normals for p in batch], seed + 1),
+        np.stack([p.early for p in batch]), settings, seed, early.indices, progress=False)
+    rows = []
+    for item, verts, sampler_seconds in zip(batch, vertices, sampler, strict=True):
+        begin = time.perf_counter()
+        world = item.scan.to_world(verts)
+        residuals = fit_residuals(item.world_points, world, bundle.template.faces,
+                                  options.thresholds.within_mm)
+        write_meshes(out, item.path.stem, world, bundle.template)
+        problem = fit_problem(residuals, options.thresholds)
+        seconds = item.seconds + float(sampler_seconds) + time.perf_counter() - begin
+        rows.append(row(item.frame, item.path, residuals=residuals, seconds=seconds,
+                        coarse_seconds=item.coarse_seconds,
+                        sampler_seconds=float(sampler_seconds), problem=problem))
+    return rows
+
+
+def row(frame: int, path: Path, residuals: dict[str, float] | None = None,
+        problem: str | None = None, **seconds: float) -> dict[str, Any]:
+    values = residuals or {"p2p_rms_mm": np.nan, "within_5mm": np.nan}
+    return {"frame": frame, "name": path.stem, "scan": str(path), **values,
+            **{k: seconds.get(k, np.nan) for k in ("seconds", "coarse_seconds",
+                                                   "sampler_seconds")},
+            "failed": problem is not None, "problem": problem or ""}
+
+
+def register_scans(bundle: Any, files: list[Path], out_dir: str | os.PathLike[str],
+                   settings: RegistrationSettings, options: ScanOptions,
+                   first_frame: int = 0) -> pd.DataFrame:
+    """Register every scan of ``files`` in order into ``out_dir``; returns the frame table.
+
+    Scan i is frame ``first_frame + i`` of the sequence (its noise seed: a shard gives
+    the results of the whole sequence).
+    """
+    out = open_output_dir(out_dir, inputs=(bundle.path, *files, options.keypoints),
+                          overwrite=options.overwrite)
+    early = EarlyTargets(bundle, options, [p.stem for p in files])
+    if not early.guided:  # no coarse stage: point-to-plane at every step (the τ = S row)
+        settings = replace(settings, tau=settings.sample_steps)
+    table = previous_rows(out, {p.stem for p in files}, options.overwrite)
+    done = set(table["name"])
+    pending = [(first_frame + i, p) for i, p in enumerate(files) if p.stem not in done]
+    rows = table.to_dict("records")
+    bar = tqdm(total=len(files), initial=len(files) - len(pending), desc="register",
+               unit="scan", disable=not options.progress)
+    for start in range(0, len(pending), settings.batch_frames):
+        batch = []
+        for frame, path in pending[start:start + settings.batch_frames]:
+            try:
+                batch.append(prepare(frame, path, bundle, early, settings, options))
+            except InputError as exc:  # an unreadable or degenerate scan fails alone
+                rows.append(row(frame, path, problem=str(exc)))
+        if batch:
+            rows += register_batch(batch, bundle, early, settings, options, out)
+        table = pd.DataFrame(rows, columns=COLUMNS).sort_values("frame", kind="stable")
+        save_parquet(out / TABLE_FILE, table.reset_index(drop=True))
+        bar.update(len(pending[start:start + settings.batch_frames]))
+    bar.close()
+    table = pd.DataFrame(rows, columns=COLUMNS).sort_values("frame").reset_index(drop=True)
+    save_parquet(out / TABLE_FILE, table)
+    for item in table[table["failed"]].itertuples():
+        warnings.warn(f"{item.scan}: failed fit: {item.problem}", ClothregWarning,
+                      stacklevel=2)
+    return table

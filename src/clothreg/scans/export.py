@@ -1,0 +1,41 @@
+"""Scans of a scan set as PLY point clouds in world coordinates, as a user's capture
+would give them (for ``register --model`` on frames with a ground truth)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from clothreg.atomic import atomic_dir
+
+
+def spread(frames: np.ndarray, count: int) -> np.ndarray:
+    """``count`` frames evenly spread over ``frames`` (all of them for 0 or more)."""
+    if count <= 0 or count >= len(frames):
+        return np.asarray(frames)
+    return np.asarray(frames)[np.linspace(0, len(frames) - 1, count).round().astype(int)]
+
+
+def export_scans_ply(scans_path: str | os.PathLike[str],
+                     normalized_dir: str | os.PathLike[str], out: str | os.PathLike[str],
+                     count: int = 0, overwrite: bool = False) -> list[int]:
+    """Write ``frame_<f>.ply`` (points and normals, world coordinates) of ``count`` scans."""
+    import open3d as o3d
+
+    from clothreg.procrustes import apply_rigid, load_transforms
+    from clothreg.scans import load_scans
+
+    scans = load_scans(scans_path)
+    rotations, translations = load_transforms(normalized_dir)
+    frames = spread(np.sort(scans.frames), count)
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        for frame in frames:
+            points, normals = scans.get(int(frame))
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+                apply_rigid(points.astype(np.float64), rotations[frame], translations[frame])))
+            cloud.normals = o3d.utility.Vector3dVector(normals.astype(np.float64)
+                                                       @ rotations[frame].T)
+            o3d.io.write_point_cloud(str(Path(tmp) / f"frame_{int(frame):06d}.ply"), cloud)
+    return [int(f) for f in frames]

@@ -1,0 +1,279 @@
+"""Garment bundles (export-model) and ``register --model`` on a user's scans."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+import trimesh
+from conftest import deforming_sequence
+
+from clothreg.cli import main
+
+SETTINGS = {"sample_steps": 6, "tau": 3, "final_repeats": 1, "batch_frames": 2}
+SYNORIM = {"test_passes": 1, "test_iterations": 1}
+
+
+def surface_scan(vertices: np.ndarray, faces: np.ndarray, count: int = 600, seed: int = 0):
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    points, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return points, mesh.face_normals[face]
+
+
+def write_cloud(path, points, normals=None) -> None:
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    if normals is not None:
+        cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, float))
+    o3d.io.write_point_cloud(str(path), cloud)
+
+
+@pytest.fixture(scope="module")
+def run_tree(tiny_prior, tmp_path_factory):
+    """A finished run's results folder for one garment, ``grid``: normalised data, UV
+    maps, splits, training scans, a (random) prior and an untrained SyNoRiM."""
+    from clothreg.coarse.synorim import Synorim, SynorimConfig
+    from clothreg.coarse.train import default_frame, save_model
+    from clothreg.dataset import GarmentData, write_garment
+    from clothreg.scans import ScanSet, save_scans
+    from clothreg.uv import UVLayout, bake_maps
+
+    prior_dir, template = tiny_prior
+    run = tmp_path_factory.mktemp("results") / "tiny"
+    truth = deforming_sequence(template, n_frames=6).astype(np.float32)
+    frames = pd.DataFrame({"frame": range(6), "clip": "c", "subject": "s",
+                           "source": [str(i) for i in range(6)]})
+    write_garment(run / "normalized/grid", GarmentData(template, truth, frames),
+                  extra={"rotations": np.tile(np.eye(3), (6, 1, 1)),
+                         "translations": np.zeros((6, 3))})
+    (run / "uv/grid").mkdir(parents=True)
+    layout = UVLayout.load(prior_dir / "layout.safetensors")
+    layout.save(run / "uv/grid/layout.safetensors")
+    np.save(run / "uv/grid/maps.npy", bake_maps(layout, truth))
+    (run / "splits").mkdir()
+    frames.assign(split=["train"] * 4 + ["interpolation"] * 2).to_parquet(
+        run / "splits/grid.parquet")
+    scans = [surface_scan(v, template.faces, 300, seed=i) for i, v in enumerate(truth[:4])]
+    (run / "scans/grid").mkdir(parents=True)
+    save_scans(run / "scans/grid/train.npz",
+               ScanSet(np.arange(4), np.stack([s[0] for s in scans]).astype(np.float32),
+                       np.stack([s[1] for s in scans]).astype(np.float32)))
+    shutil.copytree(prior_dir, run / "models/grid/prior")
+    center, scale = default_frame(template.vertices)
+    torch.manual_seed(0)
+    save_model(Synorim(SynorimConfig(n_basis=8, descriptor_dim=8, width=16, layers=2, k=8,
+                                     source_points=120, target_points=200, center=center,
+                                     scale=scale)), run / "models/grid/synorim")
+    return run, template, truth
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(run_tree, tmp_path_factory):
+    run, _, _ = run_tree
+    out = tmp_path_factory.mktemp("bundle") / "grid.clothreg"
+    store = tmp_path_factory.mktemp("store") / "mlflow.db"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{store}")
+        rc = main(["export-model", "--run", str(run), "--garment", "grid", "--out", str(out),
+                   "--settings", json.dumps(SETTINGS), "--synorim", json.dumps(SYNORIM)])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def scan_dir(run_tree, tmp_path_factory):
+    """Three scans of test frames, rotated and moved as a capture would place them."""
+    _, template, truth = run_tree
+    folder = tmp_path_factory.mktemp("scans")
+    rotation = trimesh.transformations.rotation_matrix(0.1, [0, 0, 1])[:3, :3]
+    for i, frame in enumerate((4, 5, 3)):
+        points, normals = surface_scan(truth[frame], template.faces, seed=10 + i)
+        write_cloud(folder / f"scan_{i}.ply", points @ rotation.T + [400.0, -100.0, 900.0],
+                    normals @ rotation.T)
+    return folder
+
+
+def register_cli(bundle, scan, out, *extra: str) -> int:
+    return main(["register", "--model", str(bundle), "--scan", str(scan), "--out", str(out),
+                 "--no-progress", *extra])
+
+
+def error_lines(capsys) -> list[str]:
+    return [line for line in capsys.readouterr().err.splitlines() if ": error: " in line]
+
+
+def test_bundle_round_trip(bundle_dir, run_tree):
+    from safetensors.numpy import load_file
+
+    from clothreg.bundle import load_bundle, training_fingerprint
+    from clothreg.registration.settings import RegistrationSettings
+    from clothreg.template import Template
+
+    run, _, _ = run_tree
+    template = Template.from_obj(run / "normalized/grid/template.obj")
+    bundle = load_bundle(bundle_dir)
+    assert bundle.garment == "grid"
+    assert bundle.settings == RegistrationSettings.from_dict(SETTINGS)
+    assert bundle.synorim_params == SYNORIM
+    for name in ("vertices", "faces", "uvs", "face_wedges", "wedge_vertex"):
+        np.testing.assert_array_equal(getattr(bundle.template, name), getattr(template, name))
+    weights = load_file(str(run / "models/grid/prior/model.safetensors"))
+    for key, value in bundle.prior.unet.state_dict().items():
+        np.testing.assert_array_equal(value.numpy(), weights[key])
+    synorim = load_file(str(run / "models/grid/synorim/model.safetensors"))
+    for key, value in bundle.synorim.state_dict().items():
+        np.testing.assert_array_equal(value.numpy(), synorim[key])
+    assert (bundle.prior.layout.phi != load_bundle(bundle_dir).prior.layout.phi).nnz == 0
+    assert bundle.fingerprint == training_fingerprint(run, "grid")
+    # The fingerprint is of the training data: other maps give another one.
+    maps = np.load(run / "uv/grid/maps.npy")
+    np.save(run / "uv/grid/maps.npy", maps * 1.01)
+    try:
+        assert training_fingerprint(run, "grid") != bundle.fingerprint
+    finally:
+        np.save(run / "uv/grid/maps.npy", maps)
+    files = {p.relative_to(bundle_dir).as_posix() for p in bundle_dir.rglob("*") if p.is_file()}
+    assert {p.rsplit(".", 1)[-1] for p in files - {".clothreg-output"}} == {"json",
+                                                                           "safetensors"}
+
+
+@pytest.mark.parametrize("damage,words", [
+    (lambda b: b.joinpath("prior/model.safetensors").write_bytes(
+        b.joinpath("prior/model.safetensors").read_bytes()[:-7] + b"garbage"), "corrupt"),
+    (lambda b: b.joinpath("bundle.json").write_text(b.joinpath("bundle.json").read_text()
+                                                    .replace('"version": 1', '"version": 9')),
+     "version 9"),
+    (lambda b: b.joinpath("synorim/config.json").unlink(), "missing"),
+    (lambda b: b.joinpath("bundle.json").write_text("{"), "bundle.json"),
+])
+def test_damaged_bundle_is_refused(bundle_dir, scan_dir, tmp_path, capsys, damage, words):
+    broken = tmp_path / "broken.clothreg"
+    shutil.copytree(bundle_dir, broken)
+    damage(broken)
+    assert register_cli(broken, scan_dir, tmp_path / "out") == 1
+    (line,) = error_lines(capsys)
+    assert words in line and "Traceback" not in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_register_model_writes_meshes_with_uvs_and_table(bundle_dir, scan_dir, run_tree,
+                                                         tmp_path):
+    from clothreg.io.obj import read_obj
+
+    _, template, _ = run_tree
+    out = tmp_path / "out"
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going") == 0
+    table = pd.read_parquet(out / "frames.parquet")
+    assert list(table["name"]) == ["scan_0", "scan_1", "scan_2"]
+    assert list(table["frame"]) == [0, 1, 2]
+    assert np.isfinite(table[["p2p_rms_mm", "within_5mm", "seconds"]].to_numpy()).all()
+    assert (table["seconds"] > table["sampler_seconds"]).all()
+    for name in table["name"]:
+        obj = read_obj(out / f"{name}.obj")
+        np.testing.assert_array_equal(obj.faces, template.faces)
+        np.testing.assert_array_equal(obj.face_uvs, template.face_wedges)
+        np.testing.assert_allclose(obj.uvs, template.uvs, atol=1e-9)
+        ply = trimesh.load(out / f"{name}.ply", process=False)
+        np.testing.assert_allclose(ply.vertices, obj.vertices, atol=1e-3)
+        # In the scan's coordinates: the capture moved the garment by ~(400, -100, 900) mm.
+        assert np.linalg.norm(obj.vertices.mean(0) - [550.0, 50.0, 900.0]) < 150.0
+
+
+def test_sequence_resumes(bundle_dir, scan_dir, tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for name in ("scan_0.ply", "scan_1.ply"):
+        shutil.copy(scan_dir / name, scans / name)
+    out = tmp_path / "out"
+    assert register_cli(bundle_dir, scans, out, "--keep-going") == 0
+    first = {p.name: p.stat().st_mtime_ns for p in out.glob("scan_*")}
+    before = pd.read_parquet(out / "frames.parquet")
+    shutil.copy(scan_dir / "scan_2.ply", scans / "scan_2.ply")
+    (out / "scan_1.obj").unlink()  # a frame killed before its meshes were both written
+    assert register_cli(bundle_dir, scans, out, "--keep-going") == 0
+    after = pd.read_parquet(out / "frames.parquet")
+    assert list(after["name"]) == ["scan_0", "scan_1", "scan_2"]
+    assert (out / "scan_0.ply").stat().st_mtime_ns == first["scan_0.ply"]
+    assert (out / "scan_1.ply").stat().st_mtime_ns != first["scan_1.ply"]
+    pd.testing.assert_frame_equal(after.iloc[:1], before.iloc[:1])
+
+
+def test_shard_gives_the_frames_of_the_whole_sequence(bundle_dir, scan_dir, tmp_path):
+    assert register_cli(bundle_dir, scan_dir, tmp_path / "whole", "--keep-going") == 0
+    assert register_cli(bundle_dir, scan_dir, tmp_path / "shard", "--keep-going",
+                        "--shard", "1", "--frames-per-job", "2") == 0
+    shard = pd.read_parquet(tmp_path / "shard/frames.parquet")
+    assert list(shard["name"]) == ["scan_2"] and list(shard["frame"]) == [2]
+    whole = trimesh.load(tmp_path / "whole/scan_2.ply", process=False).vertices
+    part = trimesh.load(tmp_path / "shard/scan_2.ply", process=False).vertices
+    np.testing.assert_allclose(part, whole, atol=1e-3)
+
+
+def test_sphere_is_a_failed_fit(bundle_dir, scan_dir, tmp_path, capsys):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    shutil.copy(scan_dir / "scan_0.ply", scans / "scan_0.ply")
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=150.0)
+    points, normals = surface_scan(sphere.vertices + [550.0, 50.0, 900.0], sphere.faces)
+    write_cloud(scans / "sphere.ply", points, normals)
+    assert register_cli(bundle_dir, scans, tmp_path / "out") == 1
+    err = capsys.readouterr().err
+    assert "sphere.ply: failed fit" in err
+    (line,) = [line for line in err.splitlines() if ": error: " in line]
+    assert "failed the fit" in line and "--keep-going" in line
+    table = pd.read_parquet(tmp_path / "out/frames.parquet").set_index("name")
+    assert table.loc["sphere", "failed"]
+    assert table.loc["sphere", "within_5mm"] < table.loc["scan_0", "within_5mm"]
+    assert register_cli(bundle_dir, scans, tmp_path / "out", "--keep-going") == 0
+
+
+def test_a_line_of_points_fails_alone(bundle_dir, scan_dir, tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    shutil.copy(scan_dir / "scan_0.ply", scans / "a.ply")
+    write_cloud(scans / "b_line.ply", np.outer(np.linspace(0.0, 500.0, 400), [1.0, 0.5, 0.2]))
+    assert register_cli(bundle_dir, scans, tmp_path / "out", "--keep-going") == 0
+    table = pd.read_parquet(tmp_path / "out/frames.parquet").set_index("name")
+    assert table.loc["b_line", "failed"] and "line" in table.loc["b_line", "problem"]
+    assert (tmp_path / "out/a.obj").is_file() and not (tmp_path / "out/b_line.obj").exists()
+
+
+def test_keypoints_guide_the_early_stage(bundle_dir, scan_dir, run_tree, tmp_path, capsys):
+    _, template, _ = run_tree
+    ids = np.arange(0, template.n_vertices, 7)
+    table = pd.DataFrame({"vertex": ids, "x": template.vertices[ids, 0] + 400.0,
+                          "y": template.vertices[ids, 1] - 100.0,
+                          "z": template.vertices[ids, 2] + 900.0})
+    table.to_csv(tmp_path / "kp.csv", index=False)
+    scan = scan_dir / "scan_0.ply"
+    assert register_cli(bundle_dir, scan, tmp_path / "a", "--keypoints",
+                        str(tmp_path / "kp.csv")) == 1
+    assert "--coarse none" in error_lines(capsys)[0]
+    assert register_cli(bundle_dir, scan, tmp_path / "b", "--keypoints",
+                        str(tmp_path / "kp.csv"), "--coarse", "none", "--keep-going") == 0
+    table.assign(vertex=template.n_vertices).to_csv(tmp_path / "bad.csv", index=False)
+    assert register_cli(bundle_dir, scan, tmp_path / "c", "--keypoints",
+                        str(tmp_path / "bad.csv"), "--coarse", "none") == 1
+    assert "bad.csv" in error_lines(capsys)[0]
+
+
+def test_obj_keeps_the_real_tshirt_uv_wedges(real_tshirt, tmp_path):
+    from clothreg.io.obj import read_obj
+    from clothreg.registration.user_scans import write_meshes
+    from clothreg.template import Template
+
+    original = read_obj(real_tshirt / "template.obj")
+    template = Template.from_obj(real_tshirt / "template.obj")
+    moved = template.vertices + np.random.default_rng(0).normal(size=template.vertices.shape)
+    write_meshes(tmp_path, "frame", moved, template)
+    back = read_obj(tmp_path / "frame.obj")
+    assert len(back.uvs) == len(original.uvs) == 10568
+    np.testing.assert_allclose(back.uvs, original.uvs, atol=1e-9)
+    np.testing.assert_array_equal(back.face_uvs, original.face_uvs)
+    np.testing.assert_array_equal(back.faces, original.faces)
+    np.testing.assert_allclose(back.vertices, moved, atol=1e-6)

@@ -65,6 +65,8 @@ registration:  # tiny: 10 DDIM steps instead of the paper's 50
   defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4}
   variants:
     ours: {}
+user_scans:  # a user's capture: three tshirt1 test scans exported as world-coordinate PLYs
+  tshirt1: results/smoke/scan_ply/tshirt1/test_3
 evaluation:
   methods: [mean, icp, synorim, lap_reg, pca, ours]
   figure_frames: 1

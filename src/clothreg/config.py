@@ -73,6 +73,10 @@ def check_config_values(config: Mapping[str, Any]) -> None:
         raise ConfigError(f"splits/validation_offset: {held} must be less than splits/stride "
                           "and differ from splits/offset (else validation frames are test "
                           "frames)")
+    unknown = sorted(set(config.get("user_scans", {})) - set(config.get("garments", {})))
+    if unknown:
+        raise ConfigError(f"user_scans/{unknown[0]}: not a garment of this config (garments: "
+                          f"{sorted(config.get('garments', {}))})")
     for sweep_key in config.get("tune", {}).get("registration", {}):
         if sweep_key not in {f.name for f in dataclasses.fields(RegistrationSettings)}:
             raise ConfigError(f"tune/registration: {sweep_key!r} is not a registration setting")

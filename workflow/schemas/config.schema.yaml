@@ -573,6 +573,22 @@ properties:
           pattern: "^[A-Za-z0-9_]+$"
         additionalProperties:
           $ref: "#/$defs/registration_variant"
+  user_scans:
+    type: object
+    description: >-
+      your own scans to register with a garment's bundle (bundles/<garment>.clothreg):
+      garment -> a folder of PLY/PCD/XYZ scans in mm, registered in natural file order in
+      shards of registration.frames_per_job (rule register_scans; the table lands in
+      user_scans/<garment>/frames.parquet). Not the `scans` block, which configures the
+      simulated scanner. The garment must be one of `garments`.
+    default: {}
+    propertyNames:
+      pattern: "^[A-Za-z0-9_]+$"
+    additionalProperties:
+      type: string
+      minLength: 1
+      pattern: "\\S"
+      description: folder of the garment's scans
   evaluation:
     type: object
     description: metrics (E_v, E_pt, E_ps; paper Sec. 4.1), the summary table and the report

@@ -111,7 +111,7 @@ def read_keypoints(path: str | os.PathLike[str], names: list[str],
         ids = rows["vertex"].to_numpy()
         if indices is not None and not np.array_equal(ids, indices):
             raise InputError(f"{path}: scan {name} tracks other vertices than the first scan")
-        indices, positions[name] = ids, rows[["x", "y", "z"]].to_numpy(np.float64)
+        indices, positions[name] = ids.copy(), rows[["x", "y", "z"]].to_numpy(np.float64)
     return indices, positions
 
 

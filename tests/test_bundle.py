@@ -219,7 +219,8 @@ def test_sphere_is_a_failed_fit(bundle_dir, scan_dir, tmp_path, capsys):
     scans.mkdir()
     shutil.copy(scan_dir / "scan_0.ply", scans / "scan_0.ply")
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=150.0)
-    points, normals = surface_scan(sphere.vertices + [550.0, 50.0, 900.0], sphere.faces)
+    center = np.array([550.0, 50.0, 900.0])
+    points, normals = surface_scan(sphere.vertices + center, sphere.faces)
     write_cloud(scans / "sphere.ply", points, normals)
     assert register_cli(bundle_dir, scans, tmp_path / "out") == 1
     err = capsys.readouterr().err

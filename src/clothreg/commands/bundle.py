@@ -40,6 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     scans.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
     scans.add_argument("--normalized", required=True, help="normalized/<garment>/ (transforms)")
     scans.add_argument("--count", type=int, default=0, help="evenly spread scans (0: all)")
+    scans.add_argument("--normalized-frame", action="store_true", help="write the scans in "
+                       "the normalised frame (register them with --no-align)")
     scans.add_argument("--out", required=True, help="output folder")
     scans.add_argument("--overwrite", action="store_true")
     scans.set_defaults(func=run_export_scans)
@@ -102,7 +104,8 @@ def run_export_scans(args: argparse.Namespace) -> None:
     from clothreg.scans.export import export_scans_ply
 
     check_output_dir(args.out, (args.scans, args.normalized), overwrite=args.overwrite)
-    frames = export_scans_ply(args.scans, args.normalized, args.out, args.count, args.overwrite)
+    frames = export_scans_ply(args.scans, args.normalized, args.out, args.count,
+                              world=not args.normalized_frame, overwrite=args.overwrite)
     print(f"wrote {len(frames)} scans to {args.out}")
 
 

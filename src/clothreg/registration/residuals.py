@@ -16,22 +16,28 @@ import numpy as np
 @dataclass(frozen=True)
 class FitThresholds:
     """A fit fails when fewer than ``min_within`` of the scan points lie within
-    ``within_mm`` of the mesh, or when the point-to-plane RMS exceeds ``max_rms_mm``.
+    ``within_mm`` of the mesh, when their point-to-plane RMS exceeds ``max_rms_mm``, or
+    when the scan's extent (bounding-box diagonal) is not ``extent_ratio`` times the
+    mesh's: a garment scanned in cm or inches lies on a patch of a full-size mesh.
 
-    Chosen on the smoke and demo models (docs/registration.md, "Failed fits"): their real
-    test scans keep ≥ 0.7 of the points within 5 mm and an RMS of a few mm; a sphere, a
-    garment scanned in cm or scaled ×2 keep < 0.3 and an RMS of tens of mm.
+    Chosen on the demo model's tshirt1 test scans (docs/registration.md, "Failed fits"):
+    real scans keep >= 0.77 of their points within 5 mm, an RMS <= 5.8 mm and an extent
+    ratio of 0.94-1.02; a sphere the garment's size keeps 0.66 and 9.1 mm, a plane 0.64
+    and 41 mm, the garment scaled x2 0.15 and 86 mm, scaled x0.5, in cm or in inches an
+    extent ratio of 0.57, 0.11 and 0.04.
     """
 
     within_mm: float = 5.0
-    min_within: float = 0.5
-    max_rms_mm: float = 15.0
+    min_within: float = 0.7
+    max_rms_mm: float = 8.0
+    extent_ratio: tuple[float, float] = (0.75, 1.33)
 
 
 def fit_residuals(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                   within_mm: float = 5.0) -> dict[str, float]:
     """Point-to-plane RMS (mm) of the scan points against the mesh's nearest surface
-    point, and the share of points within ``within_mm`` of the surface."""
+    point, the share of points within ``within_mm`` of the surface, and the ratio of the
+    scan's bounding-box diagonal to the mesh's."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
@@ -43,13 +49,19 @@ def fit_residuals(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     normals = closest["primitive_normals"].numpy().astype(np.float64)
     along = np.einsum("ij,ij->i", offsets, normals)
     distance = np.linalg.norm(offsets, axis=1)
+    extent = np.linalg.norm(np.ptp(points, axis=0)) / np.linalg.norm(np.ptp(vertices, axis=0))
     return {"p2p_rms_mm": float(np.sqrt(np.mean(along ** 2))),
-            "within_5mm": float(np.mean(distance <= within_mm))}
+            "within_5mm": float(np.mean(distance <= within_mm)),
+            "extent_ratio": float(extent)}
 
 
 def fit_problem(residuals: dict[str, float], thresholds: FitThresholds) -> str | None:
     """Why a fit failed (one phrase), or None when it passes."""
     within, rms = residuals["within_5mm"], residuals["p2p_rms_mm"]
+    low, high = thresholds.extent_ratio
+    if not low <= residuals["extent_ratio"] <= high:
+        return (f"the scan is {residuals['extent_ratio']:.2f} times the mesh's size "
+                f"(expected {low:g}-{high:g}): wrong units or scale, or not this garment")
     if within < thresholds.min_within:
         return (f"only {within:.0%} of the scan points lie within {thresholds.within_mm:g} mm "
                 f"of the mesh (at least {thresholds.min_within:.0%} expected)")

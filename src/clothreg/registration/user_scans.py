@@ -34,8 +34,8 @@ from clothreg.registration.stage import AlignedScan, align_scan, read_scan, read
 
 SCAN_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts")
 TABLE_FILE = "frames.parquet"
-COLUMNS = ["frame", "name", "scan", "p2p_rms_mm", "within_5mm", "seconds", "coarse_seconds",
-           "sampler_seconds", "failed", "problem"]
+COLUMNS = ["frame", "name", "scan", "p2p_rms_mm", "within_5mm", "extent_ratio", "seconds",
+           "coarse_seconds", "sampler_seconds", "failed", "problem"]
 COARSE_CHOICES = ("synorim", "none")
 
 
@@ -234,7 +234,7 @@ def register_batch(batch: list[Prepared], bundle: Any, early: EarlyTargets,
 
 def row(frame: int, path: Path, residuals: dict[str, float] | None = None,
         problem: str | None = None, **seconds: float) -> dict[str, Any]:
-    values = residuals or {"p2p_rms_mm": np.nan, "within_5mm": np.nan}
+    values = residuals or {"p2p_rms_mm": np.nan, "within_5mm": np.nan, "extent_ratio": np.nan}
     return {"frame": frame, "name": path.stem, "scan": str(path), **values,
             **{k: seconds.get(k, np.nan) for k in ("seconds", "coarse_seconds",
                                                    "sampler_seconds")},

@@ -20,8 +20,9 @@ def spread(frames: np.ndarray, count: int) -> np.ndarray:
 
 def export_scans_ply(scans_path: str | os.PathLike[str],
                      normalized_dir: str | os.PathLike[str], out: str | os.PathLike[str],
-                     count: int = 0, overwrite: bool = False) -> list[int]:
-    """Write ``frame_<f>.ply`` (points and normals, world coordinates) of ``count`` scans."""
+                     count: int = 0, world: bool = True, overwrite: bool = False) -> list[int]:
+    """Write ``frame_<f>.ply`` (points and normals) of ``count`` scans, in world
+    coordinates, or with ``world=False`` in the normalised frame they are stored in."""
     import open3d as o3d
 
     from clothreg.procrustes import apply_rigid, load_transforms
@@ -29,6 +30,9 @@ def export_scans_ply(scans_path: str | os.PathLike[str],
 
     scans = load_scans(scans_path)
     rotations, translations = load_transforms(normalized_dir)
+    if not world:
+        rotations = np.tile(np.eye(3), (len(rotations), 1, 1))
+        translations = np.zeros_like(translations)
     frames = spread(np.sort(scans.frames), count)
     with atomic_dir(out, overwrite=overwrite) as tmp:
         for frame in frames:

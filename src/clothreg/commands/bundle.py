@@ -85,11 +85,15 @@ def bundle_settings(args: argparse.Namespace) -> tuple[Any, dict[str, Any], int]
 
 
 def run_export(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
     from clothreg.atomic import check_output_dir
     from clothreg.bundle import export_bundle
 
     settings, synorim, seed = bundle_settings(args)
-    check_output_dir(args.out, (args.run, args.config), overwrite=args.overwrite)
+    run = Path(args.run)
+    inputs = tuple(run / part / args.garment for part in ("models", "normalized", "uv"))
+    check_output_dir(args.out, (*inputs, args.config), overwrite=args.overwrite)
     meta = export_bundle(args.run, args.garment, args.out, settings, synorim, seed,
                          overwrite=args.overwrite)
     with tracking.start_run("export_model", args.garment,

@@ -76,7 +76,7 @@ def run_tree(tiny_prior, tmp_path_factory):
 def bundle_dir(run_tree, tmp_path_factory):
     run, _, _ = run_tree
     out = tmp_path_factory.mktemp("bundle") / "grid.clothreg"
-    store = tmp_path_factory.mktemp("store") / "mlflow.db"
+    store = out.parent / "mlflow.db"
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{store}")
         rc = main(["export-model", "--run", str(run), "--garment", "grid", "--out", str(out),
@@ -140,6 +140,16 @@ def test_bundle_round_trip(bundle_dir, run_tree):
     files = {p.relative_to(bundle_dir).as_posix() for p in bundle_dir.rglob("*") if p.is_file()}
     assert {p.rsplit(".", 1)[-1] for p in files - {".clothreg-output"}} == {"json",
                                                                            "safetensors"}
+
+
+def test_bundle_is_the_runs_mlflow_artifact(bundle_dir):
+    import mlflow
+
+    mlflow.set_tracking_uri(f"sqlite:///{bundle_dir.parent / 'mlflow.db'}")
+    runs = mlflow.search_runs(experiment_names=["clothreg-adhoc"])
+    (run_id,) = runs.loc[runs["tags.clothreg.stage"] == "export_model", "run_id"]
+    names = {a.path for a in mlflow.MlflowClient().list_artifacts(run_id, "bundle")}
+    assert {"bundle/bundle.json", "bundle/prior", "bundle/synorim"} <= names
 
 
 @pytest.mark.parametrize("damage,words", [

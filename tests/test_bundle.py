@@ -288,3 +288,18 @@ def test_obj_keeps_the_real_tshirt_uv_wedges(real_tshirt, tmp_path):
     np.testing.assert_array_equal(back.face_uvs, original.face_uvs)
     np.testing.assert_array_equal(back.faces, original.faces)
     np.testing.assert_allclose(back.vertices, moved, atol=1e-6)
+
+
+@pytest.mark.parametrize("entry,words", [
+    ({"hat1": "scans/"}, "user_scans/hat1"), ({"tshirt1": 3}, "user_scans")])
+def test_config_user_scans_are_checked(entry, words):
+    import yaml
+    from conftest import REPO
+
+    from clothreg.config import validate_config
+    from clothreg.errors import ConfigError
+
+    config = yaml.safe_load((REPO / "config/smoke.yaml").read_text())
+    config["user_scans"] = entry
+    with pytest.raises(ConfigError, match=words):
+        validate_config(config)

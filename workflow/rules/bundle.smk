@@ -1,11 +1,6 @@
 # Stage 9: the garment bundle (everything `clothreg register --model` needs, without the
 # results tree), and the registration of a user's scans with it (config `user_scans`:
 # garment -> folder of PLY scans), in shards of `registration.frames_per_job` scans.
-USER_SCANS = config["user_scans"]
-BUNDLE = f"{RESULTS}/bundles/{{garment}}.clothreg"
-BUNDLE_INFER_KEYS = ("test_passes", "test_iterations")
-
-
 rule export_model:
     input:
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
@@ -18,6 +13,7 @@ rule export_model:
     output:
         directory(BUNDLE),
     params:
+        run=lambda wc, output: os.path.dirname(os.path.dirname(output[0])),
         settings=json.dumps(variant_settings("ours"), sort_keys=True),
         synorim=json.dumps({k: SYNORIM[k] for k in BUNDLE_INFER_KEYS}, sort_keys=True),
         seed=config["seed"],
@@ -30,7 +26,7 @@ rule export_model:
     conda:
         "../../envs/torch.yaml"
     shell:
-        "python -m clothreg export-model --run {RESULTS} --garment {wildcards.garment} "
+        "python -m clothreg export-model --run {params.run} --garment {wildcards.garment} "
         "--out {output} --settings '{params.settings}' --synorim '{params.synorim}' "
         "--seed {params.seed} > {log} 2>&1"
 
@@ -77,14 +73,6 @@ checkpoint user_scans_list:
         "../../envs/core.yaml"
     shell:
         "python -m clothreg list-scans --scan {input:q} --out {output} > {log} 2>&1"
-
-
-def user_scan_shards(wildcards):
-    listing = checkpoints.user_scans_list.get(garment=wildcards.garment).output[0]
-    count = len(Path(listing).read_text().splitlines())
-    shards = max(1, math.ceil(count / config["registration"]["frames_per_job"]))
-    return expand(f"{RESULTS}/user_scans/{wildcards.garment}/shard_{{shard}}",
-                  shard=range(shards))
 
 
 rule register_scans:

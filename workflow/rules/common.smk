@@ -209,3 +209,17 @@ def coarse_model(wildcards):
     if wildcards.method != "synorim":
         return {}
     return {"model": f"{RESULTS}/models/{wildcards.garment}/synorim/model.safetensors"}
+
+
+# --- garment bundles and a user's scans (bundle.smk) -------------------------------
+USER_SCANS = config["user_scans"]
+BUNDLE = f"{RESULTS}/bundles/{{garment}}.clothreg"
+BUNDLE_INFER_KEYS = ("test_passes", "test_iterations")
+
+
+def user_scan_shards(wildcards):
+    listing = checkpoints.user_scans_list.get(garment=wildcards.garment).output[0]
+    count = len(Path(listing).read_text().splitlines())
+    shards = max(1, math.ceil(count / config["registration"]["frames_per_job"]))
+    return expand(f"{RESULTS}/user_scans/{wildcards.garment}/shard_{{shard}}",
+                  shard=range(shards))

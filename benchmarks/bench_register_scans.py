@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,8 @@ def run() -> list[dict]:
     import torch
 
     from clothreg.bundle import load_bundle
-    from clothreg.registration.user_scans import ScanOptions, register_scans, scan_files
+    from clothreg.errors import ClothregWarning
+    from clothreg.registration.user_scans import ScanOptions, register_sequence, scan_files
     from clothreg.scans.export import export_scans_ply
 
     results = Path(os.environ.get("CLOTHREG_BENCH_RUN", REPO / "results/demo"))
@@ -58,8 +60,11 @@ def run() -> list[dict]:
         bundle = load_bundle(bundle_dir)
         load_s = time.perf_counter() - start
         start = time.perf_counter()
-        table = register_scans(bundle, scan_files([folder]), Path(tmp) / "out",
-                               bundle.settings, ScanOptions(seed=bundle.seed, progress=False))
+        with warnings.catch_warnings():  # failed fits are counted in the entry
+            warnings.simplefilter("ignore", ClothregWarning)
+            table = register_sequence(bundle, scan_files([folder]), Path(tmp) / "out",
+                                      bundle.settings,
+                                      ScanOptions(seed=bundle.seed, progress=False))
         wall = time.perf_counter() - start
     per_scan = wall / len(table)
     reference = workflow_seconds(results, garment)

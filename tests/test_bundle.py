@@ -171,6 +171,14 @@ def test_damaged_bundle_is_refused(bundle_dir, scan_dir, tmp_path, capsys, damag
     assert not (tmp_path / "out").exists()
 
 
+def test_output_inside_the_scans_or_the_bundle_is_refused(bundle_dir, scan_dir, capsys):
+    assert register_cli(bundle_dir, scan_dir, scan_dir / "registered") == 1
+    assert "inside the input" in error_lines(capsys)[0]
+    assert register_cli(bundle_dir, scan_dir, bundle_dir) == 1
+    assert "replace the input" in error_lines(capsys)[0]
+    assert not (scan_dir / "registered").exists()
+
+
 def test_register_model_writes_meshes_with_uvs_and_table(bundle_dir, scan_dir, run_tree,
                                                          tmp_path):
     from clothreg.io.obj import read_obj
@@ -303,3 +311,19 @@ def test_config_user_scans_are_checked(entry, words):
     config["user_scans"] = entry
     with pytest.raises(ConfigError, match=words):
         validate_config(config)
+
+
+def test_scan_files_are_a_sequence_in_natural_order(tmp_path, capsys):
+    from clothreg.errors import InputError
+    from clothreg.registration.user_scans import scan_files
+
+    for name in ("f10.ply", "f2.ply", "f1.pcd", "notes.txt"):
+        (tmp_path / name).write_text("")
+    assert [p.name for p in scan_files([tmp_path])] == ["f1.pcd", "f2.ply", "f10.ply"]
+    assert [p.name for p in scan_files([str(tmp_path / "f*.ply")])] == ["f2.ply", "f10.ply"]
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other/f2.ply").write_text("")
+    with pytest.raises(InputError, match="f2: two scans"):
+        scan_files([tmp_path, tmp_path / "other"])
+    with pytest.raises(InputError, match="no scan file matches"):
+        scan_files([str(tmp_path / "g*.ply")])

@@ -7,6 +7,7 @@ import argparse
 from typing import Any
 
 from clothreg import tracking
+from clothreg.commands.data import add_overwrite_arg
 
 SYNORIM_INFER_KEYS = ("test_passes", "test_iterations")
 
@@ -29,8 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     export.add_argument("--synorim", help="instead of --config: JSON of SyNoRiM's inference "
                         "settings (test_passes, test_iterations)")
     export.add_argument("--seed", type=int, default=0, help="with --settings (default 0)")
-    export.add_argument("--overwrite", action="store_true",
-                        help="replace an existing --out folder that clothreg did not make")
+    add_overwrite_arg(export)
     export.set_defaults(func=run_export)
 
     scans = sub.add_parser("export-scans", help="scans of a scan set as PLY files (world)",
@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     scans.add_argument("--normalized-frame", action="store_true", help="write the scans in "
                        "the normalised frame (register them with --no-align)")
     scans.add_argument("--out", required=True, help="output folder")
-    scans.add_argument("--overwrite", action="store_true")
+    add_overwrite_arg(scans)
     scans.set_defaults(func=run_export_scans)
 
     listing = sub.add_parser("list-scans", help="the scans register --model would read")
@@ -135,7 +135,7 @@ def run_register_model(args: argparse.Namespace) -> None:
     from clothreg.registration.user_scans import (
         COARSE_CHOICES,
         ScanOptions,
-        register_scans,
+        register_sequence,
         scan_files,
     )
 
@@ -149,7 +149,9 @@ def run_register_model(args: argparse.Namespace) -> None:
     if args.frames_per_job:
         first = args.shard * args.frames_per_job
         files = files[first:first + args.frames_per_job]
-    check_output_dir(args.out, (args.model, *files, args.keypoints), overwrite=args.overwrite)
+    folders = [s for s in args.scan if Path(s).is_dir()]
+    check_output_dir(args.out, (args.model, *folders, *files, args.keypoints),
+                     overwrite=args.overwrite)
     overrides = parse_json_object(args.settings, "--settings") if args.settings else {}
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -160,7 +162,7 @@ def run_register_model(args: argparse.Namespace) -> None:
                           align=not args.no_align,
                           seed=bundle.seed if args.seed is None else args.seed,
                           overwrite=args.overwrite, progress=not args.no_progress)
-    table = register_scans(bundle, files, args.out, settings, options, first_frame=first)
+    table = register_sequence(bundle, files, args.out, settings, options, first_frame=first)
     failed = table[table["failed"]]
     print(f"registered {len(table)} scans into {args.out}: median point-to-plane RMS "
           f"{table['p2p_rms_mm'].median():.2f} mm, {len(failed)} failed "

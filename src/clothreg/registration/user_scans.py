@@ -241,7 +241,7 @@ def row(frame: int, path: Path, residuals: dict[str, float] | None = None,
             "failed": problem is not None, "problem": problem or ""}
 
 
-def register_scans(bundle: Any, files: list[Path], out_dir: str | os.PathLike[str],
+def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike[str],
                    settings: RegistrationSettings, options: ScanOptions,
                    first_frame: int = 0) -> pd.DataFrame:
     """Register every scan of ``files`` in order into ``out_dir``; returns the frame table.

@@ -76,17 +76,15 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   checkpoint_every: 100
   test_passes: 4
   test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
-registration:  # the paper's sampler (S = 50, tau = 20); the tau = 50 row is its main ablation
+registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
   frames_per_job: 32  # two shards per variant and garment (fewer job start-ups)
   # S = 50 and tau = 20 are the paper's; rho and final_repeats from the validation sweeps
   # (docs/registration.md: benchmarks/results/tune_demo/)
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 40, batch_frames: 8}
   variants:
     ours: {}
-    ours_tau50: {tau: 50}
-evaluation:
-  methods: [mean, icp, synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours,
-            ours_tau50]
+evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
+  methods: [mean, icp, synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
   figure_frames: 2
   floor_frames: 8  # test frames per split of the error floors (report)
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only

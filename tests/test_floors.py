@@ -109,6 +109,22 @@ def test_sweeps_read_validation_frames_only(trained_prior):
     assert "## rho" in sweeps_markdown(summary)
 
 
+def test_sweeps_take_only_the_scanned_validation_frames(trained_prior):
+    """`scans.validation_frames` may scan part of a validation split: the sweep picks its
+    frames among the scanned ones (it used to pick from the split and fail)."""
+    prior, template, frames, _ = trained_prior
+    splits = pd.DataFrame({"frame": np.arange(16), "split": ["train"] * 10
+                           + ["validation_interpolation"] * 4
+                           + ["validation_extrapolation"] * 2})
+    scanned = np.array([10, 13, 15])
+    normals = np.stack([area_weighted_vertex_normals(v, template.faces)
+                        for v in frames[scanned]])
+    scans = ScanSet(scanned, frames[scanned], normals.astype(np.float32))
+    table = sweep_registration(prior, scans, {int(f): frames[f] for f in scanned}, frames,
+                               template.faces, splits, FLOOR_SETTINGS, {}, seed=0, per_split=2)
+    assert sorted(set(table["frame"])) == [10, 13, 15]
+
+
 def test_sweep_of_an_unknown_setting_is_refused():
     with pytest.raises(ConfigError, match="not a registration setting"):
         candidates(RegistrationSettings(), {"rhoo": [1.0]})

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 
 from clothreg.prior.schedule import alpha_bar_at, alphas_cumprod, ddim_timesteps, predict_x0
@@ -200,3 +202,32 @@ def test_late_step_size_applies_to_the_late_stage_and_final_repeats_only():
         return (layout.to_vertices(x) - target_verts).norm(dim=-1).mean()
 
     assert error(quiet) < 0.5 * error(same)
+
+
+def test_final_step_sizes_decay_geometrically_to_the_ratio():
+    from clothreg.registration.sampler import final_step_sizes
+
+    sizes = final_step_sizes(0.3, 5, 0.1)
+    assert sizes[0] == 0.3 and abs(sizes[-1] - 0.03) < 1e-12
+    ratios = [b / a for a, b in itertools.pairwise(sizes)]
+    assert max(ratios) - min(ratios) < 1e-12 and ratios[0] < 1
+    assert final_step_sizes(0.3, 4, 1.0) == [0.3] * 4
+    assert final_step_sizes(0.3, 1, 0.1) == [0.3] and final_step_sizes(0.3, 0, 0.1) == []
+
+
+def test_decaying_final_repeats_settle_nearer_the_targets():
+    """The normalised step has a constant length, so constant-ρ repeats circle the fit;
+    decaying ones settle (what lowers E_pt/E_ps on the demo's validation frames)."""
+    layout, mu, truth, target_verts = make_case()
+    prior = GaussianPrior(mu, 1.0, layout)
+    noise = torch.randn_like(truth)
+    schedule = MultiStageSchedule(coarse_targets(target_verts), coarse_targets(target_verts),
+                                  tau=10)
+
+    def error(ratio):
+        x = guided_sample(prior, schedule, noise,
+                          GuidanceSettings(sample_steps=20, rho=0.3, final_repeats=30,
+                                           final_rho_ratio=ratio))
+        return (layout.to_vertices(x) - target_verts).norm(dim=-1).mean()
+
+    assert error(0.05) < 0.8 * error(1.0)

@@ -914,6 +914,13 @@ $defs:
         type: integer
         minimum: 0
         description: repeats of the final denoising step with point-to-plane guidance
+      final_rho_ratio:
+        type: number
+        exclusiveMinimum: 0
+        maximum: 1
+        description: >-
+          the final repeats' step size decays geometrically from rho_late to rho_late
+          times this (1 = constant)
       huber_coarse_mm:
         type: number
         exclusiveMinimum: 0

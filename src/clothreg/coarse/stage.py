@@ -185,7 +185,9 @@ def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],
     registrar = make_method(method, mean, faces, model_dir, params, seed)
     targets, seconds = register_scans(registrar, frames, points, normals, progress)
     save_npz(out_path, frames=frames, targets=targets, seconds=seconds)
-    with tracking.start_run(f"infer_coarse_{method}", garment,
+    # One MLflow stage per output (scan set, or tuning point): compare takes the latest
+    # run of each (stage, garment), so jobs sharing a name would race each other.
+    with tracking.start_run(f"infer_coarse_{method}/{Path(out_path).stem}", garment,
                             params={"method": method, "scans": str(scans_path)}) as mlf:
         mlf.log_metrics({"frames": len(frames), "seconds_per_frame": float(seconds.mean())})
     return {"frames": frames, "targets": targets, "seconds": seconds}

@@ -44,6 +44,7 @@ class GuidanceSettings:
     rho: float = 1.0
     rho_late: float | None = None  # the late stage's and final repeats' step (None: rho)
     final_repeats: int = 5
+    final_rho_ratio: float = 1.0  # the last final repeat's step over the first's (geometric)
     normalize_step: bool = True
     max_step_rms: float = 0.2
 
@@ -100,7 +101,19 @@ def guided_sample(prior: Prior, schedule: MultiStageSchedule, x_T: torch.Tensor,
         x = result.x_prev
         if callback is not None:
             callback(steps - i, result)
-    for _ in range(settings.final_repeats):
-        x = guided_step(prior, x, timesteps[-1], -1, schedule.final_term, late_rho,
+    for rho in final_step_sizes(late_rho, settings.final_repeats, settings.final_rho_ratio):
+        x = guided_step(prior, x, timesteps[-1], -1, schedule.final_term, rho,
                         settings.normalize_step, settings.max_step_rms).x_prev
     return x
+
+
+def final_step_sizes(rho: float, repeats: int, ratio: float) -> list[float]:
+    """ρ of each final repeat, from ``rho`` down to ``rho * ratio`` geometrically.
+
+    The normalised step ρ ∇d/√d has a constant length whatever the residual, so with a
+    constant ρ the repeats end up circling the fit at a distance set by ρ; a decaying ρ
+    lets them settle onto the scan surface (lower E_pt/E_ps).
+    """
+    if repeats <= 1:
+        return [rho] * repeats
+    return [rho * ratio ** (r / (repeats - 1)) for r in range(repeats)]

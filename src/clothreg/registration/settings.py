@@ -20,6 +20,7 @@ RANGES = {
     "rho_late": Range(minimum=0),
     "max_step_rms": Range(exclusive_minimum=0),
     "final_repeats": Range(minimum=0),
+    "final_rho_ratio": Range(exclusive_minimum=0, maximum=1),
     "huber_coarse_mm": Range(exclusive_minimum=0),
     "huber_p2p_mm": Range(exclusive_minimum=0),
     "batch_frames": Range(minimum=1),
@@ -39,6 +40,7 @@ class RegistrationSettings:
     rho_late: float = 0.0  # step size of the point-to-plane stage and final repeats; 0 = rho
     max_step_rms: float = 0.2  # cap of the guidance update's RMS (noise units)
     final_repeats: int = 5  # repeats of the final denoising step with point-to-plane
+    final_rho_ratio: float = 1.0  # their step decays geometrically to rho_late * this
     huber_coarse_mm: float = 10.0
     huber_p2p_mm: float = 2.0
     batch_frames: int = 4  # frames per network pass
@@ -65,4 +67,5 @@ class RegistrationSettings:
         return GuidanceSettings(sample_steps=self.sample_steps, rho=self.rho,
                                 rho_late=self.rho_late or self.rho,
                                 final_repeats=self.final_repeats,
+                                final_rho_ratio=self.final_rho_ratio,
                                 max_step_rms=self.max_step_rms)

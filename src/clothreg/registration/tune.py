@@ -38,8 +38,11 @@ def candidates(base: RegistrationSettings, sweep: dict[str, list[Any]]
     return out
 
 
-def validation_sets(splits: pd.DataFrame, per_split: int | None) -> dict[str, np.ndarray]:
-    return {split: evenly_spread(frames_of(splits, split), per_split)
+def validation_sets(splits: pd.DataFrame, per_split: int | None,
+                    scanned: np.ndarray) -> dict[str, np.ndarray]:
+    """Up to ``per_split`` frames of each validation split, among the ``scanned`` ones
+    (``scans.validation_frames`` may have scanned only some of the split)."""
+    return {split: evenly_spread(np.intersect1d(frames_of(splits, split), scanned), per_split)
             for split in VALIDATION_SPLITS}
 
 
@@ -48,7 +51,7 @@ def sweep_registration(prior: Any, scans: Any, coarse: dict[int, np.ndarray],
                        base: RegistrationSettings, sweep: dict[str, list[Any]], seed: int,
                        per_split: int | None = None) -> pd.DataFrame:
     """One row per candidate × validation frame (:data:`TUNE_COLUMNS`)."""
-    chosen = np.concatenate(list(validation_sets(splits, per_split).values()))
+    chosen = np.concatenate(list(validation_sets(splits, per_split, scans.frames).values()))
     if not len(chosen):
         raise ConfigError("tune: the split table has no validation frames")
     split_of = dict(zip(splits["frame"].astype(int), splits["split"], strict=True))

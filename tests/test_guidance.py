@@ -231,3 +231,13 @@ def test_decaying_final_repeats_settle_nearer_the_targets():
         return (layout.to_vertices(x) - target_verts).norm(dim=-1).mean()
 
     assert error(0.05) < 0.8 * error(1.0)
+
+
+def test_nearest_vertices_match_a_brute_force_search():
+    from clothreg.registration.guidance import nearest_vertices
+
+    points, vertices = torch.randn(3, 500, 3) * 50.0, torch.randn(3, 200, 3) * 50.0
+    brute = ((points[:, :, None] - vertices[:, None]) ** 2).sum(-1).argmin(-1)
+    found = nearest_vertices(points, vertices)
+    assert found.dtype == torch.long and found.shape == (3, 500)
+    assert torch.equal(found, brute)

@@ -78,9 +78,10 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
 registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
   frames_per_job: 32  # two shards per variant and garment (fewer job start-ups)
-  # S = 50 and tau = 20 are the paper's; rho and final_repeats from the validation sweeps
-  # (docs/registration.md: benchmarks/results/tune_demo/)
-  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 40, batch_frames: 8}
+  # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio and
+  # max_points from the validation sweeps (docs/registration.md: benchmarks/results/tune_demo/)
+  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 100, final_rho_ratio: 0.1,
+             max_points: 24000, batch_frames: 8}
   variants:
     ours: {}
 evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
@@ -89,10 +90,12 @@ evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as 
   floor_frames: 8  # test frames per split of the error floors (report)
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
   frames_per_split: 8
-  registration:
+  registration:  # rounds 1-5 of docs/registration.md swept these around the base of their time
     rho: [0.15, 0.6]
     rho_late: [0.1, 1.0]
-    final_repeats: [0, 20]
+    final_repeats: [40, 60]
+    final_rho_ratio: [1.0, 0.3, 0.03]
+    max_points: [4096, 16384]
     huber_coarse_mm: [3.0, 30.0]
     max_step_rms: [0.5]
   coarse_iterations: [1, 2, 3, 4]

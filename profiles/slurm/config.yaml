@@ -50,12 +50,17 @@ set-resources:
   floors_table:   {mem_mb: "4000 * attempt", runtime: "15 * attempt"}
   tune_coarse_eval: {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   tune_summary:   {mem_mb: "4000 * attempt", runtime: "15 * attempt"}
+  export_model:   {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
+  export_scans_ply: {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
+  user_scans_list: {mem_mb: "2000 * attempt", runtime: "15 * attempt"}
+  user_scans_table: {mem_mb: "4000 * attempt", runtime: "15 * attempt"}
   # GPU stages: one GPU each (`sbatch --gpus=1`). Add gpu_model: "a100" to ask for a
   # model, slurm_partition: "gpu" where GPUs live in their own partition.
   train_prior:    {gpu: 1, mem_mb: "32000 * attempt", runtime: "2880 * attempt"}
   train_synorim:  {gpu: 1, mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
   infer_coarse:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   register_shard: {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  register_scans: {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   train_baseline: {gpu: 1, mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
   run_baseline:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   error_floors:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "120 * attempt"}

@@ -16,6 +16,8 @@ rule train_synorim:
         seed=config["seed"],
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
+    # the longest jobs start first: on 2 cores a late one sets the run's wall time
+    priority: 30
     threads: SYNORIM["threads"]
     log:
         f"{LOGS}/train_synorim/{{garment}}.log",
@@ -47,6 +49,8 @@ rule infer_coarse:
         method=wildcard_choice(COARSE_ALL),
         garment=wildcard_choice(GARMENTS),
         scanset=r"validation|test(_(gaussian|laplace)_[0-9]+(\.[0-9]+)?)?",
+    # on the critical path: SyNoRiM -> its targets -> register_shard
+    priority: 10
     threads: SYNORIM["threads"]
     log:
         f"{LOGS}/infer_coarse/{{method}}_{{garment}}_{{scanset}}.log",

@@ -30,6 +30,8 @@ rule train_prior:
         out=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
         settings=json.dumps(config["prior"], sort_keys=True),
         seed=config["seed"],
+    # after SyNoRiM's training, before the baselines' (see train_synorim)
+    priority: 20
     threads: config["prior"]["threads"]
     log:
         f"{LOGS}/train_prior/{{garment}}.log",

@@ -22,6 +22,8 @@ rule register_shard:
         method=wildcard_choice(list(VARIANTS)),
         garment=wildcard_choice(GARMENTS),
         shard=r"\d+",
+    # see infer_coarse
+    priority: 10
     threads: config["registration"]["threads"]
     resources:
         gpu=1 if config["registration"]["defaults"].get("device", "auto").startswith("cuda") else 0,

@@ -162,20 +162,26 @@ def test_vertex_targets_type():
     assert isinstance(coarse_targets(torch.zeros(1, 2, 3)), VertexTargets)
 
 
-def test_step_cap_keeps_a_too_large_step_on_the_manifold():
+def error_to_dense_targets(tau: int):
+    """One case and noise; returns settings -> mean vertex error after guided sampling
+    towards dense targets (both stages)."""
     layout, mu, truth, target_verts = make_case()
     prior = GaussianPrior(mu, 1.0, layout)
     noise = torch.randn_like(truth)
     schedule = MultiStageSchedule(coarse_targets(target_verts), coarse_targets(target_verts),
-                                  tau=20)
+                                  tau=tau)
 
-    def error(cap):
-        x = guided_sample(prior, schedule, noise,
-                          GuidanceSettings(sample_steps=50, rho=50.0, final_repeats=0,
-                                           max_step_rms=cap))
+    def error(**settings) -> torch.Tensor:
+        x = guided_sample(prior, schedule, noise, GuidanceSettings(**settings))
         return (layout.to_vertices(x) - target_verts).norm(dim=-1).mean()
 
-    capped, uncapped = error(0.2), error(None)
+    return error
+
+
+def test_step_cap_keeps_a_too_large_step_on_the_manifold():
+    error = error_to_dense_targets(tau=20)
+    capped, uncapped = (error(sample_steps=50, rho=50.0, final_repeats=0, max_step_rms=cap)
+                        for cap in (0.2, None))
     assert torch.isfinite(capped) and capped < 0.1 * uncapped
 
 
@@ -218,19 +224,10 @@ def test_final_step_sizes_decay_geometrically_to_the_ratio():
 def test_decaying_final_repeats_settle_nearer_the_targets():
     """The normalised step has a constant length, so constant-ρ repeats circle the fit;
     decaying ones settle (what lowers E_pt/E_ps on the demo's validation frames)."""
-    layout, mu, truth, target_verts = make_case()
-    prior = GaussianPrior(mu, 1.0, layout)
-    noise = torch.randn_like(truth)
-    schedule = MultiStageSchedule(coarse_targets(target_verts), coarse_targets(target_verts),
-                                  tau=10)
-
-    def error(ratio):
-        x = guided_sample(prior, schedule, noise,
-                          GuidanceSettings(sample_steps=20, rho=0.3, final_repeats=30,
-                                           final_rho_ratio=ratio))
-        return (layout.to_vertices(x) - target_verts).norm(dim=-1).mean()
-
-    assert error(0.05) < 0.8 * error(1.0)
+    error = error_to_dense_targets(tau=10)
+    decaying, constant = (error(sample_steps=20, rho=0.3, final_repeats=30,
+                                final_rho_ratio=ratio) for ratio in (0.05, 1.0))
+    assert decaying < 0.8 * constant
 
 
 def test_nearest_vertices_match_a_brute_force_search():

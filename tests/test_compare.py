@@ -141,6 +141,21 @@ def test_diff_outputs_exact_tolerant_and_volatile_keys(tmp_path):
     assert any("meta.json: loss" in d for d in diffs)
 
 
+def test_checksums_of_files_compared_themselves_are_not_results(tmp_path):
+    """A bundle's sha256 of its models' config.json changes with the timings inside it;
+    the config.json files themselves are compared (timings skipped)."""
+    import json
+
+    for name, digest, loss in (("a", "1f", 0.5), ("b", "2e", 0.5), ("c", "1f", 0.6)):
+        (tmp_path / name / "prior").mkdir(parents=True)
+        (tmp_path / name / "bundle.json").write_text(json.dumps(
+            {"garment": "g", "sha256": {"prior/config.json": digest}}))
+        (tmp_path / name / "prior/config.json").write_text(json.dumps({"loss": loss}))
+    assert compare.diff_outputs(tmp_path / "a", tmp_path / "b") == []
+    assert [d.split(":")[0] for d in compare.diff_outputs(tmp_path / "a", tmp_path / "c")] \
+        == ["prior/config.json"]
+
+
 def write_stage_outputs(root, weights, seconds):
     """A checkpoint, an npz with per-frame timings and a CSV table, as the stages write."""
     import torch

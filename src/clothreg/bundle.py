@@ -123,7 +123,7 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
                 shutil.copyfile(models / part / name, tmp / part / name)
         save_template(tmp / TEMPLATE_FILE, template)
         files = [f"prior/{n}" for n in PRIOR_FILES] + [f"synorim/{n}" for n in SYNORIM_FILES]
-        meta["files"] = {name: sha256(tmp / name) for name in [*files, TEMPLATE_FILE]}
+        meta["sha256"] = {name: sha256(tmp / name) for name in [*files, TEMPLATE_FILE]}
         (tmp / BUNDLE_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return meta
 
@@ -140,7 +140,7 @@ def read_bundle_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
     if meta.get("version") != BUNDLE_VERSION:
         raise InputError(f"{path / BUNDLE_FILE}: bundle version {meta.get('version')!r}; this "
                          f"clothreg reads version {BUNDLE_VERSION} (export the model again)")
-    for name, digest in dict(meta.get("files", {})).items():
+    for name, digest in dict(meta.get("sha256", {})).items():
         if not (path / name).is_file():
             raise InputError(f"{path / name}: missing from the bundle")
         if sha256(path / name) != digest:

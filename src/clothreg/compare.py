@@ -240,7 +240,10 @@ IGNORED_NAMES = re.compile(r"(^mlflow\.db.*|\.lock$|\.log$|\.html$|^\.)")
 VOLATILE_KEY = re.compile(
     r"(wall|elapsed|duration|timestamp|seconds|per_second|per_sec|throughput|peak_mem|"
     r"hostname|run_id|runtime|(^|[._])(time|date|host|pid|created|started|finished)$|"
-    r"_s$|_sec$|_ms$)", re.IGNORECASE)
+    r"_s$|_sec$|_ms$|"
+    # Checksums of files that are compared themselves: they change with the timings
+    # written inside those files (a bundle's sha256 of its models' config.json).
+    r"^sha256$)", re.IGNORECASE)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 TEXT_SUFFIXES = {".obj", ".txt", ".yaml", ".yml", ".md", ".ply", ".mtl"}
 TABLE_SUFFIXES = {".csv": ",", ".tsv": "\t"}

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from clothreg.atomic import atomic_dir, atomic_path
+from clothreg.atomic import atomic_dir, atomic_path, save_json
 from clothreg.errors import InputError
 from clothreg.io.read import read_json, reading
 from clothreg.registration.settings import RegistrationSettings
@@ -124,7 +124,7 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
         save_template(tmp / TEMPLATE_FILE, template)
         files = [f"prior/{n}" for n in PRIOR_FILES] + [f"synorim/{n}" for n in SYNORIM_FILES]
         meta["sha256"] = {name: sha256(tmp / name) for name in [*files, TEMPLATE_FILE]}
-        (tmp / BUNDLE_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        save_json(tmp / BUNDLE_FILE, meta)
     return meta
 
 

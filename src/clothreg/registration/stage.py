@@ -271,9 +271,12 @@ class AlignedScan:
 def align_scan(mean: np.ndarray, points: np.ndarray, normals: np.ndarray,
                align: bool = True) -> AlignedScan:
     """Bring a scan into the normalised frame by rigid ICP of the mean shape onto it."""
+    from clothreg.procrustes import apply_rigid, invert_rigid
+
     rotation, translation = rigid_icp(mean, points) if align else (np.eye(3), np.zeros(3))
-    frame = AlignedScan(points, normals, rotation, translation)
-    return AlignedScan(frame.to_normalized(points), normals @ rotation, rotation, translation)
+    to_normalized = invert_rigid(rotation, translation)
+    return AlignedScan(apply_rigid(np.asarray(points, dtype=np.float64), *to_normalized),
+                       normals @ rotation, rotation, translation)
 
 
 def read_targets(path: str | os.PathLike[str], n_vertices: int) -> np.ndarray:

@@ -30,7 +30,13 @@ from clothreg.io.obj import write_obj
 from clothreg.io.read import read_parquet, reading
 from clothreg.registration.residuals import FitThresholds, fit_problem, fit_residuals
 from clothreg.registration.settings import RegistrationSettings
-from clothreg.registration.stage import AlignedScan, align_scan, read_scan, read_targets
+from clothreg.registration.stage import (
+    AlignedScan,
+    align_scan,
+    read_scan,
+    read_targets,
+    register_frames,
+)
 
 SCAN_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts")
 TABLE_FILE = "frames.parquet"
@@ -209,8 +215,6 @@ def register_batch(batch: list[Prepared], bundle: Any, early: EarlyTargets,
                    settings: RegistrationSettings, options: ScanOptions,
                    out: Path) -> list[dict[str, Any]]:
     """Guided sampling of a batch of prepared scans; meshes written, one row per scan."""
-    from clothreg.registration.stage import register_frames
-
     seed = options.seed
     vertices, sampler = register_frames(
         bundle.prior, np.array([p.frame for p in batch]),

@@ -42,6 +42,8 @@ PROFILE = REPO / "profiles" / "slurm"
 # SLURM jobs may lay out threads differently from the local run: floats within this.
 SLURM_TOLERANCE = Tolerance(rtol=1e-4, atol=1e-5, pixel=2)
 RUN_TIMEOUT = 900
+# Through SLURM every job waits for submission and the queue's polls, on a 2-core node.
+SLURM_RUN_TIMEOUT = 2400
 
 # Whole-workflow runs take minutes each: outside the default suite, run by
 # `make test-slurm` (which .ci/run calls after `make test`).
@@ -236,7 +238,8 @@ def slurm_run(case, slurm_cluster, tmp_path_factory) -> Path:
                         "--slurm-init-seconds-before-status-checks", "2",
                         "--seconds-between-status-checks", "2",
                         "--slurm-keep-successful-logs")
-    code = run(cmd, log, env=run_env(SLURM_CONF=slurm_cluster["SLURM_CONF"]))
+    code = run(cmd, log, env=run_env(SLURM_CONF=slurm_cluster["SLURM_CONF"]),
+               timeout=SLURM_RUN_TIMEOUT)
     assert code == 0, tail(log) + "\n" + slurm_logs(work)
     return work
 

@@ -24,6 +24,8 @@ slurm-status-command: squeue
 slurm-init-seconds-before-status-checks: 5
 slurm-requeue: true            # a preempted or node-failed job goes back to the queue
 
+# Rules that only write a table or list a folder are `localrules` of the workflow:
+# they run where Snakemake runs, never as cluster jobs.
 default-resources:
   mem_mb: "2000 * attempt"
   runtime: "30 * attempt"
@@ -42,30 +44,25 @@ set-resources:
   prior_quality:  {mem_mb: "8000 * attempt", runtime: "60 * attempt"}
   eval_coarse:    {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   evaluate:       {mem_mb: "4000 * attempt", runtime: "30 * attempt"}
-  aggregate:      {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   figures:        {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
-  error_plot:     {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
-  aggregate_table: {mem_mb: "4000 * attempt", runtime: "30 * attempt"}
-  splits_table:   {mem_mb: "2000 * attempt", runtime: "15 * attempt"}
-  floors_table:   {mem_mb: "4000 * attempt", runtime: "15 * attempt"}
   tune_coarse_eval: {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
-  tune_summary:   {mem_mb: "4000 * attempt", runtime: "15 * attempt"}
   export_model:   {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   export_scans_ply: {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
-  user_scans_list: {mem_mb: "2000 * attempt", runtime: "15 * attempt"}
-  user_scans_table: {mem_mb: "4000 * attempt", runtime: "15 * attempt"}
-  # GPU stages: one GPU each (`sbatch --gpus=1`). Add gpu_model: "a100" to ask for a
-  # model, slurm_partition: "gpu" where GPUs live in their own partition.
+  # Stages that run on the CPU whatever the node has (SyNoRiM, the baselines' training
+  # and fits): no GPU asked, so they never queue behind the GPU stages.
+  train_synorim:  {mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
+  infer_coarse:   {mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  train_baseline: {mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
+  run_baseline:   {mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  tune_coarse:    {mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  # GPU stages, the prior and its sampler (`device: auto` takes the GPU): one GPU each
+  # (`sbatch --gpus=1`). Add gpu_model: "a100" to ask for a model, slurm_partition: "gpu"
+  # where GPUs live in their own partition.
   train_prior:    {gpu: 1, mem_mb: "32000 * attempt", runtime: "2880 * attempt"}
-  train_synorim:  {gpu: 1, mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
-  infer_coarse:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   register_shard: {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   register_scans: {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
-  train_baseline: {gpu: 1, mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
-  run_baseline:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   error_floors:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "120 * attempt"}
   tune_registration: {gpu: 1, mem_mb: "16000 * attempt", runtime: "480 * attempt"}
-  tune_coarse:    {mem_mb: "16000 * attempt", runtime: "240 * attempt"}  # SyNoRiM runs on CPU
 
 # Job groups: the jobs of one group that depend on each other run in one SLURM job, in
 # order (resources: the largest of them); up to `group-components` unconnected

@@ -9,6 +9,7 @@ import torch
 from conftest import deforming_sequence, grid_template
 
 from clothreg.coarse import simple
+from clothreg.coarse.backbone import EdgeConv, NeighbourMax, dilated_knn_graphs, neighbour_max
 from clothreg.coarse.fmap import (
     basis_flow,
     huber_weights,
@@ -79,6 +80,47 @@ def _sample_scan(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int)
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     points, face = trimesh.sample.sample_surface(mesh, count, seed=seed)
     return points.astype(np.float32), mesh.face_normals[face].astype(np.float32)
+
+
+def test_neighbour_max_matches_autograd_max_in_value_and_gradient():
+    rng = np.random.default_rng(0)
+    values = torch.tensor(rng.normal(size=(40, 5)), requires_grad=True)
+    knn = torch.from_numpy(rng.integers(0, 40, size=(40, 6)))
+    weights = torch.tensor(rng.normal(size=(40, 5)))
+    ours = NeighbourMax.apply(values, knn)
+    (grad_ours,) = torch.autograd.grad((ours * weights).sum(), values)
+    reference = values[knn].max(dim=1).values
+    (grad_reference,) = torch.autograd.grad((reference * weights).sum(), values)
+    torch.testing.assert_close(ours, reference, rtol=0, atol=0)
+    torch.testing.assert_close(grad_ours, grad_reference)
+    assert torch.autograd.gradcheck(lambda v: NeighbourMax.apply(v, knn), (values,))
+    with torch.no_grad():  # the gradient-free path
+        torch.testing.assert_close(neighbour_max(values, knn), reference, rtol=0, atol=0)
+
+
+def test_edgeconv_is_the_max_over_its_edge_features():
+    torch.manual_seed(0)
+    conv = EdgeConv(9, 16, relative_only=3)
+    x = torch.randn(30, 9)
+    knn = dilated_knn_graphs(x[:, :3].numpy(), k=5, layers=1, dilation=1)[0]
+    a = conv.center(x * conv.center_mask)
+    b = conv.neighbor(x)
+    edges = (a - b)[:, None, :] + b[knn]  # A x_i + B (x_j - x_i), [N, k, C]
+    expected = torch.nn.functional.leaky_relu(conv.norm(edges.max(dim=1).values), 0.2)
+    torch.testing.assert_close(conv(x, knn), expected)
+
+
+def test_dilated_graphs_are_each_layers_own_neighbours():
+    from scipy.spatial import cKDTree
+
+    xyz = np.random.default_rng(1).normal(size=(200, 3))
+    graphs = dilated_knn_graphs(xyz, k=4, layers=3, dilation=2).numpy()
+    tree = cKDTree(xyz)
+    for layer, graph in enumerate(graphs):
+        count = 4 * 2 ** layer
+        _, nearest = tree.query(xyz, k=count + 1)
+        np.testing.assert_array_equal(graph, nearest[:, 1:][:, ::count // 4][:, :4])
+    assert (graphs != np.arange(200)[None, :, None]).all()  # never a point itself
 
 
 @pytest.fixture

@@ -37,17 +37,46 @@ def dilated_knn_graphs(points: np.ndarray, k: int, layers: int,
     """[layers, N, k]: layer l links each point to every (dilation**l)-th of its nearest
     k * dilation**l points, so deeper layers see wider neighbourhoods at the same cost."""
     xyz = np.asarray(points, dtype=np.float64)
-    tree = cKDTree(xyz)
+    counts = [min(k * dilation ** layer, len(xyz) - 1) for layer in range(layers)]
+    # One query for the widest layer: the others are its leading columns.
+    _, nearest = cKDTree(xyz).query(xyz, k=max(counts) + 1)
     graphs = []
-    for layer in range(layers):
-        step = dilation ** layer
-        count = min(k * step, len(xyz) - 1)
-        _, idx = tree.query(xyz, k=count + 1)
-        idx = idx[:, 1:][:, ::max(1, count // k)][:, :k]
+    for count in counts:
+        idx = nearest[:, 1:count + 1][:, ::max(1, count // k)][:, :k]
         if idx.shape[1] < k:
             idx = idx[:, np.arange(k) % idx.shape[1]]
         graphs.append(idx)
     return torch.from_numpy(np.ascontiguousarray(np.stack(graphs), dtype=np.int64))
+
+
+def neighbour_max(values: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
+    """``max_j values[knn[i, j]]`` per channel: [N, C] from [N, C] values and [N, k] knn."""
+    if torch.is_grad_enabled() and values.requires_grad:
+        return NeighbourMax.apply(values, knn)
+    # No gradient to route, so no argmax: torch's max with indices costs 40x its amax on CPU.
+    return values[knn.T].amax(dim=0)
+
+
+class NeighbourMax(torch.autograd.Function):
+    """:func:`neighbour_max` with a gradient.
+
+    Written out because autograd's max over the gathered [N, k, C] tensor keeps a gradient
+    buffer of that size and scatters through it; routing each output's gradient to its
+    argmax row directly is exact and a quarter cheaper (CPU, N = 512, k = 12).
+    """
+
+    @staticmethod
+    def forward(ctx, values: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
+        best, which = values[knn.T].max(dim=0)  # over the k neighbours of [k, N, C]
+        ctx.save_for_backward(torch.gather(knn, 1, which))  # the argmax rows of values
+        ctx.rows = len(values)
+        return best
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        (rows,) = ctx.saved_tensors
+        grad_values = grad.new_zeros(ctx.rows, grad.shape[1]).scatter_add_(0, rows, grad)
+        return grad_values, None
 
 
 class EdgeConv(nn.Module):
@@ -68,8 +97,10 @@ class EdgeConv(nn.Module):
 
     def forward(self, x: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
         nb = self.neighbor(x)  # [N, C]
-        edge = (self.center(x * self.center_mask) - nb)[:, None, :] + nb[knn]  # [N, k, C]
-        return F.leaky_relu(self.norm(edge.max(dim=1).values), 0.2)
+        # max_j (a_i + b_j) = a_i + max_j b_j: the per-point part stays out of the
+        # [N, k, C] tensor (rounding is monotonic, so the values are the same).
+        edge = self.center(x * self.center_mask) - nb + neighbour_max(nb, knn)
+        return F.leaky_relu(self.norm(edge), 0.2)
 
 
 class PointBackbone(nn.Module):

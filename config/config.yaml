@@ -78,10 +78,10 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
 registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
   frames_per_job: 32  # two shards per variant and garment (fewer job start-ups)
-  # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio and
-  # max_points from the validation sweeps (docs/registration.md: benchmarks/results/tune_demo/)
+  # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio, max_points
+  # and precision from the validation sweeps (docs/registration.md: benchmarks/results/tune_demo/)
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 100, final_rho_ratio: 0.1,
-             max_points: 24000, batch_frames: 8}
+             max_points: 24000, batch_frames: 8, precision: bf16}
   variants:
     ours: {}
 evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references

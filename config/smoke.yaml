@@ -62,7 +62,7 @@ synorim:  # tiny: a few dozen steps of 16-channel networks on 256-point subsets
   checkpoint_every: 50
 registration:  # tiny: 10 DDIM steps instead of the paper's 50
   frames_per_job: 8
-  defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4}
+  defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4, precision: bf16}
   variants:
     ours: {}
 user_scans:  # a user's capture: three tshirt1 test scans exported as world-coordinate PLYs

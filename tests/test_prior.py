@@ -17,7 +17,7 @@ import torch
 import yaml
 from conftest import REPO, deforming_sequence, grid_template
 
-from clothreg.errors import ConfigError
+from clothreg.errors import ConfigError, InputError
 from clothreg.prior.quality import (
     edge_length_distortion,
     nearest_frame_distance,
@@ -369,6 +369,26 @@ def test_sampling_is_deterministic_for_a_seed(tiny_garment, one_thread):
     assert not torch.allclose(a, ddim_sample(prior, 3, seed=6))
     assert torch.all(a[:, :, ~tiny_garment["layout"].mask] == 0)
     assert torch.isfinite(a).all()
+
+
+def test_bf16_precision_keeps_fp32_outputs_and_the_weights(tiny_garment, one_thread):
+    from clothreg.prior.model import native_bf16
+
+    prior = _untrained_prior(tiny_garment)
+    bf16 = prior.with_precision("bf16")
+    assert bf16.autocast == native_bf16(torch.device("cpu"))
+    assert not prior.autocast and bf16.unet is prior.unet  # a view, not a copy of the weights
+    x = torch.randn(2, prior.unet.config.in_channels, 16, 16, requires_grad=True)
+    eps = bf16.eps(x, 500)
+    assert eps.dtype == torch.float32
+    (grad,) = torch.autograd.grad(eps.square().sum(), x)
+    assert grad.dtype == torch.float32 and torch.isfinite(grad).all()
+    reference = prior.eps(x, 500)
+    if bf16.autocast:  # bf16 keeps 8 bits of mantissa: close, not equal
+        assert not torch.equal(eps, reference)
+    torch.testing.assert_close(eps, reference, atol=0.1, rtol=0.05)
+    with pytest.raises(InputError, match="fp16"):
+        prior.with_precision("fp16")
 
 
 def test_sampler_stitches_after_every_step_and_closes_seams(tiny_garment, one_thread):

@@ -339,6 +339,7 @@ def test_the_command_line_prints_one_line_and_exits_1(tmp_path):
     ({"tau": 2.0}, "expected an integer"),
     ({"rho": float("inf")}, "finite"),
     ({"rho": True}, "expected a number"),
+    ({"precision": "fp16"}, "precision"),
 ])
 def test_registration_settings_refuse_bad_values(values, words):
     with pytest.raises(ConfigError, match=words.replace("(", r"\(")):

@@ -955,6 +955,12 @@ $defs:
         type: string
         pattern: "^(auto|cpu|mps|cuda(:[0-9]+)?)$"
         description: auto, cpu or cuda[:N]
+      precision:
+        enum: [fp32, bf16]
+        description: >-
+          bf16 runs the prior's network under bf16 autocast where the device computes bf16
+          natively (AMX or AVX512-BF16 CPUs, Ampere or later GPUs; fp32 elsewhere). Its
+          output and everything after it (UV maps, vertices, guidance) stay fp32.
   clip:
     enum: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk, squat, kick,
            arms_crossed_overhead, high_kick, arms_diagonal_overhead, high_knee]

@@ -11,6 +11,7 @@ whatever the sampler leaves there.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from pathlib import Path
@@ -36,6 +37,7 @@ MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 LAYOUT_FILE = "layout.safetensors"
 FORMAT_VERSION = 1
+PRECISIONS = ("fp32", "bf16")
 
 
 def unet_kwargs(settings: PriorSettings, resolution: int) -> dict[str, Any]:
@@ -74,12 +76,25 @@ def count_parameters(module: torch.nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bf16 natively: CPUs with AVX512-BF16 or AMX (elsewhere
+    bf16 is emulated, slower than fp32), CUDA GPUs from Ampere on."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and (torch.cpu._is_avx512_bf16_supported()
+                                     or torch.cpu._is_amx_tile_supported())
+
+
 class DiffusionPrior:
-    """A trained (or training) diffusion prior over the UV maps of one garment."""
+    """A trained (or training) diffusion prior over the UV maps of one garment.
+
+    Its network runs in fp32 unless :meth:`with_precision` says otherwise.
+    """
 
     def __init__(self, unet: torch.nn.Module, layout: Any, settings: PriorSettings,
                  device: str | torch.device = "cpu") -> None:
         self.device = torch.device(device)
+        self.autocast = False
         self.unet = unet.to(self.device)
         self.layout = layout.to(self.device)
         self.settings = settings
@@ -107,7 +122,9 @@ class DiffusionPrior:
         """The raw network output (ε, x0 or v, see ``settings.prediction``)."""
         if not torch.is_tensor(t):
             t = torch.full((x_t.shape[0],), int(t), device=x_t.device, dtype=torch.long)
-        return self.unet(x_t * self._mask.to(x_t.dtype), t).sample
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.autocast):
+            out = self.unet(x_t * self._mask.to(x_t.dtype), t).sample
+        return out.to(x_t.dtype)
 
     def eps(self, x_t: torch.Tensor, t: int) -> torch.Tensor:
         """ε_θ(x_t, t); differentiable in ``x_t`` (guided sampling needs the gradient)."""
@@ -128,6 +145,16 @@ class DiffusionPrior:
         if self.settings.prediction == "v_prediction":
             return eps_x0_from_velocity(x_t, out, alpha)[1]
         return predict_x0(x_t, out, alpha)
+
+    def with_precision(self, precision: str) -> DiffusionPrior:
+        """This prior (same weights) with its network under bf16 autocast for ``"bf16"``
+        where the device computes bf16 natively (fp32 elsewhere). Its output, and all that
+        follows (Ψ, Φ, guidance), stays fp32."""
+        if precision not in PRECISIONS:
+            raise InputError(f"precision {precision!r}: expected one of {list(PRECISIONS)}")
+        prior = copy.copy(self)
+        prior.autocast = precision == "bf16" and native_bf16(self.device)
+        return prior
 
     def eval(self) -> DiffusionPrior:
         self.unet.eval()

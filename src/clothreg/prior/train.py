@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from clothreg.atomic import atomic_path
 from clothreg.errors import InputError
-from clothreg.prior.model import build_unet
+from clothreg.prior.model import build_unet, native_bf16
 from clothreg.prior.schedule import make_noise_scheduler, snr_loss_weight
 from clothreg.prior.settings import PriorSettings
 
@@ -80,21 +80,15 @@ def data_fingerprint(maps: np.ndarray) -> list:
     return [list(maps.shape), float(np.asarray(maps, dtype=np.float64).sum())]
 
 
-def cpu_has_bf16() -> bool:
-    """Whether this CPU computes bf16 natively (AVX512-BF16 or AMX): elsewhere bf16 is
-    emulated and slower than fp32."""
-    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
-
-
 def _amp_dtype(settings: PriorSettings, device: torch.device) -> torch.dtype | None:
     """Mixed precision: on CUDA with ``amp`` (bf16 where supported, else fp16 with a
     scaler); on CPU with ``cpu_bf16`` when the CPU has native bf16 (about 1.6× faster
     training steps of the demo U-Net on an AMX Xeon), fp32 otherwise."""
     if device.type == "cpu":
-        if settings.cpu_bf16 and not cpu_has_bf16():
+        if settings.cpu_bf16 and not native_bf16(device):
             print("prior.cpu_bf16: this CPU has no native bf16; training in fp32",
                   file=sys.stderr)
-        return torch.bfloat16 if settings.cpu_bf16 and cpu_has_bf16() else None
+        return torch.bfloat16 if settings.cpu_bf16 and native_bf16(device) else None
     if not settings.amp or device.type != "cuda":
         return None
     return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16

@@ -11,6 +11,7 @@ from typing import Any
 from clothreg.config import Range, check_device, check_ranges, typed_values
 from clothreg.errors import ConfigError
 
+PRECISIONS = ("fp32", "bf16")  # as clothreg.prior.model's (this module stays free of torch)
 # The schema's `$defs/registration_variant` carries the same bounds (a test compares them).
 RANGES = {
     "keypoints": Range(minimum=0),
@@ -46,6 +47,7 @@ class RegistrationSettings:
     batch_frames: int = 4  # frames per network pass
     max_points: int = 8192  # scan points used by point-to-plane guidance (a seeded subset)
     device: str = "auto"
+    precision: str = "fp32"  # bf16: the network under bf16 autocast where the device has it
 
     @classmethod
     def from_dict(cls, values: dict[str, Any] | None,
@@ -60,6 +62,9 @@ class RegistrationSettings:
             raise ConfigError(f"{where}: tau={self.tau} must lie in [0, "
                               f"sample_steps={self.sample_steps}]")
         check_device(self.device, f"{where}.device")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"{where}.precision: {self.precision!r}; expected one of "
+                              f"{list(PRECISIONS)}")
 
     def guidance(self) -> Any:
         from clothreg.registration.sampler import GuidanceSettings

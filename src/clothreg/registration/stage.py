@@ -66,6 +66,7 @@ def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals:
     every step, the final repeats too, and the scans none (the prior floor: how close
     the sampler gets to known vertex positions).
     """
+    prior = prior.with_precision(settings.precision)
     device = next(prior.unet.parameters()).device
     shape = (prior.unet.config.in_channels, prior.resolution, prior.resolution)
     points, normals = subsample_scans(np.asarray(points), np.asarray(normals), frames,

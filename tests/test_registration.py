@@ -137,3 +137,28 @@ def test_register_refuses_bad_scans(tiny_prior, tmp_path, capsys, case, words):
     assert rc != 0
     assert words in capsys.readouterr().err
     assert not (tmp_path / "mesh.ply").exists()
+
+
+def test_realigned_scan_puts_its_registration_onto_the_mean_and_keeps_the_world():
+    from scipy.spatial.transform import Rotation
+
+    from clothreg.registration.stage import AlignedScan
+
+    rng = np.random.default_rng(0)
+    mean = rng.normal(scale=100.0, size=(50, 3))
+    world_rotation = Rotation.from_euler("xyz", [20, -10, 35], degrees=True).as_matrix()
+    world_points = apply_rigid(mean, world_rotation, np.array([5.0, 300.0, -40.0]))
+    normals = rng.normal(size=(50, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    # An alignment 6 degrees off: the registration (the mean itself here) lands tilted.
+    off = Rotation.from_euler("z", 6, degrees=True).as_matrix()
+    guess_rotation = world_rotation @ off
+    guess_translation = np.array([5.0, 300.0, -40.0]) + 10.0
+    scan = AlignedScan((world_points - guess_translation) @ guess_rotation,
+                       normals @ guess_rotation, guess_rotation, guess_translation)
+    registered = scan.points  # a perfect registration in the tilted frame
+    fixed = scan.realigned(registered, mean)
+    np.testing.assert_allclose(fixed.points, mean, atol=1e-9)
+    np.testing.assert_allclose(fixed.to_world(fixed.points), world_points, atol=1e-9)
+    np.testing.assert_allclose(fixed.rotation, world_rotation, atol=1e-12)
+    np.testing.assert_allclose(fixed.normals @ fixed.rotation.T, normals, atol=1e-12)

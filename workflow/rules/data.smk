@@ -3,6 +3,8 @@
 
 
 rule ingest:
+    # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
+    priority: 40
     input:
         frames=lambda wc: garment_config(wc)["frames"],
         template=lambda wc: garment_config(wc)["template"],

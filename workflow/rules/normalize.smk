@@ -2,6 +2,8 @@
 
 
 rule normalize:
+    # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
+    priority: 40
     input:
         **dataset_files(f"{RESULTS}/data/{{garment}}"),
     output:

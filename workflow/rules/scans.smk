@@ -7,6 +7,8 @@ SCANS = f"{RESULTS}/scans/{{garment}}"
 
 
 rule scans:
+    # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
+    priority: 40
     input:
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
         splits=f"{RESULTS}/splits/{{garment}}.parquet",

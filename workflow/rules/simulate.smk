@@ -4,6 +4,8 @@ import json
 
 
 rule simulate:
+    # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
+    priority: 40
     output:
         **dataset_files(f"{RESULTS}/data/{{garment}}"),
     params:

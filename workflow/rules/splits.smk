@@ -5,6 +5,8 @@ import shlex
 
 # A checkpoint: the number of registration shards follows the size of the test split.
 checkpoint splits:
+    # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
+    priority: 40
     input:
         frames=f"{RESULTS}/normalized/{{garment}}/frames.parquet",
     output:

@@ -5,6 +5,8 @@ UV = f"{RESULTS}/uv/{{garment}}"
 
 
 rule bake_uv:
+    # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
+    priority: 40
     input:
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
         splits=f"{RESULTS}/splits/{{garment}}.parquet",

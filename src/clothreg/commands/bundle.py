@@ -142,6 +142,8 @@ def run_register_model(args: argparse.Namespace) -> None:
     if args.targets:
         raise InputError("--targets belongs to the --prior form; with --model give "
                          "--coarse MESH")
+    if args.align_iterations < 0:
+        raise InputError(f"--align-iterations {args.align_iterations}: must be 0 or more")
     if args.coarse not in COARSE_CHOICES and not Path(args.coarse).is_file():
         raise InputError(f"{args.coarse}: --coarse is synorim, none or a mesh file")
     files = scan_files(args.scan)
@@ -159,7 +161,7 @@ def run_register_model(args: argparse.Namespace) -> None:
     settings = RegistrationSettings.from_dict({**asdict(bundle.settings), **overrides},
                                               where="--settings")
     options = ScanOptions(coarse=args.coarse, keypoints=args.keypoints,
-                          align=not args.no_align,
+                          align=not args.no_align, align_iterations=args.align_iterations,
                           seed=bundle.seed if args.seed is None else args.seed,
                           overwrite=args.overwrite, progress=not args.no_progress)
     table = register_sequence(bundle, files, args.out, settings, options, first_frame=first)

@@ -268,6 +268,16 @@ class AlignedScan:
         return apply_rigid(np.asarray(points, dtype=np.float64),
                            *invert_rigid(self.rotation, self.translation))
 
+    def realigned(self, registered: np.ndarray, mean: np.ndarray) -> AlignedScan:
+        """This scan in the frame where ``registered`` (vertices in the current normalised
+        frame) is Procrustes-aligned to ``mean``: the normalised frame's own definition."""
+        from clothreg.procrustes import kabsch
+
+        rotation, translation = kabsch(registered, mean)
+        back = self.rotation @ rotation.T  # new normalised -> scan coordinates
+        return AlignedScan(self.points @ rotation.T + translation, self.normals @ rotation.T,
+                           back, self.translation - back @ translation)
+
 
 def align_scan(mean: np.ndarray, points: np.ndarray, normals: np.ndarray,
                align: bool = True) -> AlignedScan:

@@ -52,6 +52,9 @@ class ScanOptions:
     coarse: str = "synorim"  # synorim | none | path of a mesh in the template's topology
     keypoints: str | None = None  # CSV: vertex, x, y, z [, scan]
     align: bool = True
+    # Re-placements of the scan in the normalised frame from SyNoRiM's targets (the ICP
+    # of the mean shape leaves a posed garment a few degrees off).
+    align_iterations: int = 2
     seed: int = 0
     overwrite: bool = False
     progress: bool = True
@@ -194,9 +197,14 @@ def prepare(frame: int, path: Path, bundle: Any, early: EarlyTargets,
             settings: RegistrationSettings, options: ScanOptions) -> Prepared:
     begin = time.perf_counter()
     points, normals = read_scan(path, settings.max_points, options.seed)
-    scan = align_scan(bundle.template.vertices, points, normals, options.align)
+    mean = bundle.template.vertices
+    scan = align_scan(mean, points, normals, options.align)
     start = time.perf_counter()
     targets = early(path.stem, scan, where=str(path))
+    if options.align and early.registrar is not None:
+        for _ in range(options.align_iterations):
+            scan = scan.realigned(targets, mean)
+            targets = early(path.stem, scan, where=str(path))
     done = time.perf_counter()
     return Prepared(frame, path, scan, points, np.asarray(targets, np.float32), done - begin,
                     done - start)

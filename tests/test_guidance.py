@@ -238,22 +238,3 @@ def test_nearest_vertices_match_a_brute_force_search():
     found = nearest_vertices(points, vertices)
     assert found.dtype == torch.long and found.shape == (3, 500)
     assert torch.equal(found, brute)
-
-
-def test_nearest_vertex_search_stays_exact_as_the_vertices_move():
-    from clothreg.registration.guidance import NearestVertexSearch
-
-    rng = torch.Generator().manual_seed(0)
-    points = torch.randn(2, 2000, 3, generator=rng) * 50.0
-    vertices = torch.randn(2, 300, 3, generator=rng) * 50.0
-    search = NearestVertexSearch(points)
-    searched = []
-    for step in range(40):
-        # Large moves first, then ever smaller ones, as in the sampler's final repeats.
-        vertices = vertices + torch.randn(vertices.shape, generator=rng) * 3.0 * 0.8 ** step
-        brute = ((points[:, :, None] - vertices[:, None]) ** 2).sum(-1).argmin(-1)
-        assert torch.equal(search(vertices), brute), step
-        searched.append(search.searched)
-    assert searched[0] == points.shape[0] * points.shape[1]  # the first call searches all
-    # Once the moves are small, a call searches again only the points near a tie.
-    assert 0 < searched[-1] <= 0.1 * searched[0]

@@ -80,83 +80,23 @@ def nearest_vertices(points: torch.Tensor, vertices: torch.Tensor,
     return torch.cat(parts, dim=1)
 
 
-class NearestVertexSearch:
-    """The nearest vertex of each of fixed scan points [B, P, 3] as the vertices move, exact.
-
-    On the CPU a k-d tree search per frame and step was a third of a registration's time,
-    and late in the sampler the vertices barely move. A full search keeps, per point, the
-    gap g = d₂ − d₁ between its two nearest vertices. Once no vertex has moved more than m
-    since, another vertex can only have come closer than the nearest one if g ≤ 2m
-    (triangle inequality), so only those points are searched again; a full search starts
-    afresh when more than ``refresh_share`` of them need it. On a GPU the brute-force
-    search of :func:`nearest_vertices` runs every call.
-    """
-
-    def __init__(self, points: torch.Tensor, refresh_share: float = 0.1) -> None:
-        self.points = points.detach().cpu().double().numpy()
-        self.refresh_share = refresh_share
-        self._reference: list[np.ndarray | None] = [None] * len(self.points)
-        self._nearest: list[np.ndarray] = [np.empty(0, np.int64)] * len(self.points)
-        self._gap: list[np.ndarray] = [np.empty(0)] * len(self.points)
-        self.searched = 0  # points searched by the last call (all frames)
-
-    def __call__(self, vertices: torch.Tensor) -> torch.Tensor:
-        """[B, V, 3] -> [B, P] indices of the nearest vertices."""
-        if vertices.device.type != "cpu":
-            return nearest_vertices(torch.as_tensor(self.points, device=vertices.device,
-                                                    dtype=vertices.dtype), vertices)
-        current = vertices.detach().double().numpy()
-        self.searched = 0
-        found = [self._frame(b, frame) for b, frame in enumerate(current)]
-        return torch.as_tensor(np.stack(found), dtype=torch.long)
-
-    def _frame(self, b: int, vertices: np.ndarray) -> np.ndarray:
-        reference, points = self._reference[b], self.points[b]
-        if reference is None or reference.shape != vertices.shape:
-            return self._full(b, vertices)
-        moved = float(np.sqrt(((vertices - reference) ** 2).sum(-1)).max())
-        # The margin covers rounding in the distances (mm, float64).
-        stale = np.flatnonzero(self._gap[b] <= 2.0 * moved + 1e-9)
-        if len(stale) > self.refresh_share * len(points):
-            return self._full(b, vertices)
-        nearest = self._nearest[b]
-        if len(stale):
-            nearest = nearest.copy()
-            nearest[stale] = cKDTree(vertices).query(points[stale])[1]
-            self.searched += len(stale)
-        return nearest
-
-    def _full(self, b: int, vertices: np.ndarray) -> np.ndarray:
-        distances, indices = cKDTree(vertices).query(self.points[b], k=min(2, len(vertices)))
-        distances, indices = distances.reshape(len(indices), -1), indices.reshape(len(indices), -1)
-        self._reference[b] = vertices.copy()
-        self._nearest[b] = indices[:, 0]
-        self._gap[b] = (distances[:, 1] - distances[:, 0] if distances.shape[1] > 1
-                        else np.full(len(distances), np.inf))
-        self.searched += len(indices)
-        return self._nearest[b]
-
-
 @dataclass
 class PointToPlane:
     """Σ_i ϱ((y_i − N(V̂, y_i))ᵀ n_{y_i}) over the scan points (N = nearest vertex).
 
     ``points``/``normals`` [B, P, 3]. The nearest-vertex assignment is recomputed at
-    every call (:class:`NearestVertexSearch`) and is not differentiated (as in ICP); the
-    gradient flows through the positions of the chosen vertices.
+    every call and is not differentiated (as in ICP); the gradient flows through the
+    positions of the chosen vertices.
     """
 
     points: torch.Tensor
     normals: torch.Tensor
     delta: float = 2.0
 
-    def __post_init__(self) -> None:
-        self.nearest = NearestVertexSearch(self.points)
-
     def distance(self, vertices: torch.Tensor) -> torch.Tensor:
         points = self.points.to(vertices)
         normals = self.normals.to(vertices)
-        nearest = self.nearest(vertices).to(vertices.device)
+        nearest = nearest_vertices(points, vertices)
         matched = torch.gather(vertices, 1, nearest[..., None].expand(-1, -1, 3))
         offsets = ((points - matched) * normals).sum(-1)
         return huber(offsets, self.delta).sum(-1)

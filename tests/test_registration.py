@@ -139,9 +139,10 @@ def test_register_refuses_bad_scans(tiny_prior, tmp_path, capsys, case, words):
     assert not (tmp_path / "mesh.ply").exists()
 
 
-def test_realigned_scan_puts_its_registration_onto_the_mean_and_keeps_the_world():
+def test_moved_scan_keeps_the_world():
     from scipy.spatial.transform import Rotation
 
+    from clothreg.procrustes import kabsch
     from clothreg.registration.stage import AlignedScan
 
     rng = np.random.default_rng(0)
@@ -151,14 +152,35 @@ def test_realigned_scan_puts_its_registration_onto_the_mean_and_keeps_the_world(
     normals = rng.normal(size=(50, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     # An alignment 6 degrees off: the registration (the mean itself here) lands tilted.
-    off = Rotation.from_euler("z", 6, degrees=True).as_matrix()
-    guess_rotation = world_rotation @ off
-    guess_translation = np.array([5.0, 300.0, -40.0]) + 10.0
+    guess_rotation = world_rotation @ Rotation.from_euler("z", 6, degrees=True).as_matrix()
+    guess_translation = np.array([15.0, 310.0, -30.0])
     scan = AlignedScan((world_points - guess_translation) @ guess_rotation,
                        normals @ guess_rotation, guess_rotation, guess_translation)
-    registered = scan.points  # a perfect registration in the tilted frame
-    fixed = scan.realigned(registered, mean)
+    fixed = scan.moved(*kabsch(scan.points, mean))
     np.testing.assert_allclose(fixed.points, mean, atol=1e-9)
     np.testing.assert_allclose(fixed.to_world(fixed.points), world_points, atol=1e-9)
     np.testing.assert_allclose(fixed.rotation, world_rotation, atol=1e-12)
     np.testing.assert_allclose(fixed.normals @ fixed.rotation.T, normals, atol=1e-12)
+
+
+def test_alignment_settles_where_the_registration_meets_the_mean():
+    from scipy.spatial.transform import Rotation
+
+    from clothreg.registration.stage import AlignedScan
+    from clothreg.registration.user_scans import settle_alignment
+
+    rng = np.random.default_rng(1)
+    mean = rng.normal(scale=100.0, size=(80, 3))
+    tilt = Rotation.from_euler("zx", [8, -5], degrees=True).as_matrix()
+    scan = AlignedScan(mean @ tilt.T + 20.0, np.zeros_like(mean), np.eye(3), np.zeros(3))
+    calls = []
+
+    def register(s: AlignedScan) -> np.ndarray:  # follows the placement halfway, as SyNoRiM
+        calls.append(1)
+        return 0.5 * s.points + 0.5 * mean
+
+    settled, targets = settle_alignment(scan, register(scan), register, mean, iterations=30)
+    np.testing.assert_allclose(settled.points, mean, atol=1.0)
+    assert np.abs(targets - mean).max() < 1.0
+    assert len(calls) < 30  # stopped once settled
+    np.testing.assert_allclose(settled.to_world(settled.points), scan.points, atol=1e-9)

@@ -50,10 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="exit 0 even when fits failed (they stay flagged in the table)")
     one.add_argument("--no-align", action="store_true",
                      help="the scans are already in the prior's normalised frame")
-    one.add_argument("--align-iterations", type=int, default=2, metavar="N",
+    one.add_argument("--align-iterations", type=int, default=10, metavar="N",
                      help="--model with SyNoRiM: after the ICP of the mean shape, place the "
-                     "scan N times where SyNoRiM's result is Procrustes-aligned to the mean "
-                     "(default 2; 0: ICP only)")
+                     "scan where SyNoRiM's result is Procrustes-aligned to the mean, up to N "
+                     "times until it settles (default 10; 0: ICP only)")
     one.add_argument("--settings", help="JSON of registration settings over the bundle's "
                      "(tau, rho, device, ...)")
     one.add_argument("--seed", type=int, help="seed (default: the bundle's, else 0)")

@@ -268,12 +268,8 @@ class AlignedScan:
         return apply_rigid(np.asarray(points, dtype=np.float64),
                            *invert_rigid(self.rotation, self.translation))
 
-    def realigned(self, registered: np.ndarray, mean: np.ndarray) -> AlignedScan:
-        """This scan in the frame where ``registered`` (vertices in the current normalised
-        frame) is Procrustes-aligned to ``mean``: the normalised frame's own definition."""
-        from clothreg.procrustes import kabsch
-
-        rotation, translation = kabsch(registered, mean)
+    def moved(self, rotation: np.ndarray, translation: np.ndarray) -> AlignedScan:
+        """This scan with its normalised frame moved by x -> R x + t (the world unchanged)."""
         back = self.rotation @ rotation.T  # new normalised -> scan coordinates
         return AlignedScan(self.points @ rotation.T + translation, self.normals @ rotation.T,
                            back, self.translation - back @ translation)

@@ -15,7 +15,7 @@ import os
 import re
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -52,9 +52,8 @@ class ScanOptions:
     coarse: str = "synorim"  # synorim | none | path of a mesh in the template's topology
     keypoints: str | None = None  # CSV: vertex, x, y, z [, scan]
     align: bool = True
-    # Re-placements of the scan in the normalised frame from SyNoRiM's targets (the ICP
-    # of the mean shape leaves a posed garment a few degrees off).
-    align_iterations: int = 2
+    # At most this many re-placements of the scan from SyNoRiM's targets (settle_alignment).
+    align_iterations: int = 10
     seed: int = 0
     overwrite: bool = False
     progress: bool = True
@@ -202,12 +201,31 @@ def prepare(frame: int, path: Path, bundle: Any, early: EarlyTargets,
     start = time.perf_counter()
     targets = early(path.stem, scan, where=str(path))
     if options.align and early.registrar is not None:
-        for _ in range(options.align_iterations):
-            scan = scan.realigned(targets, mean)
-            targets = early(path.stem, scan, where=str(path))
+        scan, targets = settle_alignment(scan, targets, lambda s: early(path.stem, s, str(path)),
+                                         mean, options.align_iterations)
     done = time.perf_counter()
     return Prepared(frame, path, scan, points, np.asarray(targets, np.float32), done - begin,
                     done - start)
+
+
+def settle_alignment(scan: AlignedScan, targets: np.ndarray,
+                     register: Callable[[AlignedScan], np.ndarray], mean: np.ndarray,
+                     iterations: int, tol_mm: float = 0.5) -> tuple[AlignedScan, np.ndarray]:
+    """The scan placed where its coarse registration is Procrustes-aligned to the mean shape:
+    how the training frames were normalised. The ICP of the mean shape leaves a posed
+    garment degrees off, and SyNoRiM (absolute positions) follows the placement partway,
+    so this is repeated until the correction moves no vertex by ``tol_mm`` or more."""
+    from clothreg.procrustes import apply_rigid, kabsch
+
+    for _ in range(iterations):
+        rotation, translation = kabsch(targets, mean)
+        scan = scan.moved(rotation, translation)
+        correction = np.linalg.norm(apply_rigid(targets, rotation, translation) - targets,
+                                    axis=1).max()
+        targets = register(scan)
+        if correction < tol_mm:
+            break
+    return scan, targets
 
 
 def write_meshes(out: Path, name: str, vertices: np.ndarray, template: Any) -> None:

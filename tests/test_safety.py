@@ -389,6 +389,15 @@ def _settings_blocks():
     }
 
 
+def test_schema_and_settings_name_the_same_precisions():
+    from clothreg.config import PRECISIONS
+
+    variant = _schema()["$defs"]["registration_variant"]["properties"]
+    assert variant["precision"]["enum"] == list(PRECISIONS)
+    for precision in PRECISIONS:
+        assert RegistrationSettings.from_dict({"precision": precision}).precision == precision
+
+
 BOUND_KEYWORDS = ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum")
 
 

@@ -26,6 +26,8 @@ from clothreg.errors import ConfigError
 SCHEMA = Path(__file__).resolve().parents[2] / "workflow" / "schemas" / "config.schema.yaml"
 # Torch devices a setting may name (the schema's `device` pattern says the same).
 DEVICE_PATTERN = re.compile(r"auto|cpu|mps|cuda(:[0-9]+)?")
+# Precisions of the prior's network at registration (the schema's `precision` enum).
+PRECISIONS = ("fp32", "bf16")
 
 
 def _schema_error(spec: dict, value: Any, prefix: str) -> None:

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from clothreg.atomic import save_json
-from clothreg.config import check_device
+from clothreg.config import PRECISIONS, check_device
 from clothreg.errors import InputError
 from clothreg.io.read import reading
 from clothreg.prior.schedule import (
@@ -37,7 +37,6 @@ MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 LAYOUT_FILE = "layout.safetensors"
 FORMAT_VERSION = 1
-PRECISIONS = ("fp32", "bf16")
 
 
 def unet_kwargs(settings: PriorSettings, resolution: int) -> dict[str, Any]:

@@ -8,10 +8,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from clothreg.config import Range, check_device, check_ranges, typed_values
+from clothreg.config import PRECISIONS, Range, check_device, check_ranges, typed_values
 from clothreg.errors import ConfigError
 
-PRECISIONS = ("fp32", "bf16")  # as clothreg.prior.model's (this module stays free of torch)
 # The schema's `$defs/registration_variant` carries the same bounds (a test compares them).
 RANGES = {
     "keypoints": Range(minimum=0),

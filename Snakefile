@@ -32,8 +32,18 @@ except ConfigError as exc:
 include: "workflow/rules/common.smk"
 
 
+# Rules that only write a table from small files or list a folder run where Snakemake
+# runs, never as cluster jobs.
 localrules:
     all,
+    aggregate,
+    aggregate_table,
+    error_plot,
+    floors_table,
+    splits_table,
+    tune_summary,
+    user_scans_list,
+    user_scans_table,
 
 
 rule all:

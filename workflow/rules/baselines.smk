@@ -69,11 +69,6 @@ rule run_baseline:
         "--garment {wildcards.garment} --no-progress > {log} 2>&1"
 
 
-# A table from small files: run where Snakemake runs, not as a cluster job.
-localrules:
-    aggregate_table,
-
-
 # `snakemake table2` / `snakemake table4`: the paper's full Table 2 (and the keypoint
 # Table 4) whatever `evaluation.methods` lists, in metrics/table{2,4}/ (summary.md etc.).
 rule aggregate_table:

@@ -59,11 +59,6 @@ rule export_scans_ply:
         "--count {wildcards.n} --out {output} > {log} 2>&1"
 
 
-# Lists a folder: run where Snakemake runs, not as a cluster job.
-localrules:
-    user_scans_list,
-
-
 # A checkpoint: the number of shards follows the number of scans in the folder.
 checkpoint user_scans_list:
     input:
@@ -105,11 +100,6 @@ rule register_scans:
         "python -m clothreg register --model {input.bundle} --scan {input.scans:q} "
         "--shard {wildcards.shard} --frames-per-job {params.frames_per_job} "
         "--threads {threads} --keep-going --no-progress --out {output} > {log} 2>&1"
-
-
-# A table from small files: run where Snakemake runs, not as a cluster job.
-localrules:
-    user_scans_table,
 
 
 rule user_scans_table:

@@ -37,11 +37,6 @@ rule error_floors:
         "--out {output} > {log} 2>&1"
 
 
-# A table from small files: run where Snakemake runs, not as a cluster job.
-localrules:
-    floors_table,
-
-
 rule floors_table:
     input:
         floors=expand(f"{RESULTS}/floors/{{garment}}.parquet", garment=GARMENTS),

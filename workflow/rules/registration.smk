@@ -65,11 +65,6 @@ rule evaluate:
         "--out {output} > {log} 2>&1"
 
 
-# A table from small files: run where Snakemake runs, not as a cluster job.
-localrules:
-    aggregate,
-
-
 rule aggregate:
     input:
         expand(f"{RESULTS}/metrics/{{method}}/{{garment}}.parquet", method=EVALUATED,
@@ -123,11 +118,6 @@ rule figures:
         "python -m clothreg figures --frames-table {input.table} --garment {wildcards.garment} "
         "--normalized {params.normalized} --scans {input.scans} --results {input.results} "
         "--per-split {params.per_split} --renders {output.renders} > {log} 2>&1"
-
-
-# A table from small files: run where Snakemake runs, not as a cluster job.
-localrules:
-    error_plot,
 
 
 rule error_plot:

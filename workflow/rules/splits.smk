@@ -39,11 +39,6 @@ checkpoint splits:
         "--validation-offset {params.validation_offset} {params.clips} --garment {wildcards.garment} > {log} 2>&1"
 
 
-# A table from small files: run where Snakemake runs, not as a cluster job.
-localrules:
-    splits_table,
-
-
 rule splits_table:
     input:
         expand(f"{RESULTS}/splits/{{garment}}.parquet", garment=GARMENTS),

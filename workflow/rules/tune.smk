@@ -92,11 +92,6 @@ rule tune_registration:
         "--out {output} > {log} 2>&1"
 
 
-# A table from small files: run where Snakemake runs, not as a cluster job.
-localrules:
-    tune_summary,
-
-
 rule tune_summary:
     input:
         registration=expand(f"{TUNE}/registration/{{garment}}.parquet", garment=GARMENTS),

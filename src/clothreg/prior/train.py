@@ -85,13 +85,16 @@ def _amp_dtype(settings: PriorSettings, device: torch.device) -> torch.dtype | N
     scaler); on CPU with ``cpu_bf16`` when the CPU has native bf16 (about 1.6× faster
     training steps of the demo U-Net on an AMX Xeon), fp32 otherwise."""
     if device.type == "cpu":
-        if settings.cpu_bf16 and not native_bf16(device):
+        if not settings.cpu_bf16:
+            return None
+        if not native_bf16(device):
             print("prior.cpu_bf16: this CPU has no native bf16; training in fp32",
                   file=sys.stderr)
-        return torch.bfloat16 if settings.cpu_bf16 and native_bf16(device) else None
+            return None
+        return torch.bfloat16
     if not settings.amp or device.type != "cuda":
         return None
-    return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.bfloat16 if native_bf16(device) else torch.float16
 
 
 def save_checkpoint(path: Path, fingerprint: str, step: int, unet: torch.nn.Module,

@@ -238,3 +238,21 @@ def test_nearest_vertices_match_a_brute_force_search():
     found = nearest_vertices(points, vertices)
     assert found.dtype == torch.long and found.shape == (3, 500)
     assert torch.equal(found, brute)
+
+
+def test_point_to_plane_keeps_its_correspondences_between_refreshes():
+    # Two vertices on the x axis, a scan point above the first, its normal along x; then
+    # the vertices swap places. A search on every call follows the swap (offset 0); a
+    # search every third call keeps the old match, now 10 mm off along the normal, for
+    # the two calls before its next search.
+    points = torch.tensor([[[0.0, 0.0, 1.0]]])
+    normals = torch.tensor([[[1.0, 0.0, 0.0]]])
+    before = torch.tensor([[[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]])
+    after = before.flip(1)
+    every_call = PointToPlane(points, normals, delta=100.0)
+    every_third = PointToPlane(points, normals, delta=100.0, correspondence_every=3)
+    assert torch.allclose(every_call.distance(before), every_third.distance(before))
+    assert torch.allclose(every_call.distance(after), torch.zeros(1))
+    stale = [every_third.distance(after) for _ in range(2)]
+    assert all(torch.allclose(d, torch.full((1,), 0.5 * 10.0**2)) for d in stale)
+    assert torch.allclose(every_third.distance(after), torch.zeros(1))  # the third call

@@ -937,6 +937,12 @@ $defs:
         description: >-
           the final repeats' step size decays geometrically from rho_late to rho_late
           times this (1 = constant)
+      final_correspondence_every:
+        type: integer
+        minimum: 1
+        description: >-
+          the final repeats search the scan points' nearest vertices every n-th repeat
+          (1 = every repeat)
       huber_coarse_mm:
         type: number
         exclusiveMinimum: 0

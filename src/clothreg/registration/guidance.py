@@ -8,7 +8,7 @@ instance: the sampler does not change.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -84,20 +84,27 @@ def nearest_vertices(points: torch.Tensor, vertices: torch.Tensor,
 class PointToPlane:
     """Σ_i ϱ((y_i − N(V̂, y_i))ᵀ n_{y_i}) over the scan points (N = nearest vertex).
 
-    ``points``/``normals`` [B, P, 3]. The nearest-vertex assignment is recomputed at
-    every call and is not differentiated (as in ICP); the gradient flows through the
-    positions of the chosen vertices.
+    ``points``/``normals`` [B, P, 3]. The nearest-vertex assignment is not differentiated
+    (as in ICP); the gradient flows through the positions of the chosen vertices. It is
+    recomputed every ``correspondence_every`` calls (1 = every call): where the vertices
+    barely move between calls, as in the final repeats, the search is most of a step's
+    cost and its answer hardly changes.
     """
 
     points: torch.Tensor
     normals: torch.Tensor
     delta: float = 2.0
+    correspondence_every: int = 1
+    _nearest: torch.Tensor | None = field(default=None, init=False, repr=False)
+    _calls: int = field(default=0, init=False, repr=False)
 
     def distance(self, vertices: torch.Tensor) -> torch.Tensor:
         points = self.points.to(vertices)
         normals = self.normals.to(vertices)
-        nearest = nearest_vertices(points, vertices)
-        matched = torch.gather(vertices, 1, nearest[..., None].expand(-1, -1, 3))
+        if self._nearest is None or self._calls % self.correspondence_every == 0:
+            self._nearest = nearest_vertices(points, vertices)
+        self._calls += 1
+        matched = torch.gather(vertices, 1, self._nearest[..., None].expand(-1, -1, 3))
         offsets = ((points - matched) * normals).sum(-1)
         return huber(offsets, self.delta).sum(-1)
 

@@ -21,6 +21,7 @@ RANGES = {
     "max_step_rms": Range(exclusive_minimum=0),
     "final_repeats": Range(minimum=0),
     "final_rho_ratio": Range(exclusive_minimum=0, maximum=1),
+    "final_correspondence_every": Range(minimum=1),
     "huber_coarse_mm": Range(exclusive_minimum=0),
     "huber_p2p_mm": Range(exclusive_minimum=0),
     "batch_frames": Range(minimum=1),
@@ -41,6 +42,7 @@ class RegistrationSettings:
     max_step_rms: float = 0.2  # cap of the guidance update's RMS (noise units)
     final_repeats: int = 5  # repeats of the final denoising step with point-to-plane
     final_rho_ratio: float = 1.0  # their step decays geometrically to rho_late * this
+    final_correspondence_every: int = 1  # their nearest-vertex search every n-th repeat
     huber_coarse_mm: float = 10.0
     huber_p2p_mm: float = 2.0
     batch_frames: int = 4  # frames per network pass

@@ -84,7 +84,9 @@ def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals:
             schedule = MultiStageSchedule(early=early, late=early, tau=0, final=early)
         else:
             late = PointToPlane(batch[0], batch[1], delta=settings.huber_p2p_mm)
-            schedule = MultiStageSchedule(early=early, late=late, tau=settings.tau)
+            final = PointToPlane(batch[0], batch[1], delta=settings.huber_p2p_mm,
+                                 correspondence_every=settings.final_correspondence_every)
+            schedule = MultiStageSchedule(early=early, late=late, tau=settings.tau, final=final)
         begin = time.perf_counter()
         x0 = guided_sample(prior, schedule, noise[start:stop].to(device), settings.guidance())
         with torch.no_grad():

@@ -50,6 +50,7 @@ splits:
   stride: 20  # paper: every 20th frame of the ordinary clips is an interpolation frame
   offset: 0
   extrapolation_clips: []  # besides frames flagged 'extrapolation' by the simulator
+  extrapolation_stride: 2  # every other frame of the 40-frame rare clip (80 ms apart): 20 test frames
   validation_offset: -1  # interpolation validation frames half a stride after the test ones
   validation_clips: []  # besides frames flagged 'validation' by the simulator
 scans:
@@ -62,7 +63,7 @@ scans:
   validation_frames: 12  # per validation split: what the tune target reads
   quality_every: 10
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 300.0, fy: 300.0, up_axis: auto}
-  noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}
+  noise: {gaussian: [], laplace: [], reestimate_normals: true}  # the noise study: config/full.yaml
 synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/frame
   threads: 1
   n_basis: 24
@@ -77,17 +78,18 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   test_passes: 4
   test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
 registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
-  frames_per_job: 32  # two shards per variant and garment (fewer job start-ups)
+  frames_per_job: 32  # one shard per variant and garment (12 + 20 test frames)
   # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio, max_points
-  # and precision from the validation sweeps (docs/registration.md: benchmarks/results/tune_demo/)
+  # precision and final_correspondence_every from the validation sweeps (docs/registration.md:
+  # benchmarks/results/tune_demo/)
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 100, final_rho_ratio: 0.1,
-             max_points: 24000, batch_frames: 8, precision: bf16}
+             max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5}
   variants:
     ours: {}
 evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
   methods: [mean, icp, synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
   figure_frames: 2
-  floor_frames: 8  # test frames per split of the error floors (report)
+  floor_frames: 4  # test frames per split of the error floors (report)
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
   frames_per_split: 8
   registration:  # rounds 1-5 of docs/registration.md swept these around the base of their time

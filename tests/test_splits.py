@@ -31,7 +31,7 @@ def frame_table(clip_lengths: dict[str, int], subject: str = "subject_00",
 def test_sets_are_disjoint_and_cover_every_frame():
     frames = frame_table({"walk": 130, "rare": 35, "jump": 77, "rare2": 21})
     table = make_splits(frames, stride=20, extrapolation_clips=["rare"],
-                        validation_clips=["rare2"])
+                        validation_clips=["rare2"], extrapolation_stride=2)
     assert len(table) == len(frames)
     assert not table["frame"].duplicated().any()
     assert set(table["split"]) == set(SPLITS)
@@ -69,6 +69,19 @@ def test_extrapolation_clip_never_in_training():
     assert set(frames_of(table, "extrapolation")) == rare
     assert not rare & set(frames_of(table, "train"))
     assert not rare & set(frames_of(table, "interpolation"))
+
+
+def test_extrapolation_stride_tests_every_nth_rare_frame_and_trains_on_none():
+    frames = frame_table({"walk": 100, "rare": 9, "jump": 60})
+    table = make_splits(frames, extrapolation_clips=["rare"], extrapolation_stride=3)
+    np.testing.assert_array_equal(frames_of(table, "extrapolation"), [100, 103, 106])
+    unused = frames_of(table, "unused")
+    np.testing.assert_array_equal(unused, [101, 102, 104, 105, 107, 108])
+    assert not set(unused) & set(frames_of(table, "train"))
+    every = make_splits(frames, extrapolation_clips=["rare"])
+    np.testing.assert_array_equal(frames_of(every, "train"), frames_of(table, "train"))
+    with pytest.raises(InputError, match="extrapolation_stride"):
+        make_splits(frames, extrapolation_clips=["rare"], extrapolation_stride=0)
 
 
 def test_extrapolation_column_marks_the_rare_frames():

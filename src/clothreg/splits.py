@@ -1,7 +1,8 @@
 """Train / test splits of a garment's frames (paper, supplementary "Dataset").
 
 * extrapolation: the rare clip(s): frames whose ``extrapolation`` column is True, or
-  whose clip is listed in the config;
+  whose clip is listed in the config; with ``extrapolation_stride`` n > 1 only every n-th
+  of them (in frame order), the others are ``unused``;
 * interpolation: every ``stride``-th frame (20 in the paper) of the remaining, ordinary
   frames, counted over the whole sequence in frame order (the paper samples it
   "uniformly from the entire sequence"): positions ``offset, offset + stride, ...``;
@@ -10,7 +11,9 @@
   interpolation test frames;
 * validation_extrapolation: a second rare clip (frames whose ``validation`` column is
   True, or whose clip is listed), simulated like the rare test clip but different;
-* train: the rest.
+* train: the rest;
+* unused: rare-clip frames left out by ``extrapolation_stride``: in no set, trained on by
+  nothing.
 
 The validation sets are held out of every training and are the only frames on which
 settings are chosen; the test sets are evaluated once with the chosen settings.
@@ -35,7 +38,8 @@ from clothreg.errors import InputError
 
 TEST_SPLITS = ("interpolation", "extrapolation")
 VALIDATION_SPLITS = ("validation_interpolation", "validation_extrapolation")
-SPLITS = ("train", *TEST_SPLITS, *VALIDATION_SPLITS)
+UNUSED = "unused"
+SPLITS = ("train", *TEST_SPLITS, *VALIDATION_SPLITS, UNUSED)
 FOLD_SPLITS = ("train", "validation")
 
 
@@ -82,11 +86,14 @@ def _sorted_frames(frames: pd.DataFrame) -> pd.DataFrame:
 
 def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
                 extrapolation_clips: Sequence[str] = (), validation_offset: int | None = -1,
-                validation_clips: Sequence[str] = ()) -> pd.DataFrame:
+                validation_clips: Sequence[str] = (),
+                extrapolation_stride: int = 1) -> pd.DataFrame:
     """One row per frame: frame, clip, subject, split (one of :data:`SPLITS`).
 
     ``validation_offset``: -1 = :func:`default_validation_offset`, None = no
-    interpolation validation frames.
+    interpolation validation frames. ``extrapolation_stride``: every n-th rare-clip frame
+    is tested, the others are unused (a rare clip's neighbouring frames, 1/fps apart,
+    differ little, and each test frame costs every method a registration).
     """
     table = _sorted_frames(frames)
     extra = extrapolation_mask(table, extrapolation_clips)
@@ -99,7 +106,11 @@ def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
         raise InputError(f"splits: validation_offset must differ from offset ({offset}), "
                          "or the validation frames would be the test frames")
     split = np.full(len(table), "train", dtype=object)
-    split[extra] = "extrapolation"
+    if extrapolation_stride < 1:
+        raise InputError(f"splits: extrapolation_stride must be >= 1 (got {extrapolation_stride})")
+    rare = np.flatnonzero(extra)
+    split[rare] = UNUSED
+    split[rare[every_nth(len(rare), extrapolation_stride, 0)]] = "extrapolation"
     split[held] = "validation_extrapolation"
     ordinary = np.flatnonzero(~extra & ~held)
     split[ordinary[every_nth(len(ordinary), stride, offset)]] = "interpolation"
@@ -180,8 +191,8 @@ def load_splits(path: str | os.PathLike[str]) -> pd.DataFrame:
 def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str],
                  cross_out: str | os.PathLike[str] | None = None, stride: int = 20,
                  offset: int = 0, extrapolation_clips: Sequence[str] = (),
-                 validation_offset: int | None = -1, validation_clips: Sequence[str] = ()
-                 ) -> tuple[pd.DataFrame, pd.DataFrame]:
+                 validation_offset: int | None = -1, validation_clips: Sequence[str] = (),
+                 extrapolation_stride: int = 1) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Stage: split table (and cross-subject folds) from a garment's ``frames.parquet``."""
     try:
         frames = pd.read_parquet(frames_path)
@@ -190,7 +201,7 @@ def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str
     if len(frames) == 0:
         raise InputError(f"{frames_path}: no frames")
     splits = make_splits(frames, stride, offset, extrapolation_clips, validation_offset,
-                         validation_clips)
+                         validation_clips, extrapolation_stride)
     folds = cross_subject_folds(frames, stride, offset)
     if not (splits["split"] == "train").any():
         raise InputError(f"{frames_path}: the split leaves no training frame "
@@ -221,6 +232,8 @@ def splits_markdown(tables: dict[str, pd.DataFrame]) -> str:
     for garment, table in tables.items():
         for split in SPLITS:
             rows = table[table["split"] == split]
+            if split == UNUSED and not len(rows):
+                continue
             clips = ", ".join(sorted(set(rows["clip"].astype(str)))) if "clip" in rows else ""
             numbers = frame_ranges(rows["frame"].to_numpy()) if split != "train" else \
                 "the rest"

@@ -91,11 +91,10 @@ rule eval_coarse:
         "{params.results} --out {output} > {log} 2>&1"
 
 
-# Every coarse method on the test scans; on the validation scans SyNoRiM only, the early
-# targets that the tune and floors rules read.
+# Every coarse method on the test scans. SyNoRiM's targets of the validation scans are
+# built by the tune target, which reads them.
 FINAL_TARGETS.extend(
     expand(f"{RESULTS}/coarse/{{method}}/{{garment}}/test.npz", method=COARSE_ALL,
            garment=GARMENTS)
-    + expand(f"{RESULTS}/coarse/synorim/{{garment}}/validation.npz", garment=GARMENTS)
     + expand(f"{RESULTS}/coarse/{{garment}}_eval.csv", garment=GARMENTS)
 )

@@ -15,6 +15,7 @@ checkpoint splits:
     params:
         stride=config["splits"]["stride"],
         offset=config["splits"]["offset"],
+        extrapolation_stride=config["splits"]["extrapolation_stride"],
         clips=" ".join(
             [f"--extrapolation-clip {shlex.quote(c)}"
              for c in config["splits"]["extrapolation_clips"]]
@@ -36,6 +37,7 @@ checkpoint splits:
     shell:
         "python -m clothreg splits --frames {input.frames} --out {output.splits} "
         "--cross-out {output.cross} --stride {params.stride} --offset {params.offset} "
+        "--extrapolation-stride {params.extrapolation_stride} "
         "--validation-offset {params.validation_offset} {params.clips} --garment {wildcards.garment} > {log} 2>&1"
 
 

@@ -178,6 +178,13 @@ properties:
         items: {type: string}
         default: []
         description: clips of the extrapolation set, besides frames flagged 'extrapolation' in frames.parquet
+      extrapolation_stride:
+        type: integer
+        minimum: 1
+        default: 1
+        description: >-
+          every n-th frame of the rare test clip(s) is an extrapolation test frame; the
+          others are 'unused' (in no set, trained on by nothing)
       validation_offset:
         anyOf: [{type: integer, minimum: -1}, {type: "null"}]
         default: -1

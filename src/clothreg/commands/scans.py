@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="position of the first interpolation frame (0 <= offset < stride)")
     splits.add_argument("--extrapolation-clip", action="append", default=[],
                         help="a clip of the extrapolation set (repeatable)")
+    splits.add_argument("--extrapolation-stride", type=int, default=1,
+                        help="test every N-th frame of the rare clip(s); the others are "
+                        "'unused' (default 1: every frame)")
     splits.add_argument("--validation-offset", type=_optional_offset, default=-1,
                         help="position of the first interpolation validation frame "
                         "(-1 = half a stride after OFFSET, 'none' = no such frames)")
@@ -95,7 +98,7 @@ def run_splits(args: argparse.Namespace) -> None:
 
     splits, folds = write_splits(args.frames, args.out, args.cross_out, args.stride,
                                  args.offset, args.extrapolation_clip, args.validation_offset,
-                                 args.validation_clip)
+                                 args.validation_clip, args.extrapolation_stride)
     counts = splits["split"].value_counts()
     with tracking.start_run("splits", args.garment, params=vars_of(args)) as mlflow:
         mlflow.log_metrics({f"frames_{name}": int(counts.get(name, 0)) for name in SPLITS}

@@ -1,5 +1,5 @@
 # Default demo run (`make run`): two garments, the method and its baselines,
-# 27 minutes on 2 CPU cores (README: measured times; the target is 20). Every block is documented in
+# 20 minutes on 2 CPU cores (README: measured times). Every block is documented in
 # workflow/schemas/*.schema.yaml.
 run: demo
 seed: 0

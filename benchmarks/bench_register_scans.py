@@ -9,6 +9,8 @@ capture gives them); the bundle is the run's ``bundles/<garment>.clothreg`` (mad
     CLOTHREG_BENCH_RUN=results/demo CLOTHREG_BENCH_GARMENT=tshirt1 python -m benchmarks \
         bench_register_scans
 
+(every garment of the run's bundles without ``CLOTHREG_BENCH_GARMENT``).
+
 Without a finished run the entry says so and nothing is timed.
 """
 
@@ -37,6 +39,15 @@ def workflow_seconds(run: Path, garment: str) -> float:
 
 
 def run() -> list[dict]:
+    results = Path(os.environ.get("CLOTHREG_BENCH_RUN", REPO / "results/demo"))
+    chosen = os.environ.get("CLOTHREG_BENCH_GARMENT")
+    garments = [chosen] if chosen else sorted(
+        p.name.removesuffix(".clothreg") for p in (results / "bundles").glob("*.clothreg"))
+    return [entry for garment in garments or ["tshirt1"]
+            for entry in garment_entry(results, garment)]
+
+
+def garment_entry(results: Path, garment: str) -> list[dict]:
     import torch
 
     from clothreg.bundle import load_bundle
@@ -44,8 +55,6 @@ def run() -> list[dict]:
     from clothreg.registration.user_scans import ScanOptions, register_sequence, scan_files
     from clothreg.scans.export import export_scans_ply
 
-    results = Path(os.environ.get("CLOTHREG_BENCH_RUN", REPO / "results/demo"))
-    garment = os.environ.get("CLOTHREG_BENCH_GARMENT", "tshirt1")
     bundle_dir = results / "bundles" / f"{garment}.clothreg"
     entry = {"stage": "registration", "name": f"register --model, {SCANS} scans of "
              f"{results.name}/{garment}", "unit": "scans/s"}

@@ -37,7 +37,8 @@ def write_cloud(path, points, normals=None) -> None:
 def run_tree(tiny_prior, tmp_path_factory):
     """A finished run's results folder for one garment, ``grid``: normalised data, UV
     maps, splits, training scans, a (random) prior and an untrained SyNoRiM."""
-    from clothreg.coarse.synorim import Synorim, SynorimConfig
+    from clothreg.coarse.settings import SynorimConfig
+    from clothreg.coarse.synorim import Synorim
     from clothreg.coarse.train import default_frame, save_model
     from clothreg.dataset import GarmentData, write_garment
     from clothreg.scans import ScanSet, save_scans

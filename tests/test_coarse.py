@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -140,7 +142,7 @@ def _training_data(template, frames, scans, idx):
 
 
 def _tiny_config(mean):
-    from clothreg.coarse.synorim import SynorimConfig
+    from clothreg.coarse.settings import SynorimConfig
     from clothreg.coarse.train import default_frame
 
     center, scale = default_frame(mean)
@@ -149,7 +151,8 @@ def _tiny_config(mean):
 
 
 def test_training_loss_falls_on_a_tiny_set(tiny_problem, tmp_path):
-    from clothreg.coarse.train import TrainSettings, train
+    from clothreg.coarse.settings import TrainSettings
+    from clothreg.coarse.train import train
 
     template, frames, scans = tiny_problem
     data = _training_data(template, frames, scans, list(range(6)))
@@ -303,7 +306,8 @@ def test_training_refuses_test_frames_and_small_scans(tiny_problem, tmp_path, ca
 
 
 def test_killed_training_resumes_to_the_same_weights(tiny_problem, tmp_path):
-    from clothreg.coarse.train import TrainSettings, train
+    from clothreg.coarse.settings import TrainSettings
+    from clothreg.coarse.train import train
 
     template, frames, scans = tiny_problem
     data = _training_data(template, frames, scans, list(range(4)))
@@ -362,3 +366,34 @@ def test_articulation_by_zero_degrees_is_the_identity():
                                                     1.0, rng)
     assert np.allclose(moved, mean) and np.allclose(moved_points, points)
     assert np.allclose(moved_normals, normals)
+
+
+def test_synorim_schema_defaults_are_the_settings_classes_defaults():
+    import yaml
+
+    from clothreg.coarse.settings import (
+        DEFAULTS,
+        MODEL_KEYS,
+        TRAIN_KEYS,
+        SynorimConfig,
+        TrainSettings,
+    )
+
+    schema = yaml.safe_load((Path(__file__).resolve().parents[1]
+                             / "workflow/schemas/config.schema.yaml").read_text())
+    block = schema["properties"]["synorim"]["properties"]
+    assert set(block) == set(DEFAULTS)
+    for key, spec in block.items():
+        assert spec["default"] == DEFAULTS[key], key
+    model, training = SynorimConfig(), TrainSettings()
+    assert all(getattr(model, key) == DEFAULTS[key] for key in MODEL_KEYS)
+    assert all(getattr(training, key) == DEFAULTS[key] for key in TRAIN_KEYS)
+
+
+def test_synorim_config_refuses_unknown_keys():
+    from clothreg.coarse.settings import SynorimConfig
+
+    config = SynorimConfig(width=16)
+    assert SynorimConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(InputError, match="widht"):
+        SynorimConfig.from_dict({**config.to_dict(), "widht": 16})

@@ -19,7 +19,7 @@ import torch
 
 from clothreg import tracking
 from clothreg.atomic import save_npz
-from clothreg.coarse.options import DEFAULTS, METHODS, MODEL_KEYS, TRAIN_KEYS
+from clothreg.coarse.settings import DEFAULTS, METHODS, MODEL_KEYS, TRAIN_KEYS
 from clothreg.dataset import load_garment
 from clothreg.errors import InputError
 from clothreg.io.read import load_npz, read_parquet, reading
@@ -78,7 +78,7 @@ def load_training_data(normalized_dir: str | os.PathLike[str], splits_path: str 
 
 
 def model_config(mean: np.ndarray, params: dict[str, Any]):
-    from clothreg.coarse.synorim import SynorimConfig
+    from clothreg.coarse.settings import SynorimConfig
     from clothreg.coarse.train import default_frame
 
     center, scale = default_frame(mean)
@@ -91,7 +91,8 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
                         out_dir: str | os.PathLike[str], params: dict[str, Any], seed: int = 0,
                         garment: str | None = None, progress: bool = True) -> list[dict]:
     """Stage: train on every scan of ``scans_path``; write the model folder."""
-    from clothreg.coarse.train import TrainSettings, save_model, settings_dict, train
+    from clothreg.coarse.settings import TrainSettings
+    from clothreg.coarse.train import save_model, settings_dict, train
 
     params = {**DEFAULTS, **params}
     torch.set_num_threads(int(params["threads"]))

@@ -20,8 +20,7 @@ outward). Flows are in the same normalised units; :meth:`Synorim.targets_mm` con
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -34,39 +33,11 @@ from clothreg.coarse.fmap import (
     robust_fmap,
     soft_correspondence_flow,
 )
+from clothreg.coarse.settings import SynorimConfig
 
 IN_CHANNELS = 9  # xyz + 6 entries of n nᵀ
 FLOW_SCALE = 0.05  # refinement in/outputs in units of 5 % of the template radius
 REFINE_CHANNELS = 9  # xyz, basis flow, soft flow
-
-
-@dataclass
-class SynorimConfig:
-    n_basis: int = 24
-    descriptor_dim: int = 32
-    width: int = 64
-    layers: int = 3
-    k: int = 16
-    source_points: int = 1024
-    target_points: int = 1024
-    temperature_init: float = 0.05
-    temperature_min: float = 0.005
-    irls_iterations: int = 3
-    huber_k: float = 1.5
-    ridge: float = 1e-4
-    match_max_dist: float = 0.7
-    absolute_positions: bool = True  # False: descriptor/basis nets see positions as offsets
-    dilation: int = 1  # > 1: layer l's kNN graph is dilated by dilation**l
-    center: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # mm
-    scale: float = 1.0  # mm
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> SynorimConfig:
-        known = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: v for k, v in data.items() if k in known})
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass

@@ -32,30 +32,13 @@ from tqdm import tqdm
 
 from clothreg.atomic import atomic_path, save_json
 from clothreg.coarse.augment import articulate, rotation_matrices
-from clothreg.coarse.synorim import Cloud, Synorim, SynorimConfig, make_cloud
+from clothreg.coarse.settings import SynorimConfig, TrainSettings
+from clothreg.coarse.synorim import Cloud, Synorim, make_cloud
 from clothreg.errors import InputError
 from clothreg.io.read import read_json, reading
 from clothreg.metrics import area_weighted_vertex_normals
 
 MIN_SCAN_POINTS = 100
-
-
-@dataclass
-class TrainSettings:
-    descriptor_steps: int = 300
-    basis_steps: int = 600
-    lr: float = 1e-3
-    gt_align_prob: float = 0.5
-    nce_temperature: float = 0.07
-    basis_flow_weight: float = 0.5
-    checkpoint_every: int = 200
-    augment_deg: float = 0.0
-    articulate_prob: float = 0.0
-    articulate_bends: int = 1
-    articulate_deg: float = 90.0
-    articulate_softness: float = 40.0  # mm
-    bootstrap_prob: float = 0.0
-    seed: int = 0
 
 
 @dataclass
@@ -312,7 +295,8 @@ def load_model(folder: str | os.PathLike[str]) -> Synorim:
         if not (folder / name).is_file():
             raise InputError(f"{folder}: missing {name} (train SyNoRiM first)")
     with reading(folder / "config.json", "SyNoRiM config"):
-        config = SynorimConfig.from_dict(read_json(folder / "config.json")["model"])
+        config = SynorimConfig.from_dict(read_json(folder / "config.json")["model"],
+                                         where=str(folder / "config.json"))
     model = Synorim(config)
     with reading(folder / "model.safetensors", "SyNoRiM weights"):
         state = load_file(str(folder / "model.safetensors"))

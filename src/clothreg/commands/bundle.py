@@ -59,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def bundle_settings(args: argparse.Namespace) -> tuple[Any, dict[str, Any], int]:
     """(registration settings, SyNoRiM inference settings, seed) of --config or the JSONs."""
-    from clothreg.coarse.options import DEFAULTS
+    from clothreg.coarse.settings import DEFAULTS
     from clothreg.config import load_config, parse_json_object
     from clothreg.errors import ConfigError
     from clothreg.registration.settings import RegistrationSettings

@@ -6,7 +6,7 @@ import argparse
 
 
 def _add_params(parser: argparse.ArgumentParser, keys: tuple[str, ...]) -> None:
-    from clothreg.coarse.options import DEFAULTS
+    from clothreg.coarse.settings import DEFAULTS
 
     group = parser.add_argument_group("settings (config block `synorim`)")
     for key in keys:
@@ -22,7 +22,7 @@ def _boolean(text: str) -> bool:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from clothreg.coarse.options import INFER_KEYS, METHODS, MODEL_KEYS, TRAIN_KEYS
+    from clothreg.coarse.settings import INFER_KEYS, METHODS, MODEL_KEYS, TRAIN_KEYS
 
     train = sub.add_parser("train-synorim", help="train SyNoRiM (mean template -> scans)",
                            description="Train the pairwise SyNoRiM coarse registration between "
@@ -76,7 +76,7 @@ def run_train(args: argparse.Namespace) -> None:
 
 
 def run_infer(args: argparse.Namespace) -> None:
-    from clothreg.coarse.options import INFER_KEYS
+    from clothreg.coarse.settings import INFER_KEYS
     from clothreg.coarse.stage import infer_coarse_stage
 
     params = {key: getattr(args, key) for key in INFER_KEYS}

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from clothreg.atomic import atomic_path
+from clothreg.scans.rig import look_at_gl
 
 
 def view_frame(vertices: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0),
@@ -23,18 +24,6 @@ def view_frame(vertices: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0,
     return vertices.mean(axis=0), view / np.linalg.norm(view), up_v
 
 
-def _look_at(eye: np.ndarray, centre: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """Camera-to-world pose (OpenGL convention: the camera looks down its -z)."""
-    back = eye - centre
-    back /= np.linalg.norm(back)
-    right = np.cross(up, back)
-    right /= np.linalg.norm(right)
-    true_up = np.cross(back, right)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, true_up, back, eye
-    return pose
-
-
 def render_meshes(meshes: np.ndarray, faces: np.ndarray, size: int = 256,
                   reference: np.ndarray | None = None) -> list[np.ndarray]:
     """One RGB image [size, size, 3] uint8 per mesh [V, 3], all from the same camera
@@ -48,9 +37,9 @@ def render_meshes(meshes: np.ndarray, faces: np.ndarray, size: int = 256,
     radius = np.linalg.norm(reference - centre, axis=1).max()
     yfov = np.pi / 5
     eye = centre + view * radius / np.tan(yfov / 2) * 1.1
-    pose = _look_at(eye, centre, up)
+    pose = look_at_gl(eye, centre, up)
     side = np.cross(up, view)
-    key = _look_at(centre + (view + up - side) * radius, centre, up)
+    key = look_at_gl(centre + (view + up - side) * radius, centre, up)
     renderer = pyrender.OffscreenRenderer(size, size)
     # pyrender's own shader cache never hits under OSMesa (a program leaked per view).
     from clothreg.scans.render import stable_program_cache

@@ -107,7 +107,7 @@ def _run(work: Path) -> list[dict]:
     save_json(work / "3dcoded" / "config.json", {"model": coded.model_dict(),
                                                  "scale_mm": net.scale_mm})
 
-    from clothreg.registration.stage import keypoint_indices
+    from clothreg.template import keypoint_indices
 
     methods = {"lap_reg": None, "lap_precond": None, "arap": None, "pca": "pca",
                "pca_kp100": "pca", "vae": "vae", "vae_kp100": "vae", "3dcoded": "3dcoded",

@@ -23,7 +23,7 @@ FRAMES = 5
 
 def _demo_settings() -> tuple[dict, int]:
     config = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
-    from clothreg.coarse.stage import DEFAULTS
+    from clothreg.coarse.settings import DEFAULTS
 
     return {**DEFAULTS, **config.get("synorim", {})}, int(config["scans"]["points"])
 

@@ -72,7 +72,7 @@ def run_paths(config: dict, garment: str) -> dict[str, Path]:
 
 
 def registration_settings(config: dict):
-    from clothreg.registration.stage import RegistrationSettings
+    from clothreg.registration.settings import RegistrationSettings
 
     block = config["registration"]
     return RegistrationSettings.from_dict({**block["defaults"], **block["variants"]["ours"]})
@@ -83,14 +83,15 @@ def train_recipe(config: dict, paths: dict[str, Path], overrides: dict, folder: 
     from safetensors.torch import save_file
 
     from clothreg.atomic import save_json
+    from clothreg.io.read import load_maps
     from clothreg.prior.model import MODEL_FILE, load_prior, write_prior_config
     from clothreg.prior.settings import PriorSettings
-    from clothreg.prior.stage import load_layout, load_maps
     from clothreg.prior.train import train
+    from clothreg.uv import UVLayout
 
     settings = PriorSettings.from_dict({**config.get("prior", {}), **overrides})
     torch.set_num_threads(settings.threads)
-    layout = load_layout(paths["layout"])
+    layout = UVLayout.load(paths["layout"])
     if not (folder / "study.json").is_file():
         maps = load_maps(paths["maps"], layout.resolution)
         start = time.process_time()
@@ -114,7 +115,7 @@ def score(prior, config: dict, paths: dict[str, Path], per_split: int) -> list[d
     from clothreg.evaluation import load_result
     from clothreg.metrics import frame_metrics
     from clothreg.registration.floors import prior_floor
-    from clothreg.registration.stage import register_frames
+    from clothreg.registration.pipeline import register_frames
     from clothreg.registration.tune import validation_sets
     from clothreg.scans import load_scans
     from clothreg.splits import load_splits

@@ -18,7 +18,7 @@ from clothreg.registration.floors import (
     prior_floor,
     uv_round_trip,
 )
-from clothreg.registration.stage import RegistrationSettings
+from clothreg.registration.settings import RegistrationSettings
 from clothreg.registration.tune import candidates, sweep_registration, sweeps_markdown
 from clothreg.scans import ScanSet
 

@@ -266,3 +266,21 @@ def test_atomic_outputs_get_the_permissions_of_a_plain_write(tmp_path):
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "table.json").stat().st_mode) == 0o644
     assert stat.S_IMODE((tmp_path / "model").stat().st_mode) == 0o755
+
+
+def test_no_module_but_the_commands_imports_a_stage():
+    # Stages (``<package>/stage.py``) do a command's file I/O; what two stages share lives
+    # in a module both can import, so only the command layer may import a stage.
+    import ast
+
+    package = Path(__file__).resolve().parents[1] / "src/clothreg"
+    offenders = []
+    for path in package.rglob("*.py"):
+        if "commands" in path.relative_to(package).parts:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
+                     else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            offenders += [f"{path.relative_to(package)}: {name}" for name in names
+                          if name.startswith("clothreg.") and name.endswith(".stage")]
+    assert offenders == []

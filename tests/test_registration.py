@@ -143,7 +143,7 @@ def test_moved_scan_keeps_the_world():
     from scipy.spatial.transform import Rotation
 
     from clothreg.procrustes import kabsch
-    from clothreg.registration.stage import AlignedScan
+    from clothreg.registration.placement import AlignedScan
 
     rng = np.random.default_rng(0)
     mean = rng.normal(scale=100.0, size=(50, 3))
@@ -166,7 +166,7 @@ def test_moved_scan_keeps_the_world():
 def test_alignment_settles_where_the_registration_meets_the_mean():
     from scipy.spatial.transform import Rotation
 
-    from clothreg.registration.stage import AlignedScan
+    from clothreg.registration.placement import AlignedScan
     from clothreg.registration.user_scans import settle_alignment
 
     rng = np.random.default_rng(1)

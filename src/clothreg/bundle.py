@@ -67,13 +67,14 @@ def sha256(path: str | os.PathLike[str]) -> str:
 
 def training_fingerprint(run_dir: str | os.PathLike[str], garment: str) -> str:
     """A hash of the data the prior (maps) and SyNoRiM (scans, frames) were trained on."""
-    from clothreg.coarse.stage import load_training_data
+    from clothreg.coarse.data import load_training_data
     from clothreg.coarse.train import data_fingerprint as synorim_data
-    from clothreg.prior.stage import load_layout, load_maps
+    from clothreg.io.read import load_maps
     from clothreg.prior.train import data_fingerprint as prior_data
+    from clothreg.uv import UVLayout
 
     run = Path(run_dir)
-    layout = load_layout(run / "uv" / garment / "layout.safetensors")
+    layout = UVLayout.load(run / "uv" / garment / "layout.safetensors")
     maps = load_maps(run / "uv" / garment / "maps.npy", layout.resolution)
     data = load_training_data(run / "normalized" / garment, run / "splits" / f"{garment}.parquet",
                               run / "scans" / garment / "train.npz")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable
+from pathlib import Path
 
 import matplotlib
 
@@ -171,4 +172,21 @@ def error_renders(frames: list[int], truth: np.ndarray, faces: np.ndarray,
 def _save(fig, path: str | os.PathLike[str]) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def plot_losses(path: Path, losses: list[float], window: int) -> None:
+    losses_a = np.asarray(losses, dtype=np.float64)
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot(np.arange(1, len(losses_a) + 1), losses_a, lw=0.5, alpha=0.4, label="step")
+    if len(losses_a) >= window > 1:
+        smooth = np.convolve(losses_a, np.ones(window) / window, mode="valid")
+        ax.plot(np.arange(window, len(losses_a) + 1), smooth, lw=1.2, label=f"mean of {window}")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("masked MSE")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)

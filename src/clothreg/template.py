@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clothreg.errors import InputError
+from clothreg.errors import ConfigError, InputError
 from clothreg.io.obj import read_obj, write_obj
 
 
@@ -84,3 +84,11 @@ class Template:
 
     def to_obj(self, path: str | os.PathLike[str]) -> None:
         write_obj(Path(path), self.vertices, self.faces, self.uvs, self.face_wedges)
+
+
+def keypoint_indices(n_vertices: int, count: int, seed: int) -> np.ndarray:
+    """The N_k tracked vertices: a fixed random subset, the same for every frame."""
+    if count > n_vertices:
+        raise ConfigError(f"registration: {count} keypoints but the template has {n_vertices} "
+                          "vertices")
+    return np.sort(np.random.default_rng(seed).choice(n_vertices, count, replace=False))

@@ -9,7 +9,7 @@
 Methods: ``lap_reg``, ``lap_precond``, ``arap`` (SyNoRiM + refinement), ``pca``, ``vae``
 (from SyNoRiM's dense targets), ``3dcoded``, ``3dcoded_opt`` (from the scan alone) and the
 sparse-keypoint variants ``pca_kp<N>``, ``vae_kp<N>`` (N ground-truth vertices, the same
-ones as the registration's ``ours_kp<N>``: :func:`clothreg.registration.stage.keypoint_indices`).
+ones as the registration's ``ours_kp<N>``: :func:`clothreg.template.keypoint_indices`).
 """
 
 from __future__ import annotations
@@ -132,7 +132,7 @@ def _run_training(name: str, model: torch.nn.Module, loss_fn, steps: int, lr: fl
                   checkpoint_every: int, log_every: int, seed: int, key: str, out: Path,
                   params: dict[str, Any], garment: str | None, progress: bool) -> dict[str, Any]:
     from clothreg.baselines.train import save_weights, train_loop
-    from clothreg.prior.stage import plot_losses
+    from clothreg.figures import plot_losses
 
     window: list[float] = []
     with tracking.start_run(f"train_baseline/{name}", garment, params=params) as mlflow:
@@ -169,14 +169,15 @@ def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
                threads, progress) -> dict[str, Any]:
     from clothreg.baselines.train import fingerprint
     from clothreg.baselines.vae import VAESettings, build_vae, make_vae_loss
-    from clothreg.prior.stage import load_layout, load_maps
+    from clothreg.io.read import load_maps
     from clothreg.prior.train import data_fingerprint
+    from clothreg.uv import UVLayout
 
     if uv_dir is None:
         raise ConfigError("train-baseline vae: --uv (the bake_uv folder) is required")
     vae = VAESettings.from_dict(_sub(settings, "vae"))
     _set_threads(threads or vae.threads)
-    layout = load_layout(Path(uv_dir) / "layout.safetensors")
+    layout = UVLayout.load(Path(uv_dir) / "layout.safetensors")
     maps = load_maps(Path(uv_dir) / "maps.npy", layout.resolution)
     torch.manual_seed(seed)
     model = build_vae(vae, layout.resolution)
@@ -234,7 +235,7 @@ def load_vae(model_dir: str | os.PathLike[str], settings: dict[str, Any] | None)
 
     from clothreg.baselines.train import load_weights
     from clothreg.baselines.vae import VAESettings, build_vae
-    from clothreg.prior.stage import load_layout
+    from clothreg.uv import UVLayout
 
     folder = Path(model_dir)
     if not (folder / "config.json").is_file():
@@ -242,7 +243,7 @@ def load_vae(model_dir: str | os.PathLike[str], settings: dict[str, Any] | None)
     config = read_json(folder / "config.json", "model config")
     vae = VAESettings.from_dict({**_sub(settings, "vae"), **config["model"]})
     model = load_weights(build_vae(vae, int(config["resolution"])), folder / MODEL_FILE)
-    return model, load_layout(folder / "layout.safetensors"), vae
+    return model, UVLayout.load(folder / "layout.safetensors"), vae
 
 
 def load_coded(model_dir: str | os.PathLike[str], template: np.ndarray,
@@ -270,7 +271,7 @@ def run_method(method: str, frames: np.ndarray, points: np.ndarray, normals: np.
     ``coarse`` [N, V, 3]: SyNoRiM's targets (refinements, pca, vae); ``truth`` [N, V, 3]:
     the ground truth, of which the keypoint variants see N_k vertices.
     """
-    from clothreg.registration.stage import keypoint_indices
+    from clothreg.template import keypoint_indices
 
     base, n_keypoints = parse_method(method)
     if needs_coarse(method) and coarse is None:
@@ -338,8 +339,8 @@ def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
                        garment: str | None = None, threads: int | None = None,
                        progress: bool = True) -> dict[str, Any]:
     """Run one method on every scan of a set; writes ``frames``, ``vertices``, ``seconds``."""
+    from clothreg.coarse.data import load_coarse
     from clothreg.dataset import load_garment
-    from clothreg.registration.stage import load_coarse
     from clothreg.scans import load_scans
 
     parse_method(method)

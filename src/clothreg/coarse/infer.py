@@ -9,10 +9,12 @@ side (descriptors, bases, graphs) does not depend on the scan and is computed on
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 import torch
 
+from clothreg.coarse.settings import DEFAULTS
 from clothreg.coarse.synorim import Encoded, Synorim, make_cloud
 from clothreg.coarse.train import check_scan
 from clothreg.metrics import area_weighted_vertex_normals
@@ -96,3 +98,11 @@ def register_scans(registrar, frames: np.ndarray, points: np.ndarray, normals: n
         targets.append(registrar(points[i], normals[i], where=f"scan of frame {frames[i]}"))
         seconds.append(time.perf_counter() - start)
     return np.stack(targets).astype(np.float32), np.asarray(seconds, dtype=np.float64)
+
+
+def synorim_registrar(model: Any, mean: np.ndarray, faces: np.ndarray,
+                      params: dict[str, Any], seed: int):
+    """SyNoRiM targets of a loaded model with the inference settings of ``params``."""
+    params = {**DEFAULTS, **params}
+    return SynorimRegistrar(model, mean, faces, seed=seed, passes=int(params["test_passes"]),
+                            iterations=int(params["test_iterations"]))

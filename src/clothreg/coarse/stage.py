@@ -19,62 +19,11 @@ import torch
 
 from clothreg import tracking
 from clothreg.atomic import save_npz
+from clothreg.coarse.data import load_mean, load_training_data, read_scans, read_split_table
 from clothreg.coarse.settings import DEFAULTS, METHODS, MODEL_KEYS, TRAIN_KEYS
 from clothreg.dataset import load_garment
 from clothreg.errors import InputError
-from clothreg.io.read import load_npz, read_parquet, reading
-
-
-def read_scans(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(frames [N], points [N,P,3], normals [N,P,3]) of a scan set, checked."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: scan set not found")
-    npz = load_npz(path, "scan set")
-    missing = [k for k in ("frames", "points", "normals") if k not in npz]
-    if missing:
-        raise InputError(f"{path}: scan set lacks arrays {missing}")
-    frames = np.asarray(npz["frames"], dtype=np.int64)
-    points = np.asarray(npz["points"], dtype=np.float32)
-    normals = np.asarray(npz["normals"], dtype=np.float32)
-    if points.ndim != 3 or points.shape[-1] != 3 or normals.shape != points.shape \
-            or len(frames) != len(points):
-        raise InputError(f"{path}: expected frames [N], points and normals [N,P,3]; got "
-                         f"{frames.shape}, {points.shape}, {normals.shape}")
-    return frames, points, normals
-
-
-def read_split_table(path: str | os.PathLike[str]) -> pd.DataFrame:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: split table not found")
-    table = read_parquet(path, "split table")
-    missing = [c for c in ("frame", "split") if c not in table.columns]
-    if missing:
-        raise InputError(f"{path}: split table lacks columns {missing}")
-    return table
-
-
-def load_training_data(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
-                       scans_path: str | os.PathLike[str]):
-    """The mean template, and each training scan with its registered frame."""
-    from clothreg.coarse.train import TrainingData
-
-    garment = load_garment(normalized_dir)
-    table = read_split_table(splits_path)
-    frames, points, normals = read_scans(scans_path)
-    train_frames = set(table.loc[table["split"] == "train", "frame"].astype(int))
-    leaked = sorted(set(frames.tolist()) - train_frames)
-    if leaked:
-        raise InputError(f"{scans_path}: frames {leaked[:5]} are not training frames of "
-                         f"{splits_path}; SyNoRiM must train on training frames only")
-    if frames.max(initial=-1) >= len(garment.vertices):
-        raise InputError(f"{scans_path}: frame {frames.max()} is beyond the "
-                         f"{len(garment.vertices)} frames of {normalized_dir}")
-    mean = garment.template.vertices
-    return TrainingData(mean=mean, faces=garment.template.faces,
-                        gt=np.asarray(garment.vertices[frames]), points=list(points),
-                        normals=list(normals), frames=frames)
+from clothreg.io.read import load_npz, reading
 
 
 def model_config(mean: np.ndarray, params: dict[str, Any]):
@@ -116,26 +65,6 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
     return history
 
 
-def load_mean(normalized_dir: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
-    from clothreg.template import Template
-
-    path = Path(normalized_dir) / "template.obj"
-    if not path.is_file():
-        raise InputError(f"{normalized_dir}: missing template.obj (normalise first)")
-    template = Template.from_obj(path)
-    return template.vertices, template.faces
-
-
-def synorim_registrar(model: Any, mean: np.ndarray, faces: np.ndarray,
-                      params: dict[str, Any], seed: int):
-    """SyNoRiM targets of a loaded model with the inference settings of ``params``."""
-    from clothreg.coarse.infer import SynorimRegistrar
-
-    params = {**DEFAULTS, **params}
-    return SynorimRegistrar(model, mean, faces, seed=seed, passes=int(params["test_passes"]),
-                            iterations=int(params["test_iterations"]))
-
-
 def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
                 model_dir: str | os.PathLike[str] | None, params: dict[str, Any], seed: int):
     """A callable (points, normals, where) -> [V, 3] targets for one method."""
@@ -146,6 +75,8 @@ def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
 
         if model_dir is None:
             raise InputError("--model is required for --method synorim")
+        from clothreg.coarse.infer import synorim_registrar
+
         return synorim_registrar(load_model(model_dir), mean, faces, params, seed)
     if method == "mean":
         return lambda points, normals, where="scan": simple.mean_shape_targets(mean)

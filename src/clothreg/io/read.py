@@ -76,3 +76,22 @@ def read_parquet(path: str | os.PathLike[str], what: str = "table", **kwargs: An
 
     with reading(path, what):
         return pd.read_parquet(path, **kwargs)
+
+
+def load_maps(path: str | os.PathLike[str], resolution: int) -> np.ndarray:
+    """The normalised training maps [N, 3, R, R] of ``bake_uv`` (checked, memory-mapped)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such maps file")
+    try:
+        maps = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: unreadable maps ({exc})") from exc
+    if maps.ndim != 4 or maps.shape[1:] != (3, resolution, resolution):
+        raise InputError(f"{path}: maps have shape {maps.shape}, expected "
+                         f"[N, 3, {resolution}, {resolution}] (the layout's resolution)")
+    if len(maps) == 0:
+        raise InputError(f"{path}: no training maps")
+    if not np.isfinite(maps).all():
+        raise InputError(f"{path}: maps contain NaN or inf")
+    return maps

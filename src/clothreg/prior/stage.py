@@ -21,6 +21,7 @@ import torch
 from clothreg import tracking
 from clothreg.atomic import atomic_path, save_json, save_parquet
 from clothreg.errors import InputError
+from clothreg.io.read import load_maps
 from clothreg.prior.model import (
     LAYOUT_FILE,
     MODEL_FILE,
@@ -30,33 +31,9 @@ from clothreg.prior.model import (
     write_prior_config,
 )
 from clothreg.prior.settings import PriorSettings
+from clothreg.uv import UVLayout
 
 CHECKPOINT = "checkpoints/last.pt"
-
-
-def load_maps(path: str | os.PathLike[str], resolution: int) -> np.ndarray:
-    """The normalised training maps [N, 3, R, R] of ``bake_uv`` (checked, memory-mapped)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such maps file")
-    try:
-        maps = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: unreadable maps ({exc})") from exc
-    if maps.ndim != 4 or maps.shape[1:] != (3, resolution, resolution):
-        raise InputError(f"{path}: maps have shape {maps.shape}, expected "
-                         f"[N, 3, {resolution}, {resolution}] (the layout's resolution)")
-    if len(maps) == 0:
-        raise InputError(f"{path}: no training maps")
-    if not np.isfinite(maps).all():
-        raise InputError(f"{path}: maps contain NaN or inf")
-    return maps
-
-
-def load_layout(path: str | os.PathLike[str]):
-    from clothreg.uv import UVLayout
-
-    return UVLayout.load(path)
 
 
 def _set_threads(threads: int | None) -> None:
@@ -71,11 +48,12 @@ def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.P
     """Train (resuming from ``out_dir/checkpoints``) and write the prior folder."""
     from safetensors.torch import save_file
 
+    from clothreg.figures import plot_losses
     from clothreg.prior.train import train
 
     _set_threads(threads or settings.threads)
     out = Path(out_dir)
-    layout = load_layout(layout_path)
+    layout = UVLayout.load(layout_path)
     maps = load_maps(maps_path, layout.resolution)
     dev = resolve_device(device or settings.device)
     params = {**settings.to_dict(), "seed": seed, "train_maps": len(maps),
@@ -125,28 +103,6 @@ def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.P
     print(f"prior: {result.step} steps, final loss {final_loss:.4f}, "
           f"{summary['parameters']} parameters", file=sys.stderr)
     return summary
-
-
-def plot_losses(path: Path, losses: list[float], window: int) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    losses_a = np.asarray(losses, dtype=np.float64)
-    fig, ax = plt.subplots(figsize=(5, 3))
-    ax.plot(np.arange(1, len(losses_a) + 1), losses_a, lw=0.5, alpha=0.4, label="step")
-    if len(losses_a) >= window > 1:
-        smooth = np.convolve(losses_a, np.ones(window) / window, mode="valid")
-        ax.plot(np.arange(window, len(losses_a) + 1), smooth, lw=1.2, label=f"mean of {window}")
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_ylabel("masked MSE")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
 
 
 def sample_meshes(prior: Any, n: int, seed: int, stitch: bool = True,

@@ -25,7 +25,8 @@ import numpy as np
 import pandas as pd
 
 from clothreg.metrics import frame_metrics
-from clothreg.registration.stage import RegistrationSettings, register_frames
+from clothreg.registration.pipeline import register_frames
+from clothreg.registration.settings import RegistrationSettings
 from clothreg.splits import TEST_SPLITS, evenly_spread, frames_of
 
 FLOOR_COLUMNS = ["garment", "split", "floor", "frame", "E_v", "E_pt", "E_ps"]
@@ -108,8 +109,8 @@ def floors_stage(prior_dir: str | os.PathLike[str], splits_path: str | os.PathLi
     from clothreg.atomic import save_parquet
     from clothreg.dataset import load_garment
     from clothreg.evaluation import load_result
+    from clothreg.io.read import load_maps
     from clothreg.prior.model import load_prior, resolve_device
-    from clothreg.prior.stage import load_maps
     from clothreg.splits import load_splits
 
     prior = load_prior(prior_dir, device=resolve_device(settings.device)).requires_grad_(False)

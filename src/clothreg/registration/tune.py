@@ -18,7 +18,8 @@ from tqdm import tqdm
 
 from clothreg.errors import ConfigError
 from clothreg.metrics import frame_metrics
-from clothreg.registration.stage import RegistrationSettings, register_frames
+from clothreg.registration.pipeline import register_frames
+from clothreg.registration.settings import RegistrationSettings
 from clothreg.splits import VALIDATION_SPLITS, evenly_spread, frames_of
 
 TUNE_COLUMNS = ["setting", "value", "split", "frame", "E_v", "E_pt", "E_ps", "seconds"]

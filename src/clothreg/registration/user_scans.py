@@ -28,15 +28,11 @@ from clothreg.atomic import atomic_path, open_output_dir, save_parquet
 from clothreg.errors import ClothregWarning, ConfigError, InputError
 from clothreg.io.obj import write_obj
 from clothreg.io.read import read_parquet, reading
+from clothreg.registration.inputs import read_scan, read_targets
+from clothreg.registration.pipeline import register_frames
+from clothreg.registration.placement import AlignedScan, align_scan
 from clothreg.registration.residuals import FitThresholds, fit_problem, fit_residuals
 from clothreg.registration.settings import RegistrationSettings
-from clothreg.registration.stage import (
-    AlignedScan,
-    align_scan,
-    read_scan,
-    read_targets,
-    register_frames,
-)
 
 SCAN_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts")
 TABLE_FILE = "frames.parquet"
@@ -138,7 +134,7 @@ class EarlyTargets:
     """Early-stage targets of one scan in the normalised frame, for the chosen source."""
 
     def __init__(self, bundle: Any, options: ScanOptions, names: list[str]) -> None:
-        from clothreg.coarse.stage import synorim_registrar
+        from clothreg.coarse.infer import synorim_registrar
 
         template = bundle.template
         self.mean = template.vertices

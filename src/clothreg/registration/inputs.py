@@ -1,0 +1,70 @@
+"""Reading a user's scan file and per-vertex coarse targets, checked: a clear message
+for an empty, non-finite, metre-scale or degenerate scan."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from clothreg.errors import InputError
+from clothreg.io.read import load_npy
+
+MIN_SCAN_POINTS = 100
+MIN_EXTENT_MM = 5.0
+MAX_COORDINATE_MM = 1e7  # 10 km from the origin: beyond, the units or the file are wrong
+
+
+def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
+              seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Points and normals (estimated with open3d when the file has none) of a scan file."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: scan file does not exist")
+    cloud = o3d.io.read_point_cloud(str(path))
+    points = np.asarray(cloud.points, dtype=np.float64)
+    if len(points) == 0:
+        raise InputError(f"{path}: the scan is empty (no points could be read)")
+    if not np.isfinite(points).all():
+        raise InputError(f"{path}: the scan has NaN or inf coordinates")
+    largest = float(np.abs(points).max())
+    if largest > MAX_COORDINATE_MM:
+        raise InputError(f"{path}: a coordinate of {largest:.3g} mm, beyond "
+                         f"{MAX_COORDINATE_MM:.0e} mm (10 km): wrong units or a corrupt file")
+    extent = float(np.ptp(points, axis=0).max())
+    if extent < MIN_EXTENT_MM:
+        raise InputError(f"{path}: the scan is {extent:.3g} units across; clothreg expects "
+                         "millimetres (a garment is hundreds of mm): convert the scan from metres")
+    if len(points) < MIN_SCAN_POINTS:
+        raise InputError(f"{path}: only {len(points)} points; at least {MIN_SCAN_POINTS} needed")
+    variances = np.linalg.eigvalsh(np.cov(points.T))  # ascending
+    if variances[1] < 1e-6 * variances[2]:
+        raise InputError(f"{path}: the scan's points lie on a line, not on a surface")
+    if not cloud.has_normals():
+        spacing = float(np.mean(cloud.compute_nearest_neighbor_distance()))
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8 * spacing,
+                                                                    max_nn=30))
+    normals = np.asarray(cloud.normals, dtype=np.float64)
+    if len(points) > max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(len(points), max_points,
+                                                          replace=False))
+        points, normals = points[keep], normals[keep]
+    return points, normals
+
+
+def read_targets(path: str | os.PathLike[str], n_vertices: int) -> np.ndarray:
+    """Per-vertex coarse targets: a mesh in the template's topology or an [V, 3] .npy."""
+    path = Path(path)
+    if path.suffix == ".npy":
+        targets = load_npy(path, "coarse targets")
+    else:
+        from clothreg.ingest import read_frame
+
+        targets = read_frame(path)[0]
+    if targets.shape != (n_vertices, 3):
+        raise InputError(f"{path}: targets have shape {targets.shape}, the template has "
+                         f"{n_vertices} vertices")
+    return targets

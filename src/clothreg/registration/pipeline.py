@@ -1,0 +1,81 @@
+"""Registering scans with a prior, in memory: the seeded noise of each frame, the scan
+points each frame uses, and batched guided sampling with the multi-stage schedule."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from clothreg.registration.guidance import (
+    GuidanceTerm,
+    MultiStageSchedule,
+    PointToPlane,
+    VertexTargets,
+)
+from clothreg.registration.sampler import guided_sample
+from clothreg.registration.settings import RegistrationSettings
+
+
+def frame_noise(shape: tuple[int, ...], frames: np.ndarray, seed: int) -> torch.Tensor:
+    """x_T per frame, seeded by (seed, frame): results do not depend on sharding or batching."""
+    out = torch.empty((len(frames), *shape))
+    for i, frame in enumerate(frames):
+        generator = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(frame))
+        out[i] = torch.randn(shape, generator=generator)
+    return out
+
+
+def subsample_scans(points: np.ndarray, normals: np.ndarray, frames: np.ndarray,
+                    max_points: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A seeded subset of at most ``max_points`` scan points per frame (fixed per frame)."""
+    if points.shape[1] <= max_points:
+        return points, normals
+    rows = [np.sort(np.random.default_rng([seed, int(f)]).choice(points.shape[1], max_points,
+                                                                 replace=False))
+            for f in frames]
+    return (np.stack([p[r] for p, r in zip(points, rows, strict=True)]),
+            np.stack([n[r] for n, r in zip(normals, rows, strict=True)]))
+
+
+def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                    early_targets: np.ndarray, settings: RegistrationSettings, seed: int,
+                    target_indices: np.ndarray | None = None, progress: bool = True,
+                    targets_throughout: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Register a batch of scans; returns vertices [N, V, 3] (mm, normalised) and seconds [N].
+
+    ``early_targets`` [N, K, 3] are target positions of all template vertices (K = V) or
+    of ``target_indices`` (sparse keypoints). ``targets_throughout``: the targets guide
+    every step, the final repeats too, and the scans none (the prior floor: how close
+    the sampler gets to known vertex positions).
+    """
+    prior = prior.with_precision(settings.precision)
+    device = next(prior.unet.parameters()).device
+    shape = (prior.unet.config.in_channels, prior.resolution, prior.resolution)
+    points, normals = subsample_scans(np.asarray(points), np.asarray(normals), frames,
+                                      settings.max_points, seed)
+    noise = frame_noise(shape, frames, seed)
+    indices = None if target_indices is None else torch.as_tensor(target_indices, device=device)
+    vertices, seconds = [], []
+    batches = range(0, len(frames), settings.batch_frames)
+    for start in tqdm(batches, desc="register", unit="batch", disable=not progress):
+        stop = min(start + settings.batch_frames, len(frames))
+        batch = [torch.as_tensor(np.asarray(a[start:stop]), dtype=torch.float32, device=device)
+                 for a in (points, normals, early_targets)]
+        early: GuidanceTerm = VertexTargets(batch[2], settings.huber_coarse_mm, indices)
+        if targets_throughout:
+            schedule = MultiStageSchedule(early=early, late=early, tau=0, final=early)
+        else:
+            late = PointToPlane(batch[0], batch[1], delta=settings.huber_p2p_mm)
+            final = PointToPlane(batch[0], batch[1], delta=settings.huber_p2p_mm,
+                                 correspondence_every=settings.final_correspondence_every)
+            schedule = MultiStageSchedule(early=early, late=late, tau=settings.tau, final=final)
+        begin = time.perf_counter()
+        x0 = guided_sample(prior, schedule, noise[start:stop].to(device), settings.guidance())
+        with torch.no_grad():
+            vertices.append(prior.layout.to_vertices(x0).cpu().numpy())
+        seconds += [(time.perf_counter() - begin) / (stop - start)] * (stop - start)
+    return np.concatenate(vertices).astype(np.float32), np.asarray(seconds)

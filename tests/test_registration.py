@@ -184,3 +184,24 @@ def test_alignment_settles_where_the_registration_meets_the_mean():
     assert np.abs(targets - mean).max() < 1.0
     assert len(calls) < 30  # stopped once settled
     np.testing.assert_allclose(settled.to_world(settled.points), scan.points, atol=1e-9)
+
+
+def test_read_scan_keeps_a_seeded_subset_and_estimates_its_normals(tmp_path):
+    import open3d as o3d
+
+    from clothreg.registration.inputs import read_scan
+
+    directions = np.random.default_rng(0).normal(size=(50_000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(300.0 * directions))
+    o3d.io.write_point_cloud(str(tmp_path / "bare.ply"), cloud)
+    points, normals = read_scan(tmp_path / "bare.ply", max_points=2000, seed=3)
+    assert points.shape == normals.shape == (2000, 3)
+    again, _ = read_scan(tmp_path / "bare.ply", max_points=2000, seed=3)
+    np.testing.assert_array_equal(points, again)
+    radial = np.abs((normals * points / np.linalg.norm(points, axis=1, keepdims=True)).sum(1))
+    assert np.median(radial) > 0.99  # a sphere's normals, fitted on the subset
+    cloud.normals = o3d.utility.Vector3dVector(directions)
+    o3d.io.write_point_cloud(str(tmp_path / "with_normals.ply"), cloud)
+    points, normals = read_scan(tmp_path / "with_normals.ply", max_points=2000, seed=3)
+    np.testing.assert_allclose(normals, points / 300.0, atol=1e-5)  # the file's own normals

@@ -18,7 +18,8 @@ MAX_COORDINATE_MM = 1e7  # 10 km from the origin: beyond, the units or the file 
 
 def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
               seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Points and normals (estimated with open3d when the file has none) of a scan file."""
+    """Points and normals of a scan file: at most ``max_points`` of them (a seeded subset),
+    the normals estimated with open3d on that subset when the file has none."""
     import open3d as o3d
 
     path = Path(path)
@@ -43,16 +44,16 @@ def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
     variances = np.linalg.eigvalsh(np.cov(points.T))  # ascending
     if variances[1] < 1e-6 * variances[2]:
         raise InputError(f"{path}: the scan's points lie on a line, not on a surface")
+    if len(points) > max_points:  # first, so that a dense scan's normals cost what a light one's do
+        keep = np.sort(np.random.default_rng(seed).choice(len(points), max_points,
+                                                          replace=False))
+        cloud = cloud.select_by_index(keep)
     if not cloud.has_normals():
         spacing = float(np.mean(cloud.compute_nearest_neighbor_distance()))
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=8 * spacing,
                                                                     max_nn=30))
-    normals = np.asarray(cloud.normals, dtype=np.float64)
-    if len(points) > max_points:
-        keep = np.sort(np.random.default_rng(seed).choice(len(points), max_points,
-                                                          replace=False))
-        points, normals = points[keep], normals[keep]
-    return points, normals
+    return (np.asarray(cloud.points, dtype=np.float64),
+            np.asarray(cloud.normals, dtype=np.float64))
 
 
 def read_targets(path: str | os.PathLike[str], n_vertices: int) -> np.ndarray:

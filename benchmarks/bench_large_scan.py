@@ -51,6 +51,7 @@ def run() -> list[dict]:
 
     from clothreg.bundle import load_bundle
     from clothreg.errors import ClothregWarning
+    from clothreg.registration.inputs import read_scan
     from clothreg.registration.user_scans import ScanOptions, register_sequence
 
     results = Path(os.environ.get("CLOTHREG_BENCH_RUN", REPO / "results/demo"))
@@ -60,8 +61,6 @@ def run() -> list[dict]:
              f"of {results.name}/{garment}", "unit": "scans/s"}
     if not bundle_dir.is_dir():
         return [{**entry, "note": f"skipped: no {bundle_dir} (run the workflow first)"}]
-    from clothreg.registration.inputs import read_scan
-
     torch.set_num_threads(int(os.environ.get("CLOTHREG_BENCH_THREADS", "2")))
     with tempfile.TemporaryDirectory() as tmp:
         scan = Path(tmp) / "dense.ply"
@@ -69,11 +68,11 @@ def run() -> list[dict]:
         with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
             frame = pool.submit(dense_scan, results, garment, scan).result()
         size_mb = scan.stat().st_size / 2**20
-        start = time.perf_counter()
         bundle = load_bundle(bundle_dir)
-        read_start = time.perf_counter()
+        read_start = time.perf_counter()  # the read alone; register_sequence reads it again
         read_scan(scan, bundle.settings.max_points, bundle.seed)
         read_s = time.perf_counter() - read_start
+        start = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ClothregWarning)
             table = register_sequence(bundle, [scan], Path(tmp) / "out", bundle.settings,

@@ -79,7 +79,7 @@ INFER_DEFAULTS: dict[str, Any] = {"threads": 2, "test_passes": 4, "test_iteratio
                                   "icp_iterations": 30, "icp_trim": 0.9}
 INFER_KEYS = tuple(INFER_DEFAULTS)
 DEFAULTS: dict[str, Any] = {
-    **{key: getattr(SynorimConfig(), key) for key in MODEL_KEYS},
-    **{key: getattr(TrainSettings(), key) for key in TRAIN_KEYS},
+    **{key: value for key, value in asdict(SynorimConfig()).items() if key in MODEL_KEYS},
+    **{key: value for key, value in asdict(TrainSettings()).items() if key in TRAIN_KEYS},
     **INFER_DEFAULTS,
 }

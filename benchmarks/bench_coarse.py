@@ -21,11 +21,11 @@ REPO = Path(__file__).resolve().parents[1]
 FRAMES = 5
 
 
-def _demo_settings() -> tuple[dict, int]:
-    config = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
-    from clothreg.coarse.settings import DEFAULTS
+def _demo_settings():
+    from clothreg.coarse.settings import SynorimSettings
 
-    return {**DEFAULTS, **config.get("synorim", {})}, int(config["scans"]["points"])
+    config = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    return SynorimSettings.from_dict(config.get("synorim", {})), int(config["scans"]["points"])
 
 
 def _problem(n_side: int, n_points: int):
@@ -64,19 +64,20 @@ def run() -> list[dict]:
     from clothreg.coarse.synorim import Synorim
     from clothreg.coarse.train import TrainingData
 
-    params, n_points = _demo_settings()
-    threads = int(params["threads"])  # the demo config's threads per job
+    synorim, n_points = _demo_settings()
+    threads = synorim.threads  # the demo config's threads per job
+    infer, training = synorim.infer, synorim.train
     torch.set_num_threads(threads)
     rows = []
     for n_side, label in ((55, "demo-sized"), (101, "real-T-shirt-sized")):
         template, frames, scans = _problem(n_side, n_points)
         mean = template.vertices
         torch.manual_seed(0)
-        model = Synorim(model_config(mean, params))
+        model = Synorim(model_config(mean, synorim.model))
         start = time.perf_counter()
         registrar = SynorimRegistrar(model, mean, template.faces,
-                                     passes=int(params["test_passes"]),
-                                     iterations=int(params["test_iterations"]))
+                                     passes=infer.test_passes,
+                                     iterations=infer.test_iterations)
         setup_s = time.perf_counter() - start
         start = time.perf_counter()
         for points, scan_normals in scans:
@@ -86,20 +87,20 @@ def run() -> list[dict]:
                      "wall_s": per_frame, "throughput": 1.0 / per_frame, "unit": "frames/s",
                      "vertices": template.n_vertices, "scan_points": n_points,
                      "setup_s": setup_s, "gpu": False, "threads": threads,
-                     "test_passes": int(params["test_passes"]),
-                     "test_iterations": int(params["test_iterations"])})
+                     "test_passes": infer.test_passes,
+                     "test_iterations": infer.test_iterations})
         if label == "demo-sized":
             data = TrainingData(mean, template.faces, frames.astype(np.float32),
                                 [s[0] for s in scans], [s[1] for s in scans],
                                 np.arange(FRAMES))
             step = _step_seconds(model, data, bootstrap=False)
             restarted = _step_seconds(model, data, bootstrap=True)
-            basis_s = params["basis_steps"] * (step + params["bootstrap_prob"] * (restarted - step))
+            basis_s = training.basis_steps * (step + training.bootstrap_prob * (restarted - step))
             rows.append({"stage": "coarse", "name": "synorim training step (stage 2)",
                          "wall_s": step, "throughput": 1.0 / step, "unit": "steps/s",
                          "vertices": template.n_vertices, "gpu": False, "threads": threads,
                          "bootstrapped_step_s": restarted,
-                         "demo_train_s_estimate": step * params["descriptor_steps"] * 0.4
+                         "demo_train_s_estimate": step * training.descriptor_steps * 0.4
                          + basis_s})
     return rows
 

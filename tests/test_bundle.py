@@ -13,6 +13,7 @@ import trimesh
 from conftest import deforming_sequence
 
 from clothreg.cli import main
+from clothreg.coarse.settings import InferSettings
 
 SETTINGS = {"sample_steps": 6, "tau": 3, "final_repeats": 1, "batch_frames": 2}
 SYNORIM = {"test_passes": 1, "test_iterations": 1}
@@ -120,7 +121,7 @@ def test_bundle_round_trip(bundle_dir, run_tree):
     bundle = load_bundle(bundle_dir)
     assert bundle.garment == "grid"
     assert bundle.settings == RegistrationSettings.from_dict(SETTINGS)
-    assert bundle.synorim_params == SYNORIM
+    assert bundle.synorim_params == InferSettings(**SYNORIM)
     for name in ("vertices", "faces", "uvs", "face_wedges", "wedge_vertex"):
         np.testing.assert_array_equal(getattr(bundle.template, name), getattr(template, name))
     weights = load_file(str(run / "models/grid/prior/model.safetensors"))

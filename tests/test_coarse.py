@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from clothreg.coarse.fmap import (
     robust_fmap,
     solve_fmap,
 )
-from clothreg.errors import InputError
+from clothreg.errors import ConfigError, InputError
 
 
 def _random_map(m: int, rng: np.random.Generator) -> torch.Tensor:
@@ -263,9 +264,11 @@ def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch):
     common = ["--normalized", str(tmp_path / "normalized")]
     assert main(["train-synorim", *common, "--splits", str(tmp_path / "splits.parquet"),
                  "--scans", str(tmp_path / "train.npz"), "--out", str(tmp_path / "model"),
-                 "--n-basis", "8", "--descriptor-dim", "8", "--width", "8", "--layers", "1",
-                 "--source-points", "100", "--target-points", "150", "--descriptor-steps",
-                 "3", "--basis-steps", "3", "--threads", "1", "--no-progress"]) == 0
+                 "--settings", json.dumps({"n_basis": 8, "descriptor_dim": 8, "width": 8,
+                                           "layers": 1, "source_points": 100,
+                                           "target_points": 150, "descriptor_steps": 3,
+                                           "basis_steps": 3}),
+                 "--threads", "1", "--no-progress"]) == 0
     assert (tmp_path / "model" / "model.safetensors").is_file()
     tables = {}
     for method in ("synorim", "mean", "icp"):
@@ -294,7 +297,7 @@ def test_training_refuses_test_frames_and_small_scans(tiny_problem, tmp_path, ca
     _write_problem(tmp_path, template, frames, scans)
     args = ["train-synorim", "--normalized", str(tmp_path / "normalized"), "--splits",
             str(tmp_path / "splits.parquet"), "--out", str(tmp_path / "model"),
-            "--descriptor-steps", "1", "--basis-steps", "1", "--no-progress"]
+            "--settings", '{"descriptor_steps": 1, "basis_steps": 1}', "--no-progress"]
     assert main([*args, "--scans", str(tmp_path / "test.npz")]) == 1
     assert "not training frames" in capsys.readouterr().err
     save_npz(tmp_path / "small.npz", frames=np.array([0]), points=scans[0][0][None, :50],
@@ -368,26 +371,19 @@ def test_articulation_by_zero_degrees_is_the_identity():
     assert np.allclose(moved_normals, normals)
 
 
-def test_synorim_schema_defaults_are_the_settings_classes_defaults():
-    import yaml
+def test_synorim_block_splits_into_its_parts_and_back():
+    from clothreg.coarse.settings import BLOCK_KEYS, SynorimSettings
 
-    from clothreg.coarse.settings import (
-        DEFAULTS,
-        MODEL_KEYS,
-        TRAIN_KEYS,
-        SynorimConfig,
-        TrainSettings,
-    )
-
-    schema = yaml.safe_load((Path(__file__).resolve().parents[1]
-                             / "workflow/schemas/config.schema.yaml").read_text())
-    block = schema["properties"]["synorim"]["properties"]
-    assert set(block) == set(DEFAULTS)
-    for key, spec in block.items():
-        assert spec["default"] == DEFAULTS[key], key
-    model, training = SynorimConfig(), TrainSettings()
-    assert all(getattr(model, key) == DEFAULTS[key] for key in MODEL_KEYS)
-    assert all(getattr(training, key) == DEFAULTS[key] for key in TRAIN_KEYS)
+    block = {"width": 16, "descriptor_steps": 7, "test_passes": 2, "threads": 3}
+    settings = SynorimSettings.from_dict(block)
+    assert (settings.model.width, settings.train.descriptor_steps) == (16, 7)
+    assert (settings.infer.test_passes, settings.threads) == (2, 3)
+    assert set(settings.to_dict()) == set(BLOCK_KEYS)
+    assert SynorimSettings.from_dict(settings.to_dict()) == settings
+    with pytest.raises(ConfigError, match=r"synorim\.test_passes: 0 must be >= 1"):
+        SynorimSettings.from_dict({"test_passes": 0})
+    with pytest.raises(ConfigError, match="unknown keys"):
+        SynorimSettings.from_dict({"temperature_init": 0.1})  # not a key of the block
 
 
 def test_synorim_config_refuses_unknown_keys():
@@ -395,5 +391,5 @@ def test_synorim_config_refuses_unknown_keys():
 
     config = SynorimConfig(width=16)
     assert SynorimConfig.from_dict(config.to_dict()) == config
-    with pytest.raises(InputError, match="widht"):
+    with pytest.raises(ConfigError, match="widht"):
         SynorimConfig.from_dict({**config.to_dict(), "widht": 16})

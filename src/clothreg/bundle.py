@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from clothreg.atomic import atomic_dir, atomic_path, save_json
+from clothreg.coarse.settings import InferSettings
 from clothreg.errors import InputError
 from clothreg.io.read import read_json, reading
 from clothreg.registration.settings import RegistrationSettings
@@ -52,7 +53,7 @@ class Bundle:
     synorim: Any  # clothreg.coarse.synorim.Synorim
     template: Template  # normalised mean shape with the template's UV wedges
     settings: RegistrationSettings
-    synorim_params: dict[str, Any]
+    synorim_params: InferSettings
     seed: int
     meta: dict[str, Any]
 
@@ -100,7 +101,7 @@ def load_template(path: str | os.PathLike[str]) -> Template:
 
 
 def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.PathLike[str],
-                  settings: RegistrationSettings, synorim_params: dict[str, Any], seed: int,
+                  settings: RegistrationSettings, synorim_params: InferSettings, seed: int,
                   overwrite: bool = False) -> dict[str, Any]:
     """Write the bundle of one garment of a finished run; returns its ``bundle.json``."""
     from clothreg.coarse.train import load_model
@@ -116,7 +117,7 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
                          f"template has {template.n_vertices}")
     meta = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "garment": garment,
             "run": run.name, "fingerprint": training_fingerprint(run, garment),
-            "registration": asdict(settings), "synorim": dict(synorim_params), "seed": seed}
+            "registration": asdict(settings), "synorim": synorim_params.to_dict(), "seed": seed}
     with atomic_dir(out, overwrite=overwrite) as tmp:
         for part, names in (("prior", PRIOR_FILES), ("synorim", SYNORIM_FILES)):
             (tmp / part).mkdir()
@@ -161,7 +162,9 @@ def load_bundle(path: str | os.PathLike[str], device: str | None = None) -> Bund
         settings = RegistrationSettings.from_dict(meta["registration"],
                                                   where=f"{path / BUNDLE_FILE}: registration")
         garment, fingerprint = str(meta["garment"]), str(meta["fingerprint"])
-        synorim_params, seed = dict(meta["synorim"]), int(meta["seed"])
+        synorim_params = InferSettings.from_dict(meta["synorim"],
+                                                 where=f"{path / BUNDLE_FILE}: synorim")
+        seed = int(meta["seed"])
     prior = load_prior(path / "prior", device=resolve_device(device or settings.device))
     template = load_template(path / TEMPLATE_FILE)
     if template.n_vertices != prior.layout.n_vertices:

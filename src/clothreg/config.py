@@ -8,6 +8,7 @@ for the checks a schema cannot express, so both paths accept the same files.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import numbers
@@ -17,7 +18,7 @@ import types
 import typing
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, TypeVar
 
 import yaml
 
@@ -193,6 +194,69 @@ def check_ranges(settings: Any, ranges: Mapping[str, Range], where: str) -> None
             problem = allowed.problem(item)
             if problem:
                 raise ConfigError(f"{where}.{name}: {value!r} {problem}")
+
+
+SettingsT = TypeVar("SettingsT", bound="Settings")
+
+
+class Settings:
+    """Base of every config block's typed settings (subclasses are dataclasses).
+
+    One way in for a block, from YAML, the CLI's ``--settings`` JSON or a saved model:
+    :meth:`from_dict` refuses unknown keys and values of the wrong type or outside
+    ``RANGES`` with a :class:`ConfigError` naming the key, and nested blocks whose field
+    type is a ``Settings`` class are built the same way. ``BLOCK`` names the block in
+    messages; ``BOOKKEEPING`` lists the fields left out of :meth:`fingerprint` (cadence,
+    threads, device: what a resumed job may change without changing its result).
+    """
+
+    BLOCK: ClassVar[str] = "settings"
+    RANGES: ClassVar[Mapping[str, Range]] = {}
+    BOOKKEEPING: ClassVar[frozenset[str]] = frozenset()
+
+    @classmethod
+    def from_dict(cls: type[SettingsT], values: Mapping[str, Any] | None = None,
+                  where: str | None = None) -> SettingsT:
+        where = where or cls.BLOCK
+        typed = typed_values(dict(values or {}), cls, where)
+        hints = typing.get_type_hints(cls)
+        for name, value in typed.items():
+            nested = hints[name]
+            if isinstance(nested, type) and issubclass(nested, Settings) \
+                    and not isinstance(value, nested):
+                typed[name] = nested.from_dict(value, f"{where}.{name}")
+        settings = cls(**typed)
+        settings.check(where)
+        return settings
+
+    @classmethod
+    def from_json(cls: type[SettingsT], text: str | None,
+                  where: str = "--settings") -> SettingsT:
+        """The one parser of a command's ``--settings``: a JSON object of this block."""
+        return cls.from_dict(parse_json_object(text, where) if text else {}, where)
+
+    def check(self, where: str | None = None) -> None:
+        where = where or self.BLOCK
+        check_ranges(self, self.RANGES, where)
+        self.check_values(where)
+
+    def check_values(self, where: str) -> None:
+        """Checks across fields, beyond ``RANGES`` (a subclass's hook)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready values (tuples as lists, nested blocks as dicts)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def replace(self: SettingsT, **changes: Any) -> SettingsT:
+        """A copy with some fields changed, checked like :meth:`from_dict`."""
+        return type(self).from_dict({**self.to_dict(), **changes}, self.BLOCK)
+
+    def fingerprint(self, *extra: Any) -> str:
+        """A hash of the fields that change a result (all but ``BOOKKEEPING``), and of
+        ``extra`` (e.g. the input data's own fingerprint)."""
+        kept = {k: v for k, v in self.to_dict().items() if k not in self.BOOKKEEPING}
+        text = json.dumps([kept, *extra], sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def check_device(name: str, where: str) -> None:

@@ -31,7 +31,7 @@ rule train_baseline:
         "../../envs/torch.yaml"
     shell:
         "python -m clothreg train-baseline --method {wildcards.model} --normalized {params.normalized} "
-        "--splits {input.splits} {params.extra} --out {params.out} --settings '{params.settings}' "
+        "--splits {input.splits} {params.extra} --out {params.out} --settings {params.settings:q} "
         "--seed {params.seed} --threads {threads} --garment {wildcards.garment} > {log} 2>&1"
 
 
@@ -65,7 +65,7 @@ rule run_baseline:
         "python -m clothreg run-baseline --method {wildcards.method} "
         "--normalized {params.normalized} "
         "--scans {input.scans} {params.coarse} {params.model} --out {output} "
-        "--settings '{params.settings}' --seed {params.seed} --threads {threads} "
+        "--settings {params.settings:q} --seed {params.seed} --threads {threads} "
         "--garment {wildcards.garment} --no-progress > {log} 2>&1"
 
 

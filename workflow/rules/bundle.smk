@@ -14,8 +14,8 @@ rule export_model:
         directory(BUNDLE),
     params:
         run=lambda wc, output: os.path.dirname(os.path.dirname(output[0])),
-        settings=json.dumps(variant_settings("ours"), sort_keys=True),
-        synorim=json.dumps({k: SYNORIM[k] for k in BUNDLE_INFER_KEYS}, sort_keys=True),
+        settings=settings_json(variant_settings("ours")),
+        synorim=settings_json(SYNORIM),
         seed=config["seed"],
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
@@ -27,7 +27,7 @@ rule export_model:
         "../../envs/torch.yaml"
     shell:
         "python -m clothreg export-model --run {params.run} --garment {wildcards.garment} "
-        "--out {output} --settings '{params.settings}' --synorim '{params.synorim}' "
+        "--out {output} --settings {params.settings:q} --synorim {params.synorim:q} "
         "--seed {params.seed} > {log} 2>&1"
 
 

@@ -12,7 +12,7 @@ rule train_synorim:
     params:
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         out=lambda wc: f"{RESULTS}/models/{wc.garment}/synorim",
-        flags=synorim_flags(SYNORIM_TRAIN_KEYS),
+        settings=settings_json(SYNORIM),
         seed=config["seed"],
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
@@ -28,7 +28,7 @@ rule train_synorim:
     shell:
         "python -m clothreg train-synorim --normalized {params.normalized} --splits {input.splits} "
         "--scans {input.scans} --out {params.out} --seed {params.seed} --threads {threads} "
-        "{params.flags} --garment {wildcards.garment} > {log} 2>&1"
+        "--settings {params.settings:q} --garment {wildcards.garment} > {log} 2>&1"
 
 
 rule infer_coarse:
@@ -43,7 +43,7 @@ rule infer_coarse:
         model=lambda wc: (
             f"--model {RESULTS}/models/{wc.garment}/synorim" if wc.method == "synorim" else ""
         ),
-        flags=synorim_flags(("test_passes", "test_iterations", "icp_iterations", "icp_trim")),
+        settings=settings_json(SYNORIM),
         seed=config["seed"],
     wildcard_constraints:
         method=wildcard_choice(COARSE_ALL),
@@ -61,7 +61,7 @@ rule infer_coarse:
     shell:
         "python -m clothreg infer-coarse --method {wildcards.method} --normalized {params.normalized} "
         "--scans {input.scans} {params.model} --out {output} --seed {params.seed} "
-        "--threads {threads} {params.flags} --garment {wildcards.garment} --no-progress "
+        "--threads {threads} --settings {params.settings:q} --garment {wildcards.garment} --no-progress "
         "> {log} 2>&1"
 
 

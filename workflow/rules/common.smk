@@ -49,6 +49,11 @@ def garments_with_source(source):
     return [g for g in GARMENTS if config["garments"][g]["source"] == source]
 
 
+def settings_json(block):
+    """A config block as the one `--settings` JSON of a rule (shell-quoted with `:q`)."""
+    return json.dumps(block, sort_keys=True)
+
+
 def wildcard_choice(names):
     """A regex matching exactly the given names (never matching when empty)."""
     return "|".join(names) if names else "(?!x)x"
@@ -192,17 +197,7 @@ def table_methods(methods):
 
 # --- coarse registration (coarse.smk) ------------------------------------------------
 SYNORIM = config["synorim"]
-SYNORIM_TRAIN_KEYS = (
-    "n_basis", "descriptor_dim", "width", "layers", "k", "source_points", "target_points",
-    "irls_iterations", "huber_k", "descriptor_steps", "basis_steps", "lr", "gt_align_prob",
-    "checkpoint_every", "augment_deg", "absolute_positions", "dilation", "articulate_prob",
-    "articulate_bends", "articulate_deg", "articulate_softness", "bootstrap_prob",
-)
 COARSE_ALL = ("synorim", "mean", "icp")
-
-
-def synorim_flags(keys):
-    return " ".join(f"--{key.replace('_', '-')} {SYNORIM[key]}" for key in keys)
 
 
 def coarse_model(wildcards):
@@ -214,7 +209,6 @@ def coarse_model(wildcards):
 # --- garment bundles and a user's scans (bundle.smk) -------------------------------
 USER_SCANS = config["user_scans"]
 BUNDLE = f"{RESULTS}/bundles/{{garment}}.clothreg"
-BUNDLE_INFER_KEYS = ("test_passes", "test_iterations")
 
 
 def user_scan_shards(wildcards):

@@ -17,7 +17,7 @@ rule error_floors:
     params:
         prior=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
-        settings=json.dumps(variant_settings(FLOOR_METHOD), sort_keys=True),
+        settings=settings_json(variant_settings(FLOOR_METHOD)),
         per_split=config["evaluation"]["floor_frames"],
         seed=config["seed"],
     wildcard_constraints:
@@ -32,7 +32,7 @@ rule error_floors:
     shell:
         "python -m clothreg floors --prior {params.prior} --splits {input.splits} "
         "--normalized {params.normalized} --coarse {input.coarse} --maps {input.maps} "
-        "--quality {input.quality} --settings '{params.settings}' --per-split {params.per_split} "
+        "--quality {input.quality} --settings {params.settings:q} --per-split {params.per_split} "
         "--seed {params.seed} --threads {threads} --garment {wildcards.garment} "
         "--out {output} > {log} 2>&1"
 

@@ -1,6 +1,5 @@
 # Stage: the diffusion shape prior (paper Sec. 3.2): a DDPM per garment on its UV
 # displacement maps, then a prior-quality report of unconditional samples.
-import json
 
 PRIOR = f"{RESULTS}/models/{{garment}}/prior"
 
@@ -28,7 +27,7 @@ rule train_prior:
         ),
     params:
         out=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
-        settings=json.dumps(config["prior"], sort_keys=True),
+        settings=settings_json(config["prior"]),
         seed=config["seed"],
     # after SyNoRiM's training, before the baselines' (see train_synorim)
     priority: 20

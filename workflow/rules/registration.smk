@@ -15,7 +15,7 @@ rule register_shard:
         prior=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         coarse=lambda wc, input: f"--coarse {input.coarse}" if "coarse" in input.keys() else "",
-        settings=lambda wc: json.dumps(variant_settings(wc.method), sort_keys=True),
+        settings=lambda wc: settings_json(variant_settings(wc.method)),
         frames_per_job=config["registration"]["frames_per_job"],
         seed=config["seed"],
     wildcard_constraints:
@@ -37,7 +37,7 @@ rule register_shard:
         "python -m clothreg register-shard --prior {params.prior} --scans {input.scans} "
         "--splits {input.splits} --normalized {params.normalized} {params.coarse} "
         "--shard {wildcards.shard} --frames-per-job {params.frames_per_job} "
-        "--settings '{params.settings}' --seed {params.seed} --threads {threads} "
+        "--settings {params.settings:q} --seed {params.seed} --threads {threads} "
         "--method {wildcards.method} --garment {wildcards.garment} "
         "--out {output.shard} --meshes {output.meshes} > {log} 2>&1"
 

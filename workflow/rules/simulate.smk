@@ -1,6 +1,5 @@
 # Stage 1 (embedded default): garments simulated with MuJoCo, one job per garment,
 # and their quality report (strain, body penetration, jumps, wrinkles, renders).
-import json
 
 
 rule simulate:
@@ -9,7 +8,7 @@ rule simulate:
     output:
         **dataset_files(f"{RESULTS}/data/{{garment}}"),
     params:
-        settings=json.dumps(config.get("simulation", {}), sort_keys=True),
+        settings=settings_json(config.get("simulation", {})),
         pattern=lambda wc: garment_config(wc)["pattern"],
         seed=config["seed"],
         out=lambda wc: f"{RESULTS}/data/{wc.garment}",

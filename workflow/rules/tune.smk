@@ -15,7 +15,7 @@ rule tune_coarse:
     params:
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         model=lambda wc: f"{RESULTS}/models/{wc.garment}/synorim",
-        flags=synorim_flags(("test_passes", "icp_iterations", "icp_trim")),
+        settings=lambda wc: settings_json({**SYNORIM, "test_iterations": int(wc.iterations)}),
         seed=config["seed"],
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
@@ -30,7 +30,7 @@ rule tune_coarse:
     shell:
         "python -m clothreg infer-coarse --method synorim --normalized {params.normalized} "
         "--scans {input.scans} --model {params.model} --out {output} --seed {params.seed} "
-        "--threads {threads} {params.flags} --test-iterations {wildcards.iterations} "
+        "--threads {threads} --settings {params.settings:q} "
         "--garment {wildcards.garment} --no-progress > {log} 2>&1"
 
 
@@ -71,8 +71,8 @@ rule tune_registration:
     params:
         prior=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
-        settings=json.dumps(variant_settings(FLOOR_METHOD), sort_keys=True),
-        sweep=json.dumps(config["tune"]["registration"], sort_keys=True),
+        settings=settings_json(variant_settings(FLOOR_METHOD)),
+        sweep=settings_json(config["tune"]["registration"]),
         per_split=config["tune"]["frames_per_split"],
         seed=config["seed"],
     wildcard_constraints:
@@ -87,7 +87,7 @@ rule tune_registration:
     shell:
         "python -m clothreg tune-registration --prior {params.prior} --scans {input.scans} "
         "--coarse {input.coarse} --splits {input.splits} --normalized {params.normalized} "
-        "--settings '{params.settings}' --sweep '{params.sweep}' --per-split {params.per_split} "
+        "--settings {params.settings:q} --sweep {params.sweep:q} --per-split {params.per_split} "
         "--seed {params.seed} --threads {threads} --garment {wildcards.garment} "
         "--out {output} > {log} 2>&1"
 

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from clothreg.coarse.settings import DEFAULTS
+from clothreg.coarse.settings import InferSettings
 from clothreg.coarse.synorim import Encoded, Synorim, make_cloud
 from clothreg.coarse.train import check_scan
 from clothreg.metrics import area_weighted_vertex_normals
@@ -101,8 +101,7 @@ def register_scans(registrar, frames: np.ndarray, points: np.ndarray, normals: n
 
 
 def synorim_registrar(model: Any, mean: np.ndarray, faces: np.ndarray,
-                      params: dict[str, Any], seed: int):
-    """SyNoRiM targets of a loaded model with the inference settings of ``params``."""
-    params = {**DEFAULTS, **params}
-    return SynorimRegistrar(model, mean, faces, seed=seed, passes=int(params["test_passes"]),
-                            iterations=int(params["test_iterations"]))
+                      infer: InferSettings, seed: int):
+    """SyNoRiM targets of a loaded model with the given inference settings."""
+    return SynorimRegistrar(model, mean, faces, seed=seed, passes=infer.test_passes,
+                            iterations=infer.test_iterations)

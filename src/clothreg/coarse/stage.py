@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -20,38 +20,37 @@ import torch
 from clothreg import tracking
 from clothreg.atomic import save_npz
 from clothreg.coarse.data import load_mean, load_training_data, read_scans, read_split_table
-from clothreg.coarse.settings import DEFAULTS, METHODS, MODEL_KEYS, TRAIN_KEYS
+from clothreg.coarse.settings import METHODS, InferSettings, SynorimConfig, SynorimSettings
 from clothreg.dataset import load_garment
 from clothreg.errors import InputError
 from clothreg.io.read import load_npz, reading
 
 
-def model_config(mean: np.ndarray, params: dict[str, Any]):
-    from clothreg.coarse.settings import SynorimConfig
+def model_config(mean: np.ndarray, model: SynorimConfig) -> SynorimConfig:
+    """The architecture with the normalising frame of this garment's mean shape."""
     from clothreg.coarse.train import default_frame
 
     center, scale = default_frame(mean)
-    return SynorimConfig(center=center, scale=scale,
-                         **{k: params.get(k, DEFAULTS[k]) for k in MODEL_KEYS})
+    return replace(model, center=center, scale=scale)
 
 
 def train_synorim_stage(normalized_dir: str | os.PathLike[str],
                         splits_path: str | os.PathLike[str], scans_path: str | os.PathLike[str],
-                        out_dir: str | os.PathLike[str], params: dict[str, Any], seed: int = 0,
-                        garment: str | None = None, progress: bool = True) -> list[dict]:
+                        out_dir: str | os.PathLike[str], synorim: SynorimSettings,
+                        seed: int = 0, threads: int = 1, garment: str | None = None,
+                        progress: bool = True) -> list[dict]:
     """Stage: train on every scan of ``scans_path``; write the model folder."""
-    from clothreg.coarse.settings import TrainSettings
     from clothreg.coarse.train import save_model, settings_dict, train
 
-    params = {**DEFAULTS, **params}
-    torch.set_num_threads(int(params["threads"]))
+    torch.set_num_threads(threads)
     data = load_training_data(normalized_dir, splits_path, scans_path)
-    config = model_config(data.mean, params)
-    settings = TrainSettings(seed=seed, **{k: params[k] for k in TRAIN_KEYS})
+    config = model_config(data.mean, synorim.model)
+    settings = replace(synorim.train, seed=seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    with tracking.start_run("train_synorim", garment, params={**params, "seed": seed}) as mlf:
+    params = {**synorim.to_dict(), "threads": threads, "seed": seed}
+    with tracking.start_run("train_synorim", garment, params=params) as mlf:
         def log(step: int, record: dict[str, float]) -> None:
             if step % 10 == 0:
                 mlf.log_metrics(record, step=step)
@@ -66,7 +65,7 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
 
 
 def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
-                model_dir: str | os.PathLike[str] | None, params: dict[str, Any], seed: int):
+                model_dir: str | os.PathLike[str] | None, infer: InferSettings, seed: int):
     """A callable (points, normals, where) -> [V, 3] targets for one method."""
     from clothreg.coarse import simple
 
@@ -77,32 +76,31 @@ def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
             raise InputError("--model is required for --method synorim")
         from clothreg.coarse.infer import synorim_registrar
 
-        return synorim_registrar(load_model(model_dir), mean, faces, params, seed)
+        return synorim_registrar(load_model(model_dir), mean, faces, infer, seed)
     if method == "mean":
         return lambda points, normals, where="scan": simple.mean_shape_targets(mean)
     if method == "icp":
         def icp(points: np.ndarray, normals: np.ndarray, where: str = "scan") -> np.ndarray:
             if len(points) < 3:
                 raise InputError(f"{where}: scan has {len(points)} points, ICP needs 3")
-            return simple.icp_snap_targets(mean, points, int(params["icp_iterations"]),
-                                           float(params["icp_trim"]))
+            return simple.icp_snap_targets(mean, points, infer.icp_iterations,
+                                           infer.icp_trim)
         return icp
     raise InputError(f"unknown coarse method {method!r}; choose from {METHODS}")
 
 
 def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],
                        scans_path: str | os.PathLike[str], out_path: str | os.PathLike[str],
-                       params: dict[str, Any], model_dir: str | os.PathLike[str] | None = None,
-                       seed: int = 0, garment: str | None = None,
+                       infer: InferSettings, model_dir: str | os.PathLike[str] | None = None,
+                       seed: int = 0, threads: int = 1, garment: str | None = None,
                        progress: bool = True) -> dict[str, np.ndarray]:
     """Stage: targets for every scan of a set, written as one npz."""
     from clothreg.coarse.infer import register_scans
 
-    params = {**DEFAULTS, **params}
-    torch.set_num_threads(int(params["threads"]))
+    torch.set_num_threads(threads)
     frames, points, normals = read_scans(scans_path)
     mean, faces = load_mean(normalized_dir)
-    registrar = make_method(method, mean, faces, model_dir, params, seed)
+    registrar = make_method(method, mean, faces, model_dir, infer, seed)
     targets, seconds = register_scans(registrar, frames, points, normals, progress)
     save_npz(out_path, frames=frames, targets=targets, seconds=seconds)
     # One MLflow stage per output (scan set, or tuning point): compare takes the latest

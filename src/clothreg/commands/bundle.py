@@ -9,9 +9,6 @@ from typing import Any
 from clothreg import tracking
 from clothreg.commands.data import add_overwrite_arg
 
-SYNORIM_INFER_KEYS = ("test_passes", "test_iterations")
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     export = sub.add_parser("export-model", help="a garment bundle of a finished run",
                             description="Write <garment>.clothreg/: the prior, SyNoRiM, the UV "
@@ -27,8 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     export.add_argument("--variant", default="ours", help="registration variant of --config")
     export.add_argument("--settings", help="instead of --config: JSON of the registration "
                         "settings")
-    export.add_argument("--synorim", help="instead of --config: JSON of SyNoRiM's inference "
-                        "settings (test_passes, test_iterations)")
+    export.add_argument("--synorim", help="instead of --config: JSON of the `synorim` "
+                        "config block (its inference settings go into the bundle)")
     export.add_argument("--seed", type=int, default=0, help="with --settings (default 0)")
     add_overwrite_arg(export)
     export.set_defaults(func=run_export)
@@ -57,10 +54,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     table.set_defaults(func=run_register_table)
 
 
-def bundle_settings(args: argparse.Namespace) -> tuple[Any, dict[str, Any], int]:
+def bundle_settings(args: argparse.Namespace) -> tuple[Any, Any, int]:
     """(registration settings, SyNoRiM inference settings, seed) of --config or the JSONs."""
-    from clothreg.coarse.settings import DEFAULTS
-    from clothreg.config import load_config, parse_json_object
+    from clothreg.coarse.settings import SynorimSettings
+    from clothreg.config import load_config
     from clothreg.errors import ConfigError
     from clothreg.registration.settings import RegistrationSettings
 
@@ -71,17 +68,15 @@ def bundle_settings(args: argparse.Namespace) -> tuple[Any, dict[str, Any], int]
         if args.variant not in variants:
             raise ConfigError(f"{args.config}: no registration variant {args.variant!r} "
                               f"(has {sorted(variants)})")
-        values = {**registration.get("defaults", {}), **variants[args.variant]}
-        synorim, seed = config.get("synorim", {}), int(config.get("seed", 0))
-        where = f"{args.config}: registration/variants/{args.variant}"
-    elif args.settings:
-        values = parse_json_object(args.settings, "--settings")
-        synorim = parse_json_object(args.synorim, "--synorim") if args.synorim else {}
-        seed, where = args.seed, "--settings"
-    else:
-        raise ConfigError("give --config (the run's config file) or --settings")
-    settings = RegistrationSettings.from_dict(values, where=where)
-    return settings, {k: synorim.get(k, DEFAULTS[k]) for k in SYNORIM_INFER_KEYS}, seed
+        settings = RegistrationSettings.from_dict(
+            {**registration.get("defaults", {}), **variants[args.variant]},
+            where=f"{args.config}: registration/variants/{args.variant}")
+        synorim = SynorimSettings.from_dict(config.get("synorim", {}), f"{args.config}: synorim")
+        return settings, synorim.infer, int(config.get("seed", 0))
+    if args.settings:
+        return (RegistrationSettings.from_json(args.settings),
+                SynorimSettings.from_json(args.synorim, "--synorim").infer, args.seed)
+    raise ConfigError("give --config (the run's config file) or --settings")
 
 
 def run_export(args: argparse.Namespace) -> None:

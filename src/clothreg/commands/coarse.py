@@ -5,24 +5,17 @@ from __future__ import annotations
 import argparse
 
 
-def _add_params(parser: argparse.ArgumentParser, keys: tuple[str, ...]) -> None:
-    from clothreg.coarse.settings import DEFAULTS
-
-    group = parser.add_argument_group("settings (config block `synorim`)")
-    for key in keys:
-        kind = _boolean if isinstance(DEFAULTS[key], bool) else type(DEFAULTS[key])
-        group.add_argument(f"--{key.replace('_', '-')}", dest=key, type=kind,
-                           default=DEFAULTS[key], help=f"default {DEFAULTS[key]}")
-
-
-def _boolean(text: str) -> bool:
-    if text.lower() not in {"true", "false", "1", "0", "yes", "no"}:
-        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
-    return text.lower() in {"true", "1", "yes"}
+def _add_common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--settings", help="JSON of the `synorim` config block (any subset "
+                        "of its keys; the others keep their defaults)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--garment", help="garment name for tracking")
+    parser.add_argument("--no-progress", action="store_true")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from clothreg.coarse.settings import INFER_KEYS, METHODS, MODEL_KEYS, TRAIN_KEYS
+    from clothreg.coarse.settings import METHODS
 
     train = sub.add_parser("train-synorim", help="train SyNoRiM (mean template -> scans)",
                            description="Train the pairwise SyNoRiM coarse registration between "
@@ -33,10 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     train.add_argument("--splits", required=True, help="splits/<garment>.parquet")
     train.add_argument("--scans", required=True, help="scans/<garment>/train.npz")
     train.add_argument("--out", required=True, help="output model folder")
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--garment", help="garment name for tracking")
-    train.add_argument("--no-progress", action="store_true")
-    _add_params(train, ("threads", *MODEL_KEYS, *TRAIN_KEYS))
+    _add_common(train)
     train.set_defaults(func=run_train)
 
     infer = sub.add_parser("infer-coarse", help="coarse targets for every scan of a set",
@@ -49,10 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     infer.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
     infer.add_argument("--model", help="SyNoRiM model folder (method synorim)")
     infer.add_argument("--out", required=True, help="output .npz")
-    infer.add_argument("--seed", type=int, default=0)
-    infer.add_argument("--garment", help="garment name for tracking")
-    infer.add_argument("--no-progress", action="store_true")
-    _add_params(infer, INFER_KEYS)
+    _add_common(infer)
     infer.set_defaults(func=run_infer)
 
     ev = sub.add_parser("eval-coarse", help="E_v of coarse results per split",
@@ -66,22 +53,22 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> None:
+    from clothreg.coarse.settings import SynorimSettings
     from clothreg.coarse.stage import train_synorim_stage
 
-    params = {k: v for k, v in vars(args).items()
-              if k not in {"func", "command", "normalized", "splits", "scans", "out", "seed",
-                           "garment", "no_progress"}}
-    train_synorim_stage(args.normalized, args.splits, args.scans, args.out, params,
-                        seed=args.seed, garment=args.garment, progress=not args.no_progress)
+    train_synorim_stage(args.normalized, args.splits, args.scans, args.out,
+                        SynorimSettings.from_json(args.settings), seed=args.seed,
+                        threads=args.threads, garment=args.garment,
+                        progress=not args.no_progress)
 
 
 def run_infer(args: argparse.Namespace) -> None:
-    from clothreg.coarse.settings import INFER_KEYS
+    from clothreg.coarse.settings import SynorimSettings
     from clothreg.coarse.stage import infer_coarse_stage
 
-    params = {key: getattr(args, key) for key in INFER_KEYS}
-    infer_coarse_stage(args.method, args.normalized, args.scans, args.out, params,
-                       model_dir=args.model, seed=args.seed, garment=args.garment,
+    infer_coarse_stage(args.method, args.normalized, args.scans, args.out,
+                       SynorimSettings.from_json(args.settings).infer, model_dir=args.model,
+                       seed=args.seed, threads=args.threads, garment=args.garment,
                        progress=not args.no_progress)
 
 

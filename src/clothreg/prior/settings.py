@@ -7,13 +7,10 @@ with a default.
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
 from dataclasses import dataclass
-from typing import Any
+from typing import ClassVar
 
-from clothreg.config import Range, check_device, check_ranges, typed_values
+from clothreg.config import Range, Settings, check_device
 from clothreg.errors import ConfigError
 
 PREDICTIONS = ("epsilon", "sample", "v_prediction")  # diffusers' prediction_type names
@@ -37,7 +34,14 @@ RANGES = {
 
 
 @dataclass(frozen=True)
-class PriorSettings:
+class PriorSettings(Settings):
+    BLOCK: ClassVar[str] = "prior"
+    RANGES: ClassVar = RANGES
+    # Cadence, sampling and hardware: a resumed job may change them.
+    BOOKKEEPING: ClassVar = frozenset({"checkpoint_every", "log_every", "threads", "device",
+                                       "sample_steps", "eta", "stitch", "grid_samples",
+                                       "quality_samples"})
+
     # U-Net (diffusers UNet2DModel)
     block_out_channels: tuple[int, ...] = (16, 32, 64, 64)
     layers_per_block: int = 1
@@ -75,15 +79,8 @@ class PriorSettings:
     grid_samples: int = 8
     quality_samples: int = 16
 
-    @classmethod
-    def from_dict(cls, values: dict[str, Any] | None) -> PriorSettings:
-        settings = cls(**typed_values(dict(values or {}), cls, "prior"))
-        settings.check()
-        return settings
-
-    def check(self) -> None:
-        check_ranges(self, RANGES, "prior")
-        check_device(self.device, "prior.device")
+    def check_values(self, where: str) -> None:
+        check_device(self.device, f"{where}.device")
         if self.beta_start >= self.beta_end:
             raise ConfigError(f"prior.beta_start={self.beta_start} must be below "
                               f"beta_end={self.beta_end}")
@@ -104,26 +101,3 @@ class PriorSettings:
             raise ConfigError(f"prior.attention_levels must index 0..{levels - 1}")
         if not 1 <= self.sample_steps <= self.train_timesteps:
             raise ConfigError("prior.sample_steps must be in [1, train_timesteps]")
-        if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
-            raise ConfigError("prior.steps, batch_size and checkpoint_every must be >= 1")
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise ConfigError("prior.ema_decay must be in [0, 1)")
-
-    def to_dict(self) -> dict[str, Any]:
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for key in ("block_out_channels", "attention_levels"):
-            out[key] = list(out[key])
-        return out
-
-    def fingerprint(self, *extra: Any) -> str:
-        """A hash of everything that changes the training trajectory (for resume checks).
-
-        Bookkeeping that does not change the trajectory (checkpoint/log cadence, sampling,
-        threads, device) is left out, so a resumed job may change them.
-        """
-        keep = {k: v for k, v in self.to_dict().items()
-                if k not in {"checkpoint_every", "log_every", "threads", "device",
-                             "sample_steps", "eta", "stitch", "grid_samples",
-                             "quality_samples"}}
-        text = json.dumps([keep, *extra], sort_keys=True, default=str)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]

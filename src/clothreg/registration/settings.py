@@ -6,9 +6,9 @@ Kept free of torch so that the workflow can check every variant when it starts.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
-from clothreg.config import PRECISIONS, Range, check_device, check_ranges, typed_values
+from clothreg.config import PRECISIONS, Range, Settings, check_device
 from clothreg.errors import ConfigError
 
 # The schema's `$defs/registration_variant` carries the same bounds (a test compares them).
@@ -30,8 +30,11 @@ RANGES = {
 
 
 @dataclass(frozen=True)
-class RegistrationSettings:
+class RegistrationSettings(Settings):
     """One variant of the method (the ``registration.variants.<name>`` config block)."""
+
+    BLOCK: ClassVar[str] = "registration variant"
+    RANGES: ClassVar = RANGES
 
     coarse: str = "synorim"  # source of the early-stage targets: a coarse method
     keypoints: int = 0  # > 0: N_k ground-truth vertices replace the coarse targets
@@ -50,15 +53,7 @@ class RegistrationSettings:
     device: str = "auto"
     precision: str = "fp32"  # bf16: the network under bf16 autocast where the device has it
 
-    @classmethod
-    def from_dict(cls, values: dict[str, Any] | None,
-                  where: str = "registration variant") -> RegistrationSettings:
-        settings = cls(**typed_values(dict(values or {}), cls, where))
-        settings.check(where)
-        return settings
-
-    def check(self, where: str = "registration variant") -> None:
-        check_ranges(self, RANGES, where)
+    def check_values(self, where: str) -> None:
         if self.tau > self.sample_steps:
             raise ConfigError(f"{where}: tau={self.tau} must lie in [0, "
                               f"sample_steps={self.sample_steps}]")

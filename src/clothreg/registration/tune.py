@@ -34,7 +34,7 @@ def candidates(base: RegistrationSettings, sweep: dict[str, list[Any]]
         if key not in known:
             raise ConfigError(f"tune: {key!r} is not a registration setting "
                               f"(known: {', '.join(sorted(known))})")
-        out += [(key, value, RegistrationSettings.from_dict({**asdict(base), key: value}))
+        out += [(key, value, base.replace(**{key: value}))
                 for value in values if value != getattr(base, key)]
     return out
 

@@ -9,6 +9,7 @@ from typing import Any
 from clothreg import tracking
 from clothreg.commands.data import add_overwrite_arg
 
+
 def register(sub: argparse._SubParsersAction) -> None:
     export = sub.add_parser("export-model", help="a garment bundle of a finished run",
                             description="Write <garment>.clothreg/: the prior, SyNoRiM, the UV "

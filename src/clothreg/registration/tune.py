@@ -9,7 +9,6 @@ curve gave which setting).
 from __future__ import annotations
 
 import os
-from dataclasses import asdict
 from typing import Any
 
 import numpy as np

@@ -16,8 +16,8 @@ import pandas as pd
 import yaml
 
 from clothreg.dataset import GarmentData, write_garment
-from clothreg.scans.rig import RigSettings
-from clothreg.scans.stage import ScanSettings, make_noisy_scans, synthesize_scans
+from clothreg.scans.settings import ScanSettings
+from clothreg.scans.stage import make_noisy_scans, synthesize_scans
 from clothreg.splits import write_splits
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,10 +56,8 @@ def garment() -> tuple[GarmentData, str, str]:
 def run() -> list[dict]:
     block = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["scans"]
     data, name, up = garment()
-    settings = ScanSettings(points=block["points"], voxel_mm=block["voxel_mm"],
-                            normal_neighbours=block["normal_neighbours"], train_frames=None,
-                            backend=block["backend"], quality_every=0,
-                            rig=RigSettings.from_mapping(block["rig"] | {"up_axis": up}))
+    settings = ScanSettings.from_dict(
+        {**block, "train_frames": 0, "quality_every": 0, "rig": block["rig"] | {"up_axis": up}})
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         write_garment(tmp / "data", data)

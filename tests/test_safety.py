@@ -375,14 +375,14 @@ def _settings_blocks():
     from clothreg.baselines.vae import RANGES as VAE
     from clothreg.prior.settings import RANGES as PRIOR
     from clothreg.registration.settings import RANGES as REGISTRATION
-    from clothreg.scans.rig import RANGES as RIG
+    from clothreg.scans.settings import RigSettings
 
     props = _schema()["properties"]
     baselines = props["baselines"]["properties"]
     return {
         "registration": (REGISTRATION, _schema()["$defs"]["registration_variant"]),
         "prior": (PRIOR, props["prior"]),
-        "scans.rig": (RIG, props["scans"]["properties"]["rig"]),
+        "scans.rig": (RigSettings.RANGES, props["scans"]["properties"]["rig"]),
         "baselines.vae": (VAE, baselines["vae"]),
         "baselines.coded": (CODED, baselines["coded"]),
         "baselines.refine": (REFINE, baselines["refine"]),

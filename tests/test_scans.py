@@ -3,6 +3,7 @@ bad input, and the stage end to end on a tiny garment."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 
@@ -58,7 +59,7 @@ def demo_scans_block() -> dict:
 
 
 def demo_rig() -> RigSettings:
-    return RigSettings.from_mapping(demo_scans_block()["rig"] | {"up_axis": "auto"})
+    return RigSettings.from_dict(demo_scans_block()["rig"] | {"up_axis": "auto"})
 
 
 @pytest.fixture(scope="module")
@@ -328,10 +329,11 @@ def run_stage(tmp_path, monkeypatch, data_dir, out_dir, extra=()):
     monkeypatch.setenv("CLOTHREG_RESULTS", str(tmp_path / "results"))
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     write_splits(data_dir / "frames.parquet", tmp_path / "splits.parquet", stride=10)
-    rig = '{"width": 96, "height": 96, "fx": 120, "fy": 120}'
+    settings = {"points": 400, "train_frames": 5, "quality_every": 2,
+                "rig": {"width": 96, "height": 96, "fx": 120, "fy": 120}}
     return main(["scans", "--data", str(data_dir), "--splits", str(tmp_path / "splits.parquet"),
-                 "--out-dir", str(out_dir), "--points", "400", "--train-frames", "5",
-                 "--rig", rig, "--quality-every", "2", "--garment", "tube", *extra])
+                 "--out-dir", str(out_dir), "--settings", json.dumps(settings),
+                 "--garment", "tube", *extra])
 
 
 def test_stage_end_to_end_on_a_tiny_garment(tmp_path, monkeypatch):
@@ -389,15 +391,18 @@ def test_bad_rig_config_is_refused(tmp_path, monkeypatch, capsys):
     from clothreg.errors import ConfigError
 
     with pytest.raises(ConfigError, match="unknown keys"):
-        RigSettings.from_mapping({"cameras": 7})
+        RigSettings.from_dict({"cameras": 7})
     with pytest.raises(ConfigError, match="inside the garment"):
         build_rig(tube_template().vertices, RigSettings(distance_mm=100.0), "z")
     with pytest.raises(ConfigError, match="up_axis"):
         build_rig(tube_template().vertices, RigSettings(), "w")
     tiny_garment(tmp_path / "data", n_frames=8)
     rc = main(["scans", "--data", str(tmp_path / "data"), "--splits", "x.parquet",
-               "--out-dir", str(tmp_path / "out"), "--rig", "{not json"])
-    assert rc == 1 and "--rig" in capsys.readouterr().err
+               "--out-dir", str(tmp_path / "out"), "--settings", "{not json"])
+    assert rc == 1 and "--settings: not valid JSON" in capsys.readouterr().err
+    rc = main(["scans", "--data", str(tmp_path / "data"), "--splits", "x.parquet",
+               "--out-dir", str(tmp_path / "out"), "--settings", '{"rig": {"up_axis": "w"}}'])
+    assert rc == 1 and "scans.rig.up_axis" in capsys.readouterr().err
 
 
 def test_renderer_reuses_its_shader_programs(renderer_factory):

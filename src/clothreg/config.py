@@ -233,7 +233,8 @@ class Settings:
     def from_json(cls: type[SettingsT], text: str | None,
                   where: str = "--settings") -> SettingsT:
         """The one parser of a command's ``--settings``: a JSON object of this block."""
-        return cls.from_dict(parse_json_object(text, where) if text else {}, where)
+        return cls.from_dict(parse_json_object(text, where) if text else {},
+                             f"{where}: {cls.BLOCK}")
 
     def check(self, where: str | None = None) -> None:
         where = where or self.BLOCK

@@ -1,8 +1,6 @@
 # Stage 4: synthetic partial scans. Seven depth images per frame (pyrender, headless),
 # fused into P points with normals (open3d), for every test frame and an evenly spread
 # subset of training frames; then the noisy variants of the robustness experiment.
-import json
-
 SCANS = f"{RESULTS}/scans/{{garment}}"
 
 
@@ -26,13 +24,7 @@ rule scans:
     params:
         data=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         out=lambda wc: f"{RESULTS}/scans/{wc.garment}",
-        rig=lambda wc: json.dumps(
-            config["scans"]["rig"]
-            | {"up_axis": config["scans"]["up_axis_by_garment"].get(
-                wc.garment, config["scans"]["rig"]["up_axis"])},
-            sort_keys=True,
-        ),
-        s=config["scans"],
+        settings=settings_json(config["scans"]),
         seed=config["seed"],
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
@@ -44,12 +36,8 @@ rule scans:
         "../../envs/render.yaml"
     shell:
         "python -m clothreg scans --data {params.data} --splits {input.splits} --out-dir {params.out} "
-        "--points {params.s[points]} --voxel-mm {params.s[voxel_mm]} "
-        "--normal-neighbours {params.s[normal_neighbours]} --normals {params.s[normals]} "
-        "--train-frames {params.s[train_frames]} "
-        "--validation-frames {params.s[validation_frames]} --backend {params.s[backend]} "
-        "--quality-every {params.s[quality_every]} --rig '{params.rig}' --seed {params.seed} "
-        "--preview --garment {wildcards.garment} > {log} 2>&1"
+        "--settings {params.settings:q} --seed {params.seed} --preview "
+        "--garment {wildcards.garment} > {log} 2>&1"
 
 
 rule scan_noise:

@@ -52,23 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     scans.add_argument("--data", required=True, help="normalised garment folder")
     scans.add_argument("--splits", required=True, help="split table of the garment")
     scans.add_argument("--out-dir", required=True, help="output folder (scans/<garment>)")
-    scans.add_argument("--points", type=int, default=24000, help="points per scan (P)")
-    scans.add_argument("--voxel-mm", type=float, default=3.0, help="voxel size of the fusion")
-    scans.add_argument("--normal-neighbours", type=int, default=12,
-                       help="neighbours of the knn normal estimate")
-    scans.add_argument("--normals", default="image", choices=["image", "knn"],
-                       help="normals from the depth images (fast) or open3d's knn estimate")
-    scans.add_argument("--train-frames", type=int, default=200,
-                       help="at most this many training frames, evenly spread (0 = all)")
-    scans.add_argument("--validation-frames", type=int, default=0,
-                       help="at most this many frames per validation split, evenly spread "
-                       "(0 = all)")
-    scans.add_argument("--backend", default="osmesa", choices=["osmesa", "egl"])
-    scans.add_argument("--quality-every", type=int, default=10,
-                       help="measure coverage/accuracy on every N-th scan (0 = never)")
-    scans.add_argument("--rig", default="{}",
-                       help="camera rig as JSON: side_cameras, top_cameras, distance_mm, "
-                       "elevation_deg, azimuth_offset_deg, width, height, fx, fy, up_axis")
+    scans.add_argument("--settings", help="JSON of the `scans` config block (points, "
+                       "voxel_mm, normals, normal_neighbours, train_frames, validation_frames, "
+                       "backend, quality_every, up_axis_by_garment, rig); others default")
     scans.add_argument("--seed", type=int, default=0)
     scans.add_argument("--preview", action="store_true", help="also write preview.png")
     scans.add_argument("--garment", help="garment name for tracking")
@@ -118,19 +104,12 @@ def run_splits_table(args: argparse.Namespace) -> None:
 
 
 def run_scans(args: argparse.Namespace) -> None:
-    from clothreg.config import parse_json_object
-    from clothreg.scans.rig import RigSettings
-    from clothreg.scans.stage import ScanSettings, synthesize_scans
+    from clothreg.scans.settings import ScanSettings
+    from clothreg.scans.stage import synthesize_scans
 
-    rig = RigSettings.from_mapping(parse_json_object(args.rig, "--rig"))
-    settings = ScanSettings(points=args.points, voxel_mm=args.voxel_mm,
-                            normal_neighbours=args.normal_neighbours, normals=args.normals,
-                            train_frames=args.train_frames or None,
-                            validation_frames=args.validation_frames or None,
-                            backend=args.backend,
-                            quality_every=args.quality_every, rig=rig)
+    settings = ScanSettings.from_json(args.settings)
     result = synthesize_scans(args.data, args.splits, args.out_dir, settings, seed=args.seed,
-                              preview=args.preview)
+                              up_axis=settings.up_axis(args.garment), preview=args.preview)
     metrics = {"test_frames": len(result.test), "train_frames": len(result.train),
                "validation_frames": len(result.validation or []),
                "seconds": result.seconds, "frames_per_second": result.frames_per_second}
@@ -141,7 +120,7 @@ def run_scans(args: argparse.Namespace) -> None:
                     "within_1mm_min": float(q["within_1mm"].min()),
                     "p99_distance_mm_max": float(q["p99_distance_mm"].max()),
                     "border_pixels_max": int(q["border_pixels"].max())}
-    params = vars_of(args) | {"settings": settings.as_params(), "up_axis": result.up_axis}
+    params = vars_of(args) | {"settings": settings.to_dict(), "up_axis": result.up_axis}
     with tracking.start_run("scans", args.garment, params=params) as mlflow:
         mlflow.log_metrics(metrics)
     print(json.dumps(metrics, sort_keys=True))

@@ -6,8 +6,9 @@ Importing this package needs neither pyrender nor open3d: later stages only read
 """
 
 from clothreg.scans.noise import NOISE_KINDS, add_noise, noise_name
-from clothreg.scans.rig import CameraRig, RigSettings, build_rig, resolve_up_axis
+from clothreg.scans.rig import CameraRig, build_rig, resolve_up_axis
+from clothreg.scans.settings import RigSettings, ScanSettings
 from clothreg.scans.storage import ScanSet, load_scans, save_scans
 
-__all__ = ["NOISE_KINDS", "CameraRig", "RigSettings", "ScanSet", "add_noise", "build_rig",
-           "load_scans", "noise_name", "resolve_up_axis", "save_scans"]
+__all__ = ["NOISE_KINDS", "CameraRig", "RigSettings", "ScanSet", "ScanSettings", "add_noise",
+           "build_rig", "load_scans", "noise_name", "resolve_up_axis", "save_scans"]

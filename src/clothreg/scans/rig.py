@@ -14,44 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from clothreg.config import Range, check_ranges, typed_values
 from clothreg.errors import ConfigError
+from clothreg.scans.settings import RigSettings
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 AXES = {"x": 0, "y": 1, "z": 2}
 # Where no config and no dataset meta say otherwise: the simulator's (MuJoCo) z-up.
 DEFAULT_UP = "z"
-# The schema's `scans.rig` block carries the same bounds (a test compares them).
-RANGES = {
-    "side_cameras": Range(minimum=0), "top_cameras": Range(minimum=0, maximum=1),
-    "distance_mm": Range(exclusive_minimum=0), "width": Range(minimum=1),
-    "height": Range(minimum=1), "fx": Range(exclusive_minimum=0),
-    "fy": Range(exclusive_minimum=0),
-}
-
-
-@dataclass(frozen=True)
-class RigSettings:
-    side_cameras: int = 6
-    top_cameras: int = 1
-    distance_mm: float = 1500.0
-    elevation_deg: float = 0.0
-    azimuth_offset_deg: float = 0.0
-    width: int = 256
-    height: int = 256
-    fx: float = 300.0
-    fy: float = 300.0
-    up_axis: str = "auto"
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any]) -> RigSettings:
-        settings = cls(**typed_values(values, cls, "scans.rig"))
-        check_ranges(settings, RANGES, "scans.rig")
-        if settings.up_axis != "auto":
-            parse_axis(settings.up_axis)
-        return settings
-
-
 @dataclass(frozen=True, eq=False)
 class CameraRig:
     poses_gl: np.ndarray  # [C, 4, 4] camera -> world, OpenGL axes

@@ -9,7 +9,7 @@ import logging
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,8 @@ from clothreg.errors import InputError
 from clothreg.scans.fusion import check_mesh, fuse_depths, reestimate_normals
 from clothreg.scans.noise import add_noise, noise_rng
 from clothreg.scans.quality import scan_quality
-from clothreg.scans.rig import RigSettings, build_rig, resolve_up_axis
+from clothreg.scans.rig import build_rig, resolve_up_axis
+from clothreg.scans.settings import ScanSettings
 from clothreg.scans.storage import ScanSet, load_scans, save_scans
 from clothreg.splits import (
     VALIDATION_SPLITS,
@@ -34,22 +35,6 @@ from clothreg.splits import (
 )
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class ScanSettings:
-    points: int = 24000
-    voxel_mm: float = 3.0
-    normal_neighbours: int = 12
-    normals: str = "image"
-    train_frames: int | None = 200
-    validation_frames: int | None = None  # per validation split
-    backend: str = "osmesa"
-    quality_every: int = 10
-    rig: RigSettings = field(default_factory=RigSettings)
-
-    def as_params(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass
@@ -155,7 +140,8 @@ def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | 
     unknown = sorted(set(splits["frame"].astype(int)) - known)
     if unknown:
         raise InputError(f"{splits_path}: frame {unknown[0]} is not in {normalized_dir}")
-    chosen = select_frames(splits, settings.train_frames, settings.validation_frames)
+    chosen = select_frames(splits, settings.train_frames or None,
+                           settings.validation_frames or None)  # 0 = all
     if len(chosen["test"]) == 0:
         raise InputError(f"{splits_path}: no interpolation or extrapolation frame to scan")
     axis, source = resolve_up_axis(up_axis or settings.rig.up_axis, data.meta)

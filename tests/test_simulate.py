@@ -17,11 +17,13 @@ from clothreg.sim.mannequin import SUBJECTS, envelope_subject, signed_distance
 from clothreg.sim.motions import BASE_POSE, CLIPS, ORDINARY_CLIPS, RARE_CLIPS, VALIDATION_CLIPS
 from clothreg.sim.patterns import PATTERNS, make_pattern, sew
 from clothreg.sim.quality import unique_edges, write_quality
+from clothreg.sim.settings import SimulationSettings
 from clothreg.sim.simulate import resolve_settings, simulate, write_simulation
 from clothreg.template import Template
 
-TINY = {"resolution": 160, "subjects": ["subject_00"], "clips": ["arm_raise"],
-        "frames_per_clip": 6, "fps": 5.0, "settle_s": 0.4}
+TINY = SimulationSettings.from_dict({"resolution": 160, "subjects": ["subject_00"],
+                                    "clips": ["arm_raise"], "frames_per_clip": 6, "fps": 5.0,
+                                    "settle_s": 0.4})
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +34,7 @@ def tiny_runs():
 
 @pytest.fixture(scope="module")
 def tiny_skirt():
-    return simulate("skirt1", "skirt1", {**TINY, "clips": ["walk"]}, 0, progress=False)
+    return simulate("skirt1", "skirt1", TINY.replace(clips=["walk"]), 0, progress=False)
 
 
 # ----------------------------------------------------------------- patterns and seams
@@ -230,11 +232,25 @@ def test_quality_detects_a_garment_inside_the_body(tiny_runs, tmp_path):
 
 def test_unknown_clip_pattern_or_subject_stop_clearly():
     with pytest.raises(ConfigError, match="unknown motion clip 'moonwalk'"):
-        resolve_settings({"clips": ["moonwalk"]}, "tshirt1")
+        resolve_settings(SimulationSettings.from_dict({"clips": ["moonwalk"]}), "tshirt1")
     with pytest.raises(ConfigError, match="'dress1' has no sewing pattern"):
-        resolve_settings({}, "dress1")
+        resolve_settings(SimulationSettings(), "dress1")
     with pytest.raises(ConfigError, match="unknown subject"):
-        resolve_settings({"subjects": ["subject_99"]}, "skirt1")
+        resolve_settings(SimulationSettings.from_dict({"subjects": ["subject_99"]}), "skirt1")
+
+
+@pytest.mark.parametrize("block,words", [
+    ({"materials": {"tshirt1": {"yuong": 1.0}}}, r"materials\.tshirt1: unknown keys \['yuong'\]"),
+    ({"materials": {"dress": {"young": 1.0}}}, "not a sewing pattern"),
+    ({"materials": {"skirt1": {"friction": "high"}}}, "friction: 'high'"),
+    ({"clips": {"tshirt": "walk"}}, "simulation.clips"),
+    ({"extrapolation_clip": {"dress": "walk"}}, "unknown garment kinds"),
+    ({"subjects": []}, "subjects: is empty"),
+    ({"dt": 0.1}, r"simulation\.dt: 0\.1 must be <= 0\.01"),
+])
+def test_simulation_settings_refuse_bad_values(block, words):
+    with pytest.raises(ConfigError, match=words):
+        SimulationSettings.from_dict(block)
 
 
 def test_schema_refuses_bad_simulation_config():
@@ -259,6 +275,6 @@ def test_cli_bad_clip_is_one_line_error(tmp_path):
                            "--pattern", "tshirt1", "--settings", '{"clips": ["moonwalk"]}',
                            "--out", str(out)], capture_output=True, text=True)
     assert proc.returncode == 1
-    assert "simulation/clips" in proc.stderr and "'moonwalk'" in proc.stderr
+    assert "unknown motion clip 'moonwalk'" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out.exists()

@@ -54,12 +54,6 @@ def validate_config(config: dict[str, Any], schema: str | os.PathLike[str] = SCH
     return config
 
 
-def validate_section(name: str, values: Any, schema: str | os.PathLike[str] = SCHEMA) -> None:
-    """Validate one top-level block (e.g. ``simulation``) given on its own, as JSON."""
-    spec = yaml.safe_load(Path(schema).read_text())
-    _schema_error({**spec["properties"][name], "$defs": spec["$defs"]}, values, name)
-
-
 def check_config_values(config: Mapping[str, Any]) -> None:
     """The checks across keys that the schema cannot express (``tau <= sample_steps``,
     ``offset < stride``, ...); the Snakefile runs them right after the schema."""

@@ -46,8 +46,7 @@ rule scan_noise:
     output:
         f"{SCANS}/test_{{kind}}_{{level}}.npz",
     params:
-        normals="" if config["scans"]["noise"]["reestimate_normals"] else "--keep-normals",
-        neighbours=config["scans"]["normal_neighbours"],
+        settings=settings_json(config["scans"]),
         seed=config["seed"],
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
@@ -61,7 +60,7 @@ rule scan_noise:
         "../../envs/render.yaml"
     shell:
         "python -m clothreg noise --scans {input} --out {output} --kind {wildcards.kind} "
-        "--level {wildcards.level} {params.normals} --normal-neighbours {params.neighbours} "
+        "--level {wildcards.level} --settings {params.settings:q} "
         "--seed {params.seed} --garment {wildcards.garment} > {log} 2>&1"
 
 

@@ -63,13 +63,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     noise = sub.add_parser("noise", help="a noisy variant of a scan set",
                            description="Perturb scan points with seeded Gaussian (sigma) or "
                            "Laplace (b) noise in mm; normals are re-estimated from the noisy "
-                           "points unless --keep-normals.")
+                           "points unless the settings' noise.reestimate_normals is false.")
     noise.add_argument("--scans", required=True, help="clean scan set (.npz)")
     noise.add_argument("--out", required=True, help="output scan set (.npz)")
     noise.add_argument("--kind", required=True, choices=["gaussian", "laplace"])
     noise.add_argument("--level", required=True, type=float, help="sigma or b, mm")
-    noise.add_argument("--keep-normals", action="store_true")
-    noise.add_argument("--normal-neighbours", type=int, default=12)
+    noise.add_argument("--settings", help="JSON of the `scans` config block (its "
+                       "normal_neighbours and noise.reestimate_normals)")
     noise.add_argument("--seed", type=int, default=0)
     noise.add_argument("--garment", default="", help="garment name (seed and tracking)")
     noise.set_defaults(func=run_noise)
@@ -127,10 +127,13 @@ def run_scans(args: argparse.Namespace) -> None:
 
 
 def run_noise(args: argparse.Namespace) -> None:
+    from clothreg.scans.settings import ScanSettings
     from clothreg.scans.stage import make_noisy_scans
 
+    settings = ScanSettings.from_json(args.settings)
     noisy = make_noisy_scans(args.scans, args.out, args.kind, args.level, args.seed,
-                             args.garment, not args.keep_normals, args.normal_neighbours)
+                             args.garment, settings.noise.reestimate_normals,
+                             settings.normal_neighbours)
     with tracking.start_run("noise", args.garment or None, params=vars_of(args)) as mlflow:
         mlflow.log_metrics({"frames": len(noisy), "points": noisy.num_points,
                             "sample_std_mm": float(noisy.extra["noise_sample_std"])})

@@ -35,23 +35,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     qual.set_defaults(func=run_quality)
 
 
-def _settings(args: argparse.Namespace) -> tuple[dict, int]:
-    seed = 0
-    block: dict = {}
+def _settings(args: argparse.Namespace):
+    """The `simulation` block of --config or --settings, and the seed."""
+    from clothreg.sim.settings import SimulationSettings
+
     if args.config:
         from clothreg.config import load_config
 
         config = load_config(args.config)
-        block, seed = config.get("simulation", {}), config.get("seed", 0)
-    elif args.settings:
-        from clothreg.config import parse_json_object, validate_section
-
-        block = parse_json_object(args.settings, "--settings")
-        # The schema's own `simulation` block: unknown keys, types and ranges, as in a config.
-        validate_section("simulation", block)
-    if args.seed is not None:
-        seed = args.seed
-    return block, seed
+        settings = SimulationSettings.from_dict(config.get("simulation", {}),
+                                                f"{args.config}: simulation")
+        seed = config.get("seed", 0)
+    else:
+        settings, seed = SimulationSettings.from_json(args.settings), 0
+    return settings, seed if args.seed is None else args.seed
 
 
 def run_simulate(args: argparse.Namespace) -> None:
@@ -61,11 +58,11 @@ def run_simulate(args: argparse.Namespace) -> None:
     from clothreg.dataset import write_garment
     from clothreg.sim.simulate import resolve_settings, simulate
 
-    block, seed = _settings(args)
-    resolved = resolve_settings(block, args.pattern)  # fails before any work
+    settings, seed = _settings(args)
+    resolved = resolve_settings(settings, args.pattern)  # fails before any work
     check_output_dir(args.out, overwrite=args.overwrite)
     start = time.perf_counter()
-    result = simulate(args.garment, args.pattern, block, seed, progress=not args.no_progress)
+    result = simulate(args.garment, args.pattern, settings, seed, progress=not args.no_progress)
     seconds = time.perf_counter() - start
     # As sim.simulate.write_simulation, with the user's --overwrite.
     write_garment(args.out, result.data, extra=result.extras(), overwrite=args.overwrite)

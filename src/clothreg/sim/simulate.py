@@ -23,16 +23,15 @@ from clothreg.sim.motions import (
     BASE_POSE,
     DRESS_POSES,
     ORDINARY_CLIPS,
-    RARE_CLIPS,
-    VALIDATION_CLIPS,
     blend_poses,
     get_clip,
 )
 from clothreg.sim.mujoco_sim import ClothSim, Material, SimSettings
 from clothreg.sim.patterns import GarmentMesh, make_pattern, sew
+from clothreg.sim.settings import SimulationSettings
 from clothreg.template import Template
 
-# Defaults of the `simulation` config block (the schema carries the same values).
+# The cloth of each pattern; `simulation.materials` overrides some of its values.
 DEFAULT_MATERIALS = {
     "tshirt1": {"young": 2.0e5, "poisson": 0.3, "thickness": 0.001, "density": 0.16,
                 "damping": 0.002, "edge_damping": 0.0, "friction": 0.5},
@@ -43,15 +42,6 @@ DEFAULT_MATERIALS = {
     "skirt2": {"young": 3.0e5, "poisson": 0.3, "thickness": 0.001, "density": 0.18,
                "damping": 0.002, "edge_damping": 0.0, "friction": 0.4},
 }
-DEFAULTS = {
-    "resolution": 1600, "subjects": ["subject_00"], "clips": None,
-    "extrapolation_clip": {"tshirt": RARE_CLIPS["tshirt"], "skirt": RARE_CLIPS["skirt"]},
-    "validation_clip": dict(VALIDATION_CLIPS),
-    "frames_per_clip": 40, "fps": 25.0, "dt": 0.004, "settle_s": 1.0,
-    "solver_iterations": 8, "amplitude_jitter": 0.1, "threads": 1, "materials": {},
-}
-
-
 @dataclass(eq=False)
 class Simulation:
     data: GarmentData
@@ -68,9 +58,9 @@ class Simulation:
                 "mannequin_types": self.mannequin_types.astype(np.int32)}
 
 
-def resolve_settings(sim_config: dict | None, pattern: str) -> dict:
-    """The `simulation` block with defaults filled, checked (names, pattern, clips)."""
-    cfg = {**DEFAULTS, **(sim_config or {})}
+def resolve_settings(settings: SimulationSettings, pattern: str) -> dict:
+    """The block resolved for one pattern, checked (pattern, clip and subject names)."""
+    cfg = settings.to_dict()
     if pattern not in DEFAULT_MATERIALS:
         raise ConfigError(f"garment pattern {pattern!r} has no sewing pattern; known: "
                           f"{', '.join(DEFAULT_MATERIALS)}")
@@ -79,8 +69,8 @@ def resolve_settings(sim_config: dict | None, pattern: str) -> dict:
     if isinstance(clips, dict):
         clips = clips.get(kind)
     clips = list(clips) if clips is not None else list(ORDINARY_CLIPS)
-    rare = dict(DEFAULTS["extrapolation_clip"], **(cfg.get("extrapolation_clip") or {}))[kind]
-    held = dict(DEFAULTS["validation_clip"], **(cfg.get("validation_clip") or {}))[kind]
+    rare = settings.clip_of("extrapolation_clip", kind)
+    held = settings.clip_of("validation_clip", kind)
     if rare and held == rare:
         raise ConfigError(f"simulation: the {kind} validation clip must differ from its "
                           f"extrapolation clip {rare!r}")
@@ -88,8 +78,6 @@ def resolve_settings(sim_config: dict | None, pattern: str) -> dict:
         get_clip(name)
     for name in cfg["subjects"]:
         get_subject(name)
-    if not cfg["subjects"]:
-        raise ConfigError("simulation.subjects is empty")
     material = {**DEFAULT_MATERIALS[pattern], **(cfg["materials"].get(pattern) or {})}
     return {**cfg, "kind": kind, "clip_list": [c for c in clips if c not in (rare, held)],
             "rare_clip": rare, "validation_clip": held, "material": material}
@@ -109,25 +97,25 @@ def _scaled(pose: dict, factor: float) -> dict:
             for k in keys}
 
 
-def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed: int,
+def simulate(garment_name: str, pattern_name: str, settings: SimulationSettings, seed: int,
              progress: bool = True) -> Simulation:
     """Run the whole simulation of one garment (pure: returns arrays, writes nothing)."""
     from tqdm import tqdm
 
-    cfg = resolve_settings(sim_config, pattern_name)
+    cfg = resolve_settings(settings, pattern_name)
     kind = cfg["kind"]
     rng = np.random.default_rng([seed, zlib.crc32(garment_name.encode())])
     envelope = envelope_subject()
     garment = sew(make_pattern(pattern_name, envelope), int(cfg["resolution"]))
     material = Material.from_dict(cfg["material"])
-    settings = SimSettings(dt=float(cfg["dt"]), fps=float(cfg["fps"]),
-                           settle_s=float(cfg["settle_s"]),
-                           solver_iterations=int(cfg["solver_iterations"]))
+    physics = SimSettings(dt=float(cfg["dt"]), fps=float(cfg["fps"]),
+                          settle_s=float(cfg["settle_s"]),
+                          solver_iterations=int(cfg["solver_iterations"]))
     clips = [*cfg["clip_list"], *[c for c in (cfg["validation_clip"], cfg["rare_clip"]) if c]]
     n_frames = int(cfg["frames_per_clip"])
-    duration = n_frames / settings.fps
+    duration = n_frames / physics.fps
     steps_total = len(cfg["subjects"]) * round(
-        (settings.settle_s + len(clips) * duration) / settings.dt)
+        (physics.settle_s + len(clips) * duration) / physics.dt)
     bar = tqdm(total=steps_total, desc=f"simulate {garment_name}", unit="step",
                disable=not progress, mininterval=2.0)
 
@@ -141,12 +129,12 @@ def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed
         start = sewn.copy()
         start[:, 2] += _anchor_height(subject, kind) - _anchor_height(envelope, kind)
         _check_dressing(start, subject, DRESS_POSES[kind], subject_name)
-        sim = ClothSim(garment, start, subject, DRESS_POSES[kind], material, settings)
-        dress, hold = DRESS_POSES[kind], 0.4 * settings.settle_s
+        sim = ClothSim(garment, start, subject, DRESS_POSES[kind], material, physics)
+        dress, hold = DRESS_POSES[kind], 0.4 * physics.settle_s
         for _ in sim.play(lambda t, d=dress, h=hold: blend_poses(
-                d, BASE_POSE, float(np.clip((t - h) / h, 0.0, 1.0))), settings.settle_s):
+                d, BASE_POSE, float(np.clip((t - h) / h, 0.0, 1.0))), physics.settle_s):
             pass
-        bar.update(round(settings.settle_s / settings.dt))
+        bar.update(round(physics.settle_s / physics.dt))
         _check_finite(sim.cloth_vertices(), garment_name, subject_name, "settle")
         if template_vertices is None:
             template_vertices, rest = sim.cloth_vertices() * 1000.0, start * 1000.0
@@ -156,7 +144,7 @@ def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed
             before = len(frames)
             for k, (cloth, body) in enumerate(sim.play(
                     lambda t, c=clip, f=factor: _scaled(c(t / duration), f), duration,
-                    record_fps=settings.fps)):
+                    record_fps=physics.fps)):
                 frames.append(cloth * 1000.0)
                 body_mm = body.copy()
                 body_mm[:, :3] *= 1000.0
@@ -165,8 +153,8 @@ def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed
                              "source": f"sim:{clip_name}:{subject_name}",
                              "extrapolation": clip_name == cfg["rare_clip"],
                              "validation": clip_name == cfg["validation_clip"],
-                             "clip_frame": k, "time_s": (k + 1) / settings.fps})
-            bar.update(round(duration / settings.dt))
+                             "clip_frame": k, "time_s": (k + 1) / physics.fps})
+            bar.update(round(duration / physics.dt))
             _check_finite(np.asarray(frames[before:]), garment_name, subject_name, clip_name)
         sizes.append(np.stack([g[5] for g in subject.geom_table]) * 1000.0)
     bar.close()
@@ -176,7 +164,7 @@ def simulate(garment_name: str, pattern_name: str, sim_config: dict | None, seed
     template = Template.from_arrays(template_vertices, garment.faces, garment.uvs,
                                     garment.face_uvs)
     meta = {"garment": garment_name, "source": "clothreg.sim mujoco", "pattern": pattern_name,
-            "kind": kind, "fps": settings.fps, "dt": settings.dt, "seed": seed,
+            "kind": kind, "fps": physics.fps, "dt": physics.dt, "seed": seed,
             "subjects": list(cfg["subjects"]), "clips": clips,
             "extrapolation_clip": cfg["rare_clip"], "validation_clip": cfg["validation_clip"],
             "material": cfg["material"],

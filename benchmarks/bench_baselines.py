@@ -64,7 +64,7 @@ def _run(work: Path) -> list[dict]:
     from clothreg.baselines.stage import _frame_solver, _sub
     from clothreg.baselines.train import save_weights, train_loop
     from clothreg.baselines.vae import VAESettings, build_vae, make_vae_loss
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     torch.set_num_threads(1)
     settings = _demo_block()

@@ -127,7 +127,7 @@ def full_config_rows(device: torch.device, template, common: dict) -> list[dict]
     """What the full config's prior costs here: a training step, and a guided step (what
     registration pays per DDIM step and frame), with the implied totals of the config."""
     from clothreg.prior.settings import PriorSettings
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     full = PriorSettings.from_dict(_prior_block("full.yaml"))
     r = _uv_resolution("full.yaml", 128)
@@ -147,7 +147,7 @@ def full_config_rows(device: torch.device, template, common: dict) -> list[dict]
 def run() -> list[dict]:
     from clothreg.prior.model import resolve_device
     from clothreg.prior.settings import PriorSettings
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     device = resolve_device("auto")
     gpu = device.type == "cuda"

@@ -28,7 +28,7 @@ def _block(config: str, name: str) -> dict:
 def _prior(settings_block: dict, resolution: int, device: torch.device):
     from clothreg.prior.model import DiffusionPrior, build_unet
     from clothreg.prior.settings import PriorSettings
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     sys.path.insert(0, str(REPO / "tests"))
     from conftest import grid_template

@@ -18,7 +18,7 @@ import torch
 
 from clothreg.procrustes import apply_rigid, kabsch
 from clothreg.template import Template
-from clothreg.uv import UVLayout
+from clothreg.uv.layout import UVLayout
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("CLOTHREG_SHARED", REPO.parent / "shared"))

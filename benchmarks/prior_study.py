@@ -87,7 +87,7 @@ def train_recipe(config: dict, paths: dict[str, Path], overrides: dict, folder: 
     from clothreg.prior.model import MODEL_FILE, load_prior, write_prior_config
     from clothreg.prior.settings import PriorSettings
     from clothreg.prior.train import train
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     settings = PriorSettings.from_dict({**config.get("prior", {}), **overrides})
     torch.set_num_threads(settings.threads)

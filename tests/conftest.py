@@ -77,7 +77,7 @@ def tiny_prior(tmp_path_factory):
 
     from clothreg.prior.model import LAYOUT_FILE, MODEL_FILE, build_unet, write_prior_config
     from clothreg.prior.settings import PriorSettings
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     folder = tmp_path_factory.mktemp("prior")
     template = grid_template(10)

@@ -90,7 +90,7 @@ def _falls(losses: list[float], window: int = 10) -> bool:
 def test_vae_trains_with_a_falling_loss_and_fits_a_scan():
     from clothreg.baselines.train import train_loop
     from clothreg.baselines.vae import VAESettings, build_vae, fit_codes, make_vae_loss
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     template = grid_template(10)
     frames = deforming_sequence(template, n_frames=8)
@@ -156,7 +156,7 @@ TINY = {
 def garment_folders(tmp_path_factory):
     from clothreg.dataset import GarmentData, write_garment
     from clothreg.scans import ScanSet, save_scans
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     work = tmp_path_factory.mktemp("baselines")
     template = grid_template(10)

@@ -42,7 +42,7 @@ def run_tree(tiny_prior, tmp_path_factory):
     from clothreg.coarse.train import default_frame, save_model
     from clothreg.dataset import GarmentData, write_garment
     from clothreg.scans import ScanSet, save_scans
-    from clothreg.uv import UVLayout, bake_maps
+    from clothreg.uv.layout import UVLayout, bake_maps
 
     prior_dir, template = tiny_prior
     run = tmp_path_factory.mktemp("results") / "tiny"

@@ -32,7 +32,7 @@ def trained_prior():
     from clothreg.prior.model import DiffusionPrior
     from clothreg.prior.settings import PriorSettings
     from clothreg.prior.train import train
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     before = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -53,7 +53,7 @@ def one_thread():
 def tiny_garment(tmp_path_factory):
     """A seamed grid garment: template, layout at 16 px, 12 training maps (files too)."""
     from clothreg.atomic import save_npy
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     folder = tmp_path_factory.mktemp("prior_data")
     template = grid_template(10)
@@ -518,7 +518,7 @@ def test_seam_gap_on_the_real_tshirt(real_tshirt):
     """Real seams (2-3 wedges per vertex): a stitched map has far smaller seam gaps than
     the same map unstitched."""
     from clothreg.template import Template
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     template = Template.from_obj(real_tshirt / "template.obj")
     layout = UVLayout.from_template(template, 64)

@@ -247,7 +247,7 @@ def test_a_corrupt_dataset_file_is_named(case, capsys, name, content, words):
 
 
 def _tiny_layout(path: Path) -> None:
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     UVLayout.from_template(grid_template(), 16, refine="none").save(path)
 

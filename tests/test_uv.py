@@ -12,7 +12,9 @@ import torch
 from conftest import REPO, deforming_sequence, grid_template
 
 from clothreg.errors import InputError
-from clothreg.uv import UVLayout, bake_garment, wedge_charts
+from clothreg.uv.layout import UVLayout
+from clothreg.uv.raster import wedge_charts
+from clothreg.uv.stage import bake_garment
 
 
 def _real_aligned(real_tshirt):
@@ -204,7 +206,7 @@ def test_save_load_round_trip(tmp_path, small_exact, suffix):
 
 def test_torch_backend_matches_scipy(small_exact, monkeypatch):
     """The torch CSR path (used on GPU) gives the same maps, vertices and gradients."""
-    from clothreg.uv import SparseOperator
+    from clothreg.uv.operators import SparseOperator
 
     template, layout = small_exact
     x = torch.from_numpy(deforming_sequence(template, 2)).requires_grad_(True)

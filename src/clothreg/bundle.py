@@ -71,7 +71,7 @@ def training_fingerprint(run_dir: str | os.PathLike[str], garment: str) -> str:
     from clothreg.coarse.train import data_fingerprint as synorim_data
     from clothreg.io.read import load_maps
     from clothreg.prior.train import data_fingerprint as prior_data
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     run = Path(run_dir)
     layout = UVLayout.load(run / "uv" / garment / "layout.safetensors")

@@ -171,7 +171,7 @@ def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
     from clothreg.baselines.vae import VAESettings, build_vae, make_vae_loss
     from clothreg.io.read import load_maps
     from clothreg.prior.train import data_fingerprint
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     if uv_dir is None:
         raise ConfigError("train-baseline vae: --uv (the bake_uv folder) is required")
@@ -235,7 +235,7 @@ def load_vae(model_dir: str | os.PathLike[str], settings: dict[str, Any] | None)
 
     from clothreg.baselines.train import load_weights
     from clothreg.baselines.vae import VAESettings, build_vae
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     folder = Path(model_dir)
     if not (folder / "config.json").is_file():

@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_bake(args: argparse.Namespace) -> None:
     import torch
 
-    from clothreg.uv import bake_garment
+    from clothreg.uv.stage import bake_garment
 
     if args.threads:
         torch.set_num_threads(args.threads)

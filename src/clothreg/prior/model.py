@@ -178,7 +178,7 @@ def load_prior(folder: str | os.PathLike[str], device: str | torch.device = "cpu
     """Load a prior folder written by ``train-prior`` (EMA weights, config, layout)."""
     from safetensors.torch import load_file
 
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     folder = Path(folder)
     for name in (CONFIG_FILE, MODEL_FILE):

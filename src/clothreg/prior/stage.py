@@ -31,7 +31,7 @@ from clothreg.prior.model import (
     write_prior_config,
 )
 from clothreg.prior.settings import PriorSettings
-from clothreg.uv import UVLayout
+from clothreg.uv.layout import UVLayout
 
 CHECKPOINT = "checkpoints/last.pt"
 

@@ -1,0 +1,84 @@
+"""The ``bake_uv`` stage: the layout and normalised training maps of one garment."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from clothreg.atomic import atomic_path
+from clothreg.errors import InputError
+from clothreg.uv.layout import UVLayout, bake_maps, round_trip_errors
+from clothreg.uv.previews import save_maps_png, save_mask_png
+
+
+def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
+                 out_dir: str | os.PathLike[str], resolution: int, dilation: float = 2.0,
+                 refine: str = "auto", previews: int = 8,
+                 layout_name: str = "layout.safetensors", fit_box: bool = False) -> dict:
+    """Stage ``bake_uv``: layout + normalised training maps of one garment.
+
+    Reads the normalised garment folder (template = mean shape) and the split table
+    (training frames = split "train"); writes into ``out_dir``: the layout,
+    ``maps.npy`` (float32 [N_train, 3, R, R], row i = the i-th training frame in
+    ``frames.npy``), ``frames.npy``, ``mask.png``, ``maps.png`` and ``stats.json``.
+    Returns the statistics.
+    """
+    import time
+
+    from clothreg.atomic import save_json, save_npy
+    from clothreg.dataset import load_garment
+    from clothreg.splits import frames_of, load_splits
+
+    out_dir = Path(out_dir)
+    data = load_garment(normalized_dir)
+    train = frames_of(load_splits(splits_path), "train")
+    if len(train) == 0:
+        raise InputError(f"{splits_path}: no training frames")
+    if train.min() < 0 or train.max() >= len(data.vertices):
+        raise InputError(f"{splits_path}: training frame {int(train.max())} is out of range "
+                         f"for {normalized_dir} ({len(data.vertices)} frames)")
+    started = time.perf_counter()
+    layout = UVLayout.from_template(data.template, resolution, dilation=dilation,
+                                    refine=refine, fit_box=fit_box)
+    build_s = time.perf_counter() - started
+    train_vertices = data.vertices[train]
+    layout.fit_scale(train_vertices)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    maps_path = out_dir / "maps.npy"
+    with atomic_path(maps_path) as tmp:
+        maps = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
+                                         shape=(len(train), 3, resolution, resolution))
+        bake_maps(layout, train_vertices, out=maps)
+        maps.flush()
+        pick = np.unique(np.linspace(0, len(train) - 1, min(previews, len(train))).astype(int))
+        preview = np.array(maps[pick])
+        del maps
+    save_npy(out_dir / "frames.npy", train.astype(np.int64))
+    layout.save(out_dir / layout_name)
+    save_mask_png(out_dir / "mask.png", layout)
+    save_maps_png(out_dir / "maps.png", layout, preview)
+
+    check = train_vertices[np.unique(np.linspace(0, len(train) - 1, min(16, len(train)))
+                                     .astype(int))]
+    errors = round_trip_errors(layout, check)
+    disp_rms = float(np.sqrt(((np.asarray(check, np.float64) - layout.mean_shape) ** 2)
+                             .sum(-1).mean()))
+    stats = {
+        "resolution": resolution, "train_frames": len(train),
+        "vertices": layout.n_vertices, "wedges": layout.n_wedges,
+        "mask_pixels": int(layout.mask_flat.sum()),
+        "covered_pixels": int(layout.coverage_flat.sum()),
+        "phi_nnz": int(layout.phi.nnz), "refine_applied": layout.settings["refine_applied"],
+        "scale_mm": [float(s) for s in layout.scale_mm],
+        "round_trip_mean_mm": float(errors.mean()),
+        "round_trip_p99_mm": float(np.percentile(errors, 99)),
+        "round_trip_max_mm": float(errors.max()),
+        "displacement_rms_mm": disp_rms,
+        "round_trip_mean_rel": float(errors.mean() / max(disp_rms, 1e-12)),
+        "build_seconds": build_s,
+    }
+    save_json(out_dir / "stats.json", stats)
+    return stats

@@ -8,8 +8,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from clothreg import compare, tracking
+from clothreg import tracking
 from clothreg.cli import main
+from clothreg.compare.outputs import Tolerance, diff_outputs
+from clothreg.compare.runs import compare_runs, comparison_table, resolve_runs
 from clothreg.errors import InputError
 
 
@@ -43,7 +45,7 @@ def two_stores(tmp_path_factory):
 
 def test_tags_of_every_run(two_stores):
     uri_a, _, _ = two_stores
-    runs = compare.resolve_runs("tiny", uri_a)
+    runs = resolve_runs("tiny", uri_a)
     assert {r.key for r in runs} == {("train_prior", "shirt"), ("normalize", "shirt")}
     assert all(r.config == "tiny" and r.commit for r in runs)
     assert all(r.commit == tracking.git_commit() for r in runs)
@@ -51,9 +53,9 @@ def test_tags_of_every_run(two_stores):
 
 def test_config_names_compare_latest_runs_side_by_side(two_stores):
     uri_a, uri_b, _ = two_stores
-    pairs, only_a, only_b = compare.compare_runs("tiny", "tiny", uri_a, uri_b)
+    pairs, only_a, only_b = compare_runs("tiny", "tiny", uri_a, uri_b)
     assert len(pairs) == 2 and not only_a and not only_b
-    table = compare.comparison_table(pairs)
+    table = comparison_table(pairs)
     train = table[table.stage == "train_prior"].set_index("name")
     # Only the parameter that differs is listed; nested params are flattened.
     assert list(train[train.kind == "param"].index) == ["lr"]
@@ -87,9 +89,9 @@ def test_latest_run_wins_and_run_ids_are_found_in_the_working_directory(
     newest = log_stage(f"sqlite:///{db}", monkeypatch, "tiny", "metrics", None, {}, {"e_v": 3.0})
     monkeypatch.delenv("MLFLOW_TRACKING_URI")
     # The config name finds results/tiny/mlflow.db below the working directory.
-    (run,) = compare.resolve_runs("tiny", cwd=tmp_path)
+    (run,) = resolve_runs("tiny", cwd=tmp_path)
     assert run.run_id == newest and run.metrics["e_v"] == 3.0
-    (run,) = compare.resolve_runs(older, cwd=tmp_path)
+    (run,) = resolve_runs(older, cwd=tmp_path)
     assert run.run_id == older and run.stage == "metrics"
     monkeypatch.chdir(tmp_path)
     assert main(["compare", older, "tiny"]) == 0
@@ -100,9 +102,9 @@ def test_latest_run_wins_and_run_ids_are_found_in_the_working_directory(
 def test_unknown_config_and_missing_store_are_input_errors(two_stores, tmp_path, capsys):
     uri_a, _, _ = two_stores
     with pytest.raises(InputError, match="clothreg-nosuch"):
-        compare.resolve_runs("nosuch", uri_a)
+        resolve_runs("nosuch", uri_a)
     with pytest.raises(InputError, match="no MLflow store"):
-        compare.resolve_runs("tiny", f"sqlite:///{tmp_path / 'absent.db'}")
+        resolve_runs("tiny", f"sqlite:///{tmp_path / 'absent.db'}")
     assert not (tmp_path / "absent.db").exists()
     assert main(["compare", "tiny", "nosuch", "--tracking-uri", uri_a]) == 1
     assert "nosuch" in capsys.readouterr().err
@@ -123,19 +125,19 @@ def test_diff_outputs_exact_tolerant_and_volatile_keys(tmp_path):
     verts = np.random.default_rng(0).normal(size=(2, 5, 3)).astype(np.float32)
     write_tree(tmp_path / "a", verts, 0.5, wall_s=1.0)
     write_tree(tmp_path / "b", verts, 0.5, wall_s=7.0)  # only timings and logs differ
-    assert compare.diff_outputs(tmp_path / "a", tmp_path / "b") == []
+    assert diff_outputs(tmp_path / "a", tmp_path / "b") == []
 
     write_tree(tmp_path / "c", verts * (1 + 1e-7), 0.5 + 1e-9)
-    exact = compare.diff_outputs(tmp_path / "a", tmp_path / "c")
+    exact = diff_outputs(tmp_path / "a", tmp_path / "c")
     assert {d.split(":")[0] for d in exact} == {"normalized/g/vertices.npy",
                                                 "normalized/g/frames.parquet",
                                                 "normalized/g/meta.json"}
-    loose = compare.Tolerance(rtol=1e-5, atol=1e-6)
-    assert compare.diff_outputs(tmp_path / "a", tmp_path / "c", loose) == []
+    loose = Tolerance(rtol=1e-5, atol=1e-6)
+    assert diff_outputs(tmp_path / "a", tmp_path / "c", loose) == []
 
     write_tree(tmp_path / "d", verts, 0.6)
     (tmp_path / "d/extra.npy").write_bytes((tmp_path / "d/normalized/g/vertices.npy").read_bytes())
-    diffs = compare.diff_outputs(tmp_path / "a", tmp_path / "d", loose)
+    diffs = diff_outputs(tmp_path / "a", tmp_path / "d", loose)
     assert any(d.startswith("extra.npy: only in") for d in diffs)
     assert any("frames.parquet: column e_v" in d for d in diffs)
     assert any("meta.json: loss" in d for d in diffs)
@@ -151,8 +153,8 @@ def test_checksums_of_files_compared_themselves_are_not_results(tmp_path):
         (tmp_path / name / "bundle.json").write_text(json.dumps(
             {"garment": "g", "sha256": {"prior/config.json": digest}}))
         (tmp_path / name / "prior/config.json").write_text(json.dumps({"loss": loss}))
-    assert compare.diff_outputs(tmp_path / "a", tmp_path / "b") == []
-    assert [d.split(":")[0] for d in compare.diff_outputs(tmp_path / "a", tmp_path / "c")] \
+    assert diff_outputs(tmp_path / "a", tmp_path / "b") == []
+    assert [d.split(":")[0] for d in diff_outputs(tmp_path / "a", tmp_path / "c")] \
         == ["prior/config.json"]
 
 
@@ -171,12 +173,12 @@ def test_diff_outputs_reads_checkpoints_npz_and_csv_by_content(tmp_path):
     weights = np.random.default_rng(1).normal(size=(3, 4)).astype(np.float32)
     write_stage_outputs(tmp_path / "a", weights, seconds=0.1)
     write_stage_outputs(tmp_path / "b", weights, seconds=0.7)
-    assert compare.diff_outputs(tmp_path / "a", tmp_path / "b") == []
+    assert diff_outputs(tmp_path / "a", tmp_path / "b") == []
 
     changed = weights.copy()
     changed[0, 0] += 1.0
     write_stage_outputs(tmp_path / "c", changed, seconds=0.1)
-    diffs = compare.diff_outputs(tmp_path / "a", tmp_path / "c")
+    diffs = diff_outputs(tmp_path / "a", tmp_path / "c")
     assert {d.split(":")[0] for d in diffs} == {"state.pt", "test.npz", "eval.csv"}
     assert any(d.startswith("state.pt: model.w") for d in diffs)
     assert any(d.startswith("test.npz: targets") for d in diffs)

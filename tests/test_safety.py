@@ -556,7 +556,7 @@ def test_adhoc_store_is_under_the_working_directory(tmp_path, monkeypatch):
 
 
 def test_compare_looks_for_stores_under_the_working_directory_only(tmp_path, monkeypatch):
-    from clothreg.compare import default_uri
+    from clothreg.compare.runs import default_uri
 
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     assert default_uri("demo", cwd=tmp_path) == \

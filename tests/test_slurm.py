@@ -33,7 +33,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from clothreg.compare import VOLATILE_KEY, Tolerance, diff_outputs
+from clothreg.compare.outputs import VOLATILE_KEY, Tolerance, diff_outputs
 
 REPO = Path(__file__).resolve().parents[1]
 CLUSTER = REPO / "tests" / "slurm" / "cluster.sh"
@@ -315,8 +315,8 @@ def test_slurm_jobs_ran_on_the_cluster(slurm_run):
 
 
 def test_compare_cli_on_two_smoke_runs(case, local_run, resumed_run, capsys):
-    from clothreg import compare
     from clothreg.cli import main
+    from clothreg.compare.runs import compare_runs, comparison_table
 
     uri_a = f"sqlite:///{case.results(local_run) / 'mlflow.db'}"
     uri_b = f"sqlite:///{case.results(resumed_run['work']) / 'mlflow.db'}"
@@ -327,12 +327,12 @@ def test_compare_cli_on_two_smoke_runs(case, local_run, resumed_run, capsys):
     assert out.count("== normalize / ") == len(garments)
     assert "only in" not in out
 
-    pairs, only_a, only_b = compare.compare_runs(case.run, case.run, uri_a, uri_b)
+    pairs, only_a, only_b = compare_runs(case.run, case.run, uri_a, uri_b)
     assert not only_a and not only_b
     assert {a.stage for a, _ in pairs} >= {"normalize"}
-    table = compare.comparison_table(pairs)
+    table = comparison_table(pairs)
     metrics = table[(table.kind == "metric")
-                    & ~table.name.map(lambda n: bool(compare.VOLATILE_KEY.search(n)))]
+                    & ~table.name.map(lambda n: bool(VOLATILE_KEY.search(n)))]
     assert len(metrics) > 0
     # Same seed, same metrics in every stage (timings left out: they differ by nature).
     mismatch = metrics[~np.isclose(metrics.a.astype(float), metrics.b.astype(float),

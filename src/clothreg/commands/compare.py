@@ -42,25 +42,26 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_compare(args: argparse.Namespace) -> None:
-    from clothreg import compare
+    from clothreg.compare.outputs import Tolerance, diff_outputs
+    from clothreg.compare.runs import compare_runs, comparison_table, format_comparison
 
     if args.outputs:
-        tol = compare.Tolerance(rtol=args.rtol, atol=args.atol,
-                                pixel=0 if args.rtol == args.atol == 0 else 1)
-        diffs = compare.diff_outputs(args.a, args.b, tol)
+        tol = Tolerance(rtol=args.rtol, atol=args.atol,
+                        pixel=0 if args.rtol == args.atol == 0 else 1)
+        diffs = diff_outputs(args.a, args.b, tol)
         for line in diffs:
             print(line)
         if diffs:
             raise ClothregError(f"{len(diffs)} file(s) differ between {args.a} and {args.b}")
         print(f"{args.a} and {args.b}: no differences")
         return
-    pairs, only_a, only_b = compare.compare_runs(
+    pairs, only_a, only_b = compare_runs(
         args.a, args.b, args.tracking_uri, args.tracking_uri_b, args.stage, args.garment)
     if not pairs:
         raise ClothregError(f"no stage/garment is in both {args.a} and {args.b}")
-    print(compare.format_comparison(pairs, only_a, only_b, args.all_params), end="")
+    print(format_comparison(pairs, only_a, only_b, args.all_params), end="")
     if args.csv:
         from clothreg.atomic import atomic_path
 
         with atomic_path(args.csv) as tmp:
-            compare.comparison_table(pairs, args.all_params).to_csv(tmp, index=False)
+            comparison_table(pairs, args.all_params).to_csv(tmp, index=False)

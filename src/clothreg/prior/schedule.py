@@ -41,11 +41,6 @@ def ddim_timesteps(train_timesteps: int, sample_steps: int) -> list[int]:
     return [i * ratio for i in reversed(range(sample_steps))]
 
 
-def previous_timestep(t: int, train_timesteps: int, sample_steps: int) -> int:
-    """The timestep after ``t`` in the reverse process (-1 after the last one)."""
-    return t - train_timesteps // sample_steps
-
-
 def alpha_bar_at(alphas: torch.Tensor, t: int) -> torch.Tensor:
     """ᾱ_t, with ᾱ_{-1} = 1 (the clean signal, like ``set_alpha_to_one``)."""
     return alphas[t] if t >= 0 else torch.ones((), dtype=alphas.dtype, device=alphas.device)

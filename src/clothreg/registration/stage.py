@@ -7,9 +7,8 @@ guidance terms.
 
 from __future__ import annotations
 
-import math
 import os
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -32,10 +31,6 @@ def test_frames(split_table: pd.DataFrame) -> pd.DataFrame:
     """The test frames (interpolation then extrapolation), in a fixed order for sharding."""
     rows = split_table[split_table["split"].isin(TEST_SPLITS)]
     return rows.sort_values(["frame"]).reset_index(drop=True)
-
-
-def shard_count(split_table: pd.DataFrame, frames_per_job: int) -> int:
-    return max(1, math.ceil(len(test_frames(split_table)) / frames_per_job))
 
 
 def shard_frames(split_table: pd.DataFrame, shard: int, frames_per_job: int) -> np.ndarray:
@@ -93,10 +88,6 @@ def register_shard_stage(prior_dir: str | os.PathLike[str], scans_path: str | os
     save_npz(out, frames=frames, vertices=vertices, seconds=seconds)
     return {"frames": len(frames), "seconds_per_frame": float(np.mean(seconds)) if len(frames)
             else 0.0, **asdict(settings)}
-
-
-def with_overrides(settings: RegistrationSettings, **overrides: Any) -> RegistrationSettings:
-    return replace(settings, **{k: v for k, v in overrides.items() if v is not None})
 
 
 # --------------------------------------------------------------------------- a user's scan

@@ -71,7 +71,7 @@ def lay_out_first_stages(work: Path, config: dict) -> int:
     from conftest import grid_template
 
     from clothreg.dataset import GarmentData, write_garment
-    from clothreg.procrustes import normalize_garment
+    from clothreg.procrustes import NormalizeSettings, normalize_garment
     from clothreg.splits import write_splits
 
     results = work / "results" / config["run"]
@@ -89,7 +89,7 @@ def lay_out_first_stages(work: Path, config: dict) -> int:
         write_garment(results / "data" / garment, data)
         time.sleep(0.01)  # outputs strictly newer than their inputs
         normalize_garment(results / "data" / garment, results / "normalized" / garment,
-                          tol=1e-3, max_iter=5)
+                          NormalizeSettings(tol_mm=1e-3, max_iter=5))
         time.sleep(0.01)
         write_splits(results / "normalized" / garment / "frames.parquet",
                      results / "splits" / f"{garment}.parquet",

@@ -447,7 +447,7 @@ def test_the_shipped_configs_pass_the_value_checks():
 
 @pytest.mark.parametrize("settings,words", [
     ('{"resolutoin": 800}', "resolutoin"),
-    ('{"fps": "fast"}', "simulation/fps"),
+    ('{"fps": "fast"}', "simulation.fps: expected a number"),
     ('{"frames_per_clip": 1}', "frames_per_clip"),
 ])
 def test_simulate_settings_refuse_unknown_keys_and_bad_values(tmp_path, capsys, settings,
@@ -517,10 +517,11 @@ def test_ingest_names_a_stray_mesh_and_suggests_pattern(case, capsys):
 
 
 @pytest.mark.parametrize("flags,words", [
-    (["--max-iter", "0"], "max_iter=0"),
-    (["--max-iter", "-3"], "max_iter=-3"),
-    (["--tol-mm", "nan"], "tol_mm=nan"),
-    (["--tol-mm", "0"], "tol_mm=0"),
+    (["--settings", '{"max_iter": 0}'], "normalize.max_iter: 0 must be >= 1"),
+    (["--settings", '{"max_iter": 2.5}'], "expected an integer"),
+    (["--settings", '{"tol_mm": NaN}'], "nan is not a finite number"),
+    (["--settings", '{"tol_mm": 0}'], "normalize.tol_mm: 0 must be > 0"),
+    (["--settings", '{"tol": 1}'], "unknown keys"),
 ])
 def test_normalize_refuses_iterations_and_tolerances_that_cannot_align(case, capsys, flags,
                                                                       words):

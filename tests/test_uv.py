@@ -14,6 +14,7 @@ from conftest import REPO, deforming_sequence, grid_template
 from clothreg.errors import InputError
 from clothreg.uv.layout import UVLayout
 from clothreg.uv.raster import wedge_charts
+from clothreg.uv.settings import UVSettings
 from clothreg.uv.stage import bake_garment
 
 
@@ -254,7 +255,8 @@ def _tiny_dataset(tmp_path):
 def test_bake_stage_writes_maps_layout_and_pngs(tmp_path):
     frames, train = _tiny_dataset(tmp_path)
     out = tmp_path / "uv"
-    stats = bake_garment(tmp_path / "norm", tmp_path / "splits.parquet", out, resolution=32)
+    stats = bake_garment(tmp_path / "norm", tmp_path / "splits.parquet", out,
+                         UVSettings(resolution=32))
     maps = np.load(out / "maps.npy")
     assert maps.shape == (len(train), 3, 32, 32) and maps.dtype == np.float32
     np.testing.assert_array_equal(np.load(out / "frames.npy"), train)
@@ -271,7 +273,8 @@ def test_bake_stage_rejects_bad_splits(tmp_path):
     pd.DataFrame({"frame": [0, 99], "split": ["train", "train"]}).to_parquet(
         tmp_path / "bad.parquet")
     with pytest.raises(InputError, match="out of range"):
-        bake_garment(tmp_path / "norm", tmp_path / "bad.parquet", tmp_path / "uv", 32)
+        bake_garment(tmp_path / "norm", tmp_path / "bad.parquet", tmp_path / "uv",
+                     UVSettings(resolution=32))
     assert not (tmp_path / "uv" / "maps.npy").exists()
 
 
@@ -282,11 +285,15 @@ def test_cli_bake_uv(tmp_path, monkeypatch):
     monkeypatch.setenv("CLOTHREG_RESULTS", str(tmp_path / "results"))
     assert main(["bake-uv", "--data", str(tmp_path / "norm"), "--splits",
                  str(tmp_path / "splits.parquet"), "--out", str(tmp_path / "uv"),
-                 "--resolution", "16", "--garment", "g"]) == 0
+                 "--settings", '{"resolution": 16}', "--garment", "g"]) == 0
     assert (tmp_path / "uv" / "maps.npy").is_file()
     assert main(["bake-uv", "--data", str(tmp_path / "nope"), "--splits",
                  str(tmp_path / "splits.parquet"), "--out", str(tmp_path / "uv2"),
-                 "--resolution", "16"]) == 1
+                 "--settings", '{"resolution": 16}']) == 1
+    assert main(["bake-uv", "--data", str(tmp_path / "norm"), "--splits",
+                 str(tmp_path / "splits.parquet"), "--out", str(tmp_path / "uv3"),
+                 "--settings", '{"resolution": 16, "refine": "best"}']) == 1
+    assert not (tmp_path / "uv3").exists()
 
 
 def test_demo_garments_round_trip_below_one_percent():

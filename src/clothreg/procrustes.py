@@ -6,15 +6,15 @@ A rigid transform (R, t) maps a point p to ``p @ R.T + t``.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from clothreg.atomic import check_output_dir
+from clothreg.config import Range, Settings
 from clothreg.dataset import GarmentData, load_garment, write_garment
-from clothreg.errors import ConfigError
 from clothreg.io.read import load_npy
 
 
@@ -85,18 +85,25 @@ def generalized_procrustes(frames: np.ndarray, reference: np.ndarray | None = No
     return ProcrustesResult(mean, aligned, rot_world, trans_world, iterations)
 
 
+@dataclass(frozen=True)
+class NormalizeSettings(Settings):
+    """The ``normalize`` config block."""
+
+    BLOCK: ClassVar[str] = "normalize"
+    RANGES: ClassVar = {"tol_mm": Range(exclusive_minimum=0), "max_iter": Range(minimum=1)}
+
+    tol_mm: float = 1e-4  # stop when no vertex of the mean moves more than this
+    max_iter: int = 100
+
+
 def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
-                      tol: float = 1e-4, max_iter: int = 100,
+                      settings: NormalizeSettings = NormalizeSettings(),
                       overwrite: bool = False) -> ProcrustesResult:
     """Stage: Procrustes-normalise a garment folder; the template becomes the mean shape."""
-    if not (isinstance(max_iter, int) and max_iter >= 1):
-        raise ConfigError(f"normalize: max_iter={max_iter} (--max-iter) must be an integer >= 1")
-    if not (math.isfinite(tol) and tol > 0):
-        raise ConfigError(f"normalize: tol_mm={tol} (--tol-mm) must be a finite number > 0")
     check_output_dir(out_dir, inputs=(data_dir,), overwrite=overwrite)
     data = load_garment(data_dir)
     result = generalized_procrustes(data.vertices, reference=data.template.vertices,
-                                    tol=tol, max_iter=max_iter)
+                                    tol=settings.tol_mm, max_iter=settings.max_iter)
     normalized = GarmentData(
         template=data.template.with_vertices(result.mean),
         vertices=result.aligned.astype(np.float32),

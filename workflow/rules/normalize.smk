@@ -13,8 +13,7 @@ rule normalize:
     params:
         data=lambda wc: f"{RESULTS}/data/{wc.garment}",
         out=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
-        tol=config["normalize"]["tol_mm"],
-        max_iter=config["normalize"]["max_iter"],
+        settings=settings_json(config["normalize"]),
     log:
         f"{LOGS}/normalize/{{garment}}.log",
     benchmark:
@@ -22,8 +21,8 @@ rule normalize:
     conda:
         "../../envs/core.yaml"
     shell:
-        "python -m clothreg normalize --data {params.data} --out {params.out} --tol-mm {params.tol} "
-        "--max-iter {params.max_iter} --garment {wildcards.garment} > {log} 2>&1"
+        "python -m clothreg normalize --data {params.data} --out {params.out} "
+        "--settings {params.settings:q} --garment {wildcards.garment} > {log} 2>&1"
 
 
 FINAL_TARGETS.extend(

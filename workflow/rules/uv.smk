@@ -30,8 +30,7 @@ rule bake_uv:
     params:
         data=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         out=lambda wc: f"{RESULTS}/uv/{wc.garment}",
-        uv=config["uv"],
-        fit_box="--fit-box" if config["uv"]["fit_box"] else "",
+        settings=settings_json(config["uv"]),
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
     threads: config["uv"]["threads"]
@@ -43,9 +42,8 @@ rule bake_uv:
         "../../envs/core.yaml"
     shell:
         "python -m clothreg bake-uv --data {params.data} --splits {input.splits} --out {params.out} "
-        "--resolution {params.uv[resolution]} --dilation {params.uv[dilation]} "
-        "--refine {params.uv[refine]} {params.fit_box} --previews {params.uv[previews]} --threads {threads} "
-        "--garment {wildcards.garment} > {log} 2>&1"
+        "--settings {params.settings:q} --threads {threads} --garment {wildcards.garment} "
+        "> {log} 2>&1"
 
 
 FINAL_TARGETS.extend(expand(f"{RESULTS}/uv/{{garment}}/stats.json", garment=GARMENTS))

@@ -34,10 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "with per-frame transforms back to world coordinates.")
     norm.add_argument("--data", required=True, help="garment folder in the dataset format")
     norm.add_argument("--out", required=True, help="output folder")
-    norm.add_argument("--tol-mm", type=float, default=1e-4,
-                      help="convergence threshold (mm, > 0)")
-    norm.add_argument("--max-iter", type=int, default=100, help="at most this many iterations "
-                      "(>= 1)")
+    norm.add_argument("--settings", help="JSON of the `normalize` config block: tol_mm "
+                      "(convergence threshold, mm), max_iter")
     norm.add_argument("--garment", help="garment name for tracking")
     add_overwrite_arg(norm)
     norm.set_defaults(func=run_normalize)
@@ -61,10 +59,10 @@ def run_ingest(args: argparse.Namespace) -> None:
 
 
 def run_normalize(args: argparse.Namespace) -> None:
-    from clothreg.procrustes import normalize_garment
+    from clothreg.procrustes import NormalizeSettings, normalize_garment
 
-    result = normalize_garment(args.data, args.out, tol=args.tol_mm, max_iter=args.max_iter,
-                               overwrite=args.overwrite)
+    settings = NormalizeSettings.from_json(args.settings)
+    result = normalize_garment(args.data, args.out, settings, overwrite=args.overwrite)
     residual = np.linalg.norm(result.aligned - result.mean, axis=-1).mean()
     with tracking.start_run("normalize", args.garment, params=vars_of(args)) as mlflow:
         mlflow.log_metrics({"iterations": result.iterations,

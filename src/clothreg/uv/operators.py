@@ -12,8 +12,8 @@ import torch
 from clothreg.errors import InputError
 from clothreg.template import Template
 from clothreg.uv.raster import bilinear_footprints, pixel_coords, rasterize, wedge_charts
+from clothreg.uv.settings import REFINE_MODES
 
-REFINE_MODES = ("none", "exact", "lsq", "auto")
 # refine="auto" solves the exact bake only when there are this many baked pixels per
 # wedge: below it footprints overlap so much that the corrections blow up. Between
 # LSQ_PIXELS_PER_WEDGE and that, small meshes get the ridge-regularised compromise

@@ -11,12 +11,12 @@ from clothreg.atomic import atomic_path
 from clothreg.errors import InputError
 from clothreg.uv.layout import UVLayout, bake_maps, round_trip_errors
 from clothreg.uv.previews import save_maps_png, save_mask_png
+from clothreg.uv.settings import UVSettings
 
 
 def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
-                 out_dir: str | os.PathLike[str], resolution: int, dilation: float = 2.0,
-                 refine: str = "auto", previews: int = 8,
-                 layout_name: str = "layout.safetensors", fit_box: bool = False) -> dict:
+                 out_dir: str | os.PathLike[str], settings: UVSettings,
+                 layout_name: str = "layout.safetensors") -> dict:
     """Stage ``bake_uv``: layout + normalised training maps of one garment.
 
     Reads the normalised garment folder (template = mean shape) and the split table
@@ -40,8 +40,9 @@ def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.P
         raise InputError(f"{splits_path}: training frame {int(train.max())} is out of range "
                          f"for {normalized_dir} ({len(data.vertices)} frames)")
     started = time.perf_counter()
-    layout = UVLayout.from_template(data.template, resolution, dilation=dilation,
-                                    refine=refine, fit_box=fit_box)
+    resolution = settings.resolution
+    layout = UVLayout.from_template(data.template, resolution, dilation=settings.dilation,
+                                    refine=settings.refine, fit_box=settings.fit_box)
     build_s = time.perf_counter() - started
     train_vertices = data.vertices[train]
     layout.fit_scale(train_vertices)
@@ -53,7 +54,8 @@ def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.P
                                          shape=(len(train), 3, resolution, resolution))
         bake_maps(layout, train_vertices, out=maps)
         maps.flush()
-        pick = np.unique(np.linspace(0, len(train) - 1, min(previews, len(train))).astype(int))
+        shown = min(settings.previews, len(train))
+        pick = np.unique(np.linspace(0, len(train) - 1, shown).astype(int))
         preview = np.array(maps[pick])
         del maps
     save_npy(out_dir / "frames.npy", train.astype(np.int64))

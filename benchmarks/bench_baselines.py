@@ -107,16 +107,16 @@ def _run(work: Path) -> list[dict]:
     save_json(work / "3dcoded" / "config.json", {"model": coded.model_dict(),
                                                  "scale_mm": net.scale_mm})
 
+    from clothreg.methods import resolve
     from clothreg.template import keypoint_indices
 
-    methods = {"lap_reg": None, "lap_precond": None, "arap": None, "pca": "pca",
-               "pca_kp100": "pca", "vae": "vae", "vae_kp100": "vae", "3dcoded": "3dcoded",
-               "3dcoded_opt": "3dcoded"}
-    for method, model_name in methods.items():
-        base = method.split("_kp")[0]
-        indices = keypoint_indices(template.n_vertices, 100, 0) if "_kp" in method else None
-        solve = _frame_solver(base, indices, template.vertices, template.faces, settings,
-                              work / model_name if model_name else None)
+    for method in ("lap_reg", "lap_precond", "arap", "pca", "pca_kp100", "vae", "vae_kp100",
+                   "3dcoded", "3dcoded_opt"):
+        spec = resolve(method, kind="baseline")
+        indices = (keypoint_indices(template.n_vertices, spec.keypoints, 0) if spec.keypoints
+                   else None)
+        solve = _frame_solver(spec.base, indices, template.vertices, template.faces, settings,
+                              work / spec.model if spec.model else None)
         begin = time.perf_counter()
         for i in range(FRAMES):
             kp = None if indices is None else (indices, test[i][indices])

@@ -252,10 +252,9 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     assert start is None
 
 
-def test_unknown_method_is_a_config_error():
-    from clothreg.baselines.stage import parse_method
+def test_unknown_method_is_a_config_error(tmp_path):
+    from clothreg.baselines.stage import run_baseline_stage
     from clothreg.errors import ConfigError
 
-    assert parse_method("vae_kp100") == ("vae", 100)
-    with pytest.raises(ConfigError, match="unknown baseline"):
-        parse_method("nope")
+    with pytest.raises(ConfigError, match=r"unknown baseline method 'nope'; known: .*vae_kp<N>"):
+        run_baseline_stage("nope", tmp_path, tmp_path / "test.npz", tmp_path / "out.npz")

@@ -15,7 +15,6 @@ ones as the registration's ``ours_kp<N>``: :func:`clothreg.template.keypoint_ind
 from __future__ import annotations
 
 import os
-import re
 import sys
 import time
 from pathlib import Path
@@ -30,39 +29,10 @@ from clothreg import tracking
 from clothreg.atomic import save_json, save_npz, save_parquet
 from clothreg.errors import ConfigError, InputError
 from clothreg.io.read import read_json
+from clothreg.methods import BASELINE_MODELS, REFINED, resolve
 
-TRAINED = ("pca", "vae", "3dcoded")
-REFINED = ("lap_reg", "lap_precond", "arap")
-FIXED_METHODS = (*REFINED, "pca", "vae", "3dcoded", "3dcoded_opt")
 MODEL_FILE = "model.safetensors"
 CHECKPOINT = "checkpoints/last.pt"
-_KEYPOINT_METHOD = re.compile(r"^(pca|vae)_kp(\d+)$")
-
-
-def parse_method(name: str) -> tuple[str, int]:
-    """'vae_kp100' -> ('vae', 100); 'arap' -> ('arap', 0)."""
-    match = _KEYPOINT_METHOD.match(name)
-    if match:
-        return match.group(1), int(match.group(2))
-    if name not in FIXED_METHODS:
-        raise ConfigError(f"unknown baseline {name!r}; known: {FIXED_METHODS} and "
-                          "pca_kp<N>, vae_kp<N>")
-    return name, 0
-
-
-def model_of(method: str) -> str | None:
-    """The trained model a method needs (models/<garment>/<model>/), if any."""
-    base, _ = parse_method(method)
-    if base in ("pca", "vae"):
-        return base
-    if base.startswith("3dcoded"):
-        return "3dcoded"
-    return None
-
-
-def needs_coarse(method: str) -> bool:
-    base, keypoints = parse_method(method)
-    return keypoints == 0 and base in (*REFINED, "pca", "vae")
 
 
 def _sub(settings: dict[str, Any] | None, key: str) -> dict[str, Any]:
@@ -95,8 +65,9 @@ def train_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
                          scans_path: str | os.PathLike[str] | None = None,
                          threads: int | None = None, progress: bool = True) -> dict[str, Any]:
     """Train ``pca``, ``vae`` or ``3dcoded`` and write its model folder."""
-    if method not in TRAINED:
-        raise ConfigError(f"train-baseline: method must be one of {TRAINED}, got {method!r}")
+    if method not in BASELINE_MODELS:
+        raise ConfigError(f"train-baseline: method must be one of {BASELINE_MODELS}, got "
+                          f"{method!r}")
     out = Path(out_dir)
     trainers = {"pca": _train_pca, "vae": _train_vae, "3dcoded": _train_coded}
     start = time.perf_counter()
@@ -273,18 +244,18 @@ def run_method(method: str, frames: np.ndarray, points: np.ndarray, normals: np.
     """
     from clothreg.template import keypoint_indices
 
-    base, n_keypoints = parse_method(method)
-    if needs_coarse(method) and coarse is None:
+    spec = resolve(method, kind="baseline", where="--method")
+    if spec.needs_coarse and coarse is None:
         raise ConfigError(f"baseline {method}: SyNoRiM's targets (--coarse) are needed")
     indices = None
-    if n_keypoints:
+    if spec.keypoints:
         if truth is None:
             raise ConfigError(f"baseline {method}: the ground truth (--normalized) is needed")
-        indices = keypoint_indices(len(mean_shape), n_keypoints, seed)
-    if model_of(method) and model_dir is None:
-        raise ConfigError(f"baseline {method}: --model (models/<garment>/{model_of(method)}) "
+        indices = keypoint_indices(len(mean_shape), spec.keypoints, seed)
+    if spec.model and model_dir is None:
+        raise ConfigError(f"baseline {method}: --model (models/<garment>/{spec.model}) "
                           "is needed")
-    one = _frame_solver(base, indices, mean_shape, faces, settings, model_dir)
+    one = _frame_solver(spec.base, indices, mean_shape, faces, settings, model_dir)
     vertices, seconds = [], []
     for i in tqdm(range(len(frames)), desc=method, unit="frame", disable=not progress):
         begin = time.perf_counter()
@@ -343,15 +314,15 @@ def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
     from clothreg.dataset import load_garment
     from clothreg.scans import load_scans
 
-    parse_method(method)
+    spec = resolve(method, kind="baseline", where="--method")
     _set_threads(threads or int((settings or {}).get("threads", 1)))
     data = load_garment(normalized_dir)
     scans = load_scans(scans_path)
     frames = scans.frames
     if len(frames) and frames.max() >= len(data.vertices):
         raise InputError(f"{scans_path}: frame {int(frames.max())} is not in {normalized_dir}")
-    coarse = load_coarse(coarse_path, frames) if needs_coarse(method) and coarse_path else None
-    truth = np.asarray(data.vertices[frames]) if parse_method(method)[1] else None
+    coarse = load_coarse(coarse_path, frames) if spec.needs_coarse and coarse_path else None
+    truth = np.asarray(data.vertices[frames]) if spec.keypoints else None
     vertices, seconds = run_method(method, frames, scans.points, scans.normals,
                                    data.template.vertices, data.template.faces, settings, seed,
                                    coarse=coarse, truth=truth, model_dir=model_dir,

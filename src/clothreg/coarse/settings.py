@@ -1,5 +1,4 @@
-"""The ``synorim`` config block: its typed settings, keys and defaults, and the coarse
-method names.
+"""The ``synorim`` config block: its typed settings, keys and defaults.
 
 One source of defaults: the dataclasses below. ``DEFAULTS`` is read off them, and a test
 ties them to the schema's defaults. Torch-free, so that building the command line (every
@@ -12,8 +11,6 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from clothreg.errors import InputError
-
-METHODS = ("synorim", "mean", "icp")
 
 
 @dataclass

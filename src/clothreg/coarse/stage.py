@@ -20,10 +20,11 @@ import torch
 from clothreg import tracking
 from clothreg.atomic import save_npz
 from clothreg.coarse.data import load_mean, load_training_data, read_scans, read_split_table
-from clothreg.coarse.settings import DEFAULTS, METHODS, MODEL_KEYS, TRAIN_KEYS
+from clothreg.coarse.settings import DEFAULTS, MODEL_KEYS, TRAIN_KEYS
 from clothreg.dataset import load_garment
 from clothreg.errors import InputError
 from clothreg.io.read import load_npz, reading
+from clothreg.methods import COARSE_METHODS
 
 
 def model_config(mean: np.ndarray, params: dict[str, Any]):
@@ -87,7 +88,7 @@ def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
             return simple.icp_snap_targets(mean, points, int(params["icp_iterations"]),
                                            float(params["icp_trim"]))
         return icp
-    raise InputError(f"unknown coarse method {method!r}; choose from {METHODS}")
+    raise InputError(f"unknown coarse method {method!r}; choose from {COARSE_METHODS}")
 
 
 def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],

@@ -6,6 +6,7 @@ import argparse
 import json
 
 from clothreg.config import parse_json_object
+from clothreg.methods import BASELINE_MODELS
 
 
 def _settings(text: str | None) -> dict:
@@ -19,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                            "train the compositional VAE on the UV maps, or 3D-CODED on the "
                            "training scans; resumes from OUT/checkpoints/. Writes "
                            "model.safetensors, config.json, summary.json (and losses) into OUT.")
-    train.add_argument("--method", required=True, choices=["pca", "vae", "3dcoded"])
+    train.add_argument("--method", required=True, choices=BASELINE_MODELS)
     train.add_argument("--normalized", required=True, help="normalized/<garment>/ folder")
     train.add_argument("--splits", required=True, help="splits/<garment>.parquet")
     train.add_argument("--uv", help="uv/<garment>/ folder of bake_uv (vae)")

@@ -22,7 +22,8 @@ def _boolean(text: str) -> bool:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from clothreg.coarse.settings import INFER_KEYS, METHODS, MODEL_KEYS, TRAIN_KEYS
+    from clothreg.coarse.settings import INFER_KEYS, MODEL_KEYS, TRAIN_KEYS
+    from clothreg.methods import COARSE_METHODS
 
     train = sub.add_parser("train-synorim", help="train SyNoRiM (mean template -> scans)",
                            description="Train the pairwise SyNoRiM coarse registration between "
@@ -44,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                            "every scan with SyNoRiM or a simple baseline (mean: the "
                            "Procrustes-aligned mean shape; icp: rigid ICP + nearest-point "
                            "snapping). Writes frames, targets [N,V,3] and seconds [N].")
-    infer.add_argument("--method", required=True, choices=METHODS)
+    infer.add_argument("--method", required=True, choices=COARSE_METHODS)
     infer.add_argument("--normalized", required=True, help="normalised garment folder")
     infer.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
     infer.add_argument("--model", help="SyNoRiM model folder (method synorim)")

@@ -45,14 +45,14 @@ rule run_baseline:
     params:
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         model=lambda wc: (
-            f"--model {RESULTS}/models/{wc.garment}/{baseline_model(wc.method)}"
-            if baseline_model(wc.method) else ""
+            f"--model {RESULTS}/models/{wc.garment}/{model_of(wc.method)}"
+            if model_of(wc.method) else ""
         ),
         coarse=lambda wc, input: f"--coarse {input.coarse}" if "coarse" in input.keys() else "",
         settings=BASELINE_SETTINGS,
         seed=config["seed"],
     wildcard_constraints:
-        method=wildcard_choice(baseline_methods()),
+        method=name_pattern("baseline"),
         garment=wildcard_choice(GARMENTS),
     threads: BASELINES["threads"]
     log:
@@ -74,13 +74,13 @@ rule run_baseline:
 rule aggregate_table:
     input:
         lambda wc: expand(f"{RESULTS}/metrics/{{method}}/{{garment}}.parquet",
-                          method=table_methods(TABLE_METHODS[wc.table]), garment=GARMENTS),
+                          method=table_methods(wc.table), garment=GARMENTS),
     output:
         frames=f"{RESULTS}/metrics/{{table}}/frames.parquet",
         summary=f"{RESULTS}/metrics/{{table}}/summary.parquet",
         table=f"{RESULTS}/metrics/{{table}}/summary.md",
     params:
-        methods=lambda wc: " ".join(table_methods(TABLE_METHODS[wc.table])),
+        methods=lambda wc: " ".join(table_methods(wc.table)),
         out=lambda wc: f"{RESULTS}/metrics/{wc.table}",
     wildcard_constraints:
         table="table2|table4",

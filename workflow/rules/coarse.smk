@@ -41,12 +41,13 @@ rule infer_coarse:
     params:
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         model=lambda wc: (
-            f"--model {RESULTS}/models/{wc.garment}/synorim" if wc.method == "synorim" else ""
+            f"--model {RESULTS}/models/{wc.garment}/{model_of(wc.method)}"
+            if model_of(wc.method) else ""
         ),
         flags=synorim_flags(("test_passes", "test_iterations", "icp_iterations", "icp_trim")),
         seed=config["seed"],
     wildcard_constraints:
-        method=wildcard_choice(COARSE_ALL),
+        method=wildcard_choice(COARSE_METHODS),
         garment=wildcard_choice(GARMENTS),
         scanset=r"validation|test(_(gaussian|laplace)_[0-9]+(\.[0-9]+)?)?",
     # on the critical path: SyNoRiM -> its targets -> register_shard
@@ -70,13 +71,13 @@ rule eval_coarse:
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
         results=expand(f"{RESULTS}/coarse/{{method}}/{{{{garment}}}}/test.npz",
-                       method=COARSE_ALL),
+                       method=COARSE_METHODS),
     output:
         f"{RESULTS}/coarse/{{garment}}_eval.csv",
     params:
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         results=lambda wc, input: " ".join(
-            f"{m}={p}" for m, p in zip(COARSE_ALL, input.results)
+            f"{m}={p}" for m, p in zip(COARSE_METHODS, input.results)
         ),
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
@@ -94,7 +95,7 @@ rule eval_coarse:
 # Every coarse method on the test scans. SyNoRiM's targets of the validation scans are
 # built by the tune target, which reads them.
 FINAL_TARGETS.extend(
-    expand(f"{RESULTS}/coarse/{{method}}/{{garment}}/test.npz", method=COARSE_ALL,
+    expand(f"{RESULTS}/coarse/{{method}}/{{garment}}/test.npz", method=COARSE_METHODS,
            garment=GARMENTS)
     + expand(f"{RESULTS}/coarse/{{garment}}_eval.csv", garment=GARMENTS)
 )

@@ -7,6 +7,10 @@ from pathlib import Path
 
 import pandas as pd
 
+from clothreg.errors import ConfigError
+from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, name_pattern, resolve,
+                             table_rows)
+
 RUN = config["run"]
 RESULTS = f"results/{RUN}"
 REPORTS = f"reports/{RUN}"
@@ -61,10 +65,6 @@ def garment_config(wildcards):
 # Each stage appends the outputs that `snakemake` (rule all) should build.
 FINAL_TARGETS = []
 
-# Baseline stages register `name -> function(garment) -> [result .npz files]` so that the
-# evaluation scores them like every other method (see registration.smk).
-BASELINE_RESULTS = {}
-
 
 def all_targets(wildcards):
     return FINAL_TARGETS
@@ -86,7 +86,6 @@ def scan_set(garment, variant="test"):
 
 # --- registration and evaluation (registration.smk) --------------------------------
 REG = f"{RESULTS}/registration/{{method}}/{{garment}}"
-COARSE_METHODS = ("mean", "icp", "synorim")
 VARIANTS = config["registration"]["variants"]
 EVALUATED = config["evaluation"]["methods"]
 
@@ -95,11 +94,28 @@ def variant_settings(method):
     return {**config["registration"]["defaults"], **VARIANTS[method]}
 
 
+VARIANT_SETTINGS = {name: variant_settings(name) for name in VARIANTS}
+
+
+def method_of(name, where="method"):
+    """A method name as the package reads it (clothreg.methods), given this run's variants."""
+    return resolve(name, VARIANT_SETTINGS, where=where)
+
+
+# Every method name the config gives resolves, or the run stops at its start.
+try:
+    for _name in VARIANTS:
+        method_of(_name)
+    for _name in EVALUATED:
+        method_of(_name, where="evaluation/methods")
+except ConfigError as exc:
+    raise WorkflowError(f"invalid config: {exc}") from None
+
+
 def variant_inputs(wildcards):
-    settings = variant_settings(wildcards.method)
-    if settings.get("keypoints", 0) > 0:
+    coarse = method_of(wildcards.method).coarse
+    if coarse is None:
         return {}
-    coarse = settings.get("coarse", "synorim")
     return {"coarse": f"{RESULTS}/coarse/{coarse}/{wildcards.garment}/test.npz"}
 
 
@@ -115,16 +131,17 @@ def registration_shards(method, garment):
 
 def results_of(method, garment):
     """The result files of any evaluated method (coarse, registration variant, baseline)."""
-    if method in VARIANTS:
+    kind = method_of(method).kind
+    if kind == "ours":
         return registration_shards(method, garment)
-    if method in COARSE_METHODS:
+    if kind == "coarse":
         return [f"{RESULTS}/coarse/{method}/{garment}/test.npz"]
-    if method in BASELINE_RESULTS:
-        return BASELINE_RESULTS[method](garment)
-    raise ValueError(
-        f"evaluation.methods: unknown method {method!r}; known: coarse {COARSE_METHODS}, "
-        f"variants {sorted(VARIANTS)}, baselines {sorted(BASELINE_RESULTS)}"
-    )
+    return [f"{RESULTS}/baselines/{method}/{garment}/test.npz"]
+
+
+def model_of(method):
+    """The trained model a method needs (models/<garment>/<model>/), or None."""
+    return method_of(method).model
 
 
 def method_results(wildcards):
@@ -132,39 +149,8 @@ def method_results(wildcards):
 
 
 # --- baselines of Table 2 / Table 4 (baselines.smk) ------------------------------
-import re
-
 BASELINES = config["baselines"]
 BASELINE_SETTINGS = json.dumps(BASELINES, sort_keys=True)
-BASELINE_MODELS = ("pca", "vae", "3dcoded")
-BASELINE_FIXED = ("lap_reg", "lap_precond", "arap", "pca", "vae", "3dcoded", "3dcoded_opt")
-BASELINE_KEYPOINTS = re.compile(r"^(pca|vae)_kp[0-9]+$")
-# The rows of the paper's Table 2 and Table 4, for the `table2` and `table4` targets.
-TABLE2_METHODS = ["synorim", "lap_reg", "lap_precond", "arap", "3dcoded", "3dcoded_opt", "pca",
-                  "vae", "ours"]
-TABLE4_METHODS = [f"{m}_kp{n}" for m in ("pca", "vae", "ours") for n in (50, 100, 200)]
-TABLE_METHODS = {"table2": TABLE2_METHODS, "table4": TABLE4_METHODS}
-
-
-def baseline_methods():
-    """Every baseline name this run can produce (fixed rows + keypoint variants named in
-    the config, plus the paper's N_k = 50, 100, 200)."""
-    named = [m for m in EVALUATED if BASELINE_KEYPOINTS.match(m)]
-    default = [f"{m}_kp{n}" for m in ("pca", "vae") for n in (50, 100, 200)]
-    return list(dict.fromkeys([*BASELINE_FIXED, *default, *named]))
-
-
-def baseline_model(method):
-    if method.startswith("3dcoded"):
-        return "3dcoded"
-    base = method.split("_kp")[0]
-    return base if base in ("pca", "vae") else None
-
-
-for _method in baseline_methods():
-    BASELINE_RESULTS[_method] = (
-        lambda garment, m=_method: [f"{RESULTS}/baselines/{m}/{garment}/test.npz"]
-    )
 
 
 def baseline_training_inputs(wildcards):
@@ -178,16 +164,16 @@ def baseline_training_inputs(wildcards):
 
 def baseline_run_inputs(wildcards):
     inputs = {}
-    model = baseline_model(wildcards.method)
-    if model:
-        inputs["model"] = f"{RESULTS}/models/{wildcards.garment}/{model}/model.safetensors"
-    if wildcards.method in ("lap_reg", "lap_precond", "arap", "pca", "vae"):
-        inputs["coarse"] = f"{RESULTS}/coarse/synorim/{wildcards.garment}/test.npz"
+    method = method_of(wildcards.method)
+    if method.model:
+        inputs["model"] = f"{RESULTS}/models/{wildcards.garment}/{method.model}/model.safetensors"
+    if method.coarse:
+        inputs["coarse"] = f"{RESULTS}/coarse/{method.coarse}/{wildcards.garment}/test.npz"
     return inputs
 
 
-def table_methods(methods):
-    return [m for m in methods if m in VARIANTS or m in COARSE_METHODS or m in BASELINE_RESULTS]
+def table_methods(table):
+    return table_rows(table, VARIANTS)
 
 
 # --- coarse registration (coarse.smk) ------------------------------------------------
@@ -198,7 +184,6 @@ SYNORIM_TRAIN_KEYS = (
     "checkpoint_every", "augment_deg", "absolute_positions", "dilation", "articulate_prob",
     "articulate_bends", "articulate_deg", "articulate_softness", "bootstrap_prob",
 )
-COARSE_ALL = ("synorim", "mean", "icp")
 
 
 def synorim_flags(keys):
@@ -206,9 +191,10 @@ def synorim_flags(keys):
 
 
 def coarse_model(wildcards):
-    if wildcards.method != "synorim":
+    model = model_of(wildcards.method)
+    if model is None:
         return {}
-    return {"model": f"{RESULTS}/models/{wildcards.garment}/synorim/model.safetensors"}
+    return {"model": f"{RESULTS}/models/{wildcards.garment}/{model}/model.safetensors"}
 
 
 # --- garment bundles and a user's scans (bundle.smk) -------------------------------

@@ -1,4 +1,4 @@
-"""The ``synorim`` config block: its typed settings, and the coarse method names.
+"""The ``synorim`` config block: its typed settings, keys and defaults.
 
 One source of defaults: the dataclasses below (a test ties them to the schema's). The
 block is flat in the config; :class:`SynorimSettings` splits it into the model's
@@ -14,8 +14,6 @@ from typing import Any, ClassVar
 
 from clothreg.config import Range, Settings, typed_values
 from clothreg.errors import ConfigError
-
-METHODS = ("synorim", "mean", "icp")
 
 
 @dataclass

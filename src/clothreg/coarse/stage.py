@@ -20,10 +20,11 @@ import torch
 from clothreg import tracking
 from clothreg.atomic import save_npz
 from clothreg.coarse.data import load_mean, load_training_data, read_scans, read_split_table
-from clothreg.coarse.settings import METHODS, InferSettings, SynorimConfig, SynorimSettings
+from clothreg.coarse.settings import InferSettings, SynorimConfig, SynorimSettings
 from clothreg.dataset import load_garment
 from clothreg.errors import InputError
 from clothreg.io.read import load_npz, reading
+from clothreg.methods import COARSE_METHODS
 
 
 def model_config(mean: np.ndarray, model: SynorimConfig) -> SynorimConfig:
@@ -86,7 +87,7 @@ def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
             return simple.icp_snap_targets(mean, points, infer.icp_iterations,
                                            infer.icp_trim)
         return icp
-    raise InputError(f"unknown coarse method {method!r}; choose from {METHODS}")
+    raise InputError(f"unknown coarse method {method!r}; choose from {COARSE_METHODS}")
 
 
 def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],

@@ -1,4 +1,6 @@
-# Data handling, normalisation, metrics, aggregation. Versions = requirements/constraints.txt.
+# Data handling, normalisation, metrics, aggregation, figures. Every env lists what its
+# rules' `python -m clothreg` commands import (tests/test_envs.py reads the imports).
+# Versions = requirements/constraints.txt.
 channels: [conda-forge, nodefaults]
 dependencies:
   - python=3.11
@@ -17,3 +19,5 @@ dependencies:
       - pillow==13.0.0
       - mlflow==3.18.0
       - snakemake==9.27.1
+      - safetensors==0.8.0
+      - SQLAlchemy==2.0.59

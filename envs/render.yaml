@@ -1,4 +1,6 @@
-# Depth rendering (pyrender; OSMesa or EGL) and fusion (open3d). pyrender itself: pip install --no-deps pyrender==0.1.45. Versions = requirements/constraints.txt.
+# Depth rendering (pyrender; OSMesa or EGL), fusion and PLY export (open3d). pyrender
+# itself comes from render.post-deploy.sh (pip --no-deps: its own pins break on Python
+# 3.11); its real needs are below. Versions = requirements/constraints.txt.
 channels: [conda-forge, nodefaults]
 dependencies:
   - python=3.11
@@ -17,6 +19,8 @@ dependencies:
       - pillow==13.0.0
       - mlflow==3.18.0
       - snakemake==9.27.1
+      - safetensors==0.8.0
+      - SQLAlchemy==2.0.59
       - open3d==0.20.0
       - PyOpenGL==3.1.10
       - networkx==3.6.1

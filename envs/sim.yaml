@@ -17,6 +17,8 @@ dependencies:
       - pillow==13.0.0
       - mlflow==3.18.0
       - snakemake==9.27.1
+      - safetensors==0.8.0
+      - SQLAlchemy==2.0.59
       - mujoco==4.0.1
       - triangle==20250106
       - mapbox_earcut==2.1.0

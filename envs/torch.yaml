@@ -1,4 +1,7 @@
-# Learned models: diffusion prior, SyNoRiM, learned baselines, registration. torch: pip install torch==2.13.0 (CPU) or your CUDA build. Versions = requirements/constraints.txt.
+# Learned models and what reads them: UV baking, diffusion prior (its sample grids render
+# with pyrender, from torch.post-deploy.sh as in render.yaml), SyNoRiM, learned baselines,
+# registration, floors, tuning. torch: pip install torch==2.13.0 (CPU) or your CUDA build.
+# Versions = requirements/constraints.txt.
 channels: [conda-forge, nodefaults]
 dependencies:
   - python=3.11
@@ -17,6 +20,7 @@ dependencies:
       - pillow==13.0.0
       - mlflow==3.18.0
       - snakemake==9.27.1
+      - SQLAlchemy==2.0.59
       - torch==2.13.0
       - safetensors==0.8.0
       - diffusers==0.43.0
@@ -24,3 +28,9 @@ dependencies:
       - largesteps==0.2.2
       - robust_laplacian==1.1.0
       - open3d==0.20.0
+      - PyOpenGL==3.1.10
+      - networkx==3.6.1
+      - pyglet==1.5.31
+      - freetype-py==2.5.1
+      - ImageIO==2.38.2
+      - six==1.17.0

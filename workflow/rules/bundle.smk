@@ -53,7 +53,7 @@ rule export_scans_ply:
     benchmark:
         f"{RESULTS}/benchmarks/export_scans_ply/{{garment}}_{{scanset}}_{{n}}.tsv",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/render.yaml"
     shell:
         "python -m clothreg export-scans --scans {input.scans} --normalized {params.normalized} "
         "--count {wildcards.n} --out {output} > {log} 2>&1"
@@ -70,7 +70,7 @@ checkpoint user_scans_list:
     log:
         f"{LOGS}/user_scans/{{garment}}_list.log",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/torch.yaml"
     shell:
         "python -m clothreg list-scans --scan {input:q} --out {output} > {log} 2>&1"
 
@@ -115,7 +115,7 @@ rule user_scans_table:
     benchmark:
         f"{RESULTS}/benchmarks/user_scans_table/{{garment}}.tsv",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/torch.yaml"
     shell:
         "python -m clothreg register-table --shards {input} --out {output} > {log} 2>&1"
 

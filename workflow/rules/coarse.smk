@@ -85,7 +85,7 @@ rule eval_coarse:
     benchmark:
         f"{RESULTS}/benchmarks/eval_coarse/{{garment}}.tsv",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/torch.yaml"
     shell:
         "python -m clothreg eval-coarse --normalized {params.normalized} --splits {input.splits} "
         "{params.results} --out {output} > {log} 2>&1"

@@ -53,7 +53,7 @@ rule floors_table:
     benchmark:
         f"{RESULTS}/benchmarks/floors/table.tsv",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/torch.yaml"
     shell:
         "python -m clothreg floors-table --floors {input.floors} --summary {input.summary} "
         "--method {params.method} --out-md {output.table} --out-png {output.plot} > {log} 2>&1"

@@ -38,7 +38,7 @@ rule train_prior:
     benchmark:
         f"{RESULTS}/benchmarks/train_prior/{{garment}}.tsv",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/torch.yaml"
     shell:
         "python -m clothreg train-prior --layout {input.layout} --maps {input.maps} "
         "--out {params.out} --settings {params.settings:q} --seed {params.seed} --garment {wildcards.garment} "
@@ -71,7 +71,7 @@ rule prior_quality:
     benchmark:
         f"{RESULTS}/benchmarks/prior_quality/{{garment}}.tsv",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/torch.yaml"
     shell:
         "python -m clothreg prior-quality --prior {params.prior} --maps {input.maps} "
         "--template {input.template} --out {params.out} -n {params.n} --seed {params.seed} "

@@ -53,7 +53,7 @@ rule tune_coarse_eval:
     benchmark:
         f"{RESULTS}/benchmarks/tune/coarse_eval_{{garment}}.tsv",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/torch.yaml"
     shell:
         "python -m clothreg eval-coarse --normalized {params.normalized} --splits {input.splits} "
         "{params.results} --out {output} > {log} 2>&1"
@@ -106,7 +106,7 @@ rule tune_summary:
     benchmark:
         f"{RESULTS}/benchmarks/tune/summary.tsv",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/torch.yaml"
     shell:
         "python -m clothreg tune-summary --registration {input.registration} "
         "--coarse {input.coarse} --garments {params.garments} --out-md {output.table} "

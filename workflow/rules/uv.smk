@@ -40,7 +40,7 @@ rule bake_uv:
     benchmark:
         f"{RESULTS}/benchmarks/bake_uv/{{garment}}.tsv",
     conda:
-        "../../envs/core.yaml"
+        "../../envs/torch.yaml"
     shell:
         "python -m clothreg bake-uv --data {params.data} --splits {input.splits} --out {params.out} "
         "--resolution {params.uv[resolution]} --dilation {params.uv[dilation]} "

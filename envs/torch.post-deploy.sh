@@ -1,0 +1,1 @@
+render.post-deploy.sh

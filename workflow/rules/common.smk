@@ -54,7 +54,7 @@ def garments_with_source(source):
 
 
 def settings_json(block):
-    """A config block as the one `--settings` JSON of a rule (shell-quoted with `:q`)."""
+    """A config block as the one `--settings` JSON of a job (shell-quoted by `{...:q}`)."""
     return json.dumps(block, sort_keys=True)
 
 

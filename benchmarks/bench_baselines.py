@@ -58,12 +58,12 @@ def run() -> list[dict]:
 
 
 def _run(work: Path) -> list[dict]:
-    from clothreg.atomic import save_json
     from clothreg.baselines.coded import build_coded, make_coded_loss
     from clothreg.baselines.pca import fit_pca
     from clothreg.baselines.stage import _frame_solver, _sub
-    from clothreg.baselines.train import save_weights, train_loop
+    from clothreg.baselines.train import train_loop
     from clothreg.baselines.vae import VAESettings, build_vae, make_vae_loss
+    from clothreg.io.model_folder import save_model_folder
     from clothreg.uv import UVLayout
 
     torch.set_num_threads(1)
@@ -74,8 +74,7 @@ def _run(work: Path) -> list[dict]:
 
     begin = time.perf_counter()
     prior = fit_pca(train, template.vertices, settings.get("pca", {}).get("variance", 0.95))
-    (work / "pca").mkdir(parents=True, exist_ok=True)
-    prior.save(work / "pca" / "model.safetensors")
+    prior.save(work / "pca", "bench")
     rows.append({"stage": "baselines", "name": "train pca", "wall_s": time.perf_counter() - begin,
                  "components": prior.n_components})
 
@@ -88,10 +87,9 @@ def _run(work: Path) -> list[dict]:
     losses, _ = train_loop(model, make_vae_loss(model, maps, layout.mask, vae), vae.steps,
                            vae.lr, 0, "bench", progress=False)
     rows.append(training_row("vae", begin, vae.steps, losses))
-    (work / "vae").mkdir(parents=True, exist_ok=True)
-    save_weights(model, work / "vae" / "model.safetensors", "bench")
     layout.save(work / "vae" / "layout.safetensors")
-    save_json(work / "vae" / "config.json", {"model": vae.model_dict(), "resolution": 64})
+    save_model_folder(work / "vae", "vae", {"model": vae.model_dict(), "resolution": 64},
+                      model.state_dict(), "bench")
 
     from clothreg.baselines.coded import CodedSettings
 
@@ -102,10 +100,9 @@ def _run(work: Path) -> list[dict]:
                                                 np.repeat(test, 15, axis=0)[:60], coded),
                            coded.steps, coded.lr, 0, "bench", progress=False)
     rows.append(training_row("3dcoded", begin, coded.steps, losses))
-    (work / "3dcoded").mkdir(parents=True, exist_ok=True)
-    save_weights(net, work / "3dcoded" / "model.safetensors", "bench")
-    save_json(work / "3dcoded" / "config.json", {"model": coded.model_dict(),
-                                                 "scale_mm": net.scale_mm})
+    save_model_folder(work / "3dcoded", "3dcoded",
+                      {"model": coded.model_dict(), "scale_mm": net.scale_mm},
+                      net.state_dict(), "bench")
 
     from clothreg.template import keypoint_indices
 

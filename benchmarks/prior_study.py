@@ -80,11 +80,9 @@ def registration_settings(config: dict):
 
 def train_recipe(config: dict, paths: dict[str, Path], overrides: dict, folder: Path):
     """Train one recipe (or load it from ``folder``, a prior folder of an earlier run)."""
-    from safetensors.torch import save_file
-
     from clothreg.atomic import save_json
     from clothreg.io.read import load_maps
-    from clothreg.prior.model import MODEL_FILE, load_prior, write_prior_config
+    from clothreg.prior.model import load_prior, save_prior
     from clothreg.prior.settings import PriorSettings
     from clothreg.prior.train import train
     from clothreg.uv import UVLayout
@@ -98,11 +96,8 @@ def train_recipe(config: dict, paths: dict[str, Path], overrides: dict, folder: 
         result = train(maps, layout.mask, settings, int(config["seed"]), progress=False)
         seconds = time.process_time() - start
         unet = result.ema_unet(settings, layout.resolution)
-        folder.mkdir(parents=True, exist_ok=True)
-        save_file({k: v.contiguous() for k, v in unet.state_dict().items()},
-                  str(folder / MODEL_FILE))
         layout.save(folder / "layout.safetensors")
-        write_prior_config(folder, settings, layout.resolution)
+        save_prior(folder, unet, settings, layout.resolution, result.fingerprint)
         save_json(folder / "study.json", {"train_cpu_s": seconds,
                                           "final_loss": float(np.mean(result.losses[-20:]))})
     trained = json.loads((folder / "study.json").read_text())

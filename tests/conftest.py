@@ -73,9 +73,8 @@ def deforming_sequence(template, n_frames: int = 6, seed: int = 0) -> np.ndarray
 def tiny_prior(tmp_path_factory):
     """An untrained (random) prior on a small sheet: enough to exercise the machinery."""
     import torch
-    from safetensors.torch import save_file
 
-    from clothreg.prior.model import LAYOUT_FILE, MODEL_FILE, build_unet, write_prior_config
+    from clothreg.prior.model import LAYOUT_FILE, build_unet, save_prior
     from clothreg.prior.settings import PriorSettings
     from clothreg.uv import UVLayout
 
@@ -85,8 +84,6 @@ def tiny_prior(tmp_path_factory):
     settings = PriorSettings(block_out_channels=(8, 16), norm_num_groups=4, sample_steps=6)
     torch.manual_seed(0)
     unet = build_unet(settings, 16)
-    save_file({k: v.contiguous() for k, v in unet.state_dict().items()},
-              str(folder / MODEL_FILE))
     layout.save(folder / LAYOUT_FILE)
-    write_prior_config(folder, settings, 16)
+    save_prior(folder, unet, settings, 16, fingerprint="untrained")
     return folder, template

@@ -69,7 +69,7 @@ def run_tree(tiny_prior, tmp_path_factory):
     torch.manual_seed(0)
     save_model(Synorim(SynorimConfig(n_basis=8, descriptor_dim=8, width=16, layers=2, k=8,
                                      source_points=120, target_points=200, center=center,
-                                     scale=scale)), run / "models/grid/synorim")
+                                     scale=scale)), run / "models/grid/synorim", "untrained")
     return run, template, truth
 
 
@@ -157,7 +157,7 @@ def test_bundle_is_the_runs_mlflow_artifact(bundle_dir):
     (lambda b: b.joinpath("prior/model.safetensors").write_bytes(
         b.joinpath("prior/model.safetensors").read_bytes()[:-7] + b"garbage"), "corrupt"),
     (lambda b: b.joinpath("bundle.json").write_text(b.joinpath("bundle.json").read_text()
-                                                    .replace('"version": 1', '"version": 9')),
+                                                    .replace('"version": 2', '"version": 9')),
      "version 9"),
     (lambda b: b.joinpath("synorim/config.json").unlink(), "missing"),
     (lambda b: b.joinpath("bundle.json").write_text("{"), "bundle.json"),

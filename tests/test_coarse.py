@@ -159,7 +159,7 @@ def test_training_loss_falls_on_a_tiny_set(tiny_problem, tmp_path):
     settings = TrainSettings(descriptor_steps=40, basis_steps=60, lr=3e-3, seed=0,
                              checkpoint_every=1000)
     _, history = train(data, _tiny_config(template.vertices), settings,
-                           state_path=tmp_path / "state.pt", progress=False)
+                           checkpoint=tmp_path / "state.pt", progress=False)
     desc = [h["loss"] for h in history if h["stage"] == 0]
     flow = [h["epe_final_mm"] for h in history if h["stage"] == 1]
     assert len(desc) == 40 and len(flow) == 60
@@ -321,8 +321,8 @@ def test_killed_training_resumes_to_the_same_weights(tiny_problem, tmp_path):
 
     state = tmp_path / "state.pt"
     with pytest.raises(KeyboardInterrupt):
-        train(data, config, settings, state_path=state, callback=crash, progress=False)
-    resumed, history = train(data, config, settings, state_path=state, progress=False)
+        train(data, config, settings, checkpoint=state, callback=crash, progress=False)
+    resumed, history = train(data, config, settings, checkpoint=state, progress=False)
     assert len(history) < 10  # it did resume, not restart
     for name, tensor in reference.state_dict().items():
         diff = float((tensor - resumed.state_dict()[name]).abs().max())

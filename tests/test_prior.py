@@ -276,8 +276,6 @@ CHILD = textwrap.dedent("""
 
 def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tiny_garment, tmp_path,
                                                                  one_thread):
-    from clothreg.prior.train import load_checkpoint
-
     maps_path, mask_path = tmp_path / "maps.npy", tmp_path / "mask.npy"
     np.save(maps_path, tiny_garment["maps"])
     np.save(mask_path, tiny_garment["layout"].mask.numpy())
@@ -299,7 +297,7 @@ def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tiny_garment, 
     os.kill(child.pid, signal.SIGKILL)
     child.wait()
     assert child.returncode == -signal.SIGKILL
-    killed_at = int(load_checkpoint(checkpoint, torch.device("cpu"))["step"])
+    killed_at = int(torch.load(checkpoint, weights_only=True)["step"])
     assert 0 < killed_at < 40
 
     done = subprocess.run([*args, "0", str(tmp_path / "b.npy")], env=env, capture_output=True,

@@ -263,16 +263,17 @@ def test_a_truncated_safetensors_file_is_named(tmp_path, capsys):
 
 
 def test_truncated_prior_weights_are_named(tmp_path, capsys):
-    from clothreg.prior.model import LAYOUT_FILE, MODEL_FILE, write_prior_config
+    from clothreg.io.model_folder import WEIGHTS_FILE
+    from clothreg.prior.model import LAYOUT_FILE, build_unet, save_prior
 
     prior = tmp_path / "prior"
-    prior.mkdir()
+    settings = PriorSettings(block_out_channels=(8, 16), norm_num_groups=4)
     _tiny_layout(prior / LAYOUT_FILE)
-    write_prior_config(prior, PriorSettings(), 16)
-    (prior / MODEL_FILE).write_bytes(b"\x40\x00\x00\x00\x00\x00\x00\x00{")  # cut short
+    save_prior(prior, build_unet(settings, 16), settings, 16, fingerprint="untrained")
+    (prior / WEIGHTS_FILE).write_bytes(b"\x40\x00\x00\x00\x00\x00\x00\x00{")  # cut short
     assert main(["sample", "--prior", str(prior), "--out", str(tmp_path / "s"),
                  "--device", "cpu"]) == 1
-    one_error_line(capsys, MODEL_FILE, "prior weights")
+    one_error_line(capsys, WEIGHTS_FILE, "prior weights")
 
 
 def test_a_corrupt_mlflow_store_is_named(case, capsys, monkeypatch):

@@ -10,8 +10,8 @@ A folder ``<garment>.clothreg/`` (safetensors and JSON only, nothing pickled)::
     synorim/              the SyNoRiM model folder (model.safetensors, config.json)
     template.safetensors  the normalised template: mean shape, faces and UV wedges
 
-The model folders keep their own format (config JSON + safetensors), so the loaders of
-the prior and of SyNoRiM read them unchanged.
+The model folders are copied as they are (:mod:`clothreg.io.model_folder`), so the loaders
+of the prior and of SyNoRiM read them unchanged. Version 2: model folders of format 2.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from clothreg.registration.settings import RegistrationSettings
 from clothreg.template import Template
 
 BUNDLE_FORMAT = "clothreg-bundle"
-BUNDLE_VERSION = 1
+BUNDLE_VERSION = 2
 BUNDLE_FILE = "bundle.json"
 TEMPLATE_FILE = "template.safetensors"
 PRIOR_FILES = ("config.json", "model.safetensors", "layout.safetensors")

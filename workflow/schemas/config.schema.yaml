@@ -741,7 +741,7 @@ properties:
         type: integer
         minimum: 1
         default: 100
-        description: steps between resumable training checkpoints (state.pt)
+        description: steps between resumable training checkpoints (checkpoints/last.pt)
       augment_deg:
         type: number
         minimum: 0

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from clothreg.errors import InputError
+from clothreg.io.model_folder import WEIGHTS_FILE, load_model_folder, save_model_folder
 from clothreg.io.read import reading
+
+ARRAYS = ("mean_shape", "mean", "components", "explained_variance_ratio")
 
 
 @dataclass
@@ -47,26 +50,18 @@ class PCAPrior:
         coefficients, *_ = np.linalg.lstsq(basis, residual.T, rcond=None)
         return coefficients.T
 
-    def save(self, path: str | os.PathLike[str]) -> None:
-        from safetensors.numpy import save_file
-
-        from clothreg.atomic import atomic_path
-
-        arrays = {"mean_shape": self.mean_shape, "mean": self.mean,
-                  "components": self.components,
-                  "explained_variance_ratio": self.explained_variance_ratio}
-        with atomic_path(path) as tmp:
-            save_file({k: np.ascontiguousarray(v, dtype=np.float64) for k, v in arrays.items()},
-                      str(tmp))
+    def save(self, folder: str | os.PathLike[str], fingerprint: str,
+             training: dict[str, Any] | None = None) -> None:
+        """The PCA model folder: the arrays (float64) and config.json."""
+        arrays = {name: np.asarray(getattr(self, name), dtype=np.float64) for name in ARRAYS}
+        save_model_folder(folder, "pca", {"components": self.n_components}, arrays,
+                          fingerprint, training)
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> PCAPrior:
-        from safetensors.numpy import load_file
-
-        if not Path(path).is_file():
-            raise InputError(f"{path}: no PCA model (run train-baseline --method pca)")
-        with reading(path, "PCA model"):
-            return cls(**load_file(str(path)))
+    def load(cls, folder: str | os.PathLike[str]) -> PCAPrior:
+        saved = load_model_folder(folder, "pca", framework="numpy")
+        with reading(saved.path / WEIGHTS_FILE, "PCA model"):
+            return cls(**{name: saved.tensors[name] for name in ARRAYS})
 
 
 def fit_pca(vertices: np.ndarray, mean_shape: np.ndarray, variance: float = 0.95,

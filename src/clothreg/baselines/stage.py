@@ -1,7 +1,7 @@
 """Stage functions of the baselines (file I/O and tracking around the pure pieces).
 
-``train_baseline_stage``  pca | vae | 3dcoded -> models/<garment>/<model>/ (weights as
-                          safetensors, config.json, losses, checkpoints/last.pt)
+``train_baseline_stage``  pca | vae | 3dcoded -> models/<garment>/<model>/ (a model
+                          folder of :mod:`clothreg.io.model_folder`, losses, checkpoints/)
 ``run_baseline_stage``    one Table-2 method on a garment's test scans ->
                           baselines/<method>/<garment>/test.npz (frames [N] in the scans'
                           order, vertices [N, V, 3] float32 mm normalised frame, seconds [N])
@@ -29,13 +29,18 @@ from tqdm import tqdm
 from clothreg import tracking
 from clothreg.atomic import save_json, save_npz, save_parquet
 from clothreg.errors import ConfigError, InputError
-from clothreg.io.read import read_json
+from clothreg.io.model_folder import (
+    CHECKPOINT_FILE,
+    WEIGHTS_FILE,
+    fingerprint,
+    load_model_folder,
+    save_model_folder,
+)
+from clothreg.io.read import reading
 
 TRAINED = ("pca", "vae", "3dcoded")
 REFINED = ("lap_reg", "lap_precond", "arap")
 FIXED_METHODS = (*REFINED, "pca", "vae", "3dcoded", "3dcoded_opt")
-MODEL_FILE = "model.safetensors"
-CHECKPOINT = "checkpoints/last.pt"
 _KEYPOINT_METHOD = re.compile(r"^(pca|vae)_kp(\d+)$")
 
 
@@ -117,21 +122,25 @@ def _train_pca(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
     with tracking.start_run("train_baseline/pca", garment,
                             params={"variance": variance, "train_frames": len(frames),
                                     "seed": seed}) as mlflow:
-        prior = fit_pca(data.vertices[frames], data.template.vertices, variance, seed)
-        prior.save(out / MODEL_FILE)
+        train = np.asarray(data.vertices[frames], dtype=np.float64)
+        prior = fit_pca(train, data.template.vertices, variance, seed)
         explained = float(prior.explained_variance_ratio.sum())
         summary = {"method": "pca", "components": prior.n_components,
                    "explained_variance": explained, "train_frames": len(frames),
                    "garment": garment, "seed": seed}
-        save_json(out / "config.json", {"variance": variance, **summary})
+        key = fingerprint(variance=variance, seed=seed,
+                          data=[list(train.shape), float(train.sum())])
+        prior.save(out, key, training={"variance": variance, **summary})
         mlflow.log_metrics({"components": prior.n_components, "explained_variance": explained})
     return summary
 
 
-def _run_training(name: str, model: torch.nn.Module, loss_fn, steps: int, lr: float,
-                  checkpoint_every: int, log_every: int, seed: int, key: str, out: Path,
-                  params: dict[str, Any], garment: str | None, progress: bool) -> dict[str, Any]:
-    from clothreg.baselines.train import save_weights, train_loop
+def _run_training(name: str, model: torch.nn.Module, config: dict[str, Any], loss_fn,
+                  steps: int, lr: float, checkpoint_every: int, log_every: int, seed: int,
+                  key: str, out: Path, params: dict[str, Any], garment: str | None,
+                  progress: bool) -> dict[str, Any]:
+    """Train ``model`` (resuming), then write its model folder (``config`` rebuilds it)."""
+    from clothreg.baselines.train import train_loop
     from clothreg.figures import plot_losses
 
     window: list[float] = []
@@ -144,11 +153,10 @@ def _run_training(name: str, model: torch.nn.Module, loss_fn, steps: int, lr: fl
 
         begin = time.perf_counter()
         losses, resumed = train_loop(model, loss_fn, steps, lr, seed, key,
-                                     checkpoint=out / CHECKPOINT,
+                                     checkpoint=out / CHECKPOINT_FILE,
                                      checkpoint_every=checkpoint_every, on_step=log_step,
                                      desc=name, progress=progress)
         seconds = time.perf_counter() - begin
-        save_weights(model, out / MODEL_FILE, f"{name} baseline weights")
         save_parquet(out / "losses.parquet",
                      pd.DataFrame({"step": np.arange(1, len(losses) + 1), "loss": losses}))
         plot_losses(out / "loss.png", losses, log_every)
@@ -159,15 +167,15 @@ def _run_training(name: str, model: torch.nn.Module, loss_fn, steps: int, lr: fl
                    "train_seconds": seconds,
                    "parameters": int(sum(p.numel() for p in model.parameters())),
                    "garment": garment, "seed": seed}
+        save_model_folder(out, name, config, model.state_dict(), key, training=summary)
         mlflow.log_metrics({k: float(v) for k, v in summary.items()
                             if isinstance(v, int | float) and not isinstance(v, bool)})
-        mlflow.log_artifact(str(out / MODEL_FILE))
+        mlflow.log_artifact(str(out / WEIGHTS_FILE))
     return summary
 
 
 def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
                threads, progress) -> dict[str, Any]:
-    from clothreg.baselines.train import fingerprint
     from clothreg.baselines.vae import VAESettings, build_vae, make_vae_loss
     from clothreg.io.read import load_maps
     from clothreg.prior.train import data_fingerprint
@@ -185,18 +193,16 @@ def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
     loss_fn = make_vae_loss(model, maps, layout.mask.cpu(), vae)
     params = {**vae.__dict__, "seed": seed, "train_maps": len(maps),
               "resolution": layout.resolution}
-    summary = _run_training("vae", model, loss_fn, vae.steps, vae.lr, vae.checkpoint_every,
-                            vae.log_every, seed, key, out, params, garment, progress)
+    config = {"model": vae.model_dict(), "resolution": layout.resolution}
     layout.save(out / "layout.safetensors")
-    save_json(out / "config.json", {"model": vae.model_dict(), "resolution": layout.resolution,
-                                    "training": summary})
-    return summary
+    return _run_training("vae", model, config, loss_fn, vae.steps, vae.lr,
+                         vae.checkpoint_every, vae.log_every, seed, key, out, params, garment,
+                         progress)
 
 
 def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
                  threads, progress) -> dict[str, Any]:
     from clothreg.baselines.coded import CodedSettings, build_coded, make_coded_loss
-    from clothreg.baselines.train import fingerprint
     from clothreg.scans import load_scans
 
     if scans_path is None:
@@ -219,12 +225,10 @@ def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_d
     loss_fn = make_coded_loss(model, scans.points, truth, coded)
     params = {**coded.__dict__, "seed": seed, "train_scans": len(scans),
               "scale_mm": model.scale_mm}
-    summary = _run_training("3dcoded", model, loss_fn, coded.steps, coded.lr,
-                            coded.checkpoint_every, coded.log_every, seed, key, out, params,
-                            garment, progress)
-    save_json(out / "config.json", {"model": coded.model_dict(), "scale_mm": model.scale_mm,
-                                    "training": summary})
-    return summary
+    config = {"model": coded.model_dict(), "scale_mm": model.scale_mm}
+    return _run_training("3dcoded", model, config, loss_fn, coded.steps, coded.lr,
+                         coded.checkpoint_every, coded.log_every, seed, key, out, params,
+                         garment, progress)
 
 
 # --------------------------------------------------------------------------- inference
@@ -232,33 +236,27 @@ def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_d
 
 def load_vae(model_dir: str | os.PathLike[str], settings: dict[str, Any] | None):
     """(model, layout, VAESettings) of a trained VAE folder."""
-
-    from clothreg.baselines.train import load_weights
     from clothreg.baselines.vae import VAESettings, build_vae
     from clothreg.uv import UVLayout
 
-    folder = Path(model_dir)
-    if not (folder / "config.json").is_file():
-        raise InputError(f"{folder}: no trained VAE (config.json missing)")
-    config = read_json(folder / "config.json", "model config")
-    vae = VAESettings.from_dict({**_sub(settings, "vae"), **config["model"]})
-    model = load_weights(build_vae(vae, int(config["resolution"])), folder / MODEL_FILE)
-    return model, UVLayout.load(folder / "layout.safetensors"), vae
+    saved = load_model_folder(model_dir, "vae")
+    with reading(saved.config_path, "VAE config"):
+        vae = VAESettings.from_dict({**_sub(settings, "vae"), **saved.config["model"]})
+        resolution = int(saved.config["resolution"])
+    model = saved.load_into(build_vae(vae, resolution))
+    return model, UVLayout.load(saved.path / "layout.safetensors"), vae
 
 
 def load_coded(model_dir: str | os.PathLike[str], template: np.ndarray,
                settings: dict[str, Any] | None):
-
+    """(model, CodedSettings) of a trained 3D-CODED folder."""
     from clothreg.baselines.coded import CodedSettings, build_coded
-    from clothreg.baselines.train import load_weights
 
-    folder = Path(model_dir)
-    if not (folder / "config.json").is_file():
-        raise InputError(f"{folder}: no trained 3D-CODED (config.json missing)")
-    config = read_json(folder / "config.json", "model config")
-    coded = CodedSettings.from_dict({**_sub(settings, "coded"), **config["model"]})
-    model = build_coded(coded, template, float(config["scale_mm"]))
-    return load_weights(model, folder / MODEL_FILE), coded
+    saved = load_model_folder(model_dir, "3dcoded")
+    with reading(saved.config_path, "3D-CODED config"):
+        coded = CodedSettings.from_dict({**_sub(settings, "coded"), **saved.config["model"]})
+        scale_mm = float(saved.config["scale_mm"])
+    return saved.load_into(build_coded(coded, template, scale_mm)), coded
 
 
 def run_method(method: str, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
@@ -308,7 +306,7 @@ def _frame_solver(base: str, indices, mean_shape, faces, settings, model_dir):
     if base == "pca":
         from clothreg.baselines.pca import PCAPrior
 
-        prior = PCAPrior.load(Path(model_dir) / MODEL_FILE)
+        prior = PCAPrior.load(model_dir)
 
         def pca(start, pts, nrm, kp, s):
             if kp is None:

@@ -41,7 +41,8 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
                         garment: str | None = None, progress: bool = True) -> list[dict]:
     """Stage: train on every scan of ``scans_path``; write the model folder."""
     from clothreg.coarse.settings import TrainSettings
-    from clothreg.coarse.train import save_model, settings_dict, train
+    from clothreg.coarse.train import run_fingerprint, save_model, settings_dict, train
+    from clothreg.io.model_folder import CHECKPOINT_FILE
 
     params = {**DEFAULTS, **params}
     torch.set_num_threads(int(params["threads"]))
@@ -56,12 +57,13 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
             if step % 10 == 0:
                 mlf.log_metrics(record, step=step)
 
-        model, history = train(data, config, settings, state_path=out_dir / "state.pt",
+        model, history = train(data, config, settings, checkpoint=out_dir / CHECKPOINT_FILE,
                                callback=log, progress=progress)
         seconds = time.perf_counter() - start
         mlf.log_metric("train_seconds", seconds)
-    save_model(model, out_dir, extra={"train": settings_dict(settings), "seconds": seconds,
-                                      "training_frames": len(data.frames)})
+    save_model(model, out_dir, run_fingerprint(data, config, settings),
+               training={"train": settings_dict(settings), "seconds": seconds,
+                         "training_frames": len(data.frames)})
     return history
 
 

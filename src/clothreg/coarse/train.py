@@ -16,26 +16,29 @@ position, when closer than the scan's own sampling spacing (otherwise it is occl
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from functools import cached_property
-from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from clothreg.atomic import atomic_path, save_json
 from clothreg.coarse.augment import articulate, rotation_matrices
 from clothreg.coarse.settings import SynorimConfig, TrainSettings
 from clothreg.coarse.synorim import Cloud, Synorim, make_cloud
 from clothreg.errors import InputError
-from clothreg.io.read import read_json, reading
+from clothreg.io.model_folder import (
+    fingerprint,
+    load_model_folder,
+    resume,
+    save_checkpoint,
+    save_model_folder,
+)
+from clothreg.io.read import reading
 from clothreg.metrics import area_weighted_vertex_normals
 
 MIN_SCAN_POINTS = 100
@@ -183,32 +186,27 @@ def flow_loss(model: Synorim, pair: PairSample, use_gt_matches: bool,
     return loss, errors
 
 
-def _state_tensors(model: Synorim, optimizer: torch.optim.Optimizer, stage: str,
-                   step: int, signature: str) -> dict:
-    return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "stage": stage, "step": step, "signature": signature}
-
-
 def data_fingerprint(data: TrainingData) -> list:
     """The training frames and cheap checksums of their vertices and scans."""
     return [int(f) for f in data.frames] + [float(np.asarray(data.gt).sum()),
                                             float(np.sum([p.sum() for p in data.points]))]
 
 
-def run_signature(data: TrainingData, config: SynorimConfig, settings: TrainSettings) -> str:
+def run_fingerprint(data: TrainingData, config: SynorimConfig, settings: TrainSettings) -> str:
     """What a checkpoint must match to be resumed: settings, architecture and data."""
-    return json.dumps({"model": config.to_dict(), "train": asdict(settings),
-                       "data": data_fingerprint(data)}, sort_keys=True)
+    return fingerprint(model=config.to_dict(), train=asdict(settings),
+                       data=data_fingerprint(data))
 
 
 def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
-          state_path: str | os.PathLike[str] | None = None,
+          checkpoint: str | os.PathLike[str] | None = None,
           callback: Callable[[int, dict[str, float]], None] | None = None,
           progress: bool = True) -> tuple[Synorim, list[dict[str, float]]]:
     """Both stages; returns the model and one record per step (stage, loss, errors).
 
-    ``state_path`` (torch file, loaded with ``weights_only=True``) receives a checkpoint
-    every ``checkpoint_every`` steps and is resumed from when it exists.
+    ``checkpoint`` (a file path) receives the state every ``checkpoint_every`` steps and at
+    the end of each stage; it is resumed from when it exists with the same settings, seed
+    and data (:func:`run_fingerprint`).
     """
     if len(data.points) == 0:
         raise InputError("no training scans: the train set is empty")
@@ -217,12 +215,9 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
     torch.manual_seed(settings.seed)
     model = Synorim(config)
     plan = [("descriptor", settings.descriptor_steps), ("basis", settings.basis_steps)]
-    start_stage, start_step, saved = 0, 0, None
-    signature = run_signature(data, config, settings)
-    if state_path is not None and Path(state_path).is_file():
-        saved = torch.load(state_path, weights_only=True)
-        if saved.get("signature") != signature:  # other settings or data: start afresh
-            saved = None
+    start_stage, start_step = 0, 0
+    key = run_fingerprint(data, config, settings)
+    saved = resume(checkpoint, key, "SyNoRiM training")
     if saved is not None:
         model.load_state_dict(saved["model"])
         start_stage = [name for name, _ in plan].index(saved["stage"])
@@ -267,42 +262,29 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
             if callback is not None:
                 callback(global_step, record)
             bar.set_postfix(loss=f"{record['loss']:.4f}", refresh=False)
-            if state_path is not None and (step + 1) % settings.checkpoint_every == 0:
-                with atomic_path(state_path) as tmp:
-                    torch.save(_state_tensors(model, optimizer, stage, step + 1, signature), tmp)
-        if state_path is not None:
+            if checkpoint is not None and (step + 1) % settings.checkpoint_every == 0:
+                save_checkpoint(checkpoint, key, step + 1, model=model.state_dict(),
+                                optimizer=optimizer.state_dict(), stage=stage)
+        if checkpoint is not None:
             next_stage = plan[stage_index + 1][0] if stage_index + 1 < len(plan) else stage
             next_step = 0 if stage_index + 1 < len(plan) else steps
-            with atomic_path(state_path) as tmp:
-                torch.save(_state_tensors(model, optimizer, next_stage, next_step, signature),
-                           tmp)
+            save_checkpoint(checkpoint, key, next_step, model=model.state_dict(),
+                            optimizer=optimizer.state_dict(), stage=next_stage)
     return model, history
 
 
-def save_model(model: Synorim, folder: str | os.PathLike[str], extra: dict | None = None) -> None:
-    """``model.safetensors`` (weights) and ``config.json`` (architecture and frame)."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    with atomic_path(folder / "model.safetensors") as tmp:
-        save_file(state, str(tmp))
-    save_json(folder / "config.json", {"model": model.config.to_dict(), **(extra or {})})
+def save_model(model: Synorim, folder: str | os.PathLike[str], fingerprint: str,
+               training: dict | None = None) -> None:
+    """The SyNoRiM model folder: weights, and the architecture and frame in config.json."""
+    save_model_folder(folder, "synorim", model.config.to_dict(), model.state_dict(),
+                      fingerprint, training)
 
 
 def load_model(folder: str | os.PathLike[str]) -> Synorim:
-    folder = Path(folder)
-    for name in ("model.safetensors", "config.json"):
-        if not (folder / name).is_file():
-            raise InputError(f"{folder}: missing {name} (train SyNoRiM first)")
-    with reading(folder / "config.json", "SyNoRiM config"):
-        config = SynorimConfig.from_dict(read_json(folder / "config.json")["model"],
-                                         where=str(folder / "config.json"))
-    model = Synorim(config)
-    with reading(folder / "model.safetensors", "SyNoRiM weights"):
-        state = load_file(str(folder / "model.safetensors"))
-    model.load_state_dict(state)
-    model.eval()
-    return model
+    saved = load_model_folder(folder, "synorim")
+    with reading(saved.config_path, "SyNoRiM config"):
+        config = SynorimConfig.from_dict(saved.config, where=str(saved.config_path))
+    return saved.load_into(Synorim(config))
 
 
 def settings_dict(settings: TrainSettings) -> dict:

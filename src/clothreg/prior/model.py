@@ -12,16 +12,14 @@ whatever the sampler leaves there.
 from __future__ import annotations
 
 import copy
-import json
 import os
-from pathlib import Path
 from typing import Any
 
 import torch
 
-from clothreg.atomic import save_json
 from clothreg.config import PRECISIONS, check_device
 from clothreg.errors import InputError
+from clothreg.io.model_folder import load_model_folder, save_model_folder
 from clothreg.io.read import reading
 from clothreg.prior.schedule import (
     alpha_bar_at,
@@ -33,10 +31,7 @@ from clothreg.prior.schedule import (
 )
 from clothreg.prior.settings import PriorSettings
 
-MODEL_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
 LAYOUT_FILE = "layout.safetensors"
-FORMAT_VERSION = 1
 
 
 def unet_kwargs(settings: PriorSettings, resolution: int) -> dict[str, Any]:
@@ -164,42 +159,29 @@ class DiffusionPrior:
         return self
 
 
-def write_prior_config(folder: Path, settings: PriorSettings, resolution: int,
-                       extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    config = {"format_version": FORMAT_VERSION, "resolution": resolution,
-              "settings": settings.to_dict(), "unet": unet_kwargs(settings, resolution),
-              "model_file": MODEL_FILE, "layout_file": LAYOUT_FILE, **(extra or {})}
-    save_json(folder / CONFIG_FILE, config)
-    return config
+def save_prior(folder: str | os.PathLike[str], unet: torch.nn.Module, settings: PriorSettings,
+               resolution: int, fingerprint: str, training: dict[str, Any] | None = None) -> None:
+    """The prior's model folder (weights and config.json; the layout is saved beside)."""
+    config = {"resolution": resolution, "settings": settings.to_dict(),
+              "unet": unet_kwargs(settings, resolution)}
+    save_model_folder(folder, "prior", config, unet.state_dict(), fingerprint, training)
 
 
 def load_prior(folder: str | os.PathLike[str], device: str | torch.device = "cpu",
                layout: Any | None = None) -> DiffusionPrior:
     """Load a prior folder written by ``train-prior`` (EMA weights, config, layout)."""
-    from safetensors.torch import load_file
-
     from clothreg.uv import UVLayout
 
-    folder = Path(folder)
-    for name in (CONFIG_FILE, MODEL_FILE):
-        if not (folder / name).is_file():
-            raise InputError(f"{folder}: missing {name} (not a trained prior folder)")
-    with reading(folder / CONFIG_FILE, "prior config"):
-        config = json.loads((folder / CONFIG_FILE).read_text())
-        settings = PriorSettings.from_dict(config["settings"])
+    saved = load_model_folder(folder, "prior")
+    with reading(saved.config_path, "prior config"):
+        settings = PriorSettings.from_dict(saved.config["settings"])
+        resolution = int(saved.config["resolution"])
     if layout is None:
-        layout = UVLayout.load(folder / config.get("layout_file", LAYOUT_FILE))
-    if int(layout.resolution) != int(config["resolution"]):
-        raise InputError(f"{folder}: layout is {layout.resolution}px, prior was trained at "
-                         f"{config['resolution']}px")
-    unet = build_unet(settings, int(config["resolution"]))
-    weights = folder / config.get("model_file", MODEL_FILE)
-    with reading(weights, "prior weights"):
-        state = load_file(str(weights))
-    missing, unexpected = unet.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise InputError(f"{folder}: weights do not match the config (missing {missing[:3]}, "
-                         f"unexpected {unexpected[:3]})")
+        layout = UVLayout.load(saved.path / LAYOUT_FILE)
+    if int(layout.resolution) != resolution:
+        raise InputError(f"{saved.path}: layout is {layout.resolution}px, prior was trained "
+                         f"at {resolution}px")
+    unet = saved.load_into(build_unet(settings, resolution))
     return DiffusionPrior(unet, layout, settings, device).eval()
 
 

@@ -21,19 +21,17 @@ import torch
 from clothreg import tracking
 from clothreg.atomic import atomic_path, save_json, save_parquet
 from clothreg.errors import InputError
+from clothreg.io.model_folder import CHECKPOINT_FILE, CONFIG_FILE, WEIGHTS_FILE
 from clothreg.io.read import load_maps
 from clothreg.prior.model import (
     LAYOUT_FILE,
-    MODEL_FILE,
     count_parameters,
     load_prior,
     resolve_device,
-    write_prior_config,
+    save_prior,
 )
 from clothreg.prior.settings import PriorSettings
 from clothreg.uv import UVLayout
-
-CHECKPOINT = "checkpoints/last.pt"
 
 
 def _set_threads(threads: int | None) -> None:
@@ -46,8 +44,6 @@ def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.P
                       garment: str | None = None, device: str | None = None,
                       threads: int | None = None) -> dict[str, Any]:
     """Train (resuming from ``out_dir/checkpoints``) and write the prior folder."""
-    from safetensors.torch import save_file
-
     from clothreg.figures import plot_losses
     from clothreg.prior.train import train
 
@@ -69,14 +65,11 @@ def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.P
                 mlflow.log_metrics({"loss": float(np.mean(window))}, step=step)
                 window.clear()
 
-        result = train(maps, layout.mask.cpu(), settings, seed, checkpoint=out / CHECKPOINT,
-                       device=dev, on_step=log_step)
+        result = train(maps, layout.mask.cpu(), settings, seed,
+                       checkpoint=out / CHECKPOINT_FILE, device=dev, on_step=log_step)
         seconds = time.perf_counter() - start
         trained = result.step - (result.resumed_from or 0)
         unet = result.ema_unet(settings, layout.resolution)
-        weights = {k: v.detach().cpu().contiguous() for k, v in unet.state_dict().items()}
-        with atomic_path(out / MODEL_FILE) as tmp:
-            save_file(weights, str(tmp), metadata={"clothreg": "prior EMA weights"})
         layout.save(out / LAYOUT_FILE)
         final_loss = float(np.mean(result.losses[-max(1, settings.log_every):]))
         summary = {"steps": result.step, "resumed_from": result.resumed_from,
@@ -89,16 +82,16 @@ def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.P
                                    "loss": result.losses}))
         plot_losses(out / "loss.png", result.losses, settings.log_every)
 
-        write_prior_config(out, settings, layout.resolution, extra={"training": summary})
+        save_prior(out, unet, settings, layout.resolution, result.fingerprint, summary)
         prior = load_prior(out, dev, layout=layout)
         grid_seconds = write_sample_grid(prior, out / "samples.png", settings.grid_samples,
                                          seed, title=f"{garment or ''} prior samples "
                                          f"(DDIM {settings.sample_steps}, stitched)")
         summary["seconds_per_sample"] = grid_seconds / max(settings.grid_samples, 1)
-        write_prior_config(out, settings, layout.resolution, extra={"training": summary})
+        save_prior(out, unet, settings, layout.resolution, result.fingerprint, summary)
         mlflow.log_metrics({k: float(v) for k, v in summary.items()
                             if isinstance(v, int | float) and not isinstance(v, bool)})
-        for name in (MODEL_FILE, "config.json", "samples.png", "loss.png"):
+        for name in (WEIGHTS_FILE, CONFIG_FILE, "samples.png", "loss.png"):
             mlflow.log_artifact(str(out / name))
     print(f"prior: {result.step} steps, final loss {final_loss:.4f}, "
           f"{summary['parameters']} parameters", file=sys.stderr)

@@ -15,19 +15,16 @@ import os
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from clothreg.atomic import atomic_path
 from clothreg.errors import InputError
+from clothreg.io.model_folder import resume, save_checkpoint
 from clothreg.prior.model import build_unet, native_bf16
 from clothreg.prior.schedule import make_noise_scheduler, snr_loss_weight
 from clothreg.prior.settings import PriorSettings
-
-CHECKPOINT_VERSION = 1
 
 
 @dataclass
@@ -35,6 +32,7 @@ class TrainResult:
     unet: torch.nn.Module  # the raw (non-EMA) network
     ema: object  # diffusers EMAModel
     step: int
+    fingerprint: str  # of the settings, seed and data (that of the checkpoints)
     losses: list[float] = field(default_factory=list)
     resumed_from: int | None = None
 
@@ -97,33 +95,6 @@ def _amp_dtype(settings: PriorSettings, device: torch.device) -> torch.dtype | N
     return torch.bfloat16 if native_bf16(device) else torch.float16
 
 
-def save_checkpoint(path: Path, fingerprint: str, step: int, unet: torch.nn.Module,
-                    ema: object, optimizer: torch.optim.Optimizer, scaler: object,
-                    generator: torch.Generator, losses: list[float]) -> None:
-    state = {
-        "version": CHECKPOINT_VERSION,
-        "fingerprint": fingerprint,
-        "step": step,
-        "model": unet.state_dict(),
-        "ema": ema.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "scaler": scaler.state_dict(),
-        "generator": generator.get_state(),
-        "torch_rng": torch.get_rng_state(),
-        "losses": torch.tensor(losses, dtype=torch.float64),
-    }
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-
-
-def load_checkpoint(path: Path, device: torch.device) -> dict:
-    """A checkpoint's state; ``weights_only=True``: tensors and plain containers only."""
-    try:
-        return torch.load(path, map_location=device, weights_only=True)
-    except Exception as exc:  # any unreadable file is reported the same way
-        raise InputError(f"{path}: unreadable prior checkpoint ({exc})") from exc
-
-
 def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: int,
           checkpoint: str | os.PathLike[str] | None = None, device: str | torch.device = "cpu",
           on_step: Callable[[int, float], None] | None = None,
@@ -159,23 +130,17 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
     start = 0
     resumed_from = None
 
-    checkpoint = Path(checkpoint) if checkpoint else None
-    if checkpoint is not None and checkpoint.is_file():
-        state = load_checkpoint(checkpoint, device)
-        if state.get("fingerprint") == fingerprint:
-            unet.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            ema.load_state_dict(state["ema"])
-            ema.to(device)
-            scaler.load_state_dict(state["scaler"])
-            generator.set_state(state["generator"].cpu())
-            torch.set_rng_state(state["torch_rng"].cpu())
-            losses = state["losses"].tolist()
-            start = resumed_from = int(state["step"])
-            print(f"resuming prior training from step {start} ({checkpoint})", file=sys.stderr)
-        else:
-            print(f"{checkpoint}: settings or data changed; training from step 0",
-                  file=sys.stderr)
+    state = resume(checkpoint, fingerprint, "prior training", device)
+    if state is not None:
+        unet.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        ema.load_state_dict(state["ema"])
+        ema.to(device)
+        scaler.load_state_dict(state["scaler"])
+        generator.set_state(state["generator"].cpu())
+        torch.set_rng_state(state["torch_rng"].cpu())
+        losses = state["losses"].tolist()
+        start = resumed_from = int(state["step"])
 
     data = torch.from_numpy(np.array(maps, dtype=np.float32)).to(device)
     mask_t = mask.to(device=device, dtype=torch.float32)
@@ -196,12 +161,15 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
             on_step(done, loss)
         if checkpoint is not None and (done % settings.checkpoint_every == 0
                                        or done == settings.steps):
-            save_checkpoint(checkpoint, fingerprint, done, unet, ema, optimizer, scaler,
-                            generator, losses)
+            save_checkpoint(checkpoint, fingerprint, done, model=unet.state_dict(),
+                            ema=ema.state_dict(), optimizer=optimizer.state_dict(),
+                            scaler=scaler.state_dict(), generator=generator.get_state(),
+                            torch_rng=torch.get_rng_state(),
+                            losses=torch.tensor(losses, dtype=torch.float64))
         bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
     bar.close()
-    return TrainResult(unet=unet, ema=ema, step=max(start, settings.steps), losses=losses,
-                       resumed_from=resumed_from)
+    return TrainResult(unet=unet, ema=ema, step=max(start, settings.steps),
+                       fingerprint=fingerprint, losses=losses, resumed_from=resumed_from)
 
 
 def _train_step(unet: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: object,

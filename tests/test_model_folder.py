@@ -69,7 +69,7 @@ def _pca():
 
 def save_prior_folder(folder):
     from clothreg.prior.model import LAYOUT_FILE, save_prior
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     unet, settings = _prior()
     UVLayout.from_template(TEMPLATE, 16, refine="none").save(folder / LAYOUT_FILE)
@@ -98,7 +98,7 @@ def load_synorim_folder(folder):
 
 
 def save_vae_folder(folder):
-    from clothreg.uv import UVLayout
+    from clothreg.uv.layout import UVLayout
 
     model, vae = _vae()
     UVLayout.from_template(TEMPLATE, 16, refine="none").save(folder / "layout.safetensors")

@@ -20,8 +20,11 @@ REPO = Path(__file__).resolve().parents[1]
 FRAMES = 4  # timed test frames per method
 
 
-def _demo_block() -> dict:
-    return yaml.safe_load((REPO / "config" / "config.yaml").read_text()).get("baselines", {})
+def _demo_block():
+    from clothreg.baselines.settings import BaselinesSettings
+
+    config = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    return BaselinesSettings.from_dict(config.get("baselines", {}))
 
 
 def _case():
@@ -60,9 +63,9 @@ def run() -> list[dict]:
 def _run(work: Path) -> list[dict]:
     from clothreg.baselines.coded import build_coded, make_coded_loss
     from clothreg.baselines.pca import fit_pca
-    from clothreg.baselines.stage import _frame_solver, _sub
+    from clothreg.baselines.stage import _frame_solver
     from clothreg.baselines.train import train_loop
-    from clothreg.baselines.vae import VAESettings, build_vae, make_vae_loss
+    from clothreg.baselines.vae import build_vae, make_vae_loss
     from clothreg.io.model_folder import save_model_folder
     from clothreg.uv.layout import UVLayout
 
@@ -73,7 +76,7 @@ def _run(work: Path) -> list[dict]:
     rows: list[dict] = []
 
     begin = time.perf_counter()
-    prior = fit_pca(train, template.vertices, settings.get("pca", {}).get("variance", 0.95))
+    prior = fit_pca(train, template.vertices, settings.pca.variance)
     prior.save(work / "pca", "bench")
     rows.append({"stage": "baselines", "name": "train pca", "wall_s": time.perf_counter() - begin,
                  "components": prior.n_components})
@@ -81,7 +84,7 @@ def _run(work: Path) -> list[dict]:
     layout = UVLayout.from_template(template, 64)
     layout.fit_scale(train)
     maps = layout.to_map(torch.as_tensor(train)).numpy()
-    vae = VAESettings.from_dict(_sub(settings, "vae"))
+    vae = settings.vae
     model = build_vae(vae, 64)
     begin = time.perf_counter()
     losses, _ = train_loop(model, make_vae_loss(model, maps, layout.mask, vae), vae.steps,
@@ -91,9 +94,7 @@ def _run(work: Path) -> list[dict]:
     save_model_folder(work / "vae", "vae", {"model": vae.model_dict(), "resolution": 64},
                       model.state_dict(), "bench")
 
-    from clothreg.baselines.coded import CodedSettings
-
-    coded = CodedSettings.from_dict(_sub(settings, "coded"))
+    coded = settings.coded
     net = build_coded(coded, template.vertices)
     begin = time.perf_counter()
     losses, _ = train_loop(net, make_coded_loss(net, points.repeat(15, axis=0)[:60],

@@ -72,7 +72,7 @@ def lay_out_first_stages(work: Path, config: dict) -> int:
 
     from clothreg.dataset import GarmentData, write_garment
     from clothreg.procrustes import NormalizeSettings, normalize_garment
-    from clothreg.splits import write_splits
+    from clothreg.splits import SplitSettings, write_splits
 
     results = work / "results" / config["run"]
     garments = sorted(config["garments"])
@@ -94,8 +94,7 @@ def lay_out_first_stages(work: Path, config: dict) -> int:
         write_splits(results / "normalized" / garment / "frames.parquet",
                      results / "splits" / f"{garment}.parquet",
                      results / "splits" / f"{garment}_cross_subject.parquet",
-                     stride=splits_cfg.get("stride", 20), offset=splits_cfg.get("offset", 0),
-                     extrapolation_clips=splits_cfg.get("extrapolation_clips") or ())
+                     SplitSettings.from_dict(splits_cfg))
     return per_garment * len(garments)
 
 

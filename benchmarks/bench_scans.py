@@ -18,7 +18,7 @@ import yaml
 from clothreg.dataset import GarmentData, write_garment
 from clothreg.scans.settings import ScanSettings
 from clothreg.scans.stage import make_noisy_scans, synthesize_scans
-from clothreg.splits import write_splits
+from clothreg.splits import SplitSettings, write_splits
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("CLOTHREG_SHARED", REPO.parent / "shared"))
@@ -61,7 +61,8 @@ def run() -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         write_garment(tmp / "data", data)
-        write_splits(tmp / "data" / "frames.parquet", tmp / "splits.parquet", stride=4)
+        write_splits(tmp / "data" / "frames.parquet", tmp / "splits.parquet",
+                     settings=SplitSettings(stride=4))
         start, cpu_start = time.perf_counter(), time.process_time()
         result = synthesize_scans(tmp / "data", tmp / "splits.parquet", tmp / "scans", settings)
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start

@@ -93,5 +93,5 @@ baselines:  # every Table-2 row and the Table-4 keypoint variants, workstation s
   threads: 2
   refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, scan_points: 16384, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}
   pca: {variance: 0.95}
-  vae: {channels: [16, 32, 64, 128, 128], latent_channels: [16, 8, 4], steps: 5000, batch_size: 16, fit_iterations: 200, keypoint_iterations: 200, scan_points: 16384, threads: 2}
-  coded: {latent: 512, encoder_width: 64, decoder_width: 512, input_points: 2500, decoder_vertices: 4096, steps: 5000, batch_size: 16, opt_iterations: 200, opt_points: 8192, threads: 2}
+  vae: {channels: [16, 32, 64, 128, 128], latent_channels: [16, 8, 4], steps: 5000, batch_size: 16, fit_iterations: 200, keypoint_iterations: 200, scan_points: 16384}
+  coded: {latent: 512, encoder_width: 64, decoder_width: 512, input_points: 2500, decoder_vertices: 4096, steps: 5000, batch_size: 16, opt_iterations: 200, opt_points: 8192}

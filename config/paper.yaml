@@ -99,5 +99,5 @@ baselines:  # the supplementary's refinement settings; learned baselines at full
   threads: 4
   refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, scan_points: 0, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}
   pca: {variance: 0.95}
-  vae: {channels: [32, 64, 128, 256, 256, 256], latent_channels: [32, 16, 8, 4], steps: 100000, batch_size: 32, fit_iterations: 500, keypoint_iterations: 500, scan_points: 0, threads: 4}
-  coded: {latent: 1024, encoder_width: 64, decoder_width: 1024, input_points: 2500, decoder_vertices: 10186, steps: 100000, batch_size: 32, opt_iterations: 500, opt_points: 16384, threads: 4}
+  vae: {channels: [32, 64, 128, 256, 256, 256], latent_channels: [32, 16, 8, 4], steps: 100000, batch_size: 32, fit_iterations: 500, keypoint_iterations: 500, scan_points: 0}
+  coded: {latent: 1024, encoder_width: 64, decoder_width: 1024, input_points: 2500, decoder_vertices: 10186, steps: 100000, batch_size: 32, opt_iterations: 500, opt_points: 16384}

@@ -9,7 +9,8 @@ import torch
 import trimesh
 from conftest import deforming_sequence, grid_template
 
-from clothreg.baselines.refine import REFINEMENTS, Refiner, RefineSettings, uniform_laplacian
+from clothreg.baselines.refine import REFINEMENTS, Refiner, uniform_laplacian
+from clothreg.baselines.settings import BaselinesSettings, RefineSettings
 from clothreg.metrics import area_weighted_vertex_normals, frame_metrics
 
 
@@ -88,8 +89,9 @@ def _falls(losses: list[float], window: int = 10) -> bool:
 
 
 def test_vae_trains_with_a_falling_loss_and_fits_a_scan():
+    from clothreg.baselines.settings import VAESettings
     from clothreg.baselines.train import train_loop
-    from clothreg.baselines.vae import VAESettings, build_vae, fit_codes, make_vae_loss
+    from clothreg.baselines.vae import build_vae, fit_codes, make_vae_loss
     from clothreg.uv.layout import UVLayout
 
     template = grid_template(10)
@@ -112,13 +114,8 @@ def test_vae_trains_with_a_falling_loss_and_fits_a_scan():
 
 
 def test_3dcoded_trains_with_a_falling_loss_and_chamfer_opt_helps():
-    from clothreg.baselines.coded import (
-        CodedSettings,
-        build_coded,
-        chamfer,
-        make_coded_loss,
-        predict,
-    )
+    from clothreg.baselines.coded import build_coded, chamfer, make_coded_loss, predict
+    from clothreg.baselines.settings import CodedSettings
     from clothreg.baselines.train import train_loop
 
     template = grid_template(10, seam=False)
@@ -139,7 +136,7 @@ def test_3dcoded_trains_with_a_falling_loss_and_chamfer_opt_helps():
     assert energies[-1] < energies[0]
 
 
-TINY = {
+TINY = BaselinesSettings.from_dict({
     "threads": 1,
     "refine": {"iterations": 20},
     "pca": {"variance": 0.95},
@@ -149,7 +146,7 @@ TINY = {
     "coded": {"latent": 16, "encoder_width": 8, "decoder_width": 32, "input_points": 32,
               "steps": 6, "batch_size": 2, "checkpoint_every": 3, "opt_iterations": 3,
               "opt_points": 50},
-}
+})
 
 
 @pytest.fixture(scope="module")
@@ -257,4 +254,5 @@ def test_unknown_method_is_a_config_error(tmp_path):
     from clothreg.errors import ConfigError
 
     with pytest.raises(ConfigError, match=r"unknown baseline method 'nope'; known: .*vae_kp<N>"):
-        run_baseline_stage("nope", tmp_path, tmp_path / "test.npz", tmp_path / "out.npz")
+        run_baseline_stage("nope", tmp_path, tmp_path / "test.npz", tmp_path / "out.npz",
+                           BaselinesSettings())

@@ -44,7 +44,8 @@ def _synorim():
 
 
 def _vae():
-    from clothreg.baselines.vae import VAESettings, build_vae
+    from clothreg.baselines.settings import VAESettings
+    from clothreg.baselines.vae import build_vae
 
     vae = VAESettings.from_dict({"channels": [8, 16], "latent_channels": [4], "groups": 4})
     torch.manual_seed(0)
@@ -52,7 +53,8 @@ def _vae():
 
 
 def _coded():
-    from clothreg.baselines.coded import CodedSettings, build_coded
+    from clothreg.baselines.coded import build_coded
+    from clothreg.baselines.settings import CodedSettings
 
     coded = CodedSettings.from_dict({"latent": 16, "encoder_width": 8, "decoder_width": 32})
     torch.manual_seed(0)
@@ -109,9 +111,10 @@ def save_vae_folder(folder):
 
 
 def load_vae_folder(folder):
+    from clothreg.baselines.settings import VAESettings
     from clothreg.baselines.stage import load_vae
 
-    return load_vae(folder, None)[0]
+    return load_vae(folder, VAESettings())[0]
 
 
 def save_coded_folder(folder):
@@ -124,9 +127,10 @@ def save_coded_folder(folder):
 
 
 def load_coded_folder(folder):
+    from clothreg.baselines.settings import CodedSettings
     from clothreg.baselines.stage import load_coded
 
-    return load_coded(folder, TEMPLATE.vertices, None)[0]
+    return load_coded(folder, TEMPLATE.vertices, CodedSettings())[0]
 
 
 def save_pca_folder(folder):

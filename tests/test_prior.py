@@ -14,7 +14,6 @@ import time
 import numpy as np
 import pytest
 import torch
-import yaml
 from conftest import REPO, deforming_sequence, grid_template
 
 from clothreg.errors import ConfigError, InputError
@@ -162,15 +161,6 @@ def test_settings_refuse_unknown_and_inconsistent_keys():
         PriorSettings.from_dict({"block_out_channels": [12, 16], "norm_num_groups": 8})
     with pytest.raises(ConfigError, match="prediction"):
         PriorSettings.from_dict({"prediction": "velocity"})
-
-
-def test_schema_defaults_are_the_settings_defaults():
-    schema = yaml.safe_load((REPO / "workflow/schemas/config.schema.yaml").read_text())
-    block = schema["properties"]["prior"]["properties"]
-    defaults = PriorSettings().to_dict()
-    assert set(block) == set(defaults)
-    for key, spec in block.items():
-        assert spec["default"] == defaults[key], key
 
 
 def test_training_is_deterministic_and_learns(tiny_garment, one_thread):

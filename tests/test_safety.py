@@ -370,26 +370,6 @@ def _schema() -> dict:
     return yaml.safe_load((REPO / "workflow" / "schemas" / "config.schema.yaml").read_text())
 
 
-def _settings_blocks():
-    from clothreg.baselines.coded import RANGES as CODED
-    from clothreg.baselines.refine import RANGES as REFINE
-    from clothreg.baselines.vae import RANGES as VAE
-    from clothreg.prior.settings import RANGES as PRIOR
-    from clothreg.registration.settings import RANGES as REGISTRATION
-    from clothreg.scans.settings import RigSettings
-
-    props = _schema()["properties"]
-    baselines = props["baselines"]["properties"]
-    return {
-        "registration": (REGISTRATION, _schema()["$defs"]["registration_variant"]),
-        "prior": (PRIOR, props["prior"]),
-        "scans.rig": (RigSettings.RANGES, props["scans"]["properties"]["rig"]),
-        "baselines.vae": (VAE, baselines["vae"]),
-        "baselines.coded": (CODED, baselines["coded"]),
-        "baselines.refine": (REFINE, baselines["refine"]),
-    }
-
-
 def test_schema_and_settings_name_the_same_precisions():
     from clothreg.config import PRECISIONS
 
@@ -397,22 +377,6 @@ def test_schema_and_settings_name_the_same_precisions():
     assert variant["precision"]["enum"] == list(PRECISIONS)
     for precision in PRECISIONS:
         assert RegistrationSettings.from_dict({"precision": precision}).precision == precision
-
-
-BOUND_KEYWORDS = ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum")
-
-
-@pytest.mark.parametrize("block", list(_settings_blocks()))
-def test_settings_classes_and_schema_bound_the_same_values(block):
-    ranges, section = _settings_blocks()[block]
-    in_schema = {}
-    for name, spec in section["properties"].items():
-        spec = spec.get("items", spec) if spec.get("type") == "array" else spec
-        bounds = {k: spec[k] for k in BOUND_KEYWORDS if k in spec}
-        if bounds:
-            in_schema[name] = bounds
-    in_class = {name: r.schema_keywords() for name, r in ranges.items()}
-    assert in_class == in_schema
 
 
 def test_range_describes_the_violation():

@@ -324,11 +324,12 @@ def tiny_garment(folder, n_frames: int = 30, break_frame: int | None = None):
 
 def run_stage(tmp_path, monkeypatch, data_dir, out_dir, extra=()):
     from clothreg.cli import main
-    from clothreg.splits import write_splits
+    from clothreg.splits import SplitSettings, write_splits
 
     monkeypatch.setenv("CLOTHREG_RESULTS", str(tmp_path / "results"))
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    write_splits(data_dir / "frames.parquet", tmp_path / "splits.parquet", stride=10)
+    write_splits(data_dir / "frames.parquet", tmp_path / "splits.parquet",
+                 settings=SplitSettings(stride=10))
     settings = {"points": 400, "train_frames": 5, "quality_every": 2,
                 "rig": {"width": 96, "height": 96, "fx": 120, "fy": 120}}
     return main(["scans", "--data", str(data_dir), "--splits", str(tmp_path / "splits.parquet"),

@@ -9,6 +9,7 @@ import pytest
 from clothreg.errors import InputError
 from clothreg.splits import (
     SPLITS,
+    SplitSettings,
     cross_subject_folds,
     evenly_spread,
     frames_of,
@@ -160,10 +161,10 @@ def test_write_splits_and_cli(tmp_path, monkeypatch):
     frames = frame_table({"walk": 60, "rare": 15})
     frames.to_parquet(tmp_path / "frames.parquet", index=False)
     table, _ = write_splits(tmp_path / "frames.parquet", tmp_path / "direct.parquet",
-                            extrapolation_clips=["rare"])
+                            settings=SplitSettings(extrapolation_clips=("rare",)))
     rc = main(["splits", "--frames", str(tmp_path / "frames.parquet"),
                "--out", str(tmp_path / "g.parquet"), "--cross-out", str(tmp_path / "g_x.parquet"),
-               "--extrapolation-clip", "rare", "--garment", "g"])
+               "--settings", '{"extrapolation_clips": ["rare"]}', "--garment", "g"])
     assert rc == 0
     written = load_splits(tmp_path / "g.parquet")
     pd.testing.assert_frame_equal(written, table)
@@ -171,7 +172,8 @@ def test_write_splits_and_cli(tmp_path, monkeypatch):
     assert set(validation_frames(written)) == set(range(10, 60, 20))
     assert len(pd.read_parquet(tmp_path / "g_x.parquet")) == 0
     rc = main(["splits", "--frames", str(tmp_path / "frames.parquet"),
-               "--out", str(tmp_path / "bad.parquet"), "--extrapolation-clip", "nope"])
+               "--out", str(tmp_path / "bad.parquet"),
+               "--settings", '{"extrapolation_clips": ["nope"]}'])
     assert rc == 1 and not (tmp_path / "bad.parquet").exists()
 
 

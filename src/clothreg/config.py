@@ -54,38 +54,58 @@ def validate_config(config: dict[str, Any], schema: str | os.PathLike[str] = SCH
     return config
 
 
-def check_config_values(config: Mapping[str, Any]) -> None:
-    """The checks across keys that the schema cannot express (``tau <= sample_steps``,
-    ``offset < stride``, ...); the Snakefile runs them right after the schema."""
-    from clothreg.prior.settings import PriorSettings
-    from clothreg.registration.settings import RegistrationSettings
+# The typed settings of every config block (module:class), imported only when used so
+# that loading this module stays cheap. `garments` and `user_scans` are per-garment maps
+# that the schema checks; every other top-level mapping is a block here.
+BLOCK_SETTINGS = {
+    "mlflow": "clothreg.tracking:MlflowSettings",
+    "simulation": "clothreg.sim.settings:SimulationSettings",
+    "normalize": "clothreg.procrustes:NormalizeSettings",
+    "splits": "clothreg.splits:SplitSettings",
+    "scans": "clothreg.scans.settings:ScanSettings",
+    "uv": "clothreg.uv.settings:UVSettings",
+    "prior": "clothreg.prior.settings:PriorSettings",
+    "registration": "clothreg.registration.settings:RegistrationBlock",
+    "evaluation": "clothreg.evaluation:EvaluationSettings",
+    "tune": "clothreg.registration.settings:TuneSettings",
+    "synorim": "clothreg.coarse.settings:SynorimSettings",
+    "baselines": "clothreg.baselines.settings:BaselinesSettings",
+}
 
-    splits = config.get("splits", {})
-    if splits.get("offset", 0) >= splits.get("stride", 20):
-        raise ConfigError(f"splits/offset: {splits['offset']} must be less than "
-                          f"splits/stride ({splits.get('stride', 20)})")
-    held = splits.get("validation_offset", -1)
-    if held is not None and held != -1 and not (held < splits.get("stride", 20)
-                                                and held != splits.get("offset", 0)):
-        raise ConfigError(f"splits/validation_offset: {held} must be less than splits/stride "
-                          "and differ from splits/offset (else validation frames are test "
-                          "frames)")
+
+def settings_class(block: str) -> type[Settings]:
+    import importlib
+
+    module, name = BLOCK_SETTINGS[block].split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def config_settings(config: Mapping[str, Any]) -> dict[str, Settings]:
+    """Every block of a config as its typed settings (values checked, defaults filled)."""
+    return {block: settings_class(block).from_dict(config.get(block) or {}, block)
+            for block in BLOCK_SETTINGS}
+
+
+def check_config_values(config: Mapping[str, Any]) -> None:
+    """The value checks of every block's settings class, and the checks across blocks;
+    the Snakefile runs them right after the schema, so ``snakemake -n`` refuses a bad
+    config before any job starts."""
+    blocks = config_settings(config)
     unknown = sorted(set(config.get("user_scans", {})) - set(config.get("garments", {})))
     if unknown:
         raise ConfigError(f"user_scans/{unknown[0]}: not a garment of this config (garments: "
                           f"{sorted(config.get('garments', {}))})")
-    for sweep_key in config.get("tune", {}).get("registration", {}):
-        if sweep_key not in {f.name for f in dataclasses.fields(RegistrationSettings)}:
-            raise ConfigError(f"tune/registration: {sweep_key!r} is not a registration setting")
-    prior = PriorSettings.from_dict(config.get("prior", {}))  # cross-key checks of its own
-    registration = config.get("registration", {})
-    defaults = registration.get("defaults", {})
-    for name, variant in registration.get("variants", {}).items():
-        where = f"registration/variants/{name}"
-        settings = RegistrationSettings.from_dict({**defaults, **variant}, where=where)
+    registration, prior = blocks["registration"], blocks["prior"]
+    floor = blocks["evaluation"].floor_method
+    if floor not in registration.variants:
+        raise ConfigError(f"evaluation/floor_method: {floor!r} is not a registration variant "
+                          f"(has {sorted(registration.variants)})")
+    for name in registration.variants:
+        settings = registration.variant(name)
         if settings.sample_steps > prior.train_timesteps:
-            raise ConfigError(f"{where}: sample_steps={settings.sample_steps} exceeds "
-                              f"prior/train_timesteps={prior.train_timesteps}")
+            raise ConfigError(f"registration/variants/{name}: sample_steps="
+                              f"{settings.sample_steps} exceeds prior/train_timesteps="
+                              f"{prior.train_timesteps}")
 
 
 def parse_json_object(text: str, where: str) -> dict[str, Any]:

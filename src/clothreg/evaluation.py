@@ -9,18 +9,38 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from clothreg.errors import InputError
+from clothreg.config import Range, Settings
+from clothreg.errors import ConfigError, InputError
 from clothreg.io.read import load_npz, read_parquet, reading
 from clothreg.metrics import frame_metrics
 
 FRAME_COLUMNS = ["method", "garment", "split", "frame", "E_v", "E_pt", "E_ps", "seconds"]
 SPLIT_ORDER = ["interpolation", "extrapolation"]
+
+
+@dataclass(frozen=True)
+class EvaluationSettings(Settings):
+    """The ``evaluation`` block: the table's rows, and the frames of figures and floors."""
+
+    BLOCK: ClassVar[str] = "evaluation"
+    RANGES: ClassVar = {"figure_frames": Range(minimum=0), "floor_frames": Range(minimum=0)}
+
+    methods: tuple[str, ...] = ("synorim", "ours")  # rows of the summary table, in order
+    figure_frames: int = 2  # per split and garment, rendered coloured by error
+    floor_frames: int = 8  # per split and garment, of the error floors; 0 = all
+    floor_method: str = "ours"  # the registration variant the prior floor uses
+
+    def check_values(self, where: str) -> None:
+        if not self.methods:
+            raise ConfigError(f"{where}/methods: must name at least one method")
 
 
 def load_result(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

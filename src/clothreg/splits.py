@@ -29,18 +29,49 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import pandas as pd
 
 from clothreg.atomic import save_parquet
-from clothreg.errors import InputError
+from clothreg.config import Range, Settings
+from clothreg.errors import ConfigError, InputError
 
 TEST_SPLITS = ("interpolation", "extrapolation")
 VALIDATION_SPLITS = ("validation_interpolation", "validation_extrapolation")
 UNUSED = "unused"
 SPLITS = ("train", *TEST_SPLITS, *VALIDATION_SPLITS, UNUSED)
 FOLD_SPLITS = ("train", "validation")
+
+
+@dataclass(frozen=True)
+class SplitSettings(Settings):
+    """The ``splits`` config block."""
+
+    BLOCK: ClassVar[str] = "splits"
+    RANGES: ClassVar = {"stride": Range(minimum=1), "offset": Range(minimum=0),
+                        "extrapolation_stride": Range(minimum=1),
+                        "validation_offset": Range(minimum=-1)}
+
+    stride: int = 20  # every stride-th ordinary frame is an interpolation test frame
+    offset: int = 0  # position of the first of them (< stride)
+    extrapolation_clips: tuple[str, ...] = ()  # besides frames flagged 'extrapolation'
+    extrapolation_stride: int = 1  # every n-th rare frame is tested; the others 'unused'
+    validation_offset: int | None = -1  # -1: half a stride after offset; None: none
+    validation_clips: tuple[str, ...] = ()  # besides frames flagged 'validation'
+
+    def check_values(self, where: str) -> None:
+        if self.offset >= self.stride:
+            raise ConfigError(f"{where}/offset: {self.offset} must be less than "
+                              f"{where}/stride ({self.stride})")
+        held = self.validation_offset
+        if held is not None and held != -1 and not (held < self.stride
+                                                    and held != self.offset):
+            raise ConfigError(f"{where}/validation_offset: {held} must be less than "
+                              f"{where}/stride and differ from {where}/offset (else "
+                              "validation frames are test frames)")
 
 
 def flagged_mask(frames: pd.DataFrame, column: str, clips: Sequence[str] = ()) -> np.ndarray:
@@ -189,10 +220,8 @@ def load_splits(path: str | os.PathLike[str]) -> pd.DataFrame:
 
 
 def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str],
-                 cross_out: str | os.PathLike[str] | None = None, stride: int = 20,
-                 offset: int = 0, extrapolation_clips: Sequence[str] = (),
-                 validation_offset: int | None = -1, validation_clips: Sequence[str] = (),
-                 extrapolation_stride: int = 1) -> tuple[pd.DataFrame, pd.DataFrame]:
+                 cross_out: str | os.PathLike[str] | None = None,
+                 settings: SplitSettings = SplitSettings()) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Stage: split table (and cross-subject folds) from a garment's ``frames.parquet``."""
     try:
         frames = pd.read_parquet(frames_path)
@@ -200,12 +229,13 @@ def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str
         raise InputError(f"{frames_path}: cannot read frames table ({exc})") from exc
     if len(frames) == 0:
         raise InputError(f"{frames_path}: no frames")
-    splits = make_splits(frames, stride, offset, extrapolation_clips, validation_offset,
-                         validation_clips, extrapolation_stride)
-    folds = cross_subject_folds(frames, stride, offset)
+    s = settings
+    splits = make_splits(frames, s.stride, s.offset, s.extrapolation_clips,
+                         s.validation_offset, s.validation_clips, s.extrapolation_stride)
+    folds = cross_subject_folds(frames, s.stride, s.offset)
     if not (splits["split"] == "train").any():
         raise InputError(f"{frames_path}: the split leaves no training frame "
-                         f"({len(frames)} frames, stride {stride})")
+                         f"({len(frames)} frames, stride {s.stride})")
     save_parquet(out, splits)
     if cross_out is not None:
         save_parquet(cross_out, folds)

@@ -16,15 +16,26 @@ import functools
 import os
 import subprocess
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
+from clothreg.config import Settings
 from clothreg.errors import InputError
 
 RUN_ENV = "CLOTHREG_RUN"
 RESULTS_ENV = "CLOTHREG_RESULTS"
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+@dataclass(frozen=True)
+class MlflowSettings(Settings):
+    """The ``mlflow`` block."""
+
+    BLOCK: ClassVar[str] = "mlflow"
+
+    tracking_uri: str | None = None  # None: $MLFLOW_TRACKING_URI or results/<run>/mlflow.db
 
 
 def run_name() -> str:

@@ -1,6 +1,5 @@
 # Stage 3: train / validation / test (interpolation, extrapolation) splits (paper, supp. "Dataset") and
 # cross-subject folds (supp. "Cross-subject generalization"), from the frames table.
-import shlex
 
 
 # A checkpoint: the number of registration shards follows the size of the test split.
@@ -13,19 +12,7 @@ checkpoint splits:
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
         cross=f"{RESULTS}/splits/{{garment}}_cross_subject.parquet",
     params:
-        stride=config["splits"]["stride"],
-        offset=config["splits"]["offset"],
-        extrapolation_stride=config["splits"]["extrapolation_stride"],
-        clips=" ".join(
-            [f"--extrapolation-clip {shlex.quote(c)}"
-             for c in config["splits"]["extrapolation_clips"]]
-            + [f"--validation-clip {shlex.quote(c)}"
-               for c in config["splits"]["validation_clips"]]
-        ),
-        validation_offset=(
-            "none" if config["splits"]["validation_offset"] is None
-            else config["splits"]["validation_offset"]
-        ),
+        settings=settings_json(config["splits"]),
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
     log:
@@ -36,9 +23,8 @@ checkpoint splits:
         "../../envs/core.yaml"
     shell:
         "python -m clothreg splits --frames {input.frames} --out {output.splits} "
-        "--cross-out {output.cross} --stride {params.stride} --offset {params.offset} "
-        "--extrapolation-stride {params.extrapolation_stride} "
-        "--validation-offset {params.validation_offset} {params.clips} --garment {wildcards.garment} > {log} 2>&1"
+        "--cross-out {output.cross} --settings {params.settings:q} "
+        "--garment {wildcards.garment} > {log} 2>&1"
 
 
 rule splits_table:

@@ -879,7 +879,6 @@ properties:
           huber_mm: {type: number, exclusiveMinimum: 0, default: 2.0}
           scan_points: {type: integer, minimum: 0, default: 8192}
           correspondence_every: {type: integer, minimum: 1, default: 10}
-          threads: {type: integer, minimum: 1, default: 1}
       coded:
         type: object
         description: 3D-CODED (Groueix et al. 2018), PointNet encoder + template-deforming decoder, trained on the training scans
@@ -899,7 +898,6 @@ properties:
           opt_iterations: {type: integer, minimum: 0, default: 100, description: "3dcoded_opt: Adam iterations on the code for the Chamfer distance"}
           opt_lr: {type: number, exclusiveMinimum: 0, default: 5.0e-3}
           opt_points: {type: integer, minimum: 1, default: 4096, description: scan points of the Chamfer distance}
-          threads: {type: integer, minimum: 1, default: 1}
 $defs:
   registration_variant:
     type: object

@@ -14,55 +14,11 @@ inputs and outputs are of order 1.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
-
 import numpy as np
 import torch
 from torch import nn
 
-from clothreg.config import Range, check_ranges, typed_values
-
-# The schema's `baselines.coded` block carries the same bounds (a test compares them).
-RANGES = {
-    "latent": Range(minimum=1), "encoder_width": Range(minimum=1),
-    "decoder_width": Range(minimum=4), "input_points": Range(minimum=1),
-    "decoder_vertices": Range(minimum=1), "steps": Range(minimum=1),
-    "batch_size": Range(minimum=1), "lr": Range(exclusive_minimum=0),
-    "checkpoint_every": Range(minimum=1), "log_every": Range(minimum=1),
-    "opt_iterations": Range(minimum=0), "opt_lr": Range(exclusive_minimum=0),
-    "opt_points": Range(minimum=1), "threads": Range(minimum=1),
-}
-
-
-@dataclass(frozen=True)
-class CodedSettings:
-    """The ``baselines.coded`` config block."""
-
-    latent: int = 256
-    encoder_width: int = 64
-    decoder_width: int = 256
-    input_points: int = 1024  # scan points fed to the encoder
-    decoder_vertices: int = 2048  # template vertices supervised per step (all if fewer)
-    steps: int = 600
-    batch_size: int = 8
-    lr: float = 1e-3
-    checkpoint_every: int = 100
-    log_every: int = 10
-    opt_iterations: int = 100  # "3D-CODED opt.": Adam iterations on the code (Chamfer)
-    opt_lr: float = 5e-3
-    opt_points: int = 4096  # scan points of the Chamfer distance
-    threads: int = 1
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any] | None) -> CodedSettings:
-        settings = cls(**typed_values(dict(values or {}), cls, "baselines.coded"))
-        check_ranges(settings, RANGES, "baselines.coded")
-        return settings
-
-    def model_dict(self) -> dict[str, Any]:
-        return {k: v for k, v in asdict(self).items()
-                if k in ("latent", "encoder_width", "decoder_width")}
+from clothreg.baselines.settings import CodedSettings
 
 
 class Coded(nn.Module):

@@ -37,42 +37,11 @@ import scipy.sparse.linalg as spla
 import torch
 from scipy.spatial import cKDTree
 
-from clothreg.config import Range, check_ranges, typed_values
+from clothreg.baselines.settings import RefineSettings
 from clothreg.errors import ConfigError
 from clothreg.registration.guidance import huber
 
 REFINEMENTS = ("lap_reg", "lap_precond", "arap")
-
-
-# The schema's `baselines.refine` block carries the same bounds (a test compares them).
-RANGES = {
-    "iterations": Range(minimum=0), "lr": Range(exclusive_minimum=0),
-    "unit_mm": Range(exclusive_minimum=0), "huber_mm": Range(exclusive_minimum=0),
-    "correspondence_every": Range(minimum=1), "scan_points": Range(minimum=0),
-    "lambda_lap": Range(minimum=0), "lambda_precond": Range(minimum=0),
-    "lambda_arap": Range(minimum=0),
-}
-
-
-@dataclass(frozen=True)
-class RefineSettings:
-    """The ``baselines.refine`` config block."""
-
-    iterations: int = 200
-    lr: float = 1e-3
-    unit_mm: float = 1000.0  # mm per optimisation unit (1000: metres)
-    huber_mm: float = 2.0  # Huber δ of the point-to-plane term (as the registration's)
-    correspondence_every: int = 10
-    scan_points: int = 8192  # scan points used per frame (a fixed random subset); 0 = all
-    lambda_lap: float = 1e3
-    lambda_precond: float = 10.0
-    lambda_arap: float = 1e-3
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any] | None) -> RefineSettings:
-        settings = cls(**typed_values(dict(values or {}), cls, "baselines.refine"))
-        check_ranges(settings, RANGES, "baselines.refine")
-        return settings
 
 
 # --------------------------------------------------------------------------- Laplacians

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from clothreg import tracking
 from clothreg.atomic import save_json, save_npz, save_parquet
+from clothreg.baselines.settings import BaselinesSettings, CodedSettings, VAESettings
 from clothreg.errors import ConfigError, InputError
 from clothreg.io.model_folder import (
     CHECKPOINT_FILE,
@@ -37,10 +38,6 @@ from clothreg.io.model_folder import (
 )
 from clothreg.io.read import reading
 from clothreg.methods import BASELINE_MODELS, REFINED, resolve
-
-
-def _sub(settings: dict[str, Any] | None, key: str) -> dict[str, Any]:
-    return dict((settings or {}).get(key) or {})
 
 
 def _set_threads(threads: int | None) -> None:
@@ -64,7 +61,7 @@ def _train_frames(normalized_dir: str | os.PathLike[str], splits_path: str | os.
 
 def train_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
                          splits_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
-                         settings: dict[str, Any] | None = None, seed: int = 0,
+                         settings: BaselinesSettings, seed: int = 0,
                          garment: str | None = None, uv_dir: str | os.PathLike[str] | None = None,
                          scans_path: str | os.PathLike[str] | None = None,
                          threads: int | None = None, progress: bool = True) -> dict[str, Any]:
@@ -74,9 +71,10 @@ def train_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
                           f"{method!r}")
     out = Path(out_dir)
     trainers = {"pca": _train_pca, "vae": _train_vae, "3dcoded": _train_coded}
+    _set_threads(threads)
     start = time.perf_counter()
-    summary = trainers[method](normalized_dir, splits_path, out, settings or {}, seed, garment,
-                               uv_dir, scans_path, threads, progress)
+    summary = trainers[method](normalized_dir, splits_path, out, settings, seed, garment,
+                               uv_dir, scans_path, progress)
     summary["seconds"] = time.perf_counter() - start
     save_json(out / "summary.json", summary)
     print(f"train-baseline {method}: {summary}", file=sys.stderr)
@@ -84,11 +82,11 @@ def train_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
 
 
 def _train_pca(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
-               threads, progress) -> dict[str, Any]:
+               progress) -> dict[str, Any]:
     from clothreg.baselines.pca import fit_pca
 
     data, frames = _train_frames(normalized_dir, splits_path)
-    variance = float(_sub(settings, "pca").get("variance", 0.95))
+    variance = settings.pca.variance
     with tracking.start_run("train_baseline/pca", garment,
                             params={"variance": variance, "train_frames": len(frames),
                                     "seed": seed}) as mlflow:
@@ -145,23 +143,22 @@ def _run_training(name: str, model: torch.nn.Module, config: dict[str, Any], los
 
 
 def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
-               threads, progress) -> dict[str, Any]:
-    from clothreg.baselines.vae import VAESettings, build_vae, make_vae_loss
+               progress) -> dict[str, Any]:
+    from clothreg.baselines.vae import build_vae, make_vae_loss
     from clothreg.io.read import load_maps
     from clothreg.prior.train import data_fingerprint
     from clothreg.uv.layout import UVLayout
 
     if uv_dir is None:
         raise ConfigError("train-baseline vae: --uv (the bake_uv folder) is required")
-    vae = VAESettings.from_dict(_sub(settings, "vae"))
-    _set_threads(threads or vae.threads)
+    vae = settings.vae
     layout = UVLayout.load(Path(uv_dir) / "layout.safetensors")
     maps = load_maps(Path(uv_dir) / "maps.npy", layout.resolution)
     torch.manual_seed(seed)
     model = build_vae(vae, layout.resolution)
-    key = fingerprint(settings=vae.__dict__, seed=seed, data=data_fingerprint(maps))
+    key = fingerprint(settings=vae.to_dict(), seed=seed, data=data_fingerprint(maps))
     loss_fn = make_vae_loss(model, maps, layout.mask.cpu(), vae)
-    params = {**vae.__dict__, "seed": seed, "train_maps": len(maps),
+    params = {**vae.to_dict(), "seed": seed, "train_maps": len(maps),
               "resolution": layout.resolution}
     config = {"model": vae.model_dict(), "resolution": layout.resolution}
     layout.save(out / "layout.safetensors")
@@ -171,15 +168,14 @@ def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
 
 
 def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
-                 threads, progress) -> dict[str, Any]:
-    from clothreg.baselines.coded import CodedSettings, build_coded, make_coded_loss
+                 progress) -> dict[str, Any]:
+    from clothreg.baselines.coded import build_coded, make_coded_loss
     from clothreg.scans import load_scans
 
     if scans_path is None:
         raise ConfigError("train-baseline 3dcoded: --scans (scans/<garment>/train.npz) is "
                           "required")
-    coded = CodedSettings.from_dict(_sub(settings, "coded"))
-    _set_threads(threads or coded.threads)
+    coded = settings.coded
     data, _ = _train_frames(normalized_dir, splits_path)
     scans = load_scans(scans_path)
     if len(scans) == 0:
@@ -190,10 +186,10 @@ def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_d
     truth = data.vertices[scans.frames]
     torch.manual_seed(seed)
     model = build_coded(coded, data.template.vertices)
-    key = fingerprint(settings=coded.__dict__, seed=seed,
+    key = fingerprint(settings=coded.to_dict(), seed=seed,
                       data=[list(scans.points.shape), float(np.asarray(truth, np.float64).sum())])
     loss_fn = make_coded_loss(model, scans.points, truth, coded)
-    params = {**coded.__dict__, "seed": seed, "train_scans": len(scans),
+    params = {**coded.to_dict(), "seed": seed, "train_scans": len(scans),
               "scale_mm": model.scale_mm}
     config = {"model": coded.model_dict(), "scale_mm": model.scale_mm}
     return _run_training("3dcoded", model, config, loss_fn, coded.steps, coded.lr,
@@ -204,33 +200,35 @@ def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_d
 # --------------------------------------------------------------------------- inference
 
 
-def load_vae(model_dir: str | os.PathLike[str], settings: dict[str, Any] | None):
-    """(model, layout, VAESettings) of a trained VAE folder."""
-    from clothreg.baselines.vae import VAESettings, build_vae
+def load_vae(model_dir: str | os.PathLike[str], vae: VAESettings):
+    """(model, layout, settings) of a trained VAE folder: its architecture with the fit's
+    settings of ``vae``."""
+    from clothreg.baselines.vae import build_vae
     from clothreg.uv.layout import UVLayout
 
     saved = load_model_folder(model_dir, "vae")
     with reading(saved.config_path, "VAE config"):
-        vae = VAESettings.from_dict({**_sub(settings, "vae"), **saved.config["model"]})
+        vae = VAESettings.from_dict({**vae.to_dict(), **saved.config["model"]})
         resolution = int(saved.config["resolution"])
     model = saved.load_into(build_vae(vae, resolution))
     return model, UVLayout.load(saved.path / "layout.safetensors"), vae
 
 
 def load_coded(model_dir: str | os.PathLike[str], template: np.ndarray,
-               settings: dict[str, Any] | None):
-    """(model, CodedSettings) of a trained 3D-CODED folder."""
-    from clothreg.baselines.coded import CodedSettings, build_coded
+               coded: CodedSettings):
+    """(model, settings) of a trained 3D-CODED folder: its architecture with the
+    optimisation's settings of ``coded``."""
+    from clothreg.baselines.coded import build_coded
 
     saved = load_model_folder(model_dir, "3dcoded")
     with reading(saved.config_path, "3D-CODED config"):
-        coded = CodedSettings.from_dict({**_sub(settings, "coded"), **saved.config["model"]})
+        coded = CodedSettings.from_dict({**coded.to_dict(), **saved.config["model"]})
         scale_mm = float(saved.config["scale_mm"])
     return saved.load_into(build_coded(coded, template, scale_mm)), coded
 
 
 def run_method(method: str, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
-               mean_shape: np.ndarray, faces: np.ndarray, settings: dict[str, Any] | None,
+               mean_shape: np.ndarray, faces: np.ndarray, settings: BaselinesSettings,
                seed: int = 0, coarse: np.ndarray | None = None,
                truth: np.ndarray | None = None, model_dir: str | os.PathLike[str] | None = None,
                progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -268,10 +266,9 @@ def run_method(method: str, frames: np.ndarray, points: np.ndarray, normals: np.
 def _frame_solver(base: str, indices, mean_shape, faces, settings, model_dir):
     """A function (start, points, normals, keypoints, seed) -> vertices [V, 3] of a method."""
     if base in REFINED:
-        from clothreg.baselines.refine import Refiner, RefineSettings
+        from clothreg.baselines.refine import Refiner
 
-        refiner = Refiner(base, faces, mean_shape,
-                          RefineSettings.from_dict(_sub(settings, "refine")))
+        refiner = Refiner(base, faces, mean_shape, settings.refine)
         return lambda start, pts, nrm, kp, s: refiner.refine(start, pts, nrm, seed=s)[0]
     if base == "pca":
         from clothreg.baselines.pca import PCAPrior
@@ -286,7 +283,7 @@ def _frame_solver(base: str, indices, mean_shape, faces, settings, model_dir):
     if base == "vae":
         from clothreg.baselines.vae import encode_mean, fit_codes
 
-        model, layout, vae = load_vae(model_dir, settings)
+        model, layout, vae = load_vae(model_dir, settings.vae)
 
         def vae_fit(start, pts, nrm, kp, s):
             codes = model.zero_codes(1) if kp is not None else encode_mean(model, layout, start)
@@ -294,14 +291,14 @@ def _frame_solver(base: str, indices, mean_shape, faces, settings, model_dir):
         return vae_fit
     from clothreg.baselines.coded import predict
 
-    model, coded = load_coded(model_dir, mean_shape, settings)
+    model, coded = load_coded(model_dir, mean_shape, settings.coded)
     optimise = base == "3dcoded_opt"
     return lambda start, pts, nrm, kp, s: predict(model, pts, coded, optimise, seed=s)[0]
 
 
 def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
                        scans_path: str | os.PathLike[str], out: str | os.PathLike[str],
-                       settings: dict[str, Any] | None = None, seed: int = 0,
+                       settings: BaselinesSettings, seed: int = 0,
                        coarse_path: str | os.PathLike[str] | None = None,
                        model_dir: str | os.PathLike[str] | None = None,
                        garment: str | None = None, threads: int | None = None,
@@ -312,7 +309,7 @@ def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
     from clothreg.scans import load_scans
 
     spec = resolve(method, kind="baseline", where="--method")
-    _set_threads(threads or int((settings or {}).get("threads", 1)))
+    _set_threads(threads)
     data = load_garment(normalized_dir)
     scans = load_scans(scans_path)
     frames = scans.frames
@@ -329,7 +326,7 @@ def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
     save_npz(out, frames=frames, vertices=vertices, seconds=seconds)
     info = {"method": method, "frames": len(frames),
             "seconds_per_frame": float(np.mean(seconds)) if len(seconds) else 0.0}
-    with tracking.start_run(f"baseline/{method}", garment, params={"seed": seed, **info,
-                                                                    **(settings or {})}) as mlflow:
+    params = {"seed": seed, **info, **settings.to_dict()}
+    with tracking.start_run(f"baseline/{method}", garment, params=params) as mlflow:
         mlflow.log_metric("seconds_per_frame", info["seconds_per_frame"])
     return info

@@ -16,7 +16,6 @@ the scan.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -24,54 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clothreg.config import Range, check_ranges, typed_values
+from clothreg.baselines.settings import VAESettings
 from clothreg.errors import ConfigError
-
-# The schema's `baselines.vae` block carries the same bounds (a test compares them).
-RANGES = {
-    "channels": Range(minimum=1), "latent_channels": Range(minimum=1),
-    "groups": Range(minimum=1), "steps": Range(minimum=1), "batch_size": Range(minimum=1),
-    "lr": Range(exclusive_minimum=0), "kl_weight": Range(minimum=0),
-    "checkpoint_every": Range(minimum=1), "log_every": Range(minimum=1),
-    "fit_iterations": Range(minimum=0), "fit_lr": Range(exclusive_minimum=0),
-    "keypoint_iterations": Range(minimum=0), "huber_mm": Range(exclusive_minimum=0),
-    "scan_points": Range(minimum=0), "correspondence_every": Range(minimum=1),
-    "threads": Range(minimum=1),
-}
-
-
-@dataclass(frozen=True)
-class VAESettings:
-    """The ``baselines.vae`` config block."""
-
-    channels: tuple[int, ...] = (16, 32, 64, 64)  # per encoder level (resolution R/2^(i+1))
-    latent_channels: tuple[int, ...] = (8, 4)  # codes at the deepest levels, coarsest first
-    groups: int = 8
-    steps: int = 600
-    batch_size: int = 16
-    lr: float = 2e-3
-    kl_weight: float = 1e-3
-    checkpoint_every: int = 100
-    log_every: int = 10
-    fit_iterations: int = 100  # test-time Adam iterations on the codes (point-to-plane)
-    fit_lr: float = 1e-2
-    keypoint_iterations: int = 100  # sparse-keypoint variants: iterations on the keypoints
-    huber_mm: float = 2.0
-    scan_points: int = 8192
-    correspondence_every: int = 10
-    threads: int = 1
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any] | None) -> VAESettings:
-        settings = cls(**typed_values(dict(values or {}), cls, "baselines.vae"))
-        check_ranges(settings, RANGES, "baselines.vae")
-        if not 1 <= len(settings.latent_channels) <= len(settings.channels):
-            raise ConfigError("baselines.vae: 1 <= len(latent_channels) <= len(channels)")
-        return settings
-
-    def model_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()
-                if k in ("channels", "latent_channels", "groups")}
 
 
 def _block(cin: int, cout: int, groups: int, stride: int = 1) -> nn.Sequential:

@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 
-from clothreg.config import parse_json_object
 from clothreg.methods import BASELINE_MODELS
 
 
-def _settings(text: str | None) -> dict:
-    """The baselines config block, as JSON (its sub-blocks are checked by their settings)."""
-    return parse_json_object(text, "--settings") if text else {}
+def _settings(text: str | None):
+    """The ``baselines`` config block of ``--settings``."""
+    from clothreg.baselines.settings import BaselinesSettings
+
+    return BaselinesSettings.from_json(text)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -21,19 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     splits.add_argument("--frames", required=True, help="the garment's frames.parquet")
     splits.add_argument("--out", required=True, help="output split table (.parquet)")
     splits.add_argument("--cross-out", help="output cross-subject folds (.parquet)")
-    splits.add_argument("--stride", type=int, default=20)
-    splits.add_argument("--offset", type=int, default=0,
-                        help="position of the first interpolation frame (0 <= offset < stride)")
-    splits.add_argument("--extrapolation-clip", action="append", default=[],
-                        help="a clip of the extrapolation set (repeatable)")
-    splits.add_argument("--extrapolation-stride", type=int, default=1,
-                        help="test every N-th frame of the rare clip(s); the others are "
-                        "'unused' (default 1: every frame)")
-    splits.add_argument("--validation-offset", type=_optional_offset, default=-1,
-                        help="position of the first interpolation validation frame "
-                        "(-1 = half a stride after OFFSET, 'none' = no such frames)")
-    splits.add_argument("--validation-clip", action="append", default=[],
-                        help="a clip of the extrapolation validation set (repeatable)")
+    splits.add_argument("--settings", help="JSON of the `splits` config block: stride, "
+                        "offset (0 <= offset < stride), extrapolation_clips, "
+                        "extrapolation_stride, validation_offset (-1 = half a stride after "
+                        "offset, null = none), validation_clips")
     splits.add_argument("--garment", help="garment name for tracking")
     splits.set_defaults(func=run_splits)
 
@@ -75,18 +66,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     noise.set_defaults(func=run_noise)
 
 
-def _optional_offset(text: str) -> int | None:
-    return None if text.lower() == "none" else int(text)
-
-
 def run_splits(args: argparse.Namespace) -> None:
-    from clothreg.splits import SPLITS, write_splits
+    from clothreg.splits import SPLITS, SplitSettings, write_splits
 
-    splits, folds = write_splits(args.frames, args.out, args.cross_out, args.stride,
-                                 args.offset, args.extrapolation_clip, args.validation_offset,
-                                 args.validation_clip, args.extrapolation_stride)
+    settings = SplitSettings.from_json(args.settings)
+    splits, folds = write_splits(args.frames, args.out, args.cross_out, settings)
     counts = splits["split"].value_counts()
-    with tracking.start_run("splits", args.garment, params=vars_of(args)) as mlflow:
+    params = {"frames": args.frames, **settings.to_dict()}
+    with tracking.start_run("splits", args.garment, params=params) as mlflow:
         mlflow.log_metrics({f"frames_{name}": int(counts.get(name, 0)) for name in SPLITS}
                            | {"cross_subject_folds": int(folds["fold"].nunique())})
     print(", ".join(f"{name}: {int(counts.get(name, 0))}" for name in SPLITS))

@@ -5,7 +5,7 @@ Kept free of torch so that the workflow can check every variant when it starts.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
 from clothreg.config import PRECISIONS, Range, Settings, check_device
@@ -70,3 +70,56 @@ class RegistrationSettings(Settings):
                                 final_repeats=self.final_repeats,
                                 final_rho_ratio=self.final_rho_ratio,
                                 max_step_rms=self.max_step_rms)
+
+
+@dataclass(frozen=True)
+class RegistrationBlock(Settings):
+    """The whole ``registration`` block: shards, threads and the named variants."""
+
+    BLOCK: ClassVar[str] = "registration"
+    RANGES: ClassVar = {"frames_per_job": Range(minimum=1), "threads": Range(minimum=1)}
+
+    frames_per_job: int = 16  # test frames per registration job (shard)
+    threads: int = 1
+    defaults: RegistrationSettings = field(default_factory=RegistrationSettings)
+    variants: dict[str, dict[str, Any]] = field(default_factory=lambda: {"ours": {}})
+
+    def check_values(self, where: str) -> None:
+        if not isinstance(self.variants, dict) or not all(
+                isinstance(v, dict) for v in self.variants.values()):
+            raise ConfigError(f"{where}/variants: must map names to settings")
+        for name in self.variants:
+            self.variant(name, where)
+
+    def variant(self, name: str, where: str | None = None) -> RegistrationSettings:
+        """A variant's settings: the defaults, then its own keys."""
+        where = where or self.BLOCK
+        if name not in self.variants:
+            raise ConfigError(f"{where}/variants: no variant {name!r} "
+                              f"(has {sorted(self.variants)})")
+        return RegistrationSettings.from_dict({**self.defaults.to_dict(), **self.variants[name]},
+                                              where=f"{where}/variants/{name}")
+
+
+@dataclass(frozen=True)
+class TuneSettings(Settings):
+    """The ``tune`` block: settings swept on the validation frames only."""
+
+    BLOCK: ClassVar[str] = "tune"
+    RANGES: ClassVar = {"frames_per_split": Range(minimum=0),
+                        "coarse_iterations": Range(minimum=1)}
+
+    in_all: bool = False  # build the tune target with the default target too
+    frames_per_split: int = 8  # validation frames per split and garment; 0 = all
+    registration: dict[str, list[Any]] = field(
+        default_factory=lambda: {"rho": [0.1, 0.3, 1.0], "final_repeats": [0, 5, 10]})
+    coarse_iterations: tuple[int, ...] = (1, 2, 3, 4)  # SyNoRiM's test_iterations swept
+
+    def check_values(self, where: str) -> None:
+        known = {f.name for f in fields(RegistrationSettings)}
+        for key, values in self.registration.items():
+            if key not in known:
+                raise ConfigError(f"{where}/registration: {key!r} is not a registration "
+                                  "setting")
+            if not isinstance(values, list) or not values:
+                raise ConfigError(f"{where}/registration/{key}: must be a non-empty list")

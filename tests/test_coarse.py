@@ -20,6 +20,7 @@ from clothreg.coarse.fmap import (
     solve_fmap,
 )
 from clothreg.errors import ConfigError, InputError
+from clothreg.procrustes import rigid_icp
 
 
 def _random_map(m: int, rng: np.random.Generator) -> torch.Tensor:
@@ -228,7 +229,7 @@ def test_icp_baseline_recovers_a_rigid_motion_and_snaps(tiny_problem):
     mean = template.vertices
     rot = Rotation.from_euler("xyz", [1.5, -1.0, 2.0], degrees=True).as_matrix()
     moved = mean @ rot.T + np.array([3.0, -2.0, 2.0])
-    r, t = simple.rigid_icp(mean, moved, iterations=50, trim=1.0, tol_mm=1e-9)
+    r, t = rigid_icp(mean, moved, iterations=50, trim=1.0, tol_mm=1e-9)
     assert np.abs(mean @ r.T + t - moved).max() < 1e-3
     snapped = simple.icp_snap_targets(mean, moved.astype(np.float32), iterations=50, trim=1.0)
     assert np.abs(snapped - moved).max() < 1e-3

@@ -49,6 +49,38 @@ def invert_rigid(rotation: np.ndarray, translation: np.ndarray) -> tuple[np.ndar
     return rot_inv, -np.einsum("...ij,...j->...i", rot_inv, translation)
 
 
+def rigid_icp(source: np.ndarray, target: np.ndarray, iterations: int = 30,
+              trim: float = 0.9, tol_mm: float = 1e-3,
+              from_centroids: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation and translation taking ``source`` onto the point cloud ``target``.
+
+    Each iteration pairs every source point with its nearest target point, keeps the
+    ``trim`` fraction of closest pairs (scans are partial: occluded vertices would pull
+    the fit) and solves Kabsch. Stops when the mean pair distance changes by < tol_mm.
+    ``from_centroids`` starts from the translation between the two centroids (a scan far
+    from the source's frame). scipy's cKDTree and Kabsch rather than open3d: the same
+    result on every machine, and a trimmed fit that open3d's ICP does not offer.
+    """
+    from scipy.spatial import cKDTree
+
+    source = np.asarray(source, dtype=np.float64)
+    tree = cKDTree(np.asarray(target, dtype=np.float64))
+    rotation, translation = np.eye(3), np.zeros(3)
+    if from_centroids:
+        translation = tree.data.mean(axis=0) - source.mean(axis=0)
+    previous = np.inf
+    for _ in range(iterations):
+        moved = apply_rigid(source, rotation, translation)
+        dist, nearest = tree.query(moved)
+        keep = dist <= np.quantile(dist, trim)
+        rotation, translation = kabsch(source[keep], tree.data[nearest[keep]])
+        error = float(dist[keep].mean())
+        if abs(previous - error) < tol_mm:
+            break
+        previous = error
+    return rotation, translation
+
+
 @dataclass(frozen=True)
 class ProcrustesResult:
     mean: np.ndarray  # [V, 3] mean shape, in the reference's frame

@@ -155,7 +155,7 @@ def method_results(wildcards):
 
 # --- baselines of Table 2 / Table 4 (baselines.smk) ------------------------------
 BASELINES = config["baselines"]
-BASELINE_SETTINGS = json.dumps(BASELINES, sort_keys=True)
+BASELINE_SETTINGS = settings_json(BASELINES)
 
 
 def baseline_training_inputs(wildcards):

@@ -93,6 +93,14 @@ def test_settings_classes_and_schema_bound_the_same_values(where, cls, spec):
     assert in_class == in_schema, where
 
 
+@pytest.mark.parametrize("where,cls,spec", list(_all_sections()),
+                         ids=[w for w, _, _ in _all_sections()])
+def test_settings_classes_and_schema_allow_the_same_names(where, cls, spec):
+    in_schema = {name: sub["enum"] for name, sub in spec.get("properties", {}).items()
+                 if "enum" in sub}
+    assert {name: list(names) for name, names in cls.CHOICES.items()} == in_schema, where
+
+
 @pytest.mark.parametrize("name", sorted(p.stem for p in (REPO / "config").glob("*.yaml")))
 def test_every_shipped_config_builds_its_settings(name):
     config = validate_config(yaml.safe_load((REPO / "config" / f"{name}.yaml").read_text()))

@@ -220,12 +220,14 @@ class Settings:
     :meth:`from_dict` refuses unknown keys and values of the wrong type or outside
     ``RANGES`` with a :class:`ConfigError` naming the key, and nested blocks whose field
     type is a ``Settings`` class are built the same way. ``BLOCK`` names the block in
-    messages; ``BOOKKEEPING`` lists the fields left out of :meth:`fingerprint` (cadence,
-    threads, device: what a resumed job may change without changing its result).
+    messages; ``CHOICES`` gives the allowed names of string fields; ``BOOKKEEPING`` lists
+    the fields left out of :meth:`fingerprint` (cadence, threads, device: what a resumed
+    job may change without changing its result).
     """
 
     BLOCK: ClassVar[str] = "settings"
     RANGES: ClassVar[Mapping[str, Range]] = {}
+    CHOICES: ClassVar[Mapping[str, tuple[str, ...]]] = {}  # the schema's enums
     BOOKKEEPING: ClassVar[frozenset[str]] = frozenset()
 
     @classmethod
@@ -253,6 +255,10 @@ class Settings:
     def check(self, where: str | None = None) -> None:
         where = where or self.BLOCK
         check_ranges(self, self.RANGES, where)
+        for name, allowed in self.CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{where}.{name}: {getattr(self, name)!r}; expected one of "
+                                  f"{list(allowed)}")
         self.check_values(where)
 
     def check_values(self, where: str) -> None:

@@ -37,6 +37,7 @@ RANGES = {
 class PriorSettings(Settings):
     BLOCK: ClassVar[str] = "prior"
     RANGES: ClassVar = RANGES
+    CHOICES: ClassVar = {"prediction": PREDICTIONS, "loss_weighting": LOSS_WEIGHTINGS}
     # Cadence, sampling and hardware: a resumed job may change them.
     BOOKKEEPING: ClassVar = frozenset({"checkpoint_every", "log_every", "threads", "device",
                                        "sample_steps", "eta", "stitch", "grid_samples",
@@ -84,12 +85,6 @@ class PriorSettings(Settings):
         if self.beta_start >= self.beta_end:
             raise ConfigError(f"prior.beta_start={self.beta_start} must be below "
                               f"beta_end={self.beta_end}")
-        if self.prediction not in PREDICTIONS:
-            raise ConfigError(f"prior.prediction must be one of {PREDICTIONS}, "
-                              f"got {self.prediction!r}")
-        if self.loss_weighting not in LOSS_WEIGHTINGS:
-            raise ConfigError(f"prior.loss_weighting must be one of {LOSS_WEIGHTINGS}, "
-                              f"got {self.loss_weighting!r}")
         if not self.block_out_channels:
             raise ConfigError("prior.block_out_channels must not be empty")
         bad = [c for c in self.block_out_channels if c % self.norm_num_groups]

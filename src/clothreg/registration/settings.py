@@ -35,6 +35,7 @@ class RegistrationSettings(Settings):
 
     BLOCK: ClassVar[str] = "registration variant"
     RANGES: ClassVar = RANGES
+    CHOICES: ClassVar = {"precision": PRECISIONS}
 
     coarse: str = "synorim"  # source of the early-stage targets: a coarse method
     keypoints: int = 0  # > 0: N_k ground-truth vertices replace the coarse targets
@@ -58,9 +59,6 @@ class RegistrationSettings(Settings):
             raise ConfigError(f"{where}: tau={self.tau} must lie in [0, "
                               f"sample_steps={self.sample_steps}]")
         check_device(self.device, f"{where}.device")
-        if self.precision not in PRECISIONS:
-            raise ConfigError(f"{where}.precision: {self.precision!r}; expected one of "
-                              f"{list(PRECISIONS)}")
 
     def guidance(self) -> Any:
         from clothreg.registration.sampler import GuidanceSettings

@@ -68,6 +68,7 @@ class ScanSettings(Settings):
     """The ``scans`` block."""
 
     BLOCK: ClassVar[str] = "scans"
+    CHOICES: ClassVar = {"backend": BACKENDS, "normals": NORMALS}
     RANGES: ClassVar = {
         "points": Range(minimum=1), "voxel_mm": Range(minimum=0),
         "normal_neighbours": Range(minimum=3), "train_frames": Range(minimum=0),
@@ -87,12 +88,6 @@ class ScanSettings(Settings):
     noise: NoiseSettings = field(default_factory=NoiseSettings)
 
     def check_values(self, where: str) -> None:
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"{where}.backend: {self.backend!r}; expected one of "
-                              f"{list(BACKENDS)}")
-        if self.normals not in NORMALS:
-            raise ConfigError(f"{where}.normals: {self.normals!r}; expected one of "
-                              f"{list(NORMALS)}")
         if not isinstance(self.up_axis_by_garment, dict):
             raise ConfigError(f"{where}.up_axis_by_garment: must be a mapping")
         for garment, axis in self.up_axis_by_garment.items():

@@ -6,7 +6,6 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from clothreg.config import Range, Settings
-from clothreg.errors import ConfigError
 
 # none: the plain barycentric bake; exact / lsq: its corrections (clothreg.uv.operators);
 # auto: chosen from the baked pixels per wedge.
@@ -16,6 +15,7 @@ REFINE_MODES = ("none", "exact", "lsq", "auto")
 @dataclass(frozen=True)
 class UVSettings(Settings):
     BLOCK: ClassVar[str] = "uv"
+    CHOICES: ClassVar = {"refine": REFINE_MODES}
     RANGES: ClassVar = {"resolution": Range(minimum=8), "dilation": Range(minimum=1.5),
                         "previews": Range(minimum=1), "threads": Range(minimum=1)}
 
@@ -25,8 +25,3 @@ class UVSettings(Settings):
     fit_box: bool = False  # stretch the UVs' bounding box to fill the map
     previews: int = 8  # training maps shown in maps.png
     threads: int = 1
-
-    def check_values(self, where: str) -> None:
-        if self.refine not in REFINE_MODES:
-            raise ConfigError(f"{where}.refine: {self.refine!r}; expected one of "
-                              f"{list(REFINE_MODES)}")

@@ -75,13 +75,16 @@ def lazy_home(package: str, name: str, src: Path) -> str | None:
 
 
 def walk(roots: Iterable[ast.AST], skip=lambda node: False) -> Iterator[ast.AST]:
-    """The nodes under ``roots``, not descending into those ``skip`` names. The
-    ``set_defaults(func=run)`` of a subcommand is skipped: only the function the command
-    dispatches to runs."""
+    """The nodes under ``roots``, not descending into those ``skip`` names. The function a
+    subcommand dispatches to (``set_defaults(func=run)``, ``add_command(sub, name, run,
+    ...)``) is skipped: only the command that runs calls its function."""
     stack = list(roots)
     while stack:
         node = stack.pop()
         if isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "set_defaults":
+            continue
+        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "add_command":
+            stack += [*node.args[:2], *node.args[3:], *node.keywords]
             continue
         yield node
         if not skip(node):

@@ -316,7 +316,7 @@ def test_the_command_line_prints_one_line_and_exits_1(tmp_path):
     plain = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tmp_path)
     assert plain.returncode == 1
     assert plain.stderr.splitlines() == [
-        "clothreg register: error: --settings.tau: expected an integer, got '2' (str)"]
+        "clothreg register: error: --settings: variant.tau: expected an integer, got '2' (str)"]
     debug = subprocess.run([*command, "--debug"], capture_output=True, text=True, env=env,
                            cwd=tmp_path)
     assert debug.returncode == 1 and "Traceback" in debug.stderr

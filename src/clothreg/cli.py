@@ -28,6 +28,8 @@ COMMAND_MODULES = (
     "clothreg.commands.prior",
     "clothreg.commands.scans",
     "clothreg.commands.registration",
+    "clothreg.commands.evaluation",
+    "clothreg.commands.tune",
     "clothreg.commands.uv",
     "clothreg.commands.coarse",
     "clothreg.commands.baselines",

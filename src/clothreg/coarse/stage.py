@@ -38,13 +38,14 @@ def model_config(mean: np.ndarray, model: SynorimConfig) -> SynorimConfig:
 def train_synorim_stage(normalized_dir: str | os.PathLike[str],
                         splits_path: str | os.PathLike[str], scans_path: str | os.PathLike[str],
                         out_dir: str | os.PathLike[str], synorim: SynorimSettings,
-                        seed: int = 0, threads: int = 1, garment: str | None = None,
+                        seed: int = 0, threads: int | None = None, garment: str | None = None,
                         progress: bool = True) -> list[dict]:
     """Stage: train on every scan of ``scans_path``; write the model folder."""
     from clothreg.coarse.train import run_fingerprint, save_model, settings_dict, train
     from clothreg.io.model_folder import CHECKPOINT_FILE
 
-    torch.set_num_threads(threads)
+    if threads:
+        torch.set_num_threads(threads)
     data = load_training_data(normalized_dir, splits_path, scans_path)
     config = model_config(data.mean, synorim.model)
     settings = replace(synorim.train, seed=seed)
@@ -95,12 +96,13 @@ def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
 def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],
                        scans_path: str | os.PathLike[str], out_path: str | os.PathLike[str],
                        infer: InferSettings, model_dir: str | os.PathLike[str] | None = None,
-                       seed: int = 0, threads: int = 1, garment: str | None = None,
+                       seed: int = 0, threads: int | None = None, garment: str | None = None,
                        progress: bool = True) -> dict[str, np.ndarray]:
     """Stage: targets for every scan of a set, written as one npz."""
     from clothreg.coarse.infer import register_scans
 
-    torch.set_num_threads(threads)
+    if threads:
+        torch.set_num_threads(threads)
     frames, points, normals = read_scans(scans_path)
     mean, faces = load_mean(normalized_dir)
     registrar = make_method(method, mean, faces, model_dir, infer, seed)

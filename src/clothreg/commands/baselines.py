@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from clothreg.commands.arguments import add_command, add_settings, add_shared
 from clothreg.methods import BASELINE_MODELS
 
 
@@ -16,40 +17,34 @@ def _settings(text: str | None):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    train = sub.add_parser("train-baseline", help="train a learned baseline (pca, vae, 3dcoded)",
-                           description="Fit PCA (95 %% variance) to the training frames, or "
-                           "train the compositional VAE on the UV maps, or 3D-CODED on the "
-                           "training scans; resumes from OUT/checkpoints/. Writes "
-                           "model.safetensors, config.json, summary.json (and losses) into OUT.")
+    train = add_command(sub, "train-baseline", run_train,
+                        "train a learned baseline (pca, vae, 3dcoded)",
+                        "Fit PCA (95 %% variance) to the training frames, or train the "
+                        "compositional VAE on the UV maps, or 3D-CODED on the training scans; "
+                        "resumes from OUT/checkpoints/. Writes model.safetensors, config.json, "
+                        "summary.json (and losses) into OUT.")
     train.add_argument("--method", required=True, choices=BASELINE_MODELS)
-    train.add_argument("--normalized", required=True, help="normalized/<garment>/ folder")
-    train.add_argument("--splits", required=True, help="splits/<garment>.parquet")
+    add_shared(train, "normalized", "splits")
     train.add_argument("--uv", help="uv/<garment>/ folder of bake_uv (vae)")
     train.add_argument("--scans", help="scans/<garment>/train.npz (3dcoded)")
     train.add_argument("--out", required=True, help="model folder to write")
-    train.add_argument("--settings", help="JSON of the baselines config block")
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--threads", type=int, help="torch CPU threads")
-    train.add_argument("--garment", help="garment name for tracking")
-    train.set_defaults(func=run_train)
+    add_settings(train, "baselines")
+    add_shared(train, "seed", "threads", "garment")
 
-    run = sub.add_parser("run-baseline", help="run one Table-2 baseline on a garment's scans",
-                         description="Register every scan of a set with one baseline: "
-                         "lap_reg, lap_precond, arap (SyNoRiM + refinement), pca, vae, "
-                         "3dcoded, 3dcoded_opt, or pca_kp<N> / vae_kp<N> (N ground-truth "
-                         "keypoints). Writes frames, vertices [N,V,3] and seconds to OUT.")
+    run = add_command(sub, "run-baseline", run_run,
+                      "run one Table-2 baseline on a garment's scans",
+                      "Register every scan of a set with one baseline: lap_reg, lap_precond, "
+                      "arap (SyNoRiM + refinement), pca, vae, 3dcoded, 3dcoded_opt, or "
+                      "pca_kp<N> / vae_kp<N> (N ground-truth keypoints). Writes frames, "
+                      "vertices [N,V,3] and seconds to OUT.")
     run.add_argument("--method", required=True)
-    run.add_argument("--normalized", required=True, help="normalized/<garment>/ folder")
+    add_shared(run, "normalized")
     run.add_argument("--scans", required=True, help="scans/<garment>/test.npz")
     run.add_argument("--coarse", help="coarse/synorim/<garment>/test.npz (SyNoRiM's targets)")
     run.add_argument("--model", help="models/<garment>/<model>/ folder of train-baseline")
     run.add_argument("--out", required=True, help="baselines/<method>/<garment>/test.npz")
-    run.add_argument("--settings", help="JSON of the baselines config block")
-    run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--threads", type=int, help="torch CPU threads")
-    run.add_argument("--garment", help="garment name for tracking")
-    run.add_argument("--no-progress", action="store_true")
-    run.set_defaults(func=run_run)
+    add_settings(run, "baselines")
+    add_shared(run, "seed", "threads", "garment", "no-progress")
 
 
 def run_train(args: argparse.Namespace) -> None:

@@ -7,52 +7,49 @@ import argparse
 from typing import Any
 
 from clothreg import tracking
-from clothreg.commands.data import add_overwrite_arg
+from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    export = sub.add_parser("export-model", help="a garment bundle of a finished run",
-                            description="Write <garment>.clothreg/: the prior, SyNoRiM, the UV "
-                            "layout, the normalised template (mean shape, UV wedges) and the "
-                            "registration settings of the run's variant, as safetensors and "
-                            "JSON with a version and a fingerprint of the training data; "
-                            "clothreg register --model reads it without the results tree.")
+    export = add_command(sub, "export-model", run_export, "a garment bundle of a finished run",
+                         "Write <garment>.clothreg/: the prior, SyNoRiM, the UV layout, the "
+                         "normalised template (mean shape, UV wedges) and the registration "
+                         "settings of the run's variant, as safetensors and JSON with a "
+                         "version and a fingerprint of the training data; clothreg register "
+                         "--model reads it without the results tree.")
     export.add_argument("--run", required=True, help="results/<run> folder of a finished run")
     export.add_argument("--garment", required=True)
     export.add_argument("--out", required=True, help="output bundle folder (G.clothreg)")
     export.add_argument("--config", help="the run's config file (its registration variant, "
                         "synorim inference settings and seed)")
     export.add_argument("--variant", default="ours", help="registration variant of --config")
-    export.add_argument("--settings", help="instead of --config: JSON of the registration "
-                        "settings")
-    export.add_argument("--synorim", help="instead of --config: JSON of the `synorim` "
-                        "config block (its inference settings go into the bundle)")
-    export.add_argument("--seed", type=int, default=0, help="with --settings (default 0)")
-    add_overwrite_arg(export)
-    export.set_defaults(func=run_export)
+    add_settings(export, "registration.variants.<name>", "instead of --config")
+    export.add_argument("--synorim", metavar="JSON", help="instead of --config: the `synorim` "
+                        "config block as JSON (its inference settings go into the bundle)")
+    add_shared(export, "seed", "overwrite")
 
-    scans = sub.add_parser("export-scans", help="scans of a scan set as PLY files (world)",
-                           description="Write frame_<f>.ply point clouds with normals, in "
-                           "world coordinates, of a scan set: a user's capture with a ground "
-                           "truth, for register --model.")
+    scans = add_command(sub, "export-scans", run_export_scans,
+                        "scans of a scan set as PLY files (world)",
+                        "Write frame_<f>.ply point clouds with normals, in world coordinates, "
+                        "of a scan set: a user's capture with a ground truth, for register "
+                        "--model.")
     scans.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
-    scans.add_argument("--normalized", required=True, help="normalized/<garment>/ (transforms)")
+    add_shared(scans, "normalized")
     scans.add_argument("--count", type=int, default=0, help="evenly spread scans (0: all)")
     scans.add_argument("--normalized-frame", action="store_true", help="write the scans in "
                        "the normalised frame (register them with --no-align)")
     scans.add_argument("--out", required=True, help="output folder")
-    add_overwrite_arg(scans)
-    scans.set_defaults(func=run_export_scans)
+    add_shared(scans, "overwrite")
 
-    listing = sub.add_parser("list-scans", help="the scans register --model would read")
+    listing = add_command(sub, "list-scans", run_list_scans,
+                          "the scans register --model would read")
     listing.add_argument("--scan", required=True, nargs="+", help="files, folders or globs")
     listing.add_argument("--out", required=True, help="output text file, one scan a line")
-    listing.set_defaults(func=run_list_scans)
 
-    table = sub.add_parser("register-table", help="one frames table of register --model shards")
+    table = add_command(sub, "register-table", run_register_table,
+                        "one frames table of register --model shards")
     table.add_argument("--shards", nargs="+", required=True, help="register --model folders")
     table.add_argument("--out", required=True, help="output parquet")
-    table.set_defaults(func=run_register_table)
 
 
 def bundle_settings(args: argparse.Namespace) -> tuple[Any, Any, int]:

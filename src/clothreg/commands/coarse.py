@@ -4,52 +4,48 @@ from __future__ import annotations
 
 import argparse
 
+from clothreg.commands.arguments import add_command, add_settings, add_shared
+
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--settings", help="JSON of the `synorim` config block (any subset "
-                        "of its keys; the others keep their defaults)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--garment", help="garment name for tracking")
-    parser.add_argument("--no-progress", action="store_true")
+    add_settings(parser, "synorim")
+    add_shared(parser, "threads", "seed", "garment", "no-progress")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     from clothreg.methods import COARSE_METHODS
 
-    train = sub.add_parser("train-synorim", help="train SyNoRiM (mean template -> scans)",
-                           description="Train the pairwise SyNoRiM coarse registration between "
-                           "the mean template (random vertex subsets) and every scan of a "
-                           "training scan set, with ground-truth flow from the registered "
-                           "frames. Writes model.safetensors and config.json.")
-    train.add_argument("--normalized", required=True, help="normalised garment folder")
-    train.add_argument("--splits", required=True, help="splits/<garment>.parquet")
+    train = add_command(sub, "train-synorim", run_train,
+                        "train SyNoRiM (mean template -> scans)",
+                        "Train the pairwise SyNoRiM coarse registration between the mean "
+                        "template (random vertex subsets) and every scan of a training scan "
+                        "set, with ground-truth flow from the registered frames. Writes "
+                        "model.safetensors and config.json.")
+    add_shared(train, "normalized", "splits")
     train.add_argument("--scans", required=True, help="scans/<garment>/train.npz")
     train.add_argument("--out", required=True, help="output model folder")
     _add_common(train)
-    train.set_defaults(func=run_train)
 
-    infer = sub.add_parser("infer-coarse", help="coarse targets for every scan of a set",
-                           description="Predict a target position for every template vertex of "
-                           "every scan with SyNoRiM or a simple baseline (mean: the "
-                           "Procrustes-aligned mean shape; icp: rigid ICP + nearest-point "
-                           "snapping). Writes frames, targets [N,V,3] and seconds [N].")
+    infer = add_command(sub, "infer-coarse", run_infer,
+                        "coarse targets for every scan of a set",
+                        "Predict a target position for every template vertex of every scan "
+                        "with SyNoRiM or a simple baseline (mean: the Procrustes-aligned mean "
+                        "shape; icp: rigid ICP + nearest-point snapping). Writes frames, "
+                        "targets [N,V,3] and seconds [N].")
     infer.add_argument("--method", required=True, choices=COARSE_METHODS)
-    infer.add_argument("--normalized", required=True, help="normalised garment folder")
+    add_shared(infer, "normalized")
     infer.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
     infer.add_argument("--model", help="SyNoRiM model folder (method synorim)")
     infer.add_argument("--out", required=True, help="output .npz")
     _add_common(infer)
-    infer.set_defaults(func=run_infer)
 
-    ev = sub.add_parser("eval-coarse", help="E_v of coarse results per split",
-                        description="Mean vertex error E_v (mm) and seconds per frame of coarse "
-                        "results, per split (interpolation / extrapolation).")
-    ev.add_argument("--normalized", required=True, help="normalised garment folder")
+    ev = add_command(sub, "eval-coarse", run_eval, "E_v of coarse results per split",
+                     "Mean vertex error E_v (mm) and seconds per frame of coarse results, per "
+                     "split (interpolation / extrapolation).")
+    add_shared(ev, "normalized")
     ev.add_argument("--splits", help="splits/<garment>.parquet")
     ev.add_argument("results", nargs="+", metavar="METHOD=NPZ", help="coarse result files")
     ev.add_argument("--out", help="optional CSV of the summary")
-    ev.set_defaults(func=run_eval)
 
 
 def run_train(args: argparse.Namespace) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from clothreg.commands.arguments import add_command
 from clothreg.errors import ClothregError
 
 DESCRIPTION = """\
@@ -16,9 +17,9 @@ is listed (exit status 1 when any does)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    parser = sub.add_parser("compare", help="compare two MLflow runs (or two result trees)",
-                            description=DESCRIPTION,
-                            formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = add_command(sub, "compare", run_compare,
+                         "compare two MLflow runs (or two result trees)", DESCRIPTION)
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("a", help="run id or config name (with --outputs: a results folder)")
     parser.add_argument("b", help="run id or config name (with --outputs: a results folder)")
     parser.add_argument("--tracking-uri", help="MLflow store of A (and of B unless "
@@ -38,7 +39,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="--outputs: relative float tolerance (default 0: bit for bit)")
     parser.add_argument("--atol", type=float, default=0.0,
                         help="--outputs: absolute float tolerance (default 0)")
-    parser.set_defaults(func=run_compare)
 
 
 def run_compare(args: argparse.Namespace) -> None:

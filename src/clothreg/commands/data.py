@@ -7,13 +7,15 @@ import argparse
 import numpy as np
 
 from clothreg import tracking
+from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    ingest = sub.add_parser("ingest", help="convert per-frame meshes into the dataset format",
-                            description="Validate a folder of per-frame meshes (OBJ/PLY, in the "
-                            "template's vertex order) and write a garment folder in the clothreg "
-                            "dataset format. Nothing is written when any input is bad.")
+    ingest = add_command(sub, "ingest", run_ingest,
+                         "convert per-frame meshes into the dataset format",
+                         "Validate a folder of per-frame meshes (OBJ/PLY, in the template's "
+                         "vertex order) and write a garment folder in the clothreg dataset "
+                         "format. Nothing is written when any input is bad.")
     ingest.add_argument("--frames", required=True, help="directory of per-frame .obj/.ply meshes")
     ingest.add_argument("--template", required=True, help="template OBJ with per-corner UVs")
     ingest.add_argument("--table", help="optional CSV/parquet: source (file name), clip, subject")
@@ -25,26 +27,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="refuse duplicated frames (default: a warning names them)")
     ingest.add_argument("--garment", help="garment name (default: name of --out)")
     ingest.add_argument("--out", required=True, help="output garment folder")
-    add_overwrite_arg(ingest)
-    ingest.set_defaults(func=run_ingest)
+    add_shared(ingest, "overwrite")
 
-    norm = sub.add_parser("normalize", help="Procrustes-normalise a garment folder",
-                          description="Generalised Procrustes analysis (rotation and translation) "
-                          "of every frame to the mean shape; writes the normalised garment folder "
-                          "with per-frame transforms back to world coordinates.")
+    norm = add_command(sub, "normalize", run_normalize, "Procrustes-normalise a garment folder",
+                       "Generalised Procrustes analysis (rotation and translation) of every "
+                       "frame to the mean shape; writes the normalised garment folder with "
+                       "per-frame transforms back to world coordinates.")
     norm.add_argument("--data", required=True, help="garment folder in the dataset format")
     norm.add_argument("--out", required=True, help="output folder")
-    norm.add_argument("--settings", help="JSON of the `normalize` config block: tol_mm "
-                      "(convergence threshold, mm), max_iter")
-    norm.add_argument("--garment", help="garment name for tracking")
-    add_overwrite_arg(norm)
-    norm.set_defaults(func=run_normalize)
-
-
-def add_overwrite_arg(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing --out that clothreg did not make (a "
-                        "folder it made is replaced anyway)")
+    add_settings(norm, "normalize", "tol_mm: the convergence threshold in mm, max_iter")
+    add_shared(norm, "garment", "overwrite")
 
 
 def run_ingest(args: argparse.Namespace) -> None:

@@ -5,59 +5,47 @@ from __future__ import annotations
 import argparse
 import json
 
+from clothreg.commands.arguments import add_command, add_settings, add_shared
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    train = sub.add_parser("train-prior", help="train the diffusion shape prior of a garment",
-                           description="Train a DDPM (T=1000, linear beta) on the normalised UV "
-                           "displacement maps of one garment. Resumes from OUT/checkpoints/ when "
-                           "interrupted. Writes the EMA weights, config.json, the layout, the "
-                           "loss curve and a grid of samples into OUT.")
+    train = add_command(sub, "train-prior", run_train,
+                        "train the diffusion shape prior of a garment",
+                        "Train a DDPM (T=1000, linear beta) on the normalised UV displacement "
+                        "maps of one garment. Resumes from OUT/checkpoints/ when interrupted. "
+                        "Writes the EMA weights, config.json, the layout, the loss curve and a "
+                        "grid of samples into OUT.")
     train.add_argument("--layout", required=True, help="UV layout (.safetensors/.npz) of bake_uv")
     train.add_argument("--maps", required=True, help="maps.npy [N, 3, R, R] of bake_uv")
     train.add_argument("--out", required=True, help="prior folder to write")
-    _add_settings_args(train)
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--garment", help="garment name for tracking")
-    train.add_argument("--device", help="cpu, cuda, cuda:1 or auto (default: settings.device)")
-    train.add_argument("--threads", type=int, help="torch CPU threads (default: settings.threads)")
-    train.set_defaults(func=run_train)
+    train.add_argument("--config", help="workflow config YAML; its `prior` block is used")
+    add_settings(train, "prior", "over --config's")
+    add_shared(train, "seed", "garment", "device", "threads")
 
-    sample = sub.add_parser("sample", help="draw meshes from a trained prior",
-                            description="Unconditional DDIM sampling with seam stitching after "
-                            "every step; writes sample_<i>.ply (normalised frame, mm) and "
-                            "grid.png.")
+    sample = add_command(sub, "sample", run_sample, "draw meshes from a trained prior",
+                         "Unconditional DDIM sampling with seam stitching after every step; "
+                         "writes sample_<i>.ply (normalised frame, mm) and grid.png.")
     sample.add_argument("--prior", required=True, help="prior folder written by train-prior")
     sample.add_argument("-n", type=int, default=8, help="number of samples (default 8)")
     sample.add_argument("--out", required=True, help="output folder")
-    sample.add_argument("--seed", type=int, default=0)
     sample.add_argument("--steps", type=int, help="DDIM steps (default: the prior's, 50)")
     sample.add_argument("--eta", type=float, help="DDIM eta (default: the prior's, 0)")
     sample.add_argument("--no-stitch", action="store_true", help="disable seam stitching")
-    sample.add_argument("--device", default="auto")
-    sample.add_argument("--threads", type=int)
-    sample.set_defaults(func=run_sample)
+    add_shared(sample, "seed", "device", "threads")
 
-    quality = sub.add_parser("prior-quality", help="prior-quality report of a trained prior",
-                             description="For N samples (with and without seam stitching): "
-                             "distance to the nearest training frame, edge-length distortion "
-                             "against the template and the seam gap. Writes quality.parquet, "
-                             "quality.json and quality.png into OUT.")
+    quality = add_command(sub, "prior-quality", run_quality,
+                          "prior-quality report of a trained prior",
+                          "For N samples (with and without seam stitching): distance to the "
+                          "nearest training frame, edge-length distortion against the template "
+                          "and the seam gap. Writes quality.parquet, quality.json and "
+                          "quality.png into OUT.")
     quality.add_argument("--prior", required=True, help="prior folder written by train-prior")
     quality.add_argument("--maps", required=True, help="the training maps.npy")
     quality.add_argument("--template", required=True,
                          help="template OBJ (UV wedges; reference edge lengths)")
     quality.add_argument("--out", required=True, help="output folder")
     quality.add_argument("-n", type=int, default=16, help="number of samples (default 16)")
-    quality.add_argument("--seed", type=int, default=0)
-    quality.add_argument("--garment")
-    quality.add_argument("--device", default="auto")
-    quality.add_argument("--threads", type=int)
-    quality.set_defaults(func=run_quality)
-
-
-def _add_settings_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", help="workflow config YAML; its `prior` block is used")
-    parser.add_argument("--settings", help="JSON object of prior settings (overrides --config)")
+    add_shared(quality, "seed", "garment", "device", "threads")
 
 
 def settings_from_args(args: argparse.Namespace):

@@ -6,64 +6,58 @@ import argparse
 import json
 
 from clothreg import tracking
+from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    splits = sub.add_parser("splits", help="train / validation / test split tables",
-                            description="Split a garment's frames: extrapolation = the rare "
-                            "clip(s) (frames flagged 'extrapolation' or clips given here), "
-                            "validation_extrapolation = a second rare clip (flagged "
-                            "'validation' or given here), interpolation = every STRIDE-th of "
-                            "the other frames from OFFSET, validation_interpolation = the "
-                            "same from VALIDATION_OFFSET, train = the rest; plus cross-subject "
-                            "folds (train on all frames of the other subjects, validate on "
-                            "every STRIDE-th frame of one).")
+    splits = add_command(sub, "splits", run_splits, "train / validation / test split tables",
+                         "Split a garment's frames: extrapolation = the rare clip(s) (frames "
+                         "flagged 'extrapolation' or clips given here), "
+                         "validation_extrapolation = a second rare clip (flagged 'validation' "
+                         "or given here), interpolation = every STRIDE-th of the other frames "
+                         "from OFFSET, validation_interpolation = the same from "
+                         "VALIDATION_OFFSET, train = the rest; plus cross-subject folds (train "
+                         "on all frames of the other subjects, validate on every STRIDE-th "
+                         "frame of one).")
     splits.add_argument("--frames", required=True, help="the garment's frames.parquet")
     splits.add_argument("--out", required=True, help="output split table (.parquet)")
     splits.add_argument("--cross-out", help="output cross-subject folds (.parquet)")
-    splits.add_argument("--settings", help="JSON of the `splits` config block: stride, "
-                        "offset (0 <= offset < stride), extrapolation_clips, "
-                        "extrapolation_stride, validation_offset (-1 = half a stride after "
-                        "offset, null = none), validation_clips")
-    splits.add_argument("--garment", help="garment name for tracking")
-    splits.set_defaults(func=run_splits)
+    add_settings(splits, "splits", "stride, offset, extrapolation_clips, extrapolation_stride, "
+                 "validation_offset: -1 = half a stride after offset, null = none, "
+                 "validation_clips")
+    add_shared(splits, "garment")
 
-    table = sub.add_parser("splits-table", help="which frames are in which set (markdown)")
+    table = add_command(sub, "splits-table", run_splits_table,
+                        "which frames are in which set (markdown)")
     table.add_argument("--splits", nargs="+", required=True, help="splits/<garment>.parquet")
     table.add_argument("--garments", nargs="+", required=True, help="in the order of the files")
     table.add_argument("--out", required=True, help="output markdown")
-    table.set_defaults(func=run_splits_table)
 
-    scans = sub.add_parser("scans", help="render and fuse partial scans of test/train frames",
-                           description="Render depth images of every test frame (and of an "
-                           "evenly spread subset of training frames) from a camera rig with "
-                           "pyrender, fuse them with open3d into P points with normals, and "
-                           "write test.npz, validation.npz, train.npz and quality.parquet. "
-                           "Nothing is written when a frame fails.")
+    scans = add_command(sub, "scans", run_scans,
+                        "render and fuse partial scans of test/train frames",
+                        "Render depth images of every test frame (and of an evenly spread "
+                        "subset of training frames) from a camera rig with pyrender, fuse them "
+                        "with open3d into P points with normals, and write test.npz, "
+                        "validation.npz, train.npz and quality.parquet. Nothing is written "
+                        "when a frame fails.")
     scans.add_argument("--data", required=True, help="normalised garment folder")
     scans.add_argument("--splits", required=True, help="split table of the garment")
     scans.add_argument("--out-dir", required=True, help="output folder (scans/<garment>)")
-    scans.add_argument("--settings", help="JSON of the `scans` config block (points, "
-                       "voxel_mm, normals, normal_neighbours, train_frames, validation_frames, "
-                       "backend, quality_every, up_axis_by_garment, rig); others default")
-    scans.add_argument("--seed", type=int, default=0)
+    add_settings(scans, "scans")
     scans.add_argument("--preview", action="store_true", help="also write preview.png")
-    scans.add_argument("--garment", help="garment name for tracking")
-    scans.set_defaults(func=run_scans)
+    add_shared(scans, "seed", "garment")
 
-    noise = sub.add_parser("noise", help="a noisy variant of a scan set",
-                           description="Perturb scan points with seeded Gaussian (sigma) or "
-                           "Laplace (b) noise in mm; normals are re-estimated from the noisy "
-                           "points unless the settings' noise.reestimate_normals is false.")
+    noise = add_command(sub, "noise", run_noise, "a noisy variant of a scan set",
+                        "Perturb scan points with seeded Gaussian (sigma) or Laplace (b) noise "
+                        "in mm; normals are re-estimated from the noisy points unless the "
+                        "settings' noise.reestimate_normals is false.")
     noise.add_argument("--scans", required=True, help="clean scan set (.npz)")
     noise.add_argument("--out", required=True, help="output scan set (.npz)")
     noise.add_argument("--kind", required=True, choices=["gaussian", "laplace"])
     noise.add_argument("--level", required=True, type=float, help="sigma or b, mm")
-    noise.add_argument("--settings", help="JSON of the `scans` config block (its "
-                       "normal_neighbours and noise.reestimate_normals)")
-    noise.add_argument("--seed", type=int, default=0)
+    add_settings(noise, "scans", "its normal_neighbours and noise.reestimate_normals")
     noise.add_argument("--garment", default="", help="garment name (seed and tracking)")
-    noise.set_defaults(func=run_noise)
+    add_shared(noise, "seed")
 
 
 def run_splits(args: argparse.Namespace) -> None:

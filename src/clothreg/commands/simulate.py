@@ -5,34 +5,32 @@ from __future__ import annotations
 import argparse
 
 from clothreg import tracking
-from clothreg.commands.data import add_overwrite_arg
+from clothreg.commands.arguments import add_command, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    sim = sub.add_parser("simulate", help="simulate a garment with MuJoCo (embedded dataset)",
-                         description="Sew a garment from its pattern, dress the mannequin, "
-                         "play the motion clips on every subject with MuJoCo and write the "
-                         "garment folder in the clothreg dataset format (millimetres).")
+    sim = add_command(sub, "simulate", run_simulate,
+                      "simulate a garment with MuJoCo (embedded dataset)",
+                      "Sew a garment from its pattern, dress the mannequin, play the motion "
+                      "clips on every subject with MuJoCo and write the garment folder in the "
+                      "clothreg dataset format (millimetres).")
     sim.add_argument("--garment", required=True, help="garment name (dataset folder name)")
     sim.add_argument("--pattern", required=True,
                      help="sewing pattern: tshirt1, tshirt2, skirt1 or skirt2")
     source = sim.add_mutually_exclusive_group()
     source.add_argument("--config", help="workflow config YAML; its `simulation` block is used")
-    source.add_argument("--settings", help="the `simulation` block as JSON")
+    source.add_argument("--settings", metavar="JSON", help="the `simulation` block as JSON")
     sim.add_argument("--seed", type=int, help="seed (default: the config's `seed`, else 0)")
     sim.add_argument("--out", required=True, help="output garment folder")
-    sim.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_overwrite_arg(sim)
-    sim.set_defaults(func=run_simulate)
+    add_shared(sim, "no-progress", "overwrite")
 
-    qual = sub.add_parser("sim-quality", help="quality report of a simulated garment",
-                          description="Edge strain, body penetration, frame-to-frame jumps "
-                          "and wrinkle measure of a simulated garment folder; writes "
-                          "quality.parquet, frames.parquet, summary.json and PNG renders.")
+    qual = add_command(sub, "sim-quality", run_quality, "quality report of a simulated garment",
+                       "Edge strain, body penetration, frame-to-frame jumps and wrinkle "
+                       "measure of a simulated garment folder; writes quality.parquet, "
+                       "frames.parquet, summary.json and PNG renders.")
     qual.add_argument("--data", required=True, help="simulated garment folder")
     qual.add_argument("--out", required=True, help="output folder")
-    qual.add_argument("--garment", help="garment name for tracking")
-    qual.set_defaults(func=run_quality)
+    add_shared(qual, "garment")
 
 
 def _settings(args: argparse.Namespace):

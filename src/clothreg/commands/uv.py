@@ -5,23 +5,22 @@ from __future__ import annotations
 import argparse
 
 from clothreg import tracking
+from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    bake = sub.add_parser("bake-uv", help="bake a garment's training frames into UV maps",
-                          description="Build the UV layout (Φ, Ψ, mask, per-channel scale) of "
-                          "the normalised template (the mean shape) and bake every training "
-                          "frame into a normalised displacement map. Writes the layout, "
-                          "maps.npy [N, 3, R, R], frames.npy, mask.png, maps.png and stats.json "
-                          "into OUT.")
+    bake = add_command(sub, "bake-uv", run_bake, "bake a garment's training frames into UV maps",
+                       "Build the UV layout (Φ, Ψ, mask, per-channel scale) of "
+                       "the normalised template (the mean shape) and bake every training "
+                       "frame into a normalised displacement map. Writes the layout, "
+                       "maps.npy [N, 3, R, R], frames.npy, mask.png, maps.png and stats.json "
+                       "into OUT.")
     bake.add_argument("--data", required=True, help="normalised garment folder")
     bake.add_argument("--splits", required=True, help="split table (training frames)")
     bake.add_argument("--out", required=True, help="output folder")
-    bake.add_argument("--settings", help="JSON of the `uv` config block: resolution (map "
-                      "size R), dilation, refine (none, exact, lsq, auto), fit_box, previews")
-    bake.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    bake.add_argument("--garment", help="garment name for tracking")
-    bake.set_defaults(func=run_bake)
+    add_settings(bake, "uv", "resolution R, dilation, refine: none, exact, lsq or auto, "
+                 "fit_box, previews")
+    add_shared(bake, "threads", "garment")
 
 
 def run_bake(args: argparse.Namespace) -> None:

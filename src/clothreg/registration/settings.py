@@ -33,7 +33,7 @@ RANGES = {
 class RegistrationSettings(Settings):
     """One variant of the method (the ``registration.variants.<name>`` config block)."""
 
-    BLOCK: ClassVar[str] = "registration variant"
+    BLOCK: ClassVar[str] = "variant"
     RANGES: ClassVar = RANGES
     CHOICES: ClassVar = {"precision": PRECISIONS}
 

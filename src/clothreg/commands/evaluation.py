@@ -1,0 +1,166 @@
+"""``clothreg evaluate``, ``aggregate``, ``figures``, ``floors`` and ``floors-table``: the
+metrics of every method, the table, the report's figures and the error floors."""
+
+from __future__ import annotations
+
+import argparse
+
+from clothreg import tracking
+from clothreg.commands.arguments import add_command, add_settings, add_shared
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    ev = add_command(sub, "evaluate", run_evaluate,
+                     "E_v, E_pt, E_ps of one method on one garment")
+    ev.add_argument("--method", required=True)
+    ev.add_argument("--garment", required=True)
+    ev.add_argument("--results", nargs="+", required=True, help="result .npz files")
+    add_shared(ev, "normalized", "splits")
+    ev.add_argument("--out", required=True, help="per-frame metrics parquet")
+
+    agg = add_command(sub, "aggregate", run_aggregate,
+                      "frames.parquet, summary.parquet and summary.md")
+    agg.add_argument("--tables", nargs="+", required=True)
+    agg.add_argument("--methods", nargs="*", help="row order of the summary table")
+    agg.add_argument("--out-dir", required=True)
+
+    fig = add_command(sub, "figures", run_figures,
+                      "error plot and error-coloured renders for the report")
+    fig.add_argument("--frames-table", required=True, help="metrics/frames.parquet")
+    fig.add_argument("--error-plot", help="output PNG: E_v vs E_pt/E_ps of every method")
+    renders = fig.add_argument_group("error-coloured renders of one garment")
+    renders.add_argument("--renders", help="output PNG")
+    renders.add_argument("--garment")
+    renders.add_argument("--normalized")
+    renders.add_argument("--scans", help="scans/<garment>/test.npz")
+    renders.add_argument("--results", nargs="+", metavar="FILE",
+                         help="result files, each at <...>/<method>/<garment>/<name>.npz")
+    renders.add_argument("--per-split", type=int, default=2, help="frames per split")
+    register_floors(sub)
+
+
+def register_floors(sub: argparse._SubParsersAction) -> None:
+    floors = add_command(sub, "floors", run_floors, "error floors of one garment's test frames",
+                         "Per test frame: the UV round trip of the ground truth, the prior "
+                         "guided by every ground-truth vertex, the coarse targets, and the "
+                         "nearest training frame (beside that of unconditional samples): where "
+                         "a registration's error comes from.")
+    floors.add_argument("--prior", required=True, help="prior folder of train-prior")
+    add_shared(floors, "splits", "normalized")
+    floors.add_argument("--coarse", required=True, help="coarse/<method>/<garment>/test.npz")
+    floors.add_argument("--maps", required=True, help="uv/<garment>/maps.npy (training maps)")
+    floors.add_argument("--quality", required=True, help="the prior's quality/quality.parquet")
+    add_settings(floors, "registration.variants.<name>", "ours")
+    floors.add_argument("--per-split", type=int, default=0, help="test frames per split (0: all)")
+    floors.add_argument("--garment", required=True)
+    floors.add_argument("--out", required=True, help="output parquet")
+    add_shared(floors, "seed", "threads")
+
+    table = add_command(sub, "floors-table", run_floors_table,
+                        "the floors of every garment beside the rows")
+    table.add_argument("--floors", nargs="+", required=True, help="per-garment floor tables")
+    table.add_argument("--summary", required=True, help="metrics/summary.parquet")
+    table.add_argument("--method", default="ours")
+    table.add_argument("--out-md", required=True)
+    table.add_argument("--out-png", required=True)
+
+
+def run_evaluate(args: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from clothreg.atomic import save_parquet
+    from clothreg.dataset import load_garment
+    from clothreg.evaluation import evaluate
+
+    truth = load_garment(args.normalized)
+    table = evaluate(args.method, args.garment, args.results, truth.vertices,
+                     truth.template.faces, pd.read_parquet(args.splits))
+    save_parquet(args.out, table)
+
+
+def run_aggregate(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from clothreg.atomic import save_parquet, save_text
+    from clothreg.evaluation import read_tables, summarize, table2_markdown
+
+    frames = read_tables(args.tables)
+    summary = summarize(frames)
+    out = Path(args.out_dir)
+    save_parquet(out / "frames.parquet", frames)
+    save_parquet(out / "summary.parquet", summary)
+    save_text(out / "summary.md", "# Registration errors (mm)\n\n"
+              + table2_markdown(summary, args.methods or None))
+    with tracking.start_run("aggregate", params={"methods": sorted(set(frames["method"]))}) \
+            as mlflow:
+        for row in summary.itertuples():
+            for metric in ("E_v", "E_pt", "E_ps"):
+                mlflow.log_metric(f"{row.method}.{row.garment}.{row.split}.{metric}",
+                                  float(getattr(row, metric)))
+        mlflow.log_artifact(str(out / "summary.md"))
+        mlflow.log_artifact(str(out / "frames.parquet"))
+
+
+def run_figures(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    import numpy as np
+    import pandas as pd
+
+    from clothreg.dataset import load_garment
+    from clothreg.evaluation import load_result
+    from clothreg.figures import error_plot, error_renders, spread_frames
+    from clothreg.scans import load_scans
+    from clothreg.scans.rig import parse_axis, resolve_up_axis
+
+    table = pd.read_parquet(args.frames_table)
+    if args.error_plot:
+        error_plot(table, args.error_plot)
+    if not args.renders:
+        return
+    truth = load_garment(args.normalized)
+    ours = table[table["garment"] == args.garment]
+    frames = [f for split in ("interpolation", "extrapolation")
+              for f in spread_frames(ours.loc[ours["split"] == split, "frame"], args.per_split)]
+    results: dict[str, dict[int, np.ndarray]] = {}
+    for path in args.results:
+        method = Path(path).parent.parent.name
+        for frame, verts, _ in zip(*load_result(path), strict=True):
+            if int(frame) in frames:
+                results.setdefault(method, {})[int(frame)] = verts
+    scans = load_scans(args.scans)
+    up = int(np.abs(parse_axis(resolve_up_axis("auto", truth.meta)[0])).argmax())
+    error_renders(frames, np.asarray(truth.vertices, dtype=np.float64), truth.template.faces,
+                  {f: scans.get(f)[0] for f in frames}, results, args.renders, up_axis=up)
+
+
+def run_floors(args: argparse.Namespace) -> None:
+    import torch
+
+    from clothreg.registration.floors import floors_stage
+    from clothreg.registration.settings import RegistrationSettings
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    settings = RegistrationSettings.from_json(args.settings)
+    table = floors_stage(args.prior, args.splits, args.normalized, args.coarse, args.maps,
+                         args.quality, settings, args.seed, args.garment, args.out,
+                         args.per_split or None)
+    means = table.groupby(["split", "floor"])["E_v"].mean()
+    with tracking.start_run("floors", args.garment) as mlflow:
+        mlflow.log_metrics({f"{floor}.{split}.E_v": float(v)
+                            for (split, floor), v in means.items()})
+    print(means.to_string())
+
+
+def run_floors_table(args: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from clothreg.atomic import save_text
+    from clothreg.figures import floors_plot
+    from clothreg.registration.floors import floors_markdown, floors_summary
+
+    floors = pd.concat([pd.read_parquet(p) for p in args.floors], ignore_index=True)
+    table = floors_summary(floors, pd.read_parquet(args.summary), args.method)
+    save_text(args.out_md, "# Error floors (E_v, mm)\n\n" + floors_markdown(table))
+    floors_plot(table, args.method, args.out_png)

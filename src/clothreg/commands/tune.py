@@ -1,0 +1,84 @@
+"""``clothreg tune-registration`` and ``clothreg tune-summary``: settings swept on the
+validation frames only, and the curves the config's settings are read from."""
+
+from __future__ import annotations
+
+import argparse
+
+from clothreg import tracking
+from clothreg.commands.arguments import add_command, add_settings, add_shared
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    tune = add_command(sub, "tune-registration", run_tune,
+                       "sweep registration settings on validation",
+                       "Register the validation frames with the base settings and with each "
+                       "swept value of one setting at a time; writes the per-frame errors (the "
+                       "curves settings are chosen from). Test frames are never read.")
+    tune.add_argument("--prior", required=True, help="prior folder of train-prior")
+    tune.add_argument("--scans", required=True, help="scans/<garment>/validation.npz")
+    tune.add_argument("--coarse", required=True, help="coarse/<method>/<garment>/validation.npz")
+    add_shared(tune, "splits", "normalized")
+    add_settings(tune, "registration.variants.<name>", "the base settings: the ours variant")
+    tune.add_argument("--sweep", required=True,
+                      help='JSON {setting: [values]}, e.g. \'{"rho": [0.1, 0.3, 1.0]}\'')
+    tune.add_argument("--per-split", type=int, default=0, help="frames per split (0: all)")
+    tune.add_argument("--out", required=True, help="output parquet")
+    add_shared(tune, "seed", "threads", "garment")
+
+    summary = add_command(sub, "tune-summary", run_tune_summary,
+                          "tables and curves of the validation sweeps")
+    summary.add_argument("--registration", nargs="+", required=True,
+                         help="tune-registration tables, one per garment")
+    summary.add_argument("--coarse", nargs="*", default=[],
+                         help="eval-coarse CSVs of SyNoRiM iteration counts, one per garment")
+    summary.add_argument("--garments", nargs="+", required=True, help="in the order of the files")
+    summary.add_argument("--out-md", required=True)
+    summary.add_argument("--out-png", required=True)
+
+
+def run_tune(args: argparse.Namespace) -> None:
+    import re
+
+    import torch
+
+    from clothreg.config import parse_json_object
+    from clothreg.errors import ConfigError
+    from clothreg.registration.settings import RegistrationSettings
+    from clothreg.registration.tune import sweep_summary, tune_stage
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    sweep = parse_json_object(args.sweep, "--sweep")
+    if not all(isinstance(v, list) for v in sweep.values()):
+        raise ConfigError("--sweep must be a JSON object of setting -> list of values")
+    table = tune_stage(args.prior, args.scans, args.coarse, args.splits, args.normalized,
+                       RegistrationSettings.from_json(args.settings), sweep, args.seed, args.out,
+                       args.per_split or None)
+    summary = sweep_summary(table)
+    with tracking.start_run("tune_registration", args.garment) as mlflow:
+        # MLflow names allow alphanumerics, _ - . space : / only.
+        mlflow.log_metrics({re.sub(r"[^\w.\- :/]", "_", f"{r.setting}:{r.value}.{r.split}.E_v"):
+                            float(r.E_v) for r in summary.itertuples()})
+    print(summary.to_string(index=False))
+
+
+def run_tune_summary(args: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from clothreg.atomic import save_text
+    from clothreg.errors import InputError
+    from clothreg.figures import sweep_curves
+    from clothreg.registration.tune import coarse_sweep, sweep_summary, sweeps_markdown
+
+    if len(args.registration) != len(args.garments) or \
+            (args.coarse and len(args.coarse) != len(args.garments)):
+        raise InputError("tune-summary: give one --registration (and --coarse) file per garment")
+    parts = []
+    for i, garment in enumerate(args.garments):
+        parts.append(sweep_summary(pd.read_parquet(args.registration[i])).assign(garment=garment))
+        if args.coarse:
+            parts.append(coarse_sweep(pd.read_csv(args.coarse[i])).assign(garment=garment))
+    summary = pd.concat(parts, ignore_index=True)
+    save_text(args.out_md, sweeps_markdown(summary))
+    sweep_curves(summary, args.out_png)

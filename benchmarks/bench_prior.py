@@ -145,7 +145,7 @@ def full_config_rows(device: torch.device, template, common: dict) -> list[dict]
 
 
 def run() -> list[dict]:
-    from clothreg.prior.model import resolve_device
+    from clothreg.device import resolve_device
     from clothreg.prior.settings import PriorSettings
     from clothreg.uv.layout import UVLayout
 

@@ -154,7 +154,8 @@ def read_bundle_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
 def load_bundle(path: str | os.PathLike[str], device: str | None = None) -> Bundle:
     """Load a bundle folder; ``device`` overrides that of its registration settings."""
     from clothreg.coarse.train import load_model
-    from clothreg.prior.model import load_prior, resolve_device
+    from clothreg.device import resolve_device
+    from clothreg.prior.model import load_prior
 
     path = Path(path)
     meta = read_bundle_meta(path)

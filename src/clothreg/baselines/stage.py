@@ -28,6 +28,7 @@ from tqdm import tqdm
 from clothreg import tracking
 from clothreg.atomic import save_json, save_npz, save_parquet
 from clothreg.baselines.settings import BaselinesSettings, CodedSettings, VAESettings
+from clothreg.device import set_threads
 from clothreg.errors import ConfigError, InputError
 from clothreg.io.model_folder import (
     CHECKPOINT_FILE,
@@ -38,12 +39,6 @@ from clothreg.io.model_folder import (
 )
 from clothreg.io.read import reading
 from clothreg.methods import BASELINE_MODELS, REFINED, resolve
-
-
-def _set_threads(threads: int | None) -> None:
-    if threads:
-        torch.set_num_threads(int(threads))
-
 
 # --------------------------------------------------------------------------- training
 
@@ -71,7 +66,7 @@ def train_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
                           f"{method!r}")
     out = Path(out_dir)
     trainers = {"pca": _train_pca, "vae": _train_vae, "3dcoded": _train_coded}
-    _set_threads(threads)
+    set_threads(threads)
     start = time.perf_counter()
     summary = trainers[method](normalized_dir, splits_path, out, settings, seed, garment,
                                uv_dir, scans_path, progress)
@@ -309,7 +304,7 @@ def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
     from clothreg.scans import load_scans
 
     spec = resolve(method, kind="baseline", where="--method")
-    _set_threads(threads)
+    set_threads(threads)
     data = load_garment(normalized_dir)
     scans = load_scans(scans_path)
     frames = scans.frames

@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from clothreg.config import PRECISIONS, check_device
+from clothreg.config import PRECISIONS
 from clothreg.errors import InputError
 from clothreg.io.model_folder import load_model_folder, save_model_folder
 from clothreg.io.read import reading
@@ -120,25 +120,22 @@ class DiffusionPrior:
             out = self.unet(x_t * self._mask.to(x_t.dtype), t).sample
         return out.to(x_t.dtype)
 
-    def eps(self, x_t: torch.Tensor, t: int) -> torch.Tensor:
-        """ε_θ(x_t, t); differentiable in ``x_t`` (guided sampling needs the gradient)."""
+    def eps_and_x0(self, x_t: torch.Tensor, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(ε_θ(x_t, t), x̂0(x_t, t)) from one pass, whatever the network predicts (paper
+        Eq. 6 for ε prediction); differentiable in ``x_t`` (guidance needs the gradient)."""
         out = self.network(x_t, t)
         alpha = self.alpha_bar(t).to(x_t.dtype)
         if self.settings.prediction == "epsilon":
-            return out
+            return out, predict_x0(x_t, out, alpha)
         if self.settings.prediction == "v_prediction":
-            return eps_x0_from_velocity(x_t, out, alpha)[0]
-        return predict_eps(x_t, out, alpha)
+            return eps_x0_from_velocity(x_t, out, alpha)
+        return predict_eps(x_t, out, alpha), out
+
+    def eps(self, x_t: torch.Tensor, t: int) -> torch.Tensor:
+        return self.eps_and_x0(x_t, t)[0]
 
     def x0(self, x_t: torch.Tensor, t: int) -> torch.Tensor:
-        """x̂0(x_t, t) (paper Eq. 6 for ε prediction; the output itself for x0 prediction)."""
-        out = self.network(x_t, t)
-        alpha = self.alpha_bar(t).to(x_t.dtype)
-        if self.settings.prediction == "sample":
-            return out
-        if self.settings.prediction == "v_prediction":
-            return eps_x0_from_velocity(x_t, out, alpha)[1]
-        return predict_x0(x_t, out, alpha)
+        return self.eps_and_x0(x_t, t)[1]
 
     def with_precision(self, precision: str) -> DiffusionPrior:
         """This prior (same weights) with its network under bf16 autocast for ``"bf16"``
@@ -183,12 +180,3 @@ def load_prior(folder: str | os.PathLike[str], device: str | torch.device = "cpu
                          f"at {resolution}px")
     unet = saved.load_into(build_unet(settings, resolution))
     return DiffusionPrior(unet, layout, settings, device).eval()
-
-
-def resolve_device(name: str) -> torch.device:
-    check_device(name, "device")
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"device {name!r} requested but CUDA is not available")
-    return torch.device(name)

@@ -20,6 +20,7 @@ import torch
 
 from clothreg import tracking
 from clothreg.atomic import atomic_path, save_json, save_parquet
+from clothreg.device import resolve_device, set_threads
 from clothreg.errors import InputError
 from clothreg.io.model_folder import CHECKPOINT_FILE, CONFIG_FILE, WEIGHTS_FILE
 from clothreg.io.read import load_maps
@@ -27,16 +28,10 @@ from clothreg.prior.model import (
     LAYOUT_FILE,
     count_parameters,
     load_prior,
-    resolve_device,
     save_prior,
 )
 from clothreg.prior.settings import PriorSettings
 from clothreg.uv.layout import UVLayout
-
-
-def _set_threads(threads: int | None) -> None:
-    if threads:
-        torch.set_num_threads(int(threads))
 
 
 def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.PathLike[str],
@@ -47,7 +42,7 @@ def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.P
     from clothreg.figures import plot_losses
     from clothreg.prior.train import train
 
-    _set_threads(threads or settings.threads)
+    set_threads(threads or settings.threads)
     out = Path(out_dir)
     layout = UVLayout.load(layout_path)
     maps = load_maps(maps_path, layout.resolution)
@@ -131,7 +126,7 @@ def sample_stage(prior_dir: str | os.PathLike[str], out_dir: str | os.PathLike[s
 
     from clothreg.prior.render import render_grid
 
-    _set_threads(threads)
+    set_threads(threads)
     if n < 1:
         raise InputError(f"-n must be >= 1, got {n}")
     prior = load_prior(prior_dir, resolve_device(device or "auto"))
@@ -172,7 +167,7 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
     from clothreg.prior.render import render_grid
     from clothreg.template import Template
 
-    _set_threads(threads)
+    set_threads(threads)
     prior = load_prior(prior_dir, resolve_device(device or "auto"))
     layout = prior.layout
     template = Template.from_obj(template_path)

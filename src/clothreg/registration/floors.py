@@ -108,9 +108,10 @@ def floors_stage(prior_dir: str | os.PathLike[str], splits_path: str | os.PathLi
     """Stage: the error floors of one garment's test frames -> ``out`` (parquet)."""
     from clothreg.atomic import save_parquet
     from clothreg.dataset import load_garment
+    from clothreg.device import resolve_device
     from clothreg.evaluation import load_result
     from clothreg.io.read import load_maps
-    from clothreg.prior.model import load_prior, resolve_device
+    from clothreg.prior.model import load_prior
     from clothreg.splits import load_splits
 
     prior = load_prior(prior_dir, device=resolve_device(settings.device)).requires_grad_(False)

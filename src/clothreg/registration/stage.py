@@ -16,9 +16,9 @@ import pandas as pd
 
 from clothreg.atomic import atomic_dir, save_npz
 from clothreg.coarse.data import load_coarse
+from clothreg.device import resolve_device
 from clothreg.errors import ConfigError
 from clothreg.io.read import read_parquet
-from clothreg.prior.model import resolve_device
 from clothreg.registration.inputs import read_scan, read_targets
 from clothreg.registration.pipeline import register_frames
 from clothreg.registration.placement import align_scan

@@ -78,8 +78,9 @@ def tune_stage(prior_dir: str | os.PathLike[str], scans_path: str | os.PathLike[
     """Stage: the sweep's per-frame validation errors -> ``out`` (parquet)."""
     from clothreg.atomic import save_parquet
     from clothreg.dataset import load_garment
+    from clothreg.device import resolve_device
     from clothreg.evaluation import load_result
-    from clothreg.prior.model import load_prior, resolve_device
+    from clothreg.prior.model import load_prior
     from clothreg.scans import load_scans
     from clothreg.splits import load_splits
 

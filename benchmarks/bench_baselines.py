@@ -63,7 +63,7 @@ def run() -> list[dict]:
 def _run(work: Path) -> list[dict]:
     from clothreg.baselines.coded import build_coded, make_coded_loss
     from clothreg.baselines.pca import fit_pca
-    from clothreg.baselines.stage import _frame_solver
+    from clothreg.baselines.solve import frame_solver
     from clothreg.baselines.train import train_loop
     from clothreg.baselines.vae import build_vae, make_vae_loss
     from clothreg.io.model_folder import save_model_folder
@@ -113,7 +113,7 @@ def _run(work: Path) -> list[dict]:
         spec = resolve(method, kind="baseline")
         indices = (keypoint_indices(template.n_vertices, spec.keypoints, 0) if spec.keypoints
                    else None)
-        solve = _frame_solver(spec.base, indices, template.vertices, template.faces, settings,
+        solve = frame_solver(spec.base, indices, template.vertices, template.faces, settings,
                               work / spec.model if spec.model else None)
         begin = time.perf_counter()
         for i in range(FRAMES):

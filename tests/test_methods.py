@@ -92,7 +92,7 @@ def test_workflow_inputs_are_the_registry_s(wf):
 def _stage_demand(name: str, template, **files) -> str:
     """The file a baseline's stage refuses to run without, given these ('' if none)."""
     from clothreg.baselines.settings import BaselinesSettings
-    from clothreg.baselines.stage import run_method
+    from clothreg.baselines.solve import run_method
 
     try:
         run_method(name, np.zeros(0, int), None, None, template.vertices, template.faces,

@@ -112,7 +112,7 @@ def save_vae_folder(folder):
 
 def load_vae_folder(folder):
     from clothreg.baselines.settings import VAESettings
-    from clothreg.baselines.stage import load_vae
+    from clothreg.baselines.solve import load_vae
 
     return load_vae(folder, VAESettings())[0]
 
@@ -128,7 +128,7 @@ def save_coded_folder(folder):
 
 def load_coded_folder(folder):
     from clothreg.baselines.settings import CodedSettings
-    from clothreg.baselines.stage import load_coded
+    from clothreg.baselines.solve import load_coded
 
     return load_coded(folder, TEMPLATE.vertices, CodedSettings())[0]
 

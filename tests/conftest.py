@@ -87,3 +87,19 @@ def tiny_prior(tmp_path_factory):
     layout.save(folder / LAYOUT_FILE)
     save_prior(folder, unet, settings, 16, fingerprint="untrained")
     return folder, template
+
+
+def write_ingest_inputs(folder: Path):
+    """A valid tiny ingest input in ``folder``: template.obj and frames/f000..f002.ply."""
+    import trimesh
+
+    from clothreg.io.obj import write_obj
+
+    template = grid_template()
+    write_obj(folder / "template.obj", template.vertices, template.faces, template.uvs,
+              template.face_wedges)
+    frames = folder / "frames"
+    frames.mkdir()
+    for i, verts in enumerate(deforming_sequence(template, n_frames=3)):
+        trimesh.Trimesh(verts, template.faces, process=False).export(frames / f"f{i:03d}.ply")
+    return template

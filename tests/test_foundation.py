@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import trimesh
-from conftest import deforming_sequence, grid_template
+from conftest import deforming_sequence, grid_template, write_ingest_inputs
 from scipy.spatial.transform import Rotation
 
 from clothreg.atomic import atomic_dir, atomic_path
@@ -60,14 +60,7 @@ def test_ingest_real_tshirt_keeps_wedges(real_tshirt, tmp_path):
 @pytest.fixture
 def ingest_case(tmp_path):
     """A valid tiny input set; tests break one thing each."""
-    template = grid_template()
-    write_obj(tmp_path / "template.obj", template.vertices, template.faces, template.uvs,
-              template.face_wedges)
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    for i, verts in enumerate(deforming_sequence(template, n_frames=3)):
-        trimesh.Trimesh(verts, template.faces, process=False).export(frames / f"f{i:03d}.ply")
-    return tmp_path, template
+    return tmp_path, write_ingest_inputs(tmp_path)
 
 
 def run_ingest(case_dir: Path, *extra: str, template: str = "template.obj") -> tuple[int, Path]:

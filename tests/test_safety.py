@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 import trimesh
 import yaml
-from conftest import REPO, deforming_sequence, grid_template
+from conftest import REPO, deforming_sequence, grid_template, write_ingest_inputs
 
 from clothreg import tracking
 from clothreg.atomic import OUTPUT_MARKER, atomic_dir, check_output_dir
@@ -39,14 +39,7 @@ def case(tmp_path, monkeypatch, store):
     """A valid tiny ingest input (frames/, template.obj) in the working directory."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
-    template = grid_template()
-    write_obj(tmp_path / "template.obj", template.vertices, template.faces, template.uvs,
-              template.face_wedges)
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    for i, verts in enumerate(deforming_sequence(template, n_frames=3)):
-        trimesh.Trimesh(verts, template.faces, process=False).export(frames / f"f{i:03d}.ply")
-    return tmp_path, template
+    return tmp_path, write_ingest_inputs(tmp_path)
 
 
 def ingest_cli(root: Path, out: str | Path, *extra: str, frames: str = "frames") -> int:

@@ -4,6 +4,7 @@ has the same type, default and help everywhere."""
 from __future__ import annotations
 
 import argparse
+import inspect
 from collections.abc import Callable
 from typing import Any
 
@@ -25,8 +26,9 @@ SHARED: dict[str, dict[str, Any]] = {
 def add_command(sub: argparse._SubParsersAction, name: str,
                 func: Callable[[argparse.Namespace], None], help: str,
                 description: str | None = None) -> argparse.ArgumentParser:
-    """A subcommand that runs ``func(args)``."""
-    parser = sub.add_parser(name, help=help, description=description or help)
+    """A subcommand that runs ``func(args)``; its description is ``func``'s docstring."""
+    doc = inspect.cleandoc(func.__doc__) if func.__doc__ else None
+    parser = sub.add_parser(name, help=help, description=description or doc or help)
     parser.set_defaults(func=func)
     return parser
 

@@ -18,11 +18,7 @@ def _settings(text: str | None):
 
 def register(sub: argparse._SubParsersAction) -> None:
     train = add_command(sub, "train-baseline", run_train,
-                        "train a learned baseline (pca, vae, 3dcoded)",
-                        "Fit PCA (95 %% variance) to the training frames, or train the "
-                        "compositional VAE on the UV maps, or 3D-CODED on the training scans; "
-                        "resumes from OUT/checkpoints/. Writes model.safetensors, config.json, "
-                        "summary.json (and losses) into OUT.")
+                        "train a learned baseline (pca, vae, 3dcoded)")
     train.add_argument("--method", required=True, choices=BASELINE_MODELS)
     add_shared(train, "normalized", "splits")
     train.add_argument("--uv", help="uv/<garment>/ folder of bake_uv (vae)")
@@ -32,11 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_shared(train, "seed", "threads", "garment")
 
     run = add_command(sub, "run-baseline", run_run,
-                      "run one Table-2 baseline on a garment's scans",
-                      "Register every scan of a set with one baseline: lap_reg, lap_precond, "
-                      "arap (SyNoRiM + refinement), pca, vae, 3dcoded, 3dcoded_opt, or "
-                      "pca_kp<N> / vae_kp<N> (N ground-truth keypoints). Writes frames, "
-                      "vertices [N,V,3] and seconds to OUT.")
+                      "run one Table-2 baseline on a garment's scans")
     run.add_argument("--method", required=True)
     add_shared(run, "normalized")
     run.add_argument("--scans", required=True, help="scans/<garment>/test.npz")
@@ -48,6 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> None:
+    """Fit PCA (95 % variance) to the training frames, or train the compositional VAE on
+    the UV maps, or 3D-CODED on the training scans; resumes from OUT/checkpoints/. Writes
+    model.safetensors, config.json, summary.json (and losses) into OUT."""
     from clothreg.baselines.stage import train_baseline_stage
 
     summary = train_baseline_stage(args.method, args.normalized, args.splits, args.out,
@@ -57,6 +52,9 @@ def run_train(args: argparse.Namespace) -> None:
 
 
 def run_run(args: argparse.Namespace) -> None:
+    """Register every scan of a set with one baseline: lap_reg, lap_precond, arap (SyNoRiM +
+    refinement), pca, vae, 3dcoded, 3dcoded_opt, or pca_kp<N> / vae_kp<N> (N ground-truth
+    keypoints). Writes frames, vertices [N,V,3] and seconds to OUT."""
     from clothreg.baselines.stage import run_baseline_stage
 
     info = run_baseline_stage(args.method, args.normalized, args.scans, args.out,

@@ -11,12 +11,7 @@ from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    export = add_command(sub, "export-model", run_export, "a garment bundle of a finished run",
-                         "Write <garment>.clothreg/: the prior, SyNoRiM, the UV layout, the "
-                         "normalised template (mean shape, UV wedges) and the registration "
-                         "settings of the run's variant, as safetensors and JSON with a "
-                         "version and a fingerprint of the training data; clothreg register "
-                         "--model reads it without the results tree.")
+    export = add_command(sub, "export-model", run_export, "a garment bundle of a finished run")
     export.add_argument("--run", required=True, help="results/<run> folder of a finished run")
     export.add_argument("--garment", required=True)
     export.add_argument("--out", required=True, help="output bundle folder (G.clothreg)")
@@ -29,10 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_shared(export, "seed", "overwrite")
 
     scans = add_command(sub, "export-scans", run_export_scans,
-                        "scans of a scan set as PLY files (world)",
-                        "Write frame_<f>.ply point clouds with normals, in world coordinates, "
-                        "of a scan set: a user's capture with a ground truth, for register "
-                        "--model.")
+                        "scans of a scan set as PLY files (world)")
     scans.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
     add_shared(scans, "normalized")
     scans.add_argument("--count", type=int, default=0, help="evenly spread scans (0: all)")
@@ -78,6 +70,10 @@ def bundle_settings(args: argparse.Namespace) -> tuple[Any, Any, int]:
 
 
 def run_export(args: argparse.Namespace) -> None:
+    """Write <garment>.clothreg/: the prior, SyNoRiM, the UV layout, the normalised template
+    (mean shape, UV wedges) and the registration settings of the run's variant, as
+    safetensors and JSON with a version and a fingerprint of the training data; clothreg
+    register --model reads it without the results tree."""
     from pathlib import Path
 
     from clothreg.atomic import check_output_dir
@@ -97,6 +93,8 @@ def run_export(args: argparse.Namespace) -> None:
 
 
 def run_export_scans(args: argparse.Namespace) -> None:
+    """Write frame_<f>.ply point clouds with normals, in world coordinates, of a scan set: a
+    user's capture with a ground truth, for register --model."""
     from clothreg.atomic import check_output_dir
     from clothreg.scans.export import export_scans_ply
 

@@ -16,22 +16,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     from clothreg.methods import COARSE_METHODS
 
     train = add_command(sub, "train-synorim", run_train,
-                        "train SyNoRiM (mean template -> scans)",
-                        "Train the pairwise SyNoRiM coarse registration between the mean "
-                        "template (random vertex subsets) and every scan of a training scan "
-                        "set, with ground-truth flow from the registered frames. Writes "
-                        "model.safetensors and config.json.")
+                        "train SyNoRiM (mean template -> scans)")
     add_shared(train, "normalized", "splits")
     train.add_argument("--scans", required=True, help="scans/<garment>/train.npz")
     train.add_argument("--out", required=True, help="output model folder")
     _add_common(train)
 
     infer = add_command(sub, "infer-coarse", run_infer,
-                        "coarse targets for every scan of a set",
-                        "Predict a target position for every template vertex of every scan "
-                        "with SyNoRiM or a simple baseline (mean: the Procrustes-aligned mean "
-                        "shape; icp: rigid ICP + nearest-point snapping). Writes frames, "
-                        "targets [N,V,3] and seconds [N].")
+                        "coarse targets for every scan of a set")
     infer.add_argument("--method", required=True, choices=COARSE_METHODS)
     add_shared(infer, "normalized")
     infer.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
@@ -39,9 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     infer.add_argument("--out", required=True, help="output .npz")
     _add_common(infer)
 
-    ev = add_command(sub, "eval-coarse", run_eval, "E_v of coarse results per split",
-                     "Mean vertex error E_v (mm) and seconds per frame of coarse results, per "
-                     "split (interpolation / extrapolation).")
+    ev = add_command(sub, "eval-coarse", run_eval, "E_v of coarse results per split")
     add_shared(ev, "normalized")
     ev.add_argument("--splits", help="splits/<garment>.parquet")
     ev.add_argument("results", nargs="+", metavar="METHOD=NPZ", help="coarse result files")
@@ -49,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> None:
+    """Train the pairwise SyNoRiM coarse registration between the mean template (random
+    vertex subsets) and every scan of a training scan set, with ground-truth flow from the
+    registered frames. Writes model.safetensors and config.json."""
     from clothreg.coarse.settings import SynorimSettings
     from clothreg.coarse.stage import train_synorim_stage
 
@@ -59,6 +52,9 @@ def run_train(args: argparse.Namespace) -> None:
 
 
 def run_infer(args: argparse.Namespace) -> None:
+    """Predict a target position for every template vertex of every scan with SyNoRiM or a
+    simple baseline (mean: the Procrustes-aligned mean shape; icp: rigid ICP + nearest-point
+    snapping). Writes frames, targets [N,V,3] and seconds [N]."""
     from clothreg.coarse.settings import SynorimSettings
     from clothreg.coarse.stage import infer_coarse_stage
 
@@ -69,6 +65,8 @@ def run_infer(args: argparse.Namespace) -> None:
 
 
 def run_eval(args: argparse.Namespace) -> None:
+    """Mean vertex error E_v (mm) and seconds per frame of coarse results, per split
+    (interpolation / extrapolation)."""
     from clothreg.atomic import save_text
     from clothreg.coarse.stage import evaluate_coarse, summarize
     from clothreg.errors import InputError

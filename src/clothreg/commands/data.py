@@ -12,10 +12,7 @@ from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 def register(sub: argparse._SubParsersAction) -> None:
     ingest = add_command(sub, "ingest", run_ingest,
-                         "convert per-frame meshes into the dataset format",
-                         "Validate a folder of per-frame meshes (OBJ/PLY, in the template's "
-                         "vertex order) and write a garment folder in the clothreg dataset "
-                         "format. Nothing is written when any input is bad.")
+                         "convert per-frame meshes into the dataset format")
     ingest.add_argument("--frames", required=True, help="directory of per-frame .obj/.ply meshes")
     ingest.add_argument("--template", required=True, help="template OBJ with per-corner UVs")
     ingest.add_argument("--table", help="optional CSV/parquet: source (file name), clip, subject")
@@ -29,10 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ingest.add_argument("--out", required=True, help="output garment folder")
     add_shared(ingest, "overwrite")
 
-    norm = add_command(sub, "normalize", run_normalize, "Procrustes-normalise a garment folder",
-                       "Generalised Procrustes analysis (rotation and translation) of every "
-                       "frame to the mean shape; writes the normalised garment folder with "
-                       "per-frame transforms back to world coordinates.")
+    norm = add_command(sub, "normalize", run_normalize, "Procrustes-normalise a garment folder")
     norm.add_argument("--data", required=True, help="garment folder in the dataset format")
     norm.add_argument("--out", required=True, help="output folder")
     add_settings(norm, "normalize", "tol_mm: the convergence threshold in mm, max_iter")
@@ -40,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_ingest(args: argparse.Namespace) -> None:
+    """Validate a folder of per-frame meshes (OBJ/PLY, in the template's vertex order) and
+    write a garment folder in the clothreg dataset format. Nothing is written when any input
+    is bad."""
     from clothreg.ingest import ingest
 
     data = ingest(args.frames, args.template, args.out, table=args.table, units=args.units,
@@ -51,6 +48,9 @@ def run_ingest(args: argparse.Namespace) -> None:
 
 
 def run_normalize(args: argparse.Namespace) -> None:
+    """Generalised Procrustes analysis (rotation and translation) of every frame to the mean
+    shape; writes the normalised garment folder with per-frame transforms back to world
+    coordinates."""
     from clothreg.procrustes import NormalizeSettings, normalize_garment
 
     settings = NormalizeSettings.from_json(args.settings)

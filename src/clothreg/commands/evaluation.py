@@ -40,11 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def register_floors(sub: argparse._SubParsersAction) -> None:
-    floors = add_command(sub, "floors", run_floors, "error floors of one garment's test frames",
-                         "Per test frame: the UV round trip of the ground truth, the prior "
-                         "guided by every ground-truth vertex, the coarse targets, and the "
-                         "nearest training frame (beside that of unconditional samples): where "
-                         "a registration's error comes from.")
+    floors = add_command(sub, "floors", run_floors, "error floors of one garment's test frames")
     floors.add_argument("--prior", required=True, help="prior folder of train-prior")
     add_shared(floors, "splits", "normalized")
     floors.add_argument("--coarse", required=True, help="coarse/<method>/<garment>/test.npz")
@@ -135,6 +131,9 @@ def run_figures(args: argparse.Namespace) -> None:
 
 
 def run_floors(args: argparse.Namespace) -> None:
+    """Per test frame: the UV round trip of the ground truth, the prior guided by every
+    ground-truth vertex, the coarse targets, and the nearest training frame (beside that of
+    unconditional samples): where a registration's error comes from."""
     import torch
 
     from clothreg.registration.floors import floors_stage

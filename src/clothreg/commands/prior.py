@@ -10,11 +10,7 @@ from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 def register(sub: argparse._SubParsersAction) -> None:
     train = add_command(sub, "train-prior", run_train,
-                        "train the diffusion shape prior of a garment",
-                        "Train a DDPM (T=1000, linear beta) on the normalised UV displacement "
-                        "maps of one garment. Resumes from OUT/checkpoints/ when interrupted. "
-                        "Writes the EMA weights, config.json, the layout, the loss curve and a "
-                        "grid of samples into OUT.")
+                        "train the diffusion shape prior of a garment")
     train.add_argument("--layout", required=True, help="UV layout (.safetensors/.npz) of bake_uv")
     train.add_argument("--maps", required=True, help="maps.npy [N, 3, R, R] of bake_uv")
     train.add_argument("--out", required=True, help="prior folder to write")
@@ -22,9 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_settings(train, "prior", "over --config's")
     add_shared(train, "seed", "garment", "device", "threads")
 
-    sample = add_command(sub, "sample", run_sample, "draw meshes from a trained prior",
-                         "Unconditional DDIM sampling with seam stitching after every step; "
-                         "writes sample_<i>.ply (normalised frame, mm) and grid.png.")
+    sample = add_command(sub, "sample", run_sample, "draw meshes from a trained prior")
     sample.add_argument("--prior", required=True, help="prior folder written by train-prior")
     sample.add_argument("-n", type=int, default=8, help="number of samples (default 8)")
     sample.add_argument("--out", required=True, help="output folder")
@@ -34,11 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_shared(sample, "seed", "device", "threads")
 
     quality = add_command(sub, "prior-quality", run_quality,
-                          "prior-quality report of a trained prior",
-                          "For N samples (with and without seam stitching): distance to the "
-                          "nearest training frame, edge-length distortion against the template "
-                          "and the seam gap. Writes quality.parquet, quality.json and "
-                          "quality.png into OUT.")
+                          "prior-quality report of a trained prior")
     quality.add_argument("--prior", required=True, help="prior folder written by train-prior")
     quality.add_argument("--maps", required=True, help="the training maps.npy")
     quality.add_argument("--template", required=True,
@@ -69,6 +59,9 @@ def _check_device(args: argparse.Namespace) -> None:
 
 
 def run_train(args: argparse.Namespace) -> None:
+    """Train a DDPM (T=1000, linear beta) on the normalised UV displacement maps of one
+    garment. Resumes from OUT/checkpoints/ when interrupted. Writes the EMA weights,
+    config.json, the layout, the loss curve and a grid of samples into OUT."""
     from clothreg.prior.stage import train_prior_stage
 
     _check_device(args)
@@ -77,6 +70,8 @@ def run_train(args: argparse.Namespace) -> None:
 
 
 def run_sample(args: argparse.Namespace) -> None:
+    """Unconditional DDIM sampling with seam stitching after every step; writes
+    sample_<i>.ply (normalised frame, mm) and grid.png."""
     from clothreg.prior.stage import sample_stage
 
     _check_device(args)
@@ -87,6 +82,9 @@ def run_sample(args: argparse.Namespace) -> None:
 
 
 def run_quality(args: argparse.Namespace) -> None:
+    """For N samples (with and without seam stitching): distance to the nearest training
+    frame, edge-length distortion against the template and the seam gap. Writes
+    quality.parquet, quality.json and quality.png into OUT."""
     from clothreg.prior.stage import quality_stage
 
     _check_device(args)

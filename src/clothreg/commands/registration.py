@@ -12,16 +12,7 @@ MESH_SUFFIXES = (".ply", ".obj")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    one = add_command(sub, "register", run_register, "register the template to a user's scans",
-                      "Register a garment to scans (PLY point clouds or meshes, millimetres) "
-                      "with the whole method: rigid alignment, SyNoRiM coarse targets, then "
-                      "multi-stage manifold guidance of the prior. With --model BUNDLE "
-                      "(clothreg export-model), --scan may be a file, folders or globs (a "
-                      "sequence, registered in order and resumable) and --out is a folder of "
-                      "<scan>.obj (with the template's UVs) and <scan>.ply meshes and "
-                      "frames.parquet (fit residuals, seconds, failed). The older --prior "
-                      "form registers one scan to one mesh file, with the aligned mean shape "
-                      "as targets.")
+    one = add_command(sub, "register", run_register, "register the template to a user's scans")
     source = one.add_mutually_exclusive_group(required=True)
     source.add_argument("--model", help="garment bundle folder (clothreg export-model)")
     source.add_argument("--prior", help="trained prior folder (train-prior; one scan only)")
@@ -72,6 +63,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_register(args: argparse.Namespace) -> None:
+    """Register a garment to scans (PLY point clouds or meshes, millimetres) with the whole
+    method: rigid alignment, SyNoRiM coarse targets, then multi-stage manifold guidance of
+    the prior. With --model BUNDLE (clothreg export-model), --scan may be a file, folders or
+    globs (a sequence, registered in order and resumable) and --out is a folder of
+    <scan>.obj (with the template's UVs) and <scan>.ply meshes and frames.parquet (fit
+    residuals, seconds, failed). The older --prior form registers one scan to one mesh file,
+    with the aligned mean shape as targets."""
     if args.model is None:
         run_register_prior(args)
         return

@@ -10,15 +10,7 @@ from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    splits = add_command(sub, "splits", run_splits, "train / validation / test split tables",
-                         "Split a garment's frames: extrapolation = the rare clip(s) (frames "
-                         "flagged 'extrapolation' or clips given here), "
-                         "validation_extrapolation = a second rare clip (flagged 'validation' "
-                         "or given here), interpolation = every STRIDE-th of the other frames "
-                         "from OFFSET, validation_interpolation = the same from "
-                         "VALIDATION_OFFSET, train = the rest; plus cross-subject folds (train "
-                         "on all frames of the other subjects, validate on every STRIDE-th "
-                         "frame of one).")
+    splits = add_command(sub, "splits", run_splits, "train / validation / test split tables")
     splits.add_argument("--frames", required=True, help="the garment's frames.parquet")
     splits.add_argument("--out", required=True, help="output split table (.parquet)")
     splits.add_argument("--cross-out", help="output cross-subject folds (.parquet)")
@@ -34,12 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     table.add_argument("--out", required=True, help="output markdown")
 
     scans = add_command(sub, "scans", run_scans,
-                        "render and fuse partial scans of test/train frames",
-                        "Render depth images of every test frame (and of an evenly spread "
-                        "subset of training frames) from a camera rig with pyrender, fuse them "
-                        "with open3d into P points with normals, and write test.npz, "
-                        "validation.npz, train.npz and quality.parquet. Nothing is written "
-                        "when a frame fails.")
+                        "render and fuse partial scans of test/train frames")
     scans.add_argument("--data", required=True, help="normalised garment folder")
     scans.add_argument("--splits", required=True, help="split table of the garment")
     scans.add_argument("--out-dir", required=True, help="output folder (scans/<garment>)")
@@ -47,10 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     scans.add_argument("--preview", action="store_true", help="also write preview.png")
     add_shared(scans, "seed", "garment")
 
-    noise = add_command(sub, "noise", run_noise, "a noisy variant of a scan set",
-                        "Perturb scan points with seeded Gaussian (sigma) or Laplace (b) noise "
-                        "in mm; normals are re-estimated from the noisy points unless the "
-                        "settings' noise.reestimate_normals is false.")
+    noise = add_command(sub, "noise", run_noise, "a noisy variant of a scan set")
     noise.add_argument("--scans", required=True, help="clean scan set (.npz)")
     noise.add_argument("--out", required=True, help="output scan set (.npz)")
     noise.add_argument("--kind", required=True, choices=["gaussian", "laplace"])
@@ -61,6 +45,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_splits(args: argparse.Namespace) -> None:
+    """Split a garment's frames: extrapolation = the rare clip(s) (frames flagged
+    'extrapolation' or clips given here), validation_extrapolation = a second rare clip
+    (flagged 'validation' or given here), interpolation = every STRIDE-th of the other
+    frames from OFFSET, validation_interpolation = the same from VALIDATION_OFFSET, train =
+    the rest; plus cross-subject folds (train on all frames of the other subjects, validate
+    on every STRIDE-th frame of one)."""
     from clothreg.splits import SPLITS, SplitSettings, write_splits
 
     settings = SplitSettings.from_json(args.settings)
@@ -85,6 +75,10 @@ def run_splits_table(args: argparse.Namespace) -> None:
 
 
 def run_scans(args: argparse.Namespace) -> None:
+    """Render depth images of every test frame (and of an evenly spread subset of training
+    frames) from a camera rig with pyrender, fuse them with open3d into P points with
+    normals, and write test.npz, validation.npz, train.npz and quality.parquet. Nothing is
+    written when a frame fails."""
     from clothreg.scans.settings import ScanSettings
     from clothreg.scans.stage import synthesize_scans
 
@@ -108,6 +102,9 @@ def run_scans(args: argparse.Namespace) -> None:
 
 
 def run_noise(args: argparse.Namespace) -> None:
+    """Perturb scan points with seeded Gaussian (sigma) or Laplace (b) noise in mm; normals
+    are re-estimated from the noisy points unless the settings' noise.reestimate_normals is
+    false."""
     from clothreg.scans.settings import ScanSettings
     from clothreg.scans.stage import make_noisy_scans
 

@@ -10,10 +10,7 @@ from clothreg.commands.arguments import add_command, add_shared
 
 def register(sub: argparse._SubParsersAction) -> None:
     sim = add_command(sub, "simulate", run_simulate,
-                      "simulate a garment with MuJoCo (embedded dataset)",
-                      "Sew a garment from its pattern, dress the mannequin, play the motion "
-                      "clips on every subject with MuJoCo and write the garment folder in the "
-                      "clothreg dataset format (millimetres).")
+                      "simulate a garment with MuJoCo (embedded dataset)")
     sim.add_argument("--garment", required=True, help="garment name (dataset folder name)")
     sim.add_argument("--pattern", required=True,
                      help="sewing pattern: tshirt1, tshirt2, skirt1 or skirt2")
@@ -24,10 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--out", required=True, help="output garment folder")
     add_shared(sim, "no-progress", "overwrite")
 
-    qual = add_command(sub, "sim-quality", run_quality, "quality report of a simulated garment",
-                       "Edge strain, body penetration, frame-to-frame jumps and wrinkle "
-                       "measure of a simulated garment folder; writes quality.parquet, "
-                       "frames.parquet, summary.json and PNG renders.")
+    qual = add_command(sub, "sim-quality", run_quality, "quality report of a simulated garment")
     qual.add_argument("--data", required=True, help="simulated garment folder")
     qual.add_argument("--out", required=True, help="output folder")
     add_shared(qual, "garment")
@@ -50,6 +44,9 @@ def _settings(args: argparse.Namespace):
 
 
 def run_simulate(args: argparse.Namespace) -> None:
+    """Sew a garment from its pattern, dress the mannequin, play the motion clips on every
+    subject with MuJoCo and write the garment folder in the clothreg dataset format
+    (millimetres)."""
     import time
 
     from clothreg.atomic import check_output_dir
@@ -73,6 +70,9 @@ def run_simulate(args: argparse.Namespace) -> None:
 
 
 def run_quality(args: argparse.Namespace) -> None:
+    """Edge strain, body penetration, frame-to-frame jumps and wrinkle measure of a
+    simulated garment folder; writes quality.parquet, frames.parquet, summary.json and PNG
+    renders."""
     from clothreg.sim.quality import write_quality
 
     summary = write_quality(args.data, args.out)

@@ -11,10 +11,7 @@ from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 def register(sub: argparse._SubParsersAction) -> None:
     tune = add_command(sub, "tune-registration", run_tune,
-                       "sweep registration settings on validation",
-                       "Register the validation frames with the base settings and with each "
-                       "swept value of one setting at a time; writes the per-frame errors (the "
-                       "curves settings are chosen from). Test frames are never read.")
+                       "sweep registration settings on validation")
     tune.add_argument("--prior", required=True, help="prior folder of train-prior")
     tune.add_argument("--scans", required=True, help="scans/<garment>/validation.npz")
     tune.add_argument("--coarse", required=True, help="coarse/<method>/<garment>/validation.npz")
@@ -38,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_tune(args: argparse.Namespace) -> None:
+    """Register the validation frames with the base settings and with each swept value of
+    one setting at a time; writes the per-frame errors (the curves settings are chosen
+    from). Test frames are never read."""
     import re
 
     import torch

@@ -9,12 +9,7 @@ from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    bake = add_command(sub, "bake-uv", run_bake, "bake a garment's training frames into UV maps",
-                       "Build the UV layout (Φ, Ψ, mask, per-channel scale) of "
-                       "the normalised template (the mean shape) and bake every training "
-                       "frame into a normalised displacement map. Writes the layout, "
-                       "maps.npy [N, 3, R, R], frames.npy, mask.png, maps.png and stats.json "
-                       "into OUT.")
+    bake = add_command(sub, "bake-uv", run_bake, "bake a garment's training frames into UV maps")
     bake.add_argument("--data", required=True, help="normalised garment folder")
     bake.add_argument("--splits", required=True, help="split table (training frames)")
     bake.add_argument("--out", required=True, help="output folder")
@@ -24,6 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_bake(args: argparse.Namespace) -> None:
+    """Build the UV layout (Φ, Ψ, mask, per-channel scale) of the normalised template (the
+    mean shape) and bake every training frame into a normalised displacement map. Writes the
+    layout, maps.npy [N, 3, R, R], frames.npy, mask.png, maps.png and stats.json into OUT."""
     import torch
 
     from clothreg.uv.settings import UVSettings

@@ -277,3 +277,21 @@ def test_no_module_but_the_commands_imports_a_stage():
             offenders += [f"{path.relative_to(package)}: {name}" for name in names
                           if name.startswith("clothreg.") and name.endswith(".stage")]
     assert offenders == []
+
+
+def test_every_command_is_described_and_takes_its_settings_as_json():
+    """A subcommand's description is its run function's docstring; every --settings is
+    one JSON block (commands/arguments.add_settings)."""
+    import argparse
+
+    from clothreg.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    with_settings = []
+    for name, parser in sub.choices.items():
+        assert parser.description, name
+        for action in parser._actions:
+            if "--settings" in action.option_strings:
+                with_settings.append(name)
+                assert action.metavar == "JSON" and "JSON" in action.help, name
+    assert {"train-synorim", "scans", "bake-uv", "normalize", "splits"} <= set(with_settings)

@@ -135,6 +135,17 @@ def test_nested_blocks_are_built_and_named_in_messages():
         RegistrationBlock.from_dict({"variants": {"ours": {"tau": 60}}})
 
 
+def test_registration_defaults_may_leave_a_cross_check_to_the_variants():
+    block = RegistrationBlock.from_dict({"defaults": {"sample_steps": 10},
+                                         "variants": {"ours": {"tau": 5}}})
+    assert block.variant("ours").sample_steps == 10 and block.variant("ours").tau == 5
+    with pytest.raises(ConfigError, match=r"registration/variants/plain: tau=20"):
+        RegistrationBlock.from_dict({"defaults": {"sample_steps": 10},
+                                     "variants": {"plain": {}}})
+    with pytest.raises(ConfigError, match=r"registration/defaults\.rho: 0 must be > 0"):
+        RegistrationBlock.from_dict({"defaults": {"rho": 0}})
+
+
 def test_settings_round_trip_and_fingerprint_ignores_bookkeeping():
     for block in BLOCK_SETTINGS:
         cls = settings_class(block)

@@ -5,10 +5,11 @@ Kept free of torch so that the workflow can check every variant when it starts.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, ClassVar
 
-from clothreg.config import PRECISIONS, Range, Settings, check_device
+from clothreg.config import PRECISIONS, Range, Settings, check_device, check_ranges, typed_values
 from clothreg.errors import ConfigError
 
 # The schema's `$defs/registration_variant` carries the same bounds (a test compares them).
@@ -81,6 +82,21 @@ class RegistrationBlock(Settings):
     threads: int = 1
     defaults: RegistrationSettings = field(default_factory=RegistrationSettings)
     variants: dict[str, dict[str, Any]] = field(default_factory=lambda: {"ours": {}})
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any] | None = None,
+                  where: str | None = None) -> RegistrationBlock:
+        """The defaults are checked key by key only: a check across keys (tau <=
+        sample_steps) applies to each variant, whose own keys may settle it."""
+        where = where or cls.BLOCK
+        values = dict(values or {})
+        shared = typed_values(values.pop("defaults", None) or {}, RegistrationSettings,
+                              f"{where}/defaults")
+        defaults = replace(RegistrationSettings(), **shared)
+        check_ranges(defaults, RANGES, f"{where}/defaults")
+        block = replace(super().from_dict(values, where), defaults=defaults)
+        block.check(where)
+        return block
 
     def check_values(self, where: str) -> None:
         if not isinstance(self.variants, dict) or not all(

@@ -256,3 +256,26 @@ def test_point_to_plane_keeps_its_correspondences_between_refreshes():
     stale = [every_third.distance(after) for _ in range(2)]
     assert all(torch.allclose(d, torch.full((1,), 0.5 * 10.0**2)) for d in stale)
     assert torch.allclose(every_third.distance(after), torch.zeros(1))  # the third call
+
+
+class SeamLayout(IdentityLayout):
+    """Vertex 0 and 1 are the two wedges of one seam vertex: stitching averages them."""
+
+    def stitch(self, maps: torch.Tensor) -> torch.Tensor:
+        seam = maps[:, :, :2].mean(dim=2, keepdim=True)
+        return torch.cat([seam, seam, maps[:, :, 2:]], dim=2)
+
+
+def test_stitching_can_be_switched_off():
+    layout = SeamLayout(torch.zeros(6, 3))
+    prior = GaussianPrior(torch.zeros(1, 3, 6, 1), 1.0, layout)
+    targets = torch.randn(1, 6, 3) * 10.0
+    schedule = MultiStageSchedule(coarse_targets(targets), coarse_targets(targets), tau=0)
+    noise = torch.randn(1, 3, 6, 1)
+    gap = {}
+    for stitch in (True, False):
+        settings = GuidanceSettings(sample_steps=10, rho=0.3, final_repeats=2, stitch=stitch)
+        x = guided_sample(prior, schedule, noise, settings)
+        gap[stitch] = float((x[:, :, 0] - x[:, :, 1]).abs().max())
+    assert gap[True] < 1e-6 < gap[False]
+

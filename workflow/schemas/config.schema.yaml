@@ -972,6 +972,11 @@ $defs:
           bf16 runs the prior's network under bf16 autocast where the device computes bf16
           natively (AMX or AVX512-BF16 CPUs, Ampere or later GPUs; fp32 elsewhere). Its
           output and everything after it (UV maps, vertices, guidance) stay fp32.
+      stitch:
+        type: boolean
+        description: >-
+          seam stitching x <- Phi(Psi(x)) after every guided step (paper Sec. 3.2; default
+          true); false registers without it, for the seams experiment
   clip:
     enum: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk, squat, kick,
            arms_crossed_overhead, high_kick, arms_diagonal_overhead, high_knee]

@@ -47,6 +47,7 @@ class GuidanceSettings:
     final_rho_ratio: float = 1.0  # the last final repeat's step over the first's (geometric)
     normalize_step: bool = True
     max_step_rms: float = 0.2
+    stitch: bool = True  # x ← Φ(Ψ(x)) after every step (the seams' wedges agree)
 
 
 @dataclass
@@ -57,8 +58,8 @@ class StepResult:
 
 
 def guided_step(prior: Prior, x_t: torch.Tensor, t: int, t_prev: int, term: GuidanceTerm,
-                rho: float, normalize: bool = True,
-                max_step_rms: float | None = None) -> StepResult:
+                rho: float, normalize: bool = True, max_step_rms: float | None = None,
+                stitch: bool = True) -> StepResult:
     """One guided DDIM step (η = 0) from ``t`` to ``t_prev`` (−1 = the clean signal)."""
     x_t = x_t.detach().requires_grad_(True)
     alpha_t = prior.alpha_bar(t).to(x_t)
@@ -77,7 +78,8 @@ def guided_step(prior: Prior, x_t: torch.Tensor, t: int, t_prev: int, term: Guid
             cap = (max_step_rms / rms.clamp_min(1e-12)).clamp(max=1.0)
             step = step * cap.view(-1, *([1] * (x_t.dim() - 1)))
         x_prev = x_prev - step
-        x_prev = prior.layout.stitch(x_prev)
+        if stitch:
+            x_prev = prior.layout.stitch(x_prev)
     return StepResult(x_prev.detach(), x0.detach(), distance.detach())
 
 
@@ -88,7 +90,7 @@ def guided_sample(prior: Prior, schedule: MultiStageSchedule, x_T: torch.Tensor,
     """Register by guided reverse diffusion from the noise ``x_T`` [B, C, R, R]; returns x0."""
     timesteps = prior.timesteps(settings.sample_steps)
     late_rho = settings.rho if settings.rho_late is None else settings.rho_late
-    x = prior.layout.stitch(x_T)
+    x = prior.layout.stitch(x_T) if settings.stitch else x_T
     steps = len(timesteps)
     iterator = enumerate(timesteps)
     if progress:
@@ -97,13 +99,13 @@ def guided_sample(prior: Prior, schedule: MultiStageSchedule, x_T: torch.Tensor,
         t_prev = timesteps[i + 1] if i + 1 < steps else -1
         rho = settings.rho if schedule.is_early(steps - i) else late_rho
         result = guided_step(prior, x, t, t_prev, schedule.term_at(steps - i), rho,
-                             settings.normalize_step, settings.max_step_rms)
+                             settings.normalize_step, settings.max_step_rms, settings.stitch)
         x = result.x_prev
         if callback is not None:
             callback(steps - i, result)
     for rho in final_step_sizes(late_rho, settings.final_repeats, settings.final_rho_ratio):
         x = guided_step(prior, x, timesteps[-1], -1, schedule.final_term, rho,
-                        settings.normalize_step, settings.max_step_rms).x_prev
+                        settings.normalize_step, settings.max_step_rms, settings.stitch).x_prev
     return x
 
 

@@ -54,6 +54,7 @@ class RegistrationSettings(Settings):
     max_points: int = 8192  # scan points used by point-to-plane guidance (a seeded subset)
     device: str = "auto"
     precision: str = "fp32"  # bf16: the network under bf16 autocast where the device has it
+    stitch: bool = True  # Φ∘Ψ after every step; false: the seams' wedges drift apart
 
     def check_values(self, where: str) -> None:
         if self.tau > self.sample_steps:
@@ -68,7 +69,7 @@ class RegistrationSettings(Settings):
                                 rho_late=self.rho_late or self.rho,
                                 final_repeats=self.final_repeats,
                                 final_rho_ratio=self.final_rho_ratio,
-                                max_step_rms=self.max_step_rms)
+                                max_step_rms=self.max_step_rms, stitch=self.stitch)
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,7 @@ from collections.abc import Callable
 from typing import Any
 
 SHARED: dict[str, dict[str, Any]] = {
-    "normalized": {"required": True,
-                   "help": "normalised garment folder (normalized/<garment>/, the truth)"},
+    "normalized": {"required": True, "help": "normalised garment folder (normalized/<garment>/)"},
     "splits": {"required": True, "help": "split table (splits/<garment>.parquet)"},
     "seed": {"type": int, "default": 0, "help": "seed (default 0)"},
     "threads": {"type": int, "help": "torch CPU threads (default: torch's)"},

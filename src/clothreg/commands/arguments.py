@@ -11,6 +11,7 @@ from typing import Any
 SHARED: dict[str, dict[str, Any]] = {
     "normalized": {"required": True, "help": "normalised garment folder (normalized/<garment>/)"},
     "splits": {"required": True, "help": "split table (splits/<garment>.parquet)"},
+    "prior": {"required": True, "help": "prior folder written by train-prior"},
     "seed": {"type": int, "default": 0, "help": "seed (default 0)"},
     "threads": {"type": int, "help": "torch CPU threads (default: torch's)"},
     "garment": {"help": "garment name, for tracking"},

@@ -41,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def register_floors(sub: argparse._SubParsersAction) -> None:
     floors = add_command(sub, "floors", run_floors, "error floors of one garment's test frames")
-    floors.add_argument("--prior", required=True, help="prior folder of train-prior")
+    add_shared(floors, "prior")
     add_shared(floors, "splits", "normalized")
     floors.add_argument("--coarse", required=True, help="coarse/<method>/<garment>/test.npz")
     floors.add_argument("--maps", required=True, help="uv/<garment>/maps.npy (training maps)")

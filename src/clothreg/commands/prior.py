@@ -19,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_shared(train, "seed", "garment", "device", "threads")
 
     sample = add_command(sub, "sample", run_sample, "draw meshes from a trained prior")
-    sample.add_argument("--prior", required=True, help="prior folder written by train-prior")
+    add_shared(sample, "prior")
     sample.add_argument("-n", type=int, default=8, help="number of samples (default 8)")
     sample.add_argument("--out", required=True, help="output folder")
     sample.add_argument("--steps", type=int, help="DDIM steps (default: the prior's, 50)")
@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     quality = add_command(sub, "prior-quality", run_quality,
                           "prior-quality report of a trained prior")
-    quality.add_argument("--prior", required=True, help="prior folder written by train-prior")
+    add_shared(quality, "prior")
     quality.add_argument("--maps", required=True, help="the training maps.npy")
     quality.add_argument("--template", required=True,
                          help="template OBJ (UV wedges; reference edge lengths)")

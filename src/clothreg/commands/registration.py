@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     shard = add_command(sub, "register-shard", run_register_shard,
                         "register one shard of a garment's test frames")
-    shard.add_argument("--prior", required=True, help="prior folder of train-prior")
+    add_shared(shard, "prior")
     shard.add_argument("--scans", required=True, help="scans/<garment>/test.npz")
     add_shared(shard, "splits", "normalized")
     shard.add_argument("--coarse", help="coarse/<method>/<garment>/test.npz (early targets)")

@@ -12,7 +12,7 @@ from clothreg.commands.arguments import add_command, add_settings, add_shared
 def register(sub: argparse._SubParsersAction) -> None:
     tune = add_command(sub, "tune-registration", run_tune,
                        "sweep registration settings on validation")
-    tune.add_argument("--prior", required=True, help="prior folder of train-prior")
+    add_shared(tune, "prior")
     tune.add_argument("--scans", required=True, help="scans/<garment>/validation.npz")
     tune.add_argument("--coarse", required=True, help="coarse/<method>/<garment>/validation.npz")
     add_shared(tune, "splits", "normalized")

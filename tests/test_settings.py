@@ -139,6 +139,9 @@ def test_registration_defaults_may_leave_a_cross_check_to_the_variants():
     block = RegistrationBlock.from_dict({"defaults": {"sample_steps": 10},
                                          "variants": {"ours": {"tau": 5}}})
     assert block.variant("ours").sample_steps == 10 and block.variant("ours").tau == 5
+    longer = RegistrationBlock.from_dict({"defaults": {"sample_steps": 100},
+                                          "variants": {"ours": {"tau": 60}}})
+    assert longer.variant("ours").tau == 60
     with pytest.raises(ConfigError, match=r"registration/variants/plain: tau=20"):
         RegistrationBlock.from_dict({"defaults": {"sample_steps": 10},
                                      "variants": {"plain": {}}})

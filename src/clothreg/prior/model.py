@@ -132,6 +132,8 @@ class DiffusionPrior:
         return predict_eps(x_t, out, alpha), out
 
     def eps(self, x_t: torch.Tensor, t: int) -> torch.Tensor:
+        if self.settings.prediction == "epsilon":  # the sampler's hot path: no x̂0 here
+            return self.network(x_t, t)
         return self.eps_and_x0(x_t, t)[0]
 
     def x0(self, x_t: torch.Tensor, t: int) -> torch.Tensor:

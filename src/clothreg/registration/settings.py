@@ -95,7 +95,7 @@ class RegistrationBlock(Settings):
                               f"{where}/defaults")
         defaults = replace(RegistrationSettings(), **shared)
         check_ranges(defaults, RANGES, f"{where}/defaults")
-        block = replace(super().from_dict(values, where), defaults=defaults)
+        block = cls(defaults=defaults, **typed_values(values, cls, where))
         block.check(where)
         return block
 

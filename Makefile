@@ -8,6 +8,12 @@ BIN := $(abspath $(VENV))/bin
 STAMP := $(VENV)/.clothreg-installed
 CONFIG ?= config/config.yaml
 CORES ?= all
+# GPUs here (0 without nvidia-smi): `--resources gpu=N` keeps two GPU jobs off one GPU,
+# and the workflow reads the same count (CLOTHREG_GPUS) for `device: auto`.
+ifndef GPUS
+GPUS := $(shell nvidia-smi -L 2>/dev/null | grep -c '^GPU ')
+endif
+export CLOTHREG_GPUS := $(GPUS)
 SYSTEM_PACKAGES := libosmesa6 libusb-1.0-0
 export PYOPENGL_PLATFORM ?= osmesa
 export PATH := $(BIN):$(PATH)
@@ -15,7 +21,7 @@ export PATH := $(BIN):$(PATH)
 .PHONY: run test test-slurm bench lint dryrun report venv sysdeps clean
 
 run: venv
-	$(BIN)/snakemake --cores $(CORES) --configfile $(CONFIG)
+	$(BIN)/snakemake --cores $(CORES) --resources gpu=$(GPUS) --configfile $(CONFIG)
 	$(MAKE) --no-print-directory report CONFIG=$(CONFIG)
 
 report: venv

@@ -60,18 +60,18 @@ def time_training(settings, resolution: int, device: torch.device, steps: int,
     from clothreg.prior.train import train
 
     settings = PriorSettings.from_dict({**settings.to_dict(), "steps": warmup + steps,
-                                        "lr_warmup": 1})
+                                        "lr_warmup": 1, "log_every": 1})
     maps = np.random.default_rng(0).normal(size=(32, 3, resolution, resolution))
     mask = torch.ones(resolution, resolution, dtype=torch.bool)
     stamps: list[float] = []
 
-    def stamp(step: int, loss: float) -> None:
+    def stamp(step: int, losses: list[float]) -> None:
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         stamps.append(time.perf_counter())
 
     result = train(maps.astype(np.float32), mask, settings, seed=0, device=device,
-                   on_step=stamp, progress=False)
+                   on_log=stamp, progress=False)
     per_step = (stamps[-1] - stamps[warmup - 1]) / steps
     return per_step, count_parameters(result.unet)
 

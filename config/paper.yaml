@@ -48,7 +48,7 @@ prior:  # the paper: 256x256 maps, T = 1000, linear beta 1e-4..0.02, 100k iterat
   checkpoint_every: 5000
   log_every: 100
   threads: 4
-  device: auto
+  device: cuda                 # the paper trains on a GPU; `auto` would fall back to the CPU on a login node
   sample_steps: 50
   eta: 0.0
   quality_samples: 64

@@ -258,7 +258,7 @@ CHILD = textwrap.dedent("""
     settings = PriorSettings.from_dict(json.loads(sys.argv[4]))
     delay = float(sys.argv[5])
     result = train(maps, mask, settings, seed=0, checkpoint=sys.argv[3], progress=False,
-                   on_step=lambda step, loss: time.sleep(delay))
+                   on_log=lambda step, losses: time.sleep(delay))
     np.save(sys.argv[6], np.array(result.losses))
     print(json.dumps({"step": result.step, "resumed_from": result.resumed_from}))
 """)
@@ -272,7 +272,7 @@ def test_training_killed_with_sigkill_resumes_from_its_checkpoint(tiny_garment, 
     script = tmp_path / "child.py"
     script.write_text(CHILD)
     checkpoint = tmp_path / "ckpt" / "last.pt"
-    settings = {**TINY, "steps": 40, "checkpoint_every": 5}
+    settings = {**TINY, "steps": 40, "checkpoint_every": 5, "log_every": 1}
     env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
     args = [sys.executable, str(script), str(maps_path), str(mask_path), str(checkpoint),
             json.dumps(settings)]

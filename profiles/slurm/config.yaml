@@ -32,7 +32,7 @@ default-resources:
   # slurm_partition: "cpu"     # where the cluster has no default partition
 
 set-resources:
-  # CPU stages
+  # memory and time per rule
   simulate:       {mem_mb: "8000 * attempt", runtime: "720 * attempt"}
   sim_quality:    {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   ingest:         {mem_mb: "16000 * attempt", runtime: "60 * attempt"}
@@ -48,21 +48,22 @@ set-resources:
   tune_coarse_eval: {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   export_model:   {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
   export_scans_ply: {mem_mb: "8000 * attempt", runtime: "30 * attempt"}
-  # Stages that run on the CPU whatever the node has (SyNoRiM, the baselines' training
-  # and fits): no GPU asked, so they never queue behind the GPU stages.
   train_synorim:  {mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
   infer_coarse:   {mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   train_baseline: {mem_mb: "32000 * attempt", runtime: "1440 * attempt"}
   run_baseline:   {mem_mb: "16000 * attempt", runtime: "240 * attempt"}
   tune_coarse:    {mem_mb: "16000 * attempt", runtime: "240 * attempt"}
-  # GPU stages, the prior and its sampler (`device: auto` takes the GPU): one GPU each
-  # (`sbatch --gpus=1`). Add gpu_model: "a100" to ask for a model, slurm_partition: "gpu"
-  # where GPUs live in their own partition.
-  train_prior:    {gpu: 1, mem_mb: "32000 * attempt", runtime: "2880 * attempt"}
-  register_shard: {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
-  register_scans: {gpu: 1, mem_mb: "16000 * attempt", runtime: "240 * attempt"}
-  error_floors:   {gpu: 1, mem_mb: "16000 * attempt", runtime: "120 * attempt"}
-  tune_registration: {gpu: 1, mem_mb: "16000 * attempt", runtime: "480 * attempt"}
+  train_prior:    {mem_mb: "32000 * attempt", runtime: "2880 * attempt"}
+  register_shard: {mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  register_scans: {mem_mb: "16000 * attempt", runtime: "240 * attempt"}
+  error_floors:   {mem_mb: "16000 * attempt", runtime: "120 * attempt"}
+  tune_registration: {mem_mb: "16000 * attempt", runtime: "480 * attempt"}
+# GPUs are not listed here: each rule asks for its own (`gpu` resource, `sbatch --gpus=1`)
+# from its stage's device in the config: one for `cuda`, one for `auto` where the run
+# sees GPUs (CLOTHREG_GPUS=N on a login node that has none), none for `cpu`; and one for
+# `scans` with `backend: egl`. tests/test_resources.py checks the rules against this.
+# Add gpu_model: "a100" to a rule here to ask for a model, slurm_partition: "gpu" where
+# GPUs live in their own partition.
 
 # Job groups: the jobs of one group that depend on each other run in one SLURM job, in
 # order (resources: the largest of them); up to `group-components` unconnected

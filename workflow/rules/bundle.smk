@@ -89,7 +89,7 @@ rule register_scans:
         shard=r"\d+",
     threads: config["registration"]["threads"]
     resources:
-        gpu=1 if config["registration"]["defaults"].get("device", "auto").startswith("cuda") else 0,
+        gpu=gpus_for(config["registration"]["defaults"].get("device", "auto")),
     log:
         f"{LOGS}/register_scans/{{garment}}_{{shard}}.log",
     benchmark:

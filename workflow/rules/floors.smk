@@ -23,6 +23,8 @@ rule error_floors:
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
     threads: config["registration"]["threads"]
+    resources:
+        gpu=gpus_for(variant_settings(FLOOR_METHOD).get("device", "auto")),
     log:
         f"{LOGS}/floors/{{garment}}.log",
     benchmark:

@@ -2,6 +2,7 @@
 # displacement maps, then a prior-quality report of unconditional samples.
 
 PRIOR = f"{RESULTS}/models/{{garment}}/prior"
+PRIOR_DEVICE = config["prior"].get("device", "auto")
 
 
 rule train_prior:
@@ -32,6 +33,8 @@ rule train_prior:
     # after SyNoRiM's training, before the baselines' (see train_synorim)
     priority: 20
     threads: config["prior"]["threads"]
+    resources:
+        gpu=gpus_for(PRIOR_DEVICE),
     log:
         f"{LOGS}/train_prior/{{garment}}.log",
     benchmark:
@@ -64,7 +67,10 @@ rule prior_quality:
         out=lambda wc: f"{RESULTS}/models/{wc.garment}/prior/quality",
         n=config["prior"]["quality_samples"],
         seed=config["seed"],
+        device=PRIOR_DEVICE,
     threads: config["prior"]["threads"]
+    resources:
+        gpu=gpus_for(PRIOR_DEVICE),
     log:
         f"{LOGS}/prior_quality/{{garment}}.log",
     benchmark:
@@ -74,7 +80,7 @@ rule prior_quality:
     shell:
         "python -m clothreg prior-quality --prior {params.prior} --maps {input.maps} "
         "--template {input.template} --out {params.out} -n {params.n} --seed {params.seed} "
-        "--garment {wildcards.garment} --threads {threads} > {log} 2>&1"
+        "--garment {wildcards.garment} --device {params.device} --threads {threads} > {log} 2>&1"
 
 
 FINAL_TARGETS.extend(

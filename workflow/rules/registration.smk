@@ -26,7 +26,7 @@ rule register_shard:
     priority: 10
     threads: config["registration"]["threads"]
     resources:
-        gpu=1 if config["registration"]["defaults"].get("device", "auto").startswith("cuda") else 0,
+        gpu=lambda wc: gpus_for(variant_settings(wc.method).get("device", "auto")),
     log:
         f"{LOGS}/register/{{method}}_{{garment}}_{{shard}}.log",
     benchmark:

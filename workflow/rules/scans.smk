@@ -28,6 +28,9 @@ rule scans:
         seed=config["seed"],
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
+    resources:
+        # pyrender's EGL backend renders on the GPU (osmesa on the CPU)
+        gpu=1 if config["scans"]["backend"] == "egl" else 0,
     log:
         f"{LOGS}/scans/{{garment}}.log",
     benchmark:

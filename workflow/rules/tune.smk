@@ -78,6 +78,8 @@ rule tune_registration:
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),
     threads: config["registration"]["threads"]
+    resources:
+        gpu=gpus_for(variant_settings(FLOOR_METHOD).get("device", "auto")),
     log:
         f"{LOGS}/tune/registration_{{garment}}.log",
     benchmark:

@@ -50,18 +50,14 @@ def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.P
     params = {**settings.to_dict(), "seed": seed, "train_maps": len(maps),
               "resolution": layout.resolution, "device": str(dev),
               "threads": torch.get_num_threads()}
-    window: list[float] = []
     with tracking.start_run("train_prior", garment, params=params) as mlflow:
         start = time.perf_counter()
 
-        def log_step(step: int, loss: float) -> None:
-            window.append(loss)
-            if step % settings.log_every == 0 or step == settings.steps:
-                mlflow.log_metrics({"loss": float(np.mean(window))}, step=step)
-                window.clear()
+        def log_window(step: int, window: list[float]) -> None:
+            mlflow.log_metrics({"loss": float(np.mean(window))}, step=step)
 
         result = train(maps, layout.mask.cpu(), settings, seed,
-                       checkpoint=out / CHECKPOINT_FILE, device=dev, on_step=log_step)
+                       checkpoint=out / CHECKPOINT_FILE, device=dev, on_log=log_window)
         seconds = time.perf_counter() - start
         trained = result.step - (result.resumed_from or 0)
         unet = result.ema_unet(settings, layout.resolution)

@@ -97,14 +97,16 @@ def _amp_dtype(settings: PriorSettings, device: torch.device) -> torch.dtype | N
 
 def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: int,
           checkpoint: str | os.PathLike[str] | None = None, device: str | torch.device = "cpu",
-          on_step: Callable[[int, float], None] | None = None,
+          on_log: Callable[[int, list[float]], None] | None = None,
           progress: bool = True) -> TrainResult:
     """Train (or resume training) the denoiser on normalised UV maps [N, 3, R, R].
 
     ``mask`` [R, R]: the valid pixels (the loss ignores the others). ``checkpoint``: a
     file path; when it exists with a matching fingerprint (settings, seed, data) the
-    run resumes from it, otherwise it starts from step 0. ``on_step(step, loss)`` is
-    called after every step (step counted from 1).
+    run resumes from it, otherwise it starts from step 0. ``on_log(step, losses)`` is
+    called every ``log_every`` steps (step counted from 1) and at the end, with the
+    losses of the steps since the last call: the host reads the device's losses only
+    then, so a GPU step loop never waits on them.
     """
     from diffusers.training_utils import EMAModel
 
@@ -125,7 +127,10 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
     ema = EMAModel(unet.parameters(), decay=settings.ema_decay)
     amp_dtype = _amp_dtype(settings, device)
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
-    generator = torch.Generator().manual_seed(seed)
+    # Drawn where the data lives (no host-to-device copy per step); on the CPU the same
+    # draws as before. Its state is checkpointed, so a resumed run draws what the
+    # uninterrupted one would.
+    generator = torch.Generator(device=device).manual_seed(seed)
     losses: list[float] = []
     start = 0
     resumed_from = None
@@ -137,7 +142,7 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
         ema.load_state_dict(state["ema"])
         ema.to(device)
         scaler.load_state_dict(state["scaler"])
-        generator.set_state(state["generator"].cpu())
+        generator.set_state(state["generator"].cpu())  # a CPU ByteTensor on any device
         torch.set_rng_state(state["torch_rng"].cpu())
         losses = state["losses"].tolist()
         start = resumed_from = int(state["step"])
@@ -149,24 +154,39 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
     unet.train()
     bar = tqdm(range(start, settings.steps), initial=start, total=settings.steps,
                desc="prior", disable=not progress, mininterval=1.0 if sys.stderr.isatty() else 10.0)
+    pending: list[torch.Tensor] = []
+    logged = len(losses)
+
+    def read_losses() -> None:
+        if pending:
+            losses.extend(torch.stack(pending).tolist())
+            pending.clear()
+
+    def log(done: int) -> None:
+        nonlocal logged
+        read_losses()
+        bar.set_postfix(loss=f"{losses[-1]:.4f}", refresh=False)
+        if on_log is not None:
+            on_log(done, losses[logged:])
+        logged = len(losses)
+
     for step in bar:
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(step, settings)
-        loss = _train_step(unet, optimizer, scaler, scheduler, data, mask_t, settings,
-                           generator, amp_dtype)
+        pending.append(_train_step(unet, optimizer, scaler, scheduler, data, mask_t,
+                                   settings, generator, amp_dtype))
         ema.step(unet.parameters())
-        losses.append(loss)
         done = step + 1
-        if on_step is not None:
-            on_step(done, loss)
+        if done % settings.log_every == 0 or done == settings.steps:
+            log(done)
         if checkpoint is not None and (done % settings.checkpoint_every == 0
                                        or done == settings.steps):
+            read_losses()
             save_checkpoint(checkpoint, fingerprint, done, model=unet.state_dict(),
                             ema=ema.state_dict(), optimizer=optimizer.state_dict(),
                             scaler=scaler.state_dict(), generator=generator.get_state(),
                             torch_rng=torch.get_rng_state(),
                             losses=torch.tensor(losses, dtype=torch.float64))
-        bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
     bar.close()
     return TrainResult(unet=unet, ema=ema, step=max(start, settings.steps),
                        fingerprint=fingerprint, losses=losses, resumed_from=resumed_from)
@@ -175,16 +195,15 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
 def _train_step(unet: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: object,
                 scheduler: object, data: torch.Tensor, mask: torch.Tensor,
                 settings: PriorSettings, generator: torch.Generator,
-                amp_dtype: torch.dtype | None) -> float:
+                amp_dtype: torch.dtype | None) -> torch.Tensor:
+    """One optimiser step; its loss stays on the device (reading it would sync)."""
     device = data.device
     batch = settings.batch_size
-    # All randomness from one CPU generator: the same draws on any device, and its
-    # state is checkpointed, so a resumed run draws what the uninterrupted one would.
-    index = torch.randint(0, len(data), (batch,), generator=generator)
-    t = torch.randint(0, settings.train_timesteps, (batch,), generator=generator)
-    noise = torch.randn((batch, *data.shape[1:]), generator=generator)
-    x0 = data[index.to(device)]
-    t, noise = t.to(device), noise.to(device)
+    index = torch.randint(0, len(data), (batch,), generator=generator, device=device)
+    t = torch.randint(0, settings.train_timesteps, (batch,), generator=generator,
+                      device=device)
+    noise = torch.randn((batch, *data.shape[1:]), generator=generator, device=device)
+    x0 = data[index]
     x_t = scheduler.add_noise(x0, noise, t)
     target = training_target(scheduler, x0, noise, t, settings.prediction)
     weight = None
@@ -202,4 +221,4 @@ def _train_step(unet: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler:
         torch.nn.utils.clip_grad_norm_(unet.parameters(), settings.grad_clip)
     scaler.step(optimizer)
     scaler.update()
-    return float(loss.detach())
+    return loss.detach()

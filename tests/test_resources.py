@@ -1,0 +1,80 @@
+"""GPU requests: the rules ask a GPU for exactly the jobs that run on one, and the SLURM
+profile leaves that to them (issue: two trainings on one GPU, GPUs asked for CPU rules).
+
+Dry runs only (seconds each): a job's resources are printed by ``snakemake -n``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+PROFILE = REPO / "profiles" / "slurm" / "config.yaml"
+SNAKEMAKE = Path(sys.executable).with_name("snakemake")
+# Rules whose job runs torch or EGL on the device its stage names (prior, registration,
+# scans with backend egl). Rules after the splits checkpoint (register_shard,
+# tune_registration) do not show in a dry run from an empty folder.
+GPU_RULES = {"train_prior", "prior_quality", "error_floors", "scans", "register_shard",
+             "register_scans", "tune_registration"}
+
+
+def dry_run_gpus(config: str, gpus: int, *extra: str) -> dict[str, set[int]]:
+    """rule -> the `gpu` values its jobs ask for, in a dry run of `config`."""
+    env = {**os.environ, "CLOTHREG_GPUS": str(gpus)}
+    done = subprocess.run(
+        [str(SNAKEMAKE), "-n", "--nolock", *extra, "--configfile", config],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    asked: dict[str, set[int]] = {}
+    rule = None
+    for line in done.stdout.splitlines():
+        if match := re.match(r"(?:local)?rule (\w+):", line):
+            rule = match.group(1)
+        elif line.strip().startswith("resources:") and rule:
+            gpu = re.search(r"\bgpu=(\d+)", line)
+            asked.setdefault(rule, set()).add(int(gpu.group(1)) if gpu else 0)
+    assert asked, done.stdout[-2000:]
+    return asked
+
+
+def gpu_rules(asked: dict[str, set[int]]) -> set[str]:
+    return {rule for rule, values in asked.items() if any(values)}
+
+
+@pytest.fixture(scope="module")
+def paper_slurm() -> dict[str, set[int]]:
+    if not SNAKEMAKE.exists():
+        pytest.skip("snakemake is not installed beside this Python")
+    return dry_run_gpus("config/paper.yaml", 0, "--profile", "profiles/slurm")
+
+
+def test_paper_on_slurm_asks_gpus_for_exactly_the_gpu_rules(paper_slurm):
+    asked = paper_slurm
+    assert {"train_prior", "prior_quality", "scans", "error_floors"} <= set(asked)
+    assert gpu_rules(asked) == GPU_RULES & set(asked)
+    for rule in GPU_RULES & set(asked):
+        assert asked[rule] == {1}, (rule, asked[rule])
+
+
+def test_cpu_run_asks_no_gpu_and_auto_follows_the_machine():
+    if not SNAKEMAKE.exists():
+        pytest.skip("snakemake is not installed beside this Python")
+    assert gpu_rules(dry_run_gpus("config/smoke.yaml", 0)) == set()
+    # the smoke prior's device is `auto`: on a machine with a GPU its training takes one
+    with_gpu = gpu_rules(dry_run_gpus("config/smoke.yaml", 1))
+    assert "train_prior" in with_gpu
+    assert with_gpu <= GPU_RULES
+
+
+def test_slurm_profile_leaves_gpus_to_the_rules():
+    profile = yaml.safe_load(PROFILE.read_text())
+    listed = {rule: spec for rule, spec in profile["set-resources"].items() if "gpu" in spec}
+    assert listed == {}, f"the profile asks GPUs for {sorted(listed)}: the rules decide that"
+    assert "gpu" not in profile.get("default-resources", {})

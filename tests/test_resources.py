@@ -78,3 +78,18 @@ def test_slurm_profile_leaves_gpus_to_the_rules():
     listed = {rule: spec for rule, spec in profile["set-resources"].items() if "gpu" in spec}
     assert listed == {}, f"the profile asks GPUs for {sorted(listed)}: the rules decide that"
     assert "gpu" not in profile.get("default-resources", {})
+
+
+@pytest.mark.parametrize("gpus, device, asked", [
+    ("0", "cpu", 0), ("2", "cpu", 0), ("0", "cuda", 1), ("0", "cuda:1", 1),
+    ("0", "auto", 0), ("2", "auto", 1), ("1", "mps", 0)])
+def test_gpus_for_follows_the_device_and_the_machine(monkeypatch, gpus, device, asked):
+    from clothreg.gpus import gpus_for, gpus_here
+
+    monkeypatch.setenv("CLOTHREG_GPUS", gpus)
+    gpus_here.cache_clear()
+    try:
+        assert gpus_here() == int(gpus)
+        assert gpus_for(device) == asked
+    finally:
+        gpus_here.cache_clear()

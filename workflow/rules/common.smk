@@ -3,12 +3,12 @@ import json
 import math
 import os
 import shlex
-import subprocess
 from pathlib import Path
 
 import pandas as pd
 
 from clothreg.errors import ConfigError
+from clothreg.gpus import gpus_for
 from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, name_pattern, resolve,
                              table_rows)
 
@@ -41,34 +41,6 @@ shell.prefix(
     + " ".join(f"export {k}={_shell_word(v)};" for k, v in _exports.items())
     + " "
 )
-
-def gpus_here():
-    """GPUs the jobs of this run may use: CLOTHREG_GPUS when set (a SLURM login node has
-    none, its GPU nodes do), else the CUDA devices nvidia-smi lists, 0 without it."""
-    if os.environ.get("CLOTHREG_GPUS", "").strip():
-        return int(os.environ["CLOTHREG_GPUS"])
-    try:
-        listed = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=20)
-    except (OSError, subprocess.TimeoutExpired):
-        return 0
-    gpus = sum(line.startswith("GPU ") for line in listed.stdout.splitlines())
-    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
-    if visible is not None:
-        gpus = min(gpus, len([d for d in visible.split(",") if d.strip()]))
-    return gpus if listed.returncode == 0 else 0
-
-
-GPUS_HERE = gpus_here()
-
-
-def gpus_for(device):
-    """The `gpu` resource of a job whose torch device is `device`: one for CUDA (for
-    `auto`, where this run has GPUs), none otherwise. `--resources gpu=N` then keeps two
-    trainings off one GPU, and SLURM asks GPUs for exactly these jobs."""
-    if device.startswith("cuda"):
-        return 1
-    return 1 if device == "auto" and GPUS_HERE else 0
-
 
 # Files of a garment folder in the dataset format (see README, "Dataset format").
 DATASET_FILES = ("template.obj", "vertices.npy", "frames.parquet", "meta.json")

@@ -18,7 +18,7 @@ SYSTEM_PACKAGES := libosmesa6 libusb-1.0-0
 export PYOPENGL_PLATFORM ?= osmesa
 export PATH := $(BIN):$(PATH)
 
-.PHONY: run test test-slurm bench lint dryrun report venv sysdeps clean
+.PHONY: run test test-slurm bench bench-gpu lint dryrun report venv sysdeps clean
 
 run: venv
 	$(BIN)/snakemake --cores $(CORES) --resources gpu=$(GPUS) --configfile $(CONFIG)
@@ -41,6 +41,11 @@ test-slurm: venv
 
 bench: venv
 	$(BIN)/python -m benchmarks
+
+# The paper scale on one GPU (<= 8 min): benchmarks/results/gpu.{json,md}; stops in one
+# line without a GPU (`python -m benchmarks.gpu --device cpu` for the CPU figures).
+bench-gpu: venv
+	$(BIN)/python -m benchmarks.gpu
 
 lint: venv
 	$(BIN)/ruff check .

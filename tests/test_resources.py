@@ -93,3 +93,13 @@ def test_gpus_for_follows_the_device_and_the_machine(monkeypatch, gpus, device, 
         assert gpus_for(device) == asked
     finally:
         gpus_here.cache_clear()
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="a GPU is here")
+def test_bench_gpu_stops_in_one_line_without_a_gpu():
+    done = subprocess.run([sys.executable, "-m", "benchmarks.gpu"], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1
+    assert done.stdout == ""
+    assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "no CUDA GPU" in done.stderr and "--device cpu" in done.stderr

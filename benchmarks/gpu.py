@@ -19,6 +19,7 @@ writes benchmarks/results/gpu_script_on_cpu.{json,md}.
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import time
 from pathlib import Path
@@ -33,7 +34,7 @@ RESULTS = REPO / "benchmarks" / "results"
 SHARED_TEMPLATE = REPO.parent / "shared" / "data" / "patterned_tshirt" / "template.obj"
 PAPER = yaml.safe_load((REPO / "config" / "paper.yaml").read_text())
 BATCHES = (1, 4, 8, 16, 32)
-FRAMES_PER_BATCH_SIZE = 2  # batches timed per batch size (after one warm-up batch)
+FRAMES_PER_BATCH_SIZE = 1  # batches timed per batch size (after one warm-up batch)
 
 
 def paper_template():
@@ -110,46 +111,56 @@ def synthetic_scans(template, frames: int, points: int, seed: int = 0):
     return np.stack(clouds).astype(np.float32), np.stack(normals).astype(np.float32)
 
 
-def registration(prior, template, device: torch.device, quick: bool) -> list[dict[str, Any]]:
-    """Seconds per frame of `register_frames` over a sweep of batch sizes and precisions."""
+def time_registration(prior, template, settings, paper, batch: int, precision: str,
+                      warmup: bool) -> dict[str, Any]:
+    """One row: `register_frames` seconds per frame at this batch size and precision,
+    scaled from ``settings``' steps to the paper's S + final repeats."""
     from clothreg.registration.pipeline import register_frames
+
+    device = next(prior.unet.parameters()).device
+    points = int(PAPER["scans"]["points"])
+    skip = batch if warmup else 0  # one batch first: kernels, caches, compilation
+    frames = skip + batch * FRAMES_PER_BATCH_SIZE
+    clouds, normals = synthetic_scans(template, frames, points)
+    targets = np.repeat(template.vertices[None].astype(np.float32), frames, 0)
+    steps = settings.sample_steps + settings.final_repeats
+    row = {"name": "registration", "precision": precision, "batch_frames": batch,
+           "sample_steps": paper.sample_steps, "tau": paper.tau,
+           "final_repeats": paper.final_repeats, "scan_points": points,
+           "extrapolated_from_steps": None if settings == paper else steps}
+    reset_peak(device)
+    try:
+        _, seconds = register_frames(prior, np.arange(frames), clouds, normals, targets,
+                                     settings.replace(batch_frames=batch, precision=precision),
+                                     seed=0, progress=False)
+    except torch.OutOfMemoryError:
+        return {**row, "error": "out of memory"}
+    scale = (paper.sample_steps + paper.final_repeats) / steps
+    return {**row, "seconds_per_frame": round(float(np.mean(seconds[skip:])) * scale, 4),
+            "peak_gpu_mb": peak_memory_mb(device)}
+
+
+def registration(prior, template, device: torch.device, quick: bool) -> list[dict[str, Any]]:
+    """A sweep of batch sizes and precisions, then the best of them with the U-Net
+    under torch.compile (kept only where it measures faster)."""
     from clothreg.registration.settings import RegistrationBlock
 
-    block = RegistrationBlock.from_dict(PAPER["registration"])
-    paper = block.variant("ours")
-    points = int(PAPER["scans"]["points"])
-    # On the CPU, 3 early + 2 late steps and 1 final repeat, scaled to S + repeats.
-    settings = paper.replace(sample_steps=5, tau=2, final_repeats=1) if quick else paper
-    scale = (paper.sample_steps + paper.final_repeats) / (
-        settings.sample_steps + settings.final_repeats)
-    batches = (1,) if quick else BATCHES
-    precisions = ("fp32",) if quick else ("fp32", "bf16")
+    paper = RegistrationBlock.from_dict(PAPER["registration"]).variant("ours")
+    if quick:  # the CPU: 3 early + 2 late steps and 1 final repeat, scaled up
+        settings = paper.replace(sample_steps=5, tau=2, final_repeats=1)
+        return [time_registration(prior, template, settings, paper, 1, "fp32", False)]
     rows = []
-    for precision in precisions:
-        for batch in batches:
-            # on the GPU one more batch first: it warms kernels and caches up
-            warmup = 0 if quick else batch
-            frames = warmup + batch * (1 if quick else FRAMES_PER_BATCH_SIZE)
-            clouds, normals = synthetic_scans(template, frames, points)
-            targets = np.repeat(template.vertices[None].astype(np.float32), frames, 0)
-            run = settings.replace(batch_frames=batch, precision=precision)
-            reset_peak(device)
-            try:
-                _, seconds = register_frames(prior, np.arange(frames), clouds, normals,
-                                             targets, run, seed=0, progress=False)
-            except torch.OutOfMemoryError:
-                rows.append({"name": "registration", "precision": precision,
-                             "batch_frames": batch, "error": "out of memory"})
+    for precision in ("fp32", "bf16"):
+        for batch in BATCHES:
+            rows.append(time_registration(prior, template, paper, paper, batch, precision, True))
+            if "error" in rows[-1]:
                 break
-            timed = seconds[warmup:]
-            rows.append({"name": "registration", "precision": precision, "batch_frames": batch,
-                         "sample_steps": paper.sample_steps, "tau": paper.tau,
-                         "final_repeats": paper.final_repeats, "scan_points": points,
-                         "seconds_per_frame": round(float(np.mean(timed)) * scale, 4),
-                         "extrapolated_from_steps": None if scale == 1 else
-                         settings.sample_steps + settings.final_repeats,
-                         "peak_gpu_mb": peak_memory_mb(device)})
-    return rows
+    best = min((r for r in rows if "error" not in r), key=lambda r: r["seconds_per_frame"])
+    compiled = copy.copy(prior)
+    compiled.unet = torch.compile(prior.unet)
+    row = time_registration(compiled, template, paper, paper, best["batch_frames"],
+                            best["precision"], True)
+    return [*rows, {**row, "name": "registration, torch.compile U-Net"}]
 
 
 def synorim(template, device: torch.device) -> dict[str, Any]:
@@ -198,12 +209,12 @@ def markdown(info: dict[str, Any], rows: list[dict[str, Any]]) -> str:
         else:
             result = f"{row['seconds_per_frame']} s/frame"
         lines.append(f"| {row['name']} | {setting} | {result} | {row.get('peak_gpu_mb') or ''} |")
-    best = [r for r in rows if r["name"] == "registration" and "seconds_per_frame" in r]
+    best = [r for r in rows if r["name"].startswith("registration") and "seconds_per_frame" in r]
     if best:
         top = min(best, key=lambda r: r["seconds_per_frame"])
         lines += ["", f"Best registration: {top['seconds_per_frame']} s/frame at batch "
-                  f"{top['batch_frames']} ({top['precision']}); the goal is at most 2 s on "
-                  "one H100, the paper's 53.57 s on a V100."]
+                  f"{top['batch_frames']} ({top['precision']}, {top['name']}); the goal is "
+                  "at most 2 s on one H100, the paper's 53.57 s on a V100."]
     return "\n".join(lines) + "\n"
 
 

@@ -32,6 +32,10 @@ except ConfigError as exc:
 include: "workflow/rules/common.smk"
 
 
+# The report's front page: what was run and where its results are.
+report: "workflow/report/workflow.rst"
+
+
 # Rules that only write a table from small files or list a folder run where Snakemake
 # runs, never as cluster jobs.
 localrules:

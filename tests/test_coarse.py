@@ -105,7 +105,7 @@ def test_edgeconv_is_the_max_over_its_edge_features():
     torch.manual_seed(0)
     conv = EdgeConv(9, 16, relative_only=3)
     x = torch.randn(30, 9)
-    knn = dilated_knn_graphs(x[:, :3].numpy(), k=5, layers=1, dilation=1)[0]
+    knn = dilated_knn_graphs(x[:, :3], k=5, layers=1, dilation=1)[0]
     a = conv.center(x * conv.center_mask)
     b = conv.neighbor(x)
     edges = (a - b)[:, None, :] + b[knn]  # A x_i + B (x_j - x_i), [N, k, C]
@@ -117,7 +117,7 @@ def test_dilated_graphs_are_each_layers_own_neighbours():
     from scipy.spatial import cKDTree
 
     xyz = np.random.default_rng(1).normal(size=(200, 3))
-    graphs = dilated_knn_graphs(xyz, k=4, layers=3, dilation=2).numpy()
+    graphs = dilated_knn_graphs(torch.from_numpy(xyz), k=4, layers=3, dilation=2).numpy()
     tree = cKDTree(xyz)
     for layer, graph in enumerate(graphs):
         count = 4 * 2 ** layer

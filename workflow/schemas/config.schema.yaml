@@ -671,6 +671,11 @@ properties:
         minimum: 1
         default: 2
         description: torch threads of a training or inference job
+      device:
+        type: string
+        pattern: "^(auto|cpu|mps|cuda(:[0-9]+)?)$"
+        default: auto
+        description: torch device of SyNoRiM's training and inference (auto = cuda when available)
       n_basis:
         type: integer
         minimum: 2

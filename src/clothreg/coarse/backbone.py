@@ -1,52 +1,42 @@
 """A small DGCNN-style point network in plain torch (no MinkowskiEngine, CPU or GPU).
 
-The neighbourhood graph is a static k-nearest-neighbour graph of the input positions,
-built with scipy's cKDTree (indices carry no gradient, and a k-d tree is far cheaper than
-a dense distance matrix on CPU). Each EdgeConv layer applies one linear map to the edge
-feature [x_i, x_j - x_i] and max-pools over the neighbours; the linear map is split into
-a per-point part and a per-neighbour part so that it costs O(N) matrix products, not O(Nk).
+The neighbourhood graph is a static k-nearest-neighbour graph of the input positions
+(:mod:`clothreg.neighbours`, on the positions' device; indices carry no gradient). Each
+EdgeConv layer applies one linear map to the edge feature [x_i, x_j - x_i] and max-pools
+over the neighbours; the linear map is split into a per-point part and a per-neighbour
+part so that it costs O(N) matrix products, not O(Nk).
 """
 
 from __future__ import annotations
 
 import itertools
 
-import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import nn
 from torch.nn import functional as F
 
-
-def knn_graph(points: np.ndarray | torch.Tensor, k: int) -> torch.Tensor:
-    """[N, k] int64 indices of each point's k nearest other points (self excluded)."""
-    xyz = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else points
-    xyz = np.asarray(xyz, dtype=np.float64)
-    k_eff = min(k, len(xyz) - 1)
-    if k_eff < 1:
-        raise ValueError("knn_graph needs at least 2 points")
-    _, idx = cKDTree(xyz).query(xyz, k=k_eff + 1)
-    idx = idx[:, 1:]
-    if k_eff < k:  # tiny clouds: repeat neighbours so every layer sees k columns
-        idx = idx[:, np.arange(k) % k_eff]
-    return torch.from_numpy(np.ascontiguousarray(idx, dtype=np.int64))
+from clothreg.neighbours import knn_indices
 
 
-def dilated_knn_graphs(points: np.ndarray, k: int, layers: int,
+def dilated_knn_graphs(points: torch.Tensor, k: int, layers: int,
                        dilation: int) -> torch.Tensor:
-    """[layers, N, k]: layer l links each point to every (dilation**l)-th of its nearest
-    k * dilation**l points, so deeper layers see wider neighbourhoods at the same cost."""
-    xyz = np.asarray(points, dtype=np.float64)
-    counts = [min(k * dilation ** layer, len(xyz) - 1) for layer in range(layers)]
-    # One query for the widest layer: the others are its leading columns.
-    _, nearest = cKDTree(xyz).query(xyz, k=max(counts) + 1)
+    """[layers, N, k] int64 on the points' device: layer l links each point to every
+    (dilation**l)-th of its nearest k * dilation**l other points (never itself), so deeper
+    layers see wider neighbourhoods at the same cost."""
+    n = points.shape[0]
+    if n < 2:
+        raise ValueError("dilated_knn_graphs needs at least 2 points")
+    counts = [min(k * dilation ** layer, n - 1) for layer in range(layers)]
+    # One query for the widest layer: the others are its leading columns (column 0, the
+    # point itself, dropped).
+    nearest = knn_indices(points, points, max(counts) + 1)
     graphs = []
     for count in counts:
         idx = nearest[:, 1:count + 1][:, ::max(1, count // k)][:, :k]
-        if idx.shape[1] < k:
-            idx = idx[:, np.arange(k) % idx.shape[1]]
+        if idx.shape[1] < k:  # tiny clouds: repeat neighbours so every layer sees k columns
+            idx = idx[:, torch.arange(k, device=idx.device) % idx.shape[1]]
         graphs.append(idx)
-    return torch.from_numpy(np.ascontiguousarray(np.stack(graphs), dtype=np.int64))
+    return torch.stack(graphs)
 
 
 def neighbour_max(values: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:

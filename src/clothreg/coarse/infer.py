@@ -27,7 +27,8 @@ def template_chunks(n_vertices: int, chunk_size: int, seed: int) -> list[np.ndar
 
 
 class SynorimRegistrar:
-    """Callable: (scan points, normals) -> [V, 3] float32 targets in mm.
+    """Callable: (scan points, normals) -> [V, 3] float32 targets in mm, computed on the
+    model's device.
 
     ``passes`` > 1 averages the targets of several random scan subsets and template
     partitions (test-time ensembling: each pass sees only ``target_points`` scan points).
@@ -52,7 +53,8 @@ class SynorimRegistrar:
         normals = area_weighted_vertex_normals(vertices, self.faces)
         with torch.no_grad():
             return [[self.model.encode(make_cloud(vertices[idx], normals[idx],
-                                                  self.model.config)) for idx in chunks]
+                                                  self.model.config, self.model.device))
+                     for idx in chunks]
                     for chunks in self.partitions]
 
     def _encode_scan(self, points: np.ndarray, normals: np.ndarray) -> list[Encoded]:
@@ -65,7 +67,7 @@ class SynorimRegistrar:
                 pick = rng.choice(len(points), size=min(config.target_points, len(points)),
                                   replace=False)
                 encoded.append(self.model.encode(make_cloud(points[pick], normals[pick],
-                                                            config)))
+                                                            config, self.model.device)))
         return encoded
 
     def _register_from(self, sources: list[list[Encoded]], scan: list[Encoded]) -> np.ndarray:

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
-from clothreg.config import Range, Settings, typed_values
+from clothreg.config import Range, Settings, check_device, typed_values
 from clothreg.errors import ConfigError
 
 
@@ -101,6 +101,7 @@ TRAIN_KEYS = ("descriptor_steps", "basis_steps", "lr", "gt_align_prob", "checkpo
               "augment_deg", "articulate_prob", "articulate_bends", "articulate_deg",
               "articulate_softness", "bootstrap_prob")
 INFER_KEYS = tuple(f.name for f in fields(InferSettings))
+JOB_KEYS = ("threads", "device")  # where a job runs, not what it computes
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,7 @@ class SynorimSettings(Settings):
     RANGES: ClassVar = {"threads": Range(minimum=1)}
 
     threads: int = 2
+    device: str = "auto"  # of training and inference (auto: CUDA where there is one)
     model: SynorimConfig = field(default_factory=SynorimConfig)
     train: TrainSettings = field(default_factory=TrainSettings)
     infer: InferSettings = field(default_factory=InferSettings)
@@ -127,18 +129,21 @@ class SynorimSettings(Settings):
         part = {name: {k: values[k] for k in keys if k in values}
                 for name, keys in (("model", MODEL_KEYS), ("train", TRAIN_KEYS),
                                    ("infer", INFER_KEYS))}
-        threads = typed_values({k: values[k] for k in ("threads",) if k in values}, cls, where)
-        settings = cls(**threads, model=SynorimConfig.from_dict(part["model"], where),
+        jobs = typed_values({k: values[k] for k in JOB_KEYS if k in values}, cls, where)
+        settings = cls(**jobs, model=SynorimConfig.from_dict(part["model"], where),
                        train=TrainSettings.from_dict(part["train"], where),
                        infer=InferSettings.from_dict(part["infer"], where))
         settings.check(where)
         return settings
 
+    def check_values(self, where: str) -> None:
+        check_device(self.device, f"{where}.device")
+
     def to_dict(self) -> dict[str, Any]:
         """The flat block, as the config and ``--settings`` give it."""
         model, train = self.model.to_dict(), self.train.to_dict()
-        return {"threads": self.threads, **{k: model[k] for k in MODEL_KEYS},
+        return {"threads": self.threads, "device": self.device, **{k: model[k] for k in MODEL_KEYS},
                 **{k: train[k] for k in TRAIN_KEYS}, **self.infer.to_dict()}
 
 
-BLOCK_KEYS = ("threads", *MODEL_KEYS, *TRAIN_KEYS, *INFER_KEYS)
+BLOCK_KEYS = (*JOB_KEYS, *MODEL_KEYS, *TRAIN_KEYS, *INFER_KEYS)

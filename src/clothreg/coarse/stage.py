@@ -22,6 +22,7 @@ from clothreg.atomic import save_npz
 from clothreg.coarse.data import load_mean, load_training_data, read_scans, read_split_table
 from clothreg.coarse.settings import InferSettings, SynorimConfig, SynorimSettings
 from clothreg.dataset import load_garment
+from clothreg.device import resolve_device
 from clothreg.errors import InputError
 from clothreg.io.read import load_npz, reading
 from clothreg.methods import COARSE_METHODS
@@ -40,7 +41,8 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
                         out_dir: str | os.PathLike[str], synorim: SynorimSettings,
                         seed: int = 0, threads: int | None = None, garment: str | None = None,
                         progress: bool = True) -> list[dict]:
-    """Stage: train on every scan of ``scans_path``; write the model folder."""
+    """Stage: train on every scan of ``scans_path`` (on ``synorim.device``); write the
+    model folder."""
     from clothreg.coarse.train import run_fingerprint, save_model, settings_dict, train
     from clothreg.io.model_folder import CHECKPOINT_FILE
 
@@ -59,7 +61,8 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
                 mlf.log_metrics(record, step=step)
 
         model, history = train(data, config, settings, checkpoint=out_dir / CHECKPOINT_FILE,
-                               callback=log, progress=progress)
+                               callback=log, progress=progress,
+                               device=resolve_device(synorim.device))
         seconds = time.perf_counter() - start
         mlf.log_metric("train_seconds", seconds)
     save_model(model, out_dir, run_fingerprint(data, config, settings),
@@ -69,8 +72,10 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
 
 
 def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
-                model_dir: str | os.PathLike[str] | None, infer: InferSettings, seed: int):
-    """A callable (points, normals, where) -> [V, 3] targets for one method."""
+                model_dir: str | os.PathLike[str] | None, infer: InferSettings, seed: int,
+                device: str = "cpu"):
+    """A callable (points, normals, where) -> [V, 3] targets for one method (SyNoRiM's
+    networks on ``device``)."""
     from clothreg.coarse import simple
 
     if method == "synorim":
@@ -80,7 +85,8 @@ def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
             raise InputError("--model is required for --method synorim")
         from clothreg.coarse.infer import synorim_registrar
 
-        return synorim_registrar(load_model(model_dir), mean, faces, infer, seed)
+        model = load_model(model_dir).to(resolve_device(device))
+        return synorim_registrar(model, mean, faces, infer, seed)
     if method == "mean":
         return lambda points, normals, where="scan": simple.mean_shape_targets(mean)
     if method == "icp":
@@ -97,7 +103,7 @@ def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],
                        scans_path: str | os.PathLike[str], out_path: str | os.PathLike[str],
                        infer: InferSettings, model_dir: str | os.PathLike[str] | None = None,
                        seed: int = 0, threads: int | None = None, garment: str | None = None,
-                       progress: bool = True) -> dict[str, np.ndarray]:
+                       progress: bool = True, device: str = "cpu") -> dict[str, np.ndarray]:
     """Stage: targets for every scan of a set, written as one npz."""
     from clothreg.coarse.infer import register_scans
 
@@ -105,7 +111,7 @@ def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],
         torch.set_num_threads(threads)
     frames, points, normals = read_scans(scans_path)
     mean, faces = load_mean(normalized_dir)
-    registrar = make_method(method, mean, faces, model_dir, infer, seed)
+    registrar = make_method(method, mean, faces, model_dir, infer, seed, device)
     targets, seconds = register_scans(registrar, frames, points, normals, progress)
     save_npz(out_path, frames=frames, targets=targets, seconds=seconds)
     # One MLflow stage per output (scan set, or tuning point): compare takes the latest

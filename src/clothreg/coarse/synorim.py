@@ -63,12 +63,14 @@ def normal_features(normals: np.ndarray) -> np.ndarray:
                      n[:, 0] * n[:, 2], n[:, 1] * n[:, 2]], axis=1)
 
 
-def make_cloud(points_mm: np.ndarray, normals: np.ndarray, config: SynorimConfig) -> Cloud:
+def make_cloud(points_mm: np.ndarray, normals: np.ndarray, config: SynorimConfig,
+               device: torch.device | str = "cpu") -> Cloud:
+    """A cloud on ``device`` (its kNN graph searched there, from float64 positions)."""
     xyz = (np.asarray(points_mm, dtype=np.float64) - np.asarray(config.center)) / config.scale
     feats = np.concatenate([xyz, normal_features(normals)], axis=1)
-    return Cloud(torch.from_numpy(xyz.astype(np.float32)),
-                 torch.from_numpy(feats.astype(np.float32)),
-                 dilated_knn_graphs(xyz, config.k, config.layers, config.dilation))
+    xyz64 = torch.from_numpy(xyz).to(device)
+    return Cloud(xyz64.float(), torch.from_numpy(feats.astype(np.float32)).to(device),
+                 dilated_knn_graphs(xyz64, config.k, config.layers, config.dilation))
 
 
 class Synorim(nn.Module):
@@ -101,7 +103,7 @@ class Synorim(nn.Module):
                 src, tgt = mutual_nearest(source.descriptors, target.descriptors, None)
             if len(src) < 2 * self.config.n_basis:
                 dist = torch.cdist(source.descriptors, target.descriptors)
-                src = torch.arange(len(dist))
+                src = torch.arange(len(dist), device=dist.device)
                 tgt = dist.argmin(dim=1)
         return src, tgt
 
@@ -119,6 +121,10 @@ class Synorim(nn.Module):
         inputs = torch.cat([x, f_basis / FLOW_SCALE, f_soft / FLOW_SCALE], dim=-1)
         f_final = f_soft + FLOW_SCALE * self.refine(inputs, source.cloud.knn)
         return {"basis": f_basis, "soft": f_soft, "final": f_final, "fmap": c}
+
+    @property
+    def device(self) -> torch.device:
+        return self.log_temperature.device
 
     def targets_mm(self, source: Encoded, flow: torch.Tensor) -> np.ndarray:
         """Target positions (mm, normalised garment frame) of the source points."""

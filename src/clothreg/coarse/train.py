@@ -101,13 +101,15 @@ def random_rotation(max_deg: float, rng: np.random.Generator) -> np.ndarray:
 
 
 def sample_pair(data: TrainingData, index: int, config: SynorimConfig,
-                rng: np.random.Generator, settings: TrainSettings | None = None) -> PairSample:
+                rng: np.random.Generator, settings: TrainSettings | None = None,
+                device: torch.device | str = "cpu") -> PairSample:
     """Random template vertices and random scan points of one training frame.
 
     ``settings.augment_deg`` > 0 rotates the scan and its registered frame together about
     the template's centre (the template stays put); ``settings.articulate_prob`` > 0 bends
     them together (:mod:`clothreg.coarse.augment`), so the networks see parts moved
-    farther than the training poses move them, as in the extrapolation poses.
+    farther than the training poses move them, as in the extrapolation poses. The pair's
+    tensors are on ``device``; its random draws and ground truth are the same on any.
     """
     settings = TrainSettings() if settings is None else settings
     n_vertices = len(data.mean)
@@ -125,15 +127,16 @@ def sample_pair(data: TrainingData, index: int, config: SynorimConfig,
         points = (points - center) @ rot.T + center
         normals = normals @ rot.T
         registered = (registered - center) @ rot.T + center
-    source = make_cloud(data.mean[src], data.mean_normals[src], config)
-    target = make_cloud(points, normals, config)
+    source = make_cloud(data.mean[src], data.mean_normals[src], config, device)
+    target = make_cloud(points, normals, config, device)
     gt_flow = (registered[src] - data.mean[src]) / config.scale
     tree = cKDTree(points)
     spacing = float(tree.query(points, k=2)[0][:, 1].mean())
     dist, nearest = tree.query(registered[src])
     visible = np.flatnonzero(dist < max(spacing, 1e-6))
-    return PairSample(source, target, torch.from_numpy(gt_flow.astype(np.float32)),
-                      torch.from_numpy(visible), torch.from_numpy(nearest[visible]), src)
+    return PairSample(source, target, torch.from_numpy(gt_flow.astype(np.float32)).to(device),
+                      torch.from_numpy(visible).to(device),
+                      torch.from_numpy(nearest[visible]).to(device), src)
 
 
 def bootstrapped(model: Synorim, pair: PairSample, data: TrainingData) -> PairSample:
@@ -149,14 +152,14 @@ def bootstrapped(model: Synorim, pair: PairSample, data: TrainingData) -> PairSa
     _, nearest = cKDTree(data.mean[src]).query(data.mean)
     start = data.mean + (moved - data.mean[src])[nearest]
     normals = area_weighted_vertex_normals(start, data.faces)
-    return PairSample(make_cloud(moved, normals[src], config), pair.target,
+    return PairSample(make_cloud(moved, normals[src], config, model.device), pair.target,
                       pair.gt_flow - flow, pair.corr_source, pair.corr_target, src)
 
 
 def descriptor_loss(model: Synorim, pair: PairSample, temperature: float) -> torch.Tensor:
     """InfoNCE: each visible template vertex must pick its scan point among all of them."""
     if len(pair.corr_source) == 0:
-        return torch.zeros((), requires_grad=True)
+        return torch.zeros((), device=model.device, requires_grad=True)
     desc_s = model.describe(pair.source)[pair.corr_source]
     desc_t = model.describe(pair.target)
     logits = desc_s @ desc_t.T / temperature
@@ -201,23 +204,25 @@ def run_fingerprint(data: TrainingData, config: SynorimConfig, settings: TrainSe
 def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
           checkpoint: str | os.PathLike[str] | None = None,
           callback: Callable[[int, dict[str, float]], None] | None = None,
-          progress: bool = True) -> tuple[Synorim, list[dict[str, float]]]:
+          progress: bool = True,
+          device: torch.device | str = "cpu") -> tuple[Synorim, list[dict[str, float]]]:
     """Both stages; returns the model and one record per step (stage, loss, errors).
 
     ``checkpoint`` (a file path) receives the state every ``checkpoint_every`` steps and at
     the end of each stage; it is resumed from when it exists with the same settings, seed
-    and data (:func:`run_fingerprint`).
+    and data (:func:`run_fingerprint`). The model trains on ``device``, initialised on the
+    CPU first so that every device starts from the same weights.
     """
     if len(data.points) == 0:
         raise InputError("no training scans: the train set is empty")
     for i, (p, n) in enumerate(zip(data.points, data.normals, strict=True)):
         check_scan(p, n, f"training scan of frame {int(data.frames[i])}")
     torch.manual_seed(settings.seed)
-    model = Synorim(config)
+    model = Synorim(config).to(device)
     plan = [("descriptor", settings.descriptor_steps), ("basis", settings.basis_steps)]
     start_stage, start_step = 0, 0
     key = run_fingerprint(data, config, settings)
-    saved = resume(checkpoint, key, "SyNoRiM training")
+    saved = resume(checkpoint, key, "SyNoRiM training", device)
     if saved is not None:
         model.load_state_dict(saved["model"])
         start_stage = [name for name, _ in plan].index(saved["stage"])
@@ -240,7 +245,7 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
             # One random stream per step: a resumed run draws exactly the same pairs.
             rng = np.random.default_rng([settings.seed, stage_index, step])
             pair = sample_pair(data, int(rng.integers(len(data.points))), config, rng,
-                               settings)
+                               settings, model.device)
             # Cosine decay as a closed form of the step, so a resumed run matches exactly.
             for group in optimizer.param_groups:
                 group["lr"] = settings.lr * 0.5 * (1.0 + math.cos(math.pi * step / steps))

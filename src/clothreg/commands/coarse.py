@@ -58,10 +58,11 @@ def run_infer(args: argparse.Namespace) -> None:
     from clothreg.coarse.settings import SynorimSettings
     from clothreg.coarse.stage import infer_coarse_stage
 
-    infer_coarse_stage(args.method, args.normalized, args.scans, args.out,
-                       SynorimSettings.from_json(args.settings).infer, model_dir=args.model,
-                       seed=args.seed, threads=args.threads, garment=args.garment,
-                       progress=not args.no_progress)
+    synorim = SynorimSettings.from_json(args.settings)
+    infer_coarse_stage(args.method, args.normalized, args.scans, args.out, synorim.infer,
+                       model_dir=args.model, seed=args.seed, threads=args.threads,
+                       garment=args.garment, progress=not args.no_progress,
+                       device=synorim.device)
 
 
 def run_eval(args: argparse.Namespace) -> None:

@@ -11,10 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol
 
-import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy.spatial import cKDTree
+
+from clothreg.neighbours import nearest_index
 
 
 class GuidanceTerm(Protocol):
@@ -63,21 +63,9 @@ def sparse_keypoints(positions: torch.Tensor, indices: torch.Tensor,
     return VertexTargets(targets=positions, delta=delta, indices=indices)
 
 
-def nearest_vertices(points: torch.Tensor, vertices: torch.Tensor,
-                     chunk: int = 4096) -> torch.Tensor:
-    """Index of the nearest vertex of each point: [B, P, 3], [B, V, 3] -> [B, P].
-
-    On the CPU a k-d tree per frame (scipy): brute-force distances took half of a demo
-    registration's time. On a GPU the brute-force search in chunks is the faster one.
-    """
-    with torch.no_grad():
-        if vertices.device.type == "cpu":
-            found = [cKDTree(v.double().numpy()).query(p.double().numpy())[1]
-                     for p, v in zip(points, vertices, strict=True)]
-            return torch.as_tensor(np.stack(found), dtype=torch.long)
-        parts = [torch.cdist(points[:, i:i + chunk], vertices).argmin(-1)
-                 for i in range(0, points.shape[1], chunk)]
-    return torch.cat(parts, dim=1)
+def nearest_vertices(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
+    """Index of the nearest vertex of each point: [B, P, 3], [B, V, 3] -> [B, P]."""
+    return nearest_index(points, vertices)
 
 
 @dataclass

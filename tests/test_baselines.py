@@ -138,6 +138,7 @@ def test_3dcoded_trains_with_a_falling_loss_and_chamfer_opt_helps():
 
 TINY = BaselinesSettings.from_dict({
     "threads": 1,
+    "device": "cpu",
     "refine": {"iterations": 20},
     "pca": {"variance": 0.95},
     "vae": {"channels": [8, 16], "latent_channels": [4], "groups": 4, "steps": 6,
@@ -179,29 +180,32 @@ def garment_folders(tmp_path_factory):
     return work, truth
 
 
-def test_stages_train_and_run_every_method(garment_folders, tmp_path, monkeypatch):
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_stages_train_and_run_every_method(garment_folders, tmp_path, monkeypatch, device):
     from clothreg.baselines.stage import run_baseline_stage, train_baseline_stage
     from clothreg.evaluation import load_result
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
     work, truth = garment_folders
+    models = tmp_path / "models"
+    settings = TINY.replace(device=device)
     for model in ("pca", "vae", "3dcoded"):
         summary = train_baseline_stage(model, work / "normalized", work / "splits.parquet",
-                                       work / "models" / model, TINY, seed=0, uv_dir=work / "uv",
+                                       models / model, settings, seed=0, uv_dir=work / "uv",
                                        scans_path=work / "train.npz", progress=False)
-        assert (work / "models" / model / "model.safetensors").is_file()
+        assert (models / model / "model.safetensors").is_file()
         if model != "pca":
-            assert (work / "models" / model / "checkpoints" / "last.pt").is_file()
+            assert (models / model / "checkpoints" / "last.pt").is_file()
             assert summary["steps"] == 6
     methods = {"lap_reg": None, "lap_precond": None, "arap": None, "pca": "pca",
                "pca_kp20": "pca", "vae": "vae", "vae_kp20": "vae", "3dcoded": "3dcoded",
                "3dcoded_opt": "3dcoded"}
     for method, model in methods.items():
-        out = work / "baselines" / method / "g" / "test.npz"
-        run_baseline_stage(method, work / "normalized", work / "test.npz", out, TINY, seed=0,
-                           coarse_path=work / "coarse.npz",
-                           model_dir=work / "models" / model if model else None,
-                           progress=False)
+        out = tmp_path / "baselines" / method / "g" / "test.npz"
+        run_baseline_stage(method, work / "normalized", work / "test.npz", out, settings,
+                           seed=0, coarse_path=work / "coarse.npz",
+                           model_dir=models / model if model else None, progress=False)
         frames, vertices, seconds = load_result(out)
         assert frames.tolist() == [5, 6, 7]
         assert vertices.shape == (3, truth.shape[1], 3) and np.isfinite(vertices).all()

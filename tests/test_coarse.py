@@ -267,7 +267,7 @@ def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch):
                  "--settings", json.dumps({"n_basis": 8, "descriptor_dim": 8, "width": 8,
                                            "layers": 1, "source_points": 100,
                                            "target_points": 150, "descriptor_steps": 3,
-                                           "basis_steps": 3}),
+                                           "basis_steps": 3, "device": "cpu"}),
                  "--threads", "1", "--no-progress"]) == 0
     assert (tmp_path / "model" / "model.safetensors").is_file()
     tables = {}
@@ -275,7 +275,8 @@ def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch):
         out = tmp_path / f"{method}.npz"
         assert main(["infer-coarse", "--method", method, *common, "--scans",
                      str(tmp_path / "test.npz"), "--model", str(tmp_path / "model"),
-                     "--out", str(out), "--threads", "1", "--no-progress"]) == 0
+                     "--out", str(out), "--settings", '{"device": "cpu"}', "--threads", "1",
+                     "--no-progress"]) == 0
         with np.load(out) as npz:
             assert npz["targets"].shape == (2, template.n_vertices, 3)
             assert list(npz["frames"]) == [6, 7] and (npz["seconds"] > 0).all()
@@ -306,6 +307,30 @@ def test_training_refuses_test_frames_and_small_scans(tiny_problem, tmp_path, ca
     err = capsys.readouterr().err
     assert "frame 0" in err and "50 points" in err and "at least 100" in err
     assert not (tmp_path / "model" / "model.safetensors").exists()
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_training_and_registration_run_on_the_device(tiny_problem, device):
+    from clothreg.coarse.infer import SynorimRegistrar
+    from clothreg.coarse.settings import TrainSettings
+    from clothreg.coarse.train import train
+
+    template, frames, scans = tiny_problem
+    data = _training_data(template, frames, scans, list(range(4)))
+    settings = TrainSettings(descriptor_steps=3, basis_steps=4, bootstrap_prob=1.0, seed=2)
+    model, history = train(data, _tiny_config(template.vertices), settings, progress=False,
+                           device=device)
+    assert {p.device.type for p in model.parameters()} == {device}
+    assert len(history) == 7 and np.isfinite([h["loss"] for h in history]).all()
+    targets = SynorimRegistrar(model, template.vertices, template.faces, passes=2,
+                               iterations=2)(*scans[7])
+    assert targets.shape == template.vertices.shape and np.isfinite(targets).all()
+    if device != "cpu":  # the same start and the same draws as on the CPU
+        reference, _ = train(data, _tiny_config(template.vertices), settings, progress=False)
+        first = reference.state_dict()
+        for name, tensor in model.state_dict().items():
+            torch.testing.assert_close(tensor.cpu(), first[name], atol=1e-3, rtol=1e-3)
 
 
 def test_killed_training_resumes_to_the_same_weights(tiny_problem, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 
+import pytest
 import torch
 
 from clothreg.prior.schedule import alpha_bar_at, alphas_cumprod, ddim_timesteps, predict_x0
@@ -279,3 +280,12 @@ def test_stitching_can_be_switched_off():
         gap[stitch] = float((x[:, :, 0] - x[:, :, 1]).abs().max())
     assert gap[True] < 1e-6 < gap[False]
 
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_point_to_plane_on_cuda_is_the_cpu_term():
+    points, normals = torch.randn(2, 400, 3) * 50.0, torch.randn(2, 400, 3)
+    vertices = torch.randn(2, 150, 3) * 50.0
+    on_cpu = PointToPlane(points, normals).distance(vertices)
+    on_cuda = PointToPlane(points.cuda(), normals.cuda()).distance(vertices.cuda())
+    torch.testing.assert_close(on_cuda.cpu(), on_cpu)

@@ -841,6 +841,13 @@ properties:
         minimum: 1
         default: 1
         description: torch CPU threads of every baseline job
+      device:
+        type: string
+        pattern: "^(auto|cpu|mps|cuda(:[0-9]+)?)$"
+        default: auto
+        description: >-
+          torch device of the refinements, the VAE and 3D-CODED, their training and fits
+          (auto = cuda when available)
       refine:
         type: object
         description: point-to-plane refinement of SyNoRiM's result (lap_reg, lap_precond, arap)

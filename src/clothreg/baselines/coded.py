@@ -9,7 +9,7 @@ Adam on the Chamfer distance between the decoded template and the scan (the orig
 test-time optimisation).
 
 Coordinates enter the networks divided by ``scale_mm`` (half the mean shape's extent), so
-inputs and outputs are of order 1.
+inputs and outputs are of order 1. Training and the optimisation run on the model's device.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from clothreg.baselines.settings import CodedSettings
+from clothreg.neighbours import nearest_index
 
 
 class Coded(nn.Module):
@@ -40,6 +41,10 @@ class Coded(nn.Module):
         self.decoder = nn.Sequential(nn.Linear(3 + latent, d), nn.ReLU(), nn.Linear(d, d // 2),
                                      nn.ReLU(), nn.Linear(d // 2, d // 4), nn.ReLU(),
                                      nn.Linear(d // 4, 3))
+
+    @property
+    def device(self) -> torch.device:
+        return self.template.device
 
     def encode(self, points_mm: torch.Tensor) -> torch.Tensor:
         """Scans [B, P, 3] mm -> codes [B, latent] (max-pooled PointNet features)."""
@@ -66,19 +71,25 @@ def build_coded(settings: CodedSettings, template: np.ndarray,
 
 def make_coded_loss(model: Coded, points: np.ndarray, truth: np.ndarray,
                     settings: CodedSettings):
-    """Mean squared vertex error (in units of scale_mm) on random scans, points, vertices."""
-    scans = torch.from_numpy(np.array(points, dtype=np.float32))
-    gt = torch.from_numpy(np.array(truth, dtype=np.float32))
+    """Mean squared vertex error (in units of scale_mm) on random scans, points, vertices.
+
+    The data are held on the model's device; the draws come from the (CPU) training
+    generator, the same on any device.
+    """
+    scans = torch.from_numpy(np.array(points, dtype=np.float32)).to(model.device)
+    gt = torch.from_numpy(np.array(truth, dtype=np.float32)).to(model.device)
     n_points, n_vertices = scans.shape[1], gt.shape[1]
 
     def loss_fn(generator: torch.Generator) -> torch.Tensor:
         index = torch.randint(0, len(scans), (settings.batch_size,), generator=generator)
         pick = torch.randint(0, n_points, (settings.batch_size, settings.input_points),
                              generator=generator)
+        index, pick = index.to(model.device), pick.to(model.device)
         batch = torch.gather(scans[index], 1, pick[..., None].expand(-1, -1, 3))
         verts = None
         if n_vertices > settings.decoder_vertices:
             verts = torch.randperm(n_vertices, generator=generator)[:settings.decoder_vertices]
+            verts = verts.to(model.device)
         pred = model.decode(model.encode(batch), verts)
         target = gt[index] if verts is None else gt[index][:, verts]
         return (((pred - target) / model.scale_mm) ** 2).sum(-1).mean()
@@ -97,17 +108,12 @@ def input_subset(points: np.ndarray, count: int, seed: int) -> np.ndarray:
 def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Symmetric Chamfer distance (mean squared nearest distances both ways), [N,3], [M,3].
 
-    Nearest neighbours by k-d trees, then the matched pairs' distances differentiated: the
-    same value and gradient as through ``cdist(...).min()``, whose CPU backward costs
-    ~0.5 s per call at demo size.
+    Nearest neighbours searched without gradient (:mod:`clothreg.neighbours`), then the
+    matched pairs' distances differentiated: the same value and gradient as through
+    ``cdist(...).min()``, whose CPU backward costs ~0.5 s per call at demo size.
     """
-    from scipy.spatial import cKDTree
-
-    a_np, b_np = a.detach().double().numpy(), b.detach().double().numpy()
-    _, a_to_b = cKDTree(b_np).query(a_np)
-    _, b_to_a = cKDTree(a_np).query(b_np)
-    forward = ((a - b[torch.as_tensor(a_to_b)]) ** 2).sum(-1).mean()
-    backward = ((b - a[torch.as_tensor(b_to_a)]) ** 2).sum(-1).mean()
+    forward = ((a - b[nearest_index(a, b)]) ** 2).sum(-1).mean()
+    backward = ((b - a[nearest_index(b, a)]) ** 2).sum(-1).mean()
     return forward + backward
 
 
@@ -116,20 +122,21 @@ def predict(model: Coded, points: np.ndarray, settings: CodedSettings, optimise:
     """One scan [P, 3] mm -> (vertices [V, 3] mm, Chamfer energies of the optimisation)."""
     model.requires_grad_(False)
     inputs = torch.as_tensor(input_subset(points, settings.input_points, seed),
-                             dtype=torch.float32)[None]
+                             dtype=torch.float32, device=model.device)[None]
     with torch.no_grad():
         code = model.encode(inputs)
-    energies: list[float] = []
+    energies: list[torch.Tensor] = []  # read once at the end: no sync per iteration
     if optimise and settings.opt_iterations > 0:
         target = torch.as_tensor(input_subset(points, settings.opt_points, seed + 1),
-                                 dtype=torch.float32) / model.scale_mm
+                                 dtype=torch.float32, device=model.device) / model.scale_mm
         code = code.clone().requires_grad_(True)
         optimizer = torch.optim.Adam([code], lr=settings.opt_lr)
         for _ in range(settings.opt_iterations):
             energy = chamfer(model.decode(code)[0] / model.scale_mm, target)
-            energies.append(float(energy.detach()))
+            energies.append(energy.detach())
             optimizer.zero_grad(set_to_none=True)
             energy.backward()
             optimizer.step()
     with torch.no_grad():
-        return model.decode(code)[0].numpy().astype(np.float32), energies
+        return (model.decode(code)[0].cpu().numpy().astype(np.float32),
+                torch.stack(energies).tolist() if energies else [])

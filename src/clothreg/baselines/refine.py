@@ -22,8 +22,12 @@ nearest-vertex correspondences; the Laplacian term a mean over vertices (as pyto
 ``mesh_laplacian_smoothing``); the ARAP term the sum over edges of Sorkine and Alexa. With
 these the paper's λ values balance data and prior on our data; a summed Laplacian term is so
 stiff at λ = 1e3 that Adam with a 1 mm step oscillates and its energy rises. Correspondences are
-recomputed every ``correspondence_every`` iterations with a k-d tree instead of a dense
-``cdist`` per iteration (the refinement must cost under a second per frame on a CPU).
+recomputed every ``correspondence_every`` iterations (:mod:`clothreg.neighbours`), not every
+iteration (the refinement must cost under a second per frame on a CPU).
+
+Everything runs in torch on the refiner's ``device``: the fixed matrices as float64 torch
+sparse matrices, the preconditioner's solve by cholespy's sparse Cholesky factor (CPU or
+CUDA, as largesteps uses it).
 """
 
 from __future__ import annotations
@@ -33,12 +37,11 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 import torch
-from scipy.spatial import cKDTree
 
 from clothreg.baselines.settings import RefineSettings
 from clothreg.errors import ConfigError
+from clothreg.neighbours import nearest_index
 from clothreg.registration.guidance import huber
 
 REFINEMENTS = ("lap_reg", "lap_precond", "arap")
@@ -76,31 +79,56 @@ def precond_matrix(n_vertices: int, faces: np.ndarray, lam: float) -> sp.csc_mat
     return sp.csc_matrix(sp.identity(n_vertices) + lam * uniform_laplacian(n_vertices, faces))
 
 
+def sparse_tensor(matrix: sp.spmatrix, device: torch.device | str = "cpu") -> torch.Tensor:
+    """A scipy matrix as a coalesced float64 torch sparse matrix on ``device``."""
+    coo = sp.coo_matrix(matrix)
+    indices = torch.from_numpy(np.stack([coo.row, coo.col]).astype(np.int64))
+    return torch.sparse_coo_tensor(indices, torch.from_numpy(coo.data.astype(np.float64)),
+                                   coo.shape, check_invariants=True).coalesce().to(device)
+
+
+def cholesky_solver(matrix: sp.spmatrix, device: torch.device | str = "cpu") -> Any:
+    """cholespy's sparse Cholesky factor of a symmetric positive definite matrix, on
+    ``device`` (it solves for right-hand sides on that device)."""
+    from cholespy import CholeskySolverD, MatrixType
+
+    coo = sp.coo_matrix(matrix)
+    rows, cols = (torch.from_numpy(a.astype(np.int32)).to(device) for a in (coo.row, coo.col))
+    values = torch.from_numpy(coo.data.astype(np.float64)).to(device)
+    return CholeskySolverD(coo.shape[0], rows, cols, values, MatrixType.COO)
+
+
 class _SymmetricApply(torch.autograd.Function):
-    """y = M x for a fixed symmetric scipy matrix M (backward: M g); far faster on CPU than
-    torch's sparse products for the [V, 3] operands here."""
+    """y = M x for a fixed symmetric torch sparse matrix M, in float64 (backward: M g)."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, matrix: sp.csr_matrix) -> torch.Tensor:
+    def forward(ctx, x: torch.Tensor, matrix: torch.Tensor) -> torch.Tensor:
         ctx.matrix = matrix
-        return torch.as_tensor(matrix @ x.detach().double().numpy(), dtype=x.dtype)
+        return (matrix @ x.detach().double()).to(x.dtype)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        return torch.as_tensor(ctx.matrix @ grad.double().numpy(), dtype=grad.dtype), None
+        return (ctx.matrix @ grad.double()).to(grad.dtype), None
+
+
+def _solve(solver: Any, rhs: torch.Tensor) -> torch.Tensor:
+    rhs64 = rhs.detach().double().contiguous()
+    out = torch.empty_like(rhs64)
+    solver.solve(rhs64, out)
+    return out.to(rhs.dtype)
 
 
 class _SymmetricSolve(torch.autograd.Function):
     """v = M⁻¹ u for a fixed symmetric M (factorised once); the backward is the same solve."""
 
     @staticmethod
-    def forward(ctx, u: torch.Tensor, solve: Any) -> torch.Tensor:
-        ctx.solve = solve
-        return torch.as_tensor(solve(u.detach().double().numpy()), dtype=u.dtype)
+    def forward(ctx, u: torch.Tensor, solver: Any) -> torch.Tensor:
+        ctx.solver = solver
+        return _solve(solver, u)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        return torch.as_tensor(ctx.solve(grad.double().numpy()), dtype=grad.dtype), None
+        return _solve(ctx.solver, grad), None
 
 
 # --------------------------------------------------------------------------- energies
@@ -130,7 +158,7 @@ def best_rotations(vertices: torch.Tensor, rest: torch.Tensor, i: torch.Tensor, 
     with torch.no_grad():
         e_rest = rest[i] - rest[j]
         e_cur = vertices[i] - vertices[j]
-        cov = torch.zeros(len(rest), 3, 3, dtype=vertices.dtype)
+        cov = torch.zeros(len(rest), 3, 3, dtype=vertices.dtype, device=vertices.device)
         cov.index_add_(0, i, w[:, None, None] * e_cur[:, :, None] * e_rest[:, None, :])
         u, _, vh = torch.linalg.svd(cov)
         rotation = u @ vh
@@ -154,29 +182,32 @@ def arap_energy(vertices: torch.Tensor, rest: torch.Tensor, rotations: torch.Ten
 
 @dataclass
 class Refiner:
-    """One refinement method for one template (matrices built once, frames refined in turn)."""
+    """One refinement method for one template (matrices built once, frames refined in turn),
+    on ``device``."""
 
     method: str
     faces: np.ndarray
     rest: np.ndarray  # [V, 3] mm: the template's mean shape (ARAP's rest shape)
     settings: RefineSettings
+    device: torch.device | str = "cpu"
 
     def __post_init__(self) -> None:
         if self.method not in REFINEMENTS:
             raise ConfigError(f"refinement {self.method!r}; known: {REFINEMENTS}")
         unit = self.settings.unit_mm
         n = len(self.rest)
-        self._rest = torch.as_tensor(self.rest / unit, dtype=torch.float32)
+        device = self.device
+        self._rest = torch.as_tensor(self.rest / unit, dtype=torch.float32, device=device)
         if self.method == "lap_reg":
-            self._laplacian = cotan_laplacian(self.rest, self.faces)
+            self._laplacian = sparse_tensor(cotan_laplacian(self.rest, self.faces), device)
         elif self.method == "lap_precond":
             matrix = precond_matrix(n, self.faces, self.settings.lambda_precond)
-            self._matrix = sp.csr_matrix(matrix)
-            self._solve = spla.factorized(matrix)
+            self._matrix = sparse_tensor(matrix, device)
+            self._solver = cholesky_solver(matrix, device)
         else:
             i, j, w = arap_edges(self.rest, self.faces)
-            self._edges = (torch.as_tensor(i), torch.as_tensor(j),
-                           torch.as_tensor(w, dtype=torch.float32))
+            self._edges = (torch.as_tensor(i, device=device), torch.as_tensor(j, device=device),
+                           torch.as_tensor(w, dtype=torch.float32, device=device))
 
     def refine(self, start: np.ndarray, points: np.ndarray, normals: np.ndarray,
                seed: int = 0) -> tuple[np.ndarray, list[float]]:
@@ -187,9 +218,9 @@ class Refiner:
         if s.scan_points and len(points) > s.scan_points:
             keep = np.random.default_rng(seed).choice(len(points), s.scan_points, replace=False)
             points, normals = points[keep], normals[keep]
-        y = torch.as_tensor(points / unit, dtype=torch.float32)
-        n = torch.as_tensor(normals, dtype=torch.float32)
-        v0 = torch.as_tensor(np.asarray(start) / unit, dtype=torch.float32)
+        y = torch.as_tensor(points / unit, dtype=torch.float32, device=self.device)
+        n = torch.as_tensor(normals, dtype=torch.float32, device=self.device)
+        v0 = torch.as_tensor(np.asarray(start) / unit, dtype=torch.float32, device=self.device)
         delta = s.huber_mm / unit
 
         if self.method == "lap_precond":
@@ -199,7 +230,7 @@ class Refiner:
             optimizer: torch.optim.Optimizer = AdamUniform([param], lr=s.lr)
 
             def vertices() -> torch.Tensor:
-                return _SymmetricSolve.apply(param, self._solve)
+                return _SymmetricSolve.apply(param, self._solver)
         else:
             param = v0.clone().requires_grad_(True)
             optimizer = torch.optim.Adam([param], lr=s.lr)
@@ -207,27 +238,26 @@ class Refiner:
             def vertices() -> torch.Tensor:
                 return param
 
-        energies: list[float] = []
+        energies: list[torch.Tensor] = []  # read once at the end: no sync per iteration
         state: dict[str, torch.Tensor] = {}
         for it in range(s.iterations + 1):
             v = vertices()
             if it % s.correspondence_every == 0:
                 self.update(v.detach(), y, state)
             energy = self.energy(v, v0, y, n, state, delta)
-            energies.append(float(energy.detach()))
+            energies.append(energy.detach())
             if it == s.iterations:
                 break
             optimizer.zero_grad(set_to_none=True)
             energy.backward()
             optimizer.step()
         with torch.no_grad():
-            result = vertices().numpy().astype(np.float64) * unit
-        return result.astype(np.float32), energies
+            result = vertices().cpu().numpy().astype(np.float64) * unit
+        return result.astype(np.float32), torch.stack(energies).tolist()
 
     def update(self, v: torch.Tensor, points: torch.Tensor, state: dict[str, torch.Tensor]) -> None:
         """The discrete parts held fixed between updates: nearest vertices, ARAP rotations."""
-        _, idx = cKDTree(v.numpy()).query(points.numpy())
-        state["nearest"] = torch.as_tensor(idx, dtype=torch.long)
+        state["nearest"] = nearest_index(points, v)
         if self.method == "arap":
             state["rotations"] = best_rotations(v, self._rest, *self._edges)
 

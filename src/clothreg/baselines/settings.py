@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar
 
-from clothreg.config import Range, Settings
+from clothreg.config import Range, Settings, check_device
 from clothreg.errors import ConfigError
 
 
@@ -131,7 +131,11 @@ class BaselinesSettings(Settings):
     RANGES: ClassVar = {"threads": Range(minimum=1)}
 
     threads: int = 1  # the rules' {threads}; a command takes its own --threads
+    device: str = "auto"  # of every learned or iterative method (auto: CUDA where there is one)
     refine: RefineSettings = field(default_factory=RefineSettings)
     pca: PCASettings = field(default_factory=PCASettings)
     vae: VAESettings = field(default_factory=VAESettings)
     coded: CodedSettings = field(default_factory=CodedSettings)
+
+    def check_values(self, where: str) -> None:
+        check_device(self.device, f"{where}.device")

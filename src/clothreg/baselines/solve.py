@@ -2,6 +2,7 @@
 method (refinement of SyNoRiM's targets, PCA or VAE fit, 3D-CODED and its opt. variant).
 
 The workflow's stage around it (files in, files out) is :mod:`clothreg.baselines.stage`.
+Every solver runs on ``settings.device`` (models, layout and tensors moved there).
 """
 
 from __future__ import annotations
@@ -14,15 +15,16 @@ import numpy as np
 from tqdm import tqdm
 
 from clothreg.baselines.settings import BaselinesSettings, CodedSettings, VAESettings
+from clothreg.device import resolve_device
 from clothreg.errors import ConfigError
 from clothreg.io.model_folder import load_model_folder
 from clothreg.io.read import reading
 from clothreg.methods import REFINED, resolve
 
 
-def load_vae(model_dir: str | os.PathLike[str], vae: VAESettings):
-    """(model, layout, settings) of a trained VAE folder: its architecture with the fit's
-    settings of ``vae``."""
+def load_vae(model_dir: str | os.PathLike[str], vae: VAESettings, device: str = "cpu"):
+    """(model, layout, settings) of a trained VAE folder on ``device``: its architecture
+    with the fit's settings of ``vae``."""
     from clothreg.baselines.vae import build_vae
     from clothreg.uv.layout import UVLayout
 
@@ -30,21 +32,22 @@ def load_vae(model_dir: str | os.PathLike[str], vae: VAESettings):
     with reading(saved.config_path, "VAE config"):
         vae = VAESettings.from_dict({**vae.to_dict(), **saved.config["model"]})
         resolution = int(saved.config["resolution"])
-    model = saved.load_into(build_vae(vae, resolution))
-    return model, UVLayout.load(saved.path / "layout.safetensors"), vae
+    model = saved.load_into(build_vae(vae, resolution)).to(resolve_device(device))
+    return model, UVLayout.load(saved.path / "layout.safetensors").to(model.device), vae
 
 
 def load_coded(model_dir: str | os.PathLike[str], template: np.ndarray,
-               coded: CodedSettings):
-    """(model, settings) of a trained 3D-CODED folder: its architecture with the
-    optimisation's settings of ``coded``."""
+               coded: CodedSettings, device: str = "cpu"):
+    """(model, settings) of a trained 3D-CODED folder on ``device``: its architecture with
+    the optimisation's settings of ``coded``."""
     from clothreg.baselines.coded import build_coded
 
     saved = load_model_folder(model_dir, "3dcoded")
     with reading(saved.config_path, "3D-CODED config"):
         coded = CodedSettings.from_dict({**coded.to_dict(), **saved.config["model"]})
         scale_mm = float(saved.config["scale_mm"])
-    return saved.load_into(build_coded(coded, template, scale_mm)), coded
+    model = saved.load_into(build_coded(coded, template, scale_mm))
+    return model.to(resolve_device(device)), coded
 
 
 def run_method(method: str, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
@@ -90,7 +93,8 @@ def frame_solver(base: str, indices: np.ndarray | None, mean_shape: np.ndarray,
     if base in REFINED:
         from clothreg.baselines.refine import Refiner
 
-        refiner = Refiner(base, faces, mean_shape, settings.refine)
+        refiner = Refiner(base, faces, mean_shape, settings.refine,
+                          resolve_device(settings.device))
         return lambda start, pts, nrm, kp, s: refiner.refine(start, pts, nrm, seed=s)[0]
     if base == "pca":
         from clothreg.baselines.pca import PCAPrior
@@ -105,7 +109,7 @@ def frame_solver(base: str, indices: np.ndarray | None, mean_shape: np.ndarray,
     if base == "vae":
         from clothreg.baselines.vae import encode_mean, fit_codes
 
-        model, layout, vae = load_vae(model_dir, settings.vae)
+        model, layout, vae = load_vae(model_dir, settings.vae, settings.device)
 
         def vae_fit(start, pts, nrm, kp, s):
             codes = model.zero_codes(1) if kp is not None else encode_mean(model, layout, start)
@@ -113,6 +117,6 @@ def frame_solver(base: str, indices: np.ndarray | None, mean_shape: np.ndarray,
         return vae_fit
     from clothreg.baselines.coded import predict
 
-    model, coded = load_coded(model_dir, mean_shape, settings.coded)
+    model, coded = load_coded(model_dir, mean_shape, settings.coded, settings.device)
     optimise = base == "3dcoded_opt"
     return lambda start, pts, nrm, kp, s: predict(model, pts, coded, optimise, seed=s)[0]

@@ -28,7 +28,7 @@ from clothreg import tracking
 from clothreg.atomic import save_json, save_npz, save_parquet
 from clothreg.baselines.settings import BaselinesSettings
 from clothreg.baselines.solve import run_method
-from clothreg.device import set_threads
+from clothreg.device import resolve_device, set_threads
 from clothreg.errors import ConfigError, InputError
 from clothreg.io.model_folder import (
     CHECKPOINT_FILE,
@@ -148,7 +148,7 @@ def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
     layout = UVLayout.load(Path(uv_dir) / "layout.safetensors")
     maps = load_maps(Path(uv_dir) / "maps.npy", layout.resolution)
     torch.manual_seed(seed)
-    model = build_vae(vae, layout.resolution)
+    model = build_vae(vae, layout.resolution).to(resolve_device(settings.device))
     key = fingerprint(settings=vae.to_dict(), seed=seed, data=data_fingerprint(maps))
     loss_fn = make_vae_loss(model, maps, layout.mask.cpu(), vae)
     params = {**vae.to_dict(), "seed": seed, "train_maps": len(maps),
@@ -178,7 +178,7 @@ def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_d
                          f"{normalized_dir}")
     truth = data.vertices[scans.frames]
     torch.manual_seed(seed)
-    model = build_coded(coded, data.template.vertices)
+    model = build_coded(coded, data.template.vertices).to(resolve_device(settings.device))
     key = fingerprint(settings=coded.to_dict(), seed=seed,
                       data=[list(scans.points.shape), float(np.asarray(truth, np.float64).sum())])
     loss_fn = make_coded_loss(model, scans.points, truth, coded)

@@ -11,7 +11,7 @@ latent element). Test time: the codes start from the encoder's mean for SyNoRiM'
 (``UVLayout.to_map``) and are optimised with Adam for the point-to-plane distance (paper
 Eq. 7, with the correspondences of :mod:`clothreg.baselines.refine`); with sparse
 keypoints they start at 0 (the prior's mean), are fitted to the keypoints first, then to
-the scan.
+the scan. Training and fit run on the model's device (the layout's operators moved there).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from torch import nn
 
 from clothreg.baselines.settings import VAESettings
 from clothreg.errors import ConfigError
+from clothreg.neighbours import nearest_index
 
 
 def _block(cin: int, cout: int, groups: int, stride: int = 1) -> nn.Sequential:
@@ -82,10 +83,14 @@ class CompositionalVAE(nn.Module):
             h = F.interpolate(self.up[lvl](h), scale_factor=2.0, mode="nearest")
         return self.out(h)
 
+    @property
+    def device(self) -> torch.device:
+        return self.out.weight.device
+
     def zero_codes(self, batch: int) -> list[torch.Tensor]:
         sizes = [self.resolution // 2 ** (lvl + 1) for lvl in self.levels]
-        return [torch.zeros(batch, c, s, s) for c, s in zip(self.latent_channels, sizes,
-                                                               strict=True)]
+        return [torch.zeros(batch, c, s, s, device=self.device)
+                for c, s in zip(self.latent_channels, sizes, strict=True)]
 
 
 def build_vae(settings: VAESettings, resolution: int) -> CompositionalVAE:
@@ -99,7 +104,8 @@ def vae_loss(model: CompositionalVAE, batch: torch.Tensor, mask: torch.Tensor,
     stats = model.encode(batch * mask)
     codes, kl = [], 0.0
     for mu, logvar in stats:
-        noise = torch.randn(mu.shape, generator=generator)
+        # Drawn by the (CPU) training generator: the same draws on any device.
+        noise = torch.randn(mu.shape, generator=generator).to(mu.device)
         codes.append(mu + torch.exp(0.5 * logvar) * noise)
         kl = kl + 0.5 * (mu * mu + logvar.exp() - 1.0 - logvar).mean()
     recon = model.decode(codes)
@@ -110,12 +116,14 @@ def vae_loss(model: CompositionalVAE, batch: torch.Tensor, mask: torch.Tensor,
 
 def make_vae_loss(model: CompositionalVAE, maps: np.ndarray, mask: torch.Tensor,
                   settings: VAESettings):
-    data = torch.from_numpy(np.array(maps, dtype=np.float32))
-    mask_f = mask.to(torch.float32)
+    """The training loss of random batches; the maps are held on the model's device."""
+    data = torch.from_numpy(np.array(maps, dtype=np.float32)).to(model.device)
+    mask_f = mask.to(device=model.device, dtype=torch.float32)
 
     def loss_fn(generator: torch.Generator) -> torch.Tensor:
         index = torch.randint(0, len(data), (settings.batch_size,), generator=generator)
-        return vae_loss(model, data[index], mask_f, settings.kl_weight, generator)
+        return vae_loss(model, data[index.to(model.device)], mask_f, settings.kl_weight,
+                        generator)
 
     return loss_fn
 
@@ -131,9 +139,8 @@ def fit_codes(model: CompositionalVAE, layout: Any, codes: list[torch.Tensor],
 
     ``keypoints`` = (indices [K], positions [K, 3] mm): fitted first for
     ``keypoint_iterations`` (Σ Huber distance, as the registration's keypoint term).
+    ``layout`` is on the model's device (``UVLayout.to``), as are the codes.
     """
-    from scipy.spatial import cKDTree
-
     from clothreg.baselines.refine import point_to_plane_energy
     from clothreg.registration.guidance import VertexTargets
 
@@ -142,8 +149,10 @@ def fit_codes(model: CompositionalVAE, layout: Any, codes: list[torch.Tensor],
         keep = np.random.default_rng(seed).choice(len(points), settings.scan_points,
                                                   replace=False)
         points, normals = points[keep], normals[keep]
-    y = torch.as_tensor(points, dtype=torch.float32)
-    n = torch.as_tensor(normals, dtype=torch.float32)
+    device = model.device
+    y = torch.as_tensor(points, dtype=torch.float32, device=device)
+    n = torch.as_tensor(normals, dtype=torch.float32, device=device)
+    queries = torch.as_tensor(points, dtype=torch.float64, device=device)  # as given
     params = [c.detach().clone().requires_grad_(True) for c in codes]
     optimizer = torch.optim.Adam(params, lr=settings.fit_lr)
     model.requires_grad_(False)
@@ -153,11 +162,12 @@ def fit_codes(model: CompositionalVAE, layout: Any, codes: list[torch.Tensor],
 
     schedule = []
     if keypoints is not None:
-        term = VertexTargets(torch.as_tensor(keypoints[1], dtype=torch.float32)[None],
-                             delta=10.0, indices=torch.as_tensor(keypoints[0]))
+        term = VertexTargets(torch.as_tensor(keypoints[1], dtype=torch.float32,
+                                             device=device)[None],
+                             delta=10.0, indices=torch.as_tensor(keypoints[0], device=device))
         schedule += [("keypoints", term)] * settings.keypoint_iterations
     schedule += [("scan", None)] * settings.fit_iterations
-    energies: list[float] = []
+    energies: list[torch.Tensor] = []  # read once at the end: no sync per iteration
     nearest = None
     for it, (kind, term) in enumerate(schedule):
         v = vertices()
@@ -165,19 +175,20 @@ def fit_codes(model: CompositionalVAE, layout: Any, codes: list[torch.Tensor],
             energy = term.distance(v[None]).sum()
         else:
             if nearest is None or it % settings.correspondence_every == 0:
-                _, idx = cKDTree(v.detach().numpy()).query(points)
-                nearest = torch.as_tensor(idx, dtype=torch.long)
+                nearest = nearest_index(queries, v)
             energy = point_to_plane_energy(v, y, n, nearest, settings.huber_mm)
-        energies.append(float(energy.detach()))
+        energies.append(energy.detach())
         optimizer.zero_grad(set_to_none=True)
         energy.backward()
         optimizer.step()
     with torch.no_grad():
-        return vertices().numpy().astype(np.float32), energies
+        return (vertices().cpu().numpy().astype(np.float32),
+                torch.stack(energies).tolist() if energies else [])
 
 
 def encode_mean(model: CompositionalVAE, layout: Any, targets: np.ndarray) -> list[torch.Tensor]:
     """The encoder's mean codes of a mesh [V, 3] mm (e.g. SyNoRiM's targets)."""
     with torch.no_grad():
-        maps = layout.to_map(torch.as_tensor(np.asarray(targets), dtype=torch.float32))
+        maps = layout.to_map(torch.as_tensor(np.asarray(targets), dtype=torch.float32,
+                                             device=model.device))
         return [mu for mu, _ in model.encode(maps * layout.mask.to(maps.dtype))]

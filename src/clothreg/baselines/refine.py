@@ -32,6 +32,7 @@ CUDA, as largesteps uses it).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -80,11 +81,19 @@ def precond_matrix(n_vertices: int, faces: np.ndarray, lam: float) -> sp.csc_mat
 
 
 def sparse_tensor(matrix: sp.spmatrix, device: torch.device | str = "cpu") -> torch.Tensor:
-    """A scipy matrix as a coalesced float64 torch sparse matrix on ``device``."""
-    coo = sp.coo_matrix(matrix)
-    indices = torch.from_numpy(np.stack([coo.row, coo.col]).astype(np.int64))
-    return torch.sparse_coo_tensor(indices, torch.from_numpy(coo.data.astype(np.float64)),
-                                   coo.shape, check_invariants=True).coalesce().to(device)
+    """A scipy matrix as a float64 torch CSR matrix on ``device``.
+
+    CSR rather than COO: its product with [V, 3] is 10x faster on the CPU (as fast as
+    scipy's, and the same float64 sums); torch warns that CSR support is "beta".
+    """
+    csr = sp.csr_matrix(matrix)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(
+            torch.from_numpy(csr.indptr.astype(np.int64)),
+            torch.from_numpy(csr.indices.astype(np.int64)),
+            torch.from_numpy(csr.data.astype(np.float64)), csr.shape,
+            check_invariants=True).to(device)
 
 
 def cholesky_solver(matrix: sp.spmatrix, device: torch.device | str = "cpu") -> Any:

@@ -26,6 +26,7 @@ dependencies:
       - diffusers==0.43.0
       - scikit-learn==1.9.1
       - largesteps==0.2.2
+      - cholespy==2.2.0  # imported by the refinements (largesteps pulls it in too)
       - robust_laplacian==1.1.0
       - open3d==0.20.0
       - PyOpenGL==3.1.10

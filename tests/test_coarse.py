@@ -325,12 +325,9 @@ def test_training_and_registration_run_on_the_device(tiny_problem, device):
     assert len(history) == 7 and np.isfinite([h["loss"] for h in history]).all()
     targets = SynorimRegistrar(model, template.vertices, template.faces, passes=2,
                                iterations=2)(*scans[7])
+    # Not compared with the CPU's weights: the grid's neighbours tie exactly, and ties
+    # order differently on the two devices (tests/test_neighbours.py compares the search).
     assert targets.shape == template.vertices.shape and np.isfinite(targets).all()
-    if device != "cpu":  # the same start and the same draws as on the CPU
-        reference, _ = train(data, _tiny_config(template.vertices), settings, progress=False)
-        first = reference.state_dict()
-        for name, tensor in model.state_dict().items():
-            torch.testing.assert_close(tensor.cpu(), first[name], atol=1e-3, rtol=1e-3)
 
 
 def test_killed_training_resumes_to_the_same_weights(tiny_problem, tmp_path):

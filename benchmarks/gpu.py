@@ -174,10 +174,10 @@ def synorim(template, device: torch.device) -> dict[str, Any]:
     points = int(PAPER["scans"]["points"])
     clouds, normals = synthetic_scans(template, 3, points)
     torch.manual_seed(0)
-    model = Synorim(model_config(template.vertices, settings.model))
+    model = Synorim(model_config(template.vertices, settings.model)).to(device)
     registrar = SynorimRegistrar(model, template.vertices, template.faces,
                                  passes=settings.infer.test_passes,
-                                 iterations=settings.infer.test_iterations, device=device)
+                                 iterations=settings.infer.test_iterations)
     reset_peak(device)
     registrar(clouds[0], normals[0])  # warm-up
     synchronize(device)

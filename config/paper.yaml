@@ -68,6 +68,7 @@ scans:
   noise: {gaussian: [1.0, 2.0, 3.0, 4.0, 5.0], laplace: [3.0, 4.0, 5.0], reestimate_normals: true}
 synorim:  # pairwise SyNoRiM trained to convergence (paper Sec. 4.1)
   threads: 8
+  device: cuda
   n_basis: 24
   descriptor_dim: 32
   width: 128
@@ -97,6 +98,7 @@ evaluation:
   figure_frames: 3
 baselines:  # the supplementary's refinement settings; learned baselines at full size
   threads: 4
+  device: cuda
   refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, scan_points: 0, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}
   pca: {variance: 0.95}
   vae: {channels: [32, 64, 128, 256, 256, 256], latent_channels: [32, 16, 8, 4], steps: 100000, batch_size: 32, fit_iterations: 500, keypoint_iterations: 500, scan_points: 0}

@@ -23,6 +23,8 @@ rule train_baseline:
         model=wildcard_choice(BASELINE_MODELS),
         garment=wildcard_choice(GARMENTS),
     threads: BASELINES["threads"]
+    resources:
+        gpu=lambda wc: baseline_gpus(wc.model),
     log:
         f"{LOGS}/train_baseline/{{model}}_{{garment}}.log",
     benchmark:
@@ -55,6 +57,8 @@ rule run_baseline:
         method=name_pattern("baseline"),
         garment=wildcard_choice(GARMENTS),
     threads: BASELINES["threads"]
+    resources:
+        gpu=lambda wc: baseline_gpus(model_of(wc.method)),
     log:
         f"{LOGS}/run_baseline/{{method}}_{{garment}}.log",
     benchmark:

@@ -19,6 +19,8 @@ rule train_synorim:
     # the longest jobs start first: on 2 cores a late one sets the run's wall time
     priority: 30
     threads: SYNORIM["threads"]
+    resources:
+        gpu=coarse_gpus("synorim"),
     log:
         f"{LOGS}/train_synorim/{{garment}}.log",
     benchmark:
@@ -53,6 +55,8 @@ rule infer_coarse:
     # on the critical path: SyNoRiM -> its targets -> register_shard
     priority: 10
     threads: SYNORIM["threads"]
+    resources:
+        gpu=lambda wc: coarse_gpus(wc.method),
     log:
         f"{LOGS}/infer_coarse/{{method}}_{{garment}}_{{scanset}}.log",
     benchmark:

@@ -159,6 +159,11 @@ BASELINES = config["baselines"]
 BASELINE_SETTINGS = settings_json(BASELINES)
 
 
+def baseline_gpus(model):
+    """PCA is numpy only; the refinements, the VAE and 3D-CODED run on baselines.device."""
+    return 0 if model == "pca" else gpus_for(BASELINES.get("device", "auto"))
+
+
 def baseline_training_inputs(wildcards):
     if wildcards.model == "vae":
         return {"layout": f"{RESULTS}/uv/{wildcards.garment}/layout.safetensors",
@@ -184,6 +189,11 @@ def table_methods(table):
 
 # --- coarse registration (coarse.smk) ------------------------------------------------
 SYNORIM = config["synorim"]
+
+
+def coarse_gpus(method):
+    """SyNoRiM runs on synorim.device; the mean shape and ICP are numpy only."""
+    return gpus_for(SYNORIM.get("device", "auto")) if method == "synorim" else 0
 
 
 def coarse_model(wildcards):

@@ -21,6 +21,8 @@ rule tune_coarse:
         garment=wildcard_choice(GARMENTS),
         iterations=r"\d+",
     threads: SYNORIM["threads"]
+    resources:
+        gpu=coarse_gpus("synorim"),
     log:
         f"{LOGS}/tune/coarse_{{garment}}_{{iterations}}.log",
     benchmark:

@@ -70,6 +70,7 @@ BLOCK_SETTINGS = {
     "tune": "clothreg.registration.settings:TuneSettings",
     "synorim": "clothreg.coarse.settings:SynorimSettings",
     "baselines": "clothreg.baselines.settings:BaselinesSettings",
+    "experiments": "clothreg.experiments:ExperimentSettings",
 }
 
 
@@ -95,6 +96,10 @@ def check_config_values(config: Mapping[str, Any]) -> None:
     if unknown:
         raise ConfigError(f"user_scans/{unknown[0]}: not a garment of this config (garments: "
                           f"{sorted(config.get('garments', {}))})")
+    outside = sorted(set(blocks["experiments"].garments) - set(config.get("garments", {})))
+    if outside:
+        raise ConfigError(f"experiments/garments: {outside[0]!r} is not a garment of this "
+                          f"config (garments: {sorted(config.get('garments', {}))})")
     registration, prior = blocks["registration"], blocks["prior"]
     floor = blocks["evaluation"].floor_method
     if floor not in registration.variants:

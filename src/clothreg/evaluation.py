@@ -8,7 +8,7 @@ registration), mm, normalised frame; all are scored by :mod:`clothreg.metrics`.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -82,27 +82,30 @@ def summarize(frames: pd.DataFrame) -> pd.DataFrame:
     return summary
 
 
-def table2_markdown(summary: pd.DataFrame, methods: list[str] | None = None) -> str:
-    """Methods × (garment, split) with ``E_v`` and ``E_pt/E_ps``, best E_v in bold."""
+def table2_markdown(summary: pd.DataFrame, methods: list[str] | None = None,
+                    pairs: Mapping[str, tuple[str, str]] | None = None) -> str:
+    """Methods × (garment, split) with ``E_v`` and ``E_pt/E_ps``, best E_v in bold;
+    ``pairs``: more cells, each a heading -> two summary columns shown as ``a/b``."""
+    pairs = {"E_pt/E_ps": ("E_pt", "E_ps"), **(pairs or {})}
     methods = methods or list(dict.fromkeys(summary["method"]))
     garments = list(dict.fromkeys(summary["garment"]))
     cells = summary.set_index(["method", "garment", "split"])
     columns = [(g, s) for g in garments for s in SPLIT_ORDER
                if (g, s) in set(zip(summary["garment"], summary["split"], strict=True))]
     best = {col: cells.xs(col, level=("garment", "split"))["E_v"].min() for col in columns}
-    header = "| method | " + " | ".join(f"{g} {s[:3]}. E_v | {g} {s[:3]}. E_pt/E_ps"
-                                         for g, s in columns) + " |"
-    lines = [header, "|---|" + "---:|---:|" * len(columns)]
+    header = "| method | " + " | ".join(f"{g} {s[:3]}. {name}" for g, s in columns
+                                         for name in ("E_v", *pairs)) + " |"
+    lines = [header, "|---|" + "---:|" * (1 + len(pairs)) * len(columns)]
     for method in methods:
         row = [method]
         for col in columns:
             if (method, *col) not in cells.index:
-                row += ["–", "–"]
+                row += ["–"] * (1 + len(pairs))
                 continue
             cell = cells.loc[(method, *col)]
             e_v = f"{cell['E_v']:.2f}"
             row += [f"**{e_v}**" if np.isclose(cell["E_v"], best[col]) else e_v,
-                    f"{cell['E_pt']:.2f}/{cell['E_ps']:.2f}"]
+                    *(f"{cell[a]:.2f}/{cell[b]:.2f}" for a, b in pairs.values())]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 

@@ -190,3 +190,25 @@ def plot_losses(path: Path, losses: list[float], window: int) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100)
     plt.close(fig)
+
+
+def setting_plot(summary: pd.DataFrame, path: str | os.PathLike[str], x: str,
+                 lines: list[str], panels: str | None = None, xlabel: str = "",
+                 title: str = "") -> None:
+    """E_v against one setting ``x`` (numbers, or labels in order of appearance): a line
+    per combination of the ``lines`` columns, a panel per value of ``panels``."""
+    groups = list(summary.groupby(panels, sort=False)) if panels else [("", summary)]
+    fig, axes = plt.subplots(1, len(groups), figsize=(4.5 * len(groups) + 1.5, 3.6),
+                             squeeze=False)
+    for ax, (name, part) in zip(axes[0], groups, strict=True):
+        for i, (key, line) in enumerate(part.groupby(lines, sort=False)):
+            if pd.api.types.is_numeric_dtype(line[x]):
+                line = line.sort_values(x)
+            ax.plot(line[x], line["E_v"], "o-", color=method_colour(i),
+                    label=" ".join(map(str, key)))
+        ax.set(title=str(name), xlabel=xlabel, ylabel="E_v (mm)")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.suptitle(title)
+    _save(fig, path)

@@ -4,15 +4,17 @@ Three kinds: the coarse methods (``synorim``, ``mean``, ``icp``: per-vertex targ
 baselines of the paper's Table 2 and their sparse-keypoint forms of Table 4
 (``pca_kp<N>``, ``vae_kp<N>``), and our registration variants, which a config names
 (``registration.variants``: ``ours``, ``ours_tau50``, ``ours_kp100``, ...) and so are
-resolved given its variants' settings. Torch-free and cheap: the Snakefile imports it at
-every start.
+resolved given its variants' settings. Any of them may carry a noisy scan set of the
+robustness study: ``<name>@<noise>`` (``ours@gaussian_2``, ``pca@laplace_3``) is the
+method on ``scans/<garment>/test_<noise>.npz``. Torch-free and cheap: the Snakefile
+imports it at every start.
 """
 
 from __future__ import annotations
 
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from clothreg.errors import ConfigError
@@ -22,6 +24,10 @@ COARSE_METHODS = ("synorim", "mean", "icp")
 REFINED = ("lap_reg", "lap_precond", "arap")  # SyNoRiM's targets refined, no trained model
 BASELINE_MODELS = ("pca", "vae", "3dcoded")  # trained by `clothreg train-baseline`
 OURS_MODEL = "prior"
+SCAN_SET_MARK = "@"  # <name>@<noise>: the method on a noisy scan set
+# A noisy scan set's tag (clothreg.scans.noise.noise_name): gaussian_<sigma>, laplace_<b>
+NOISE_PATTERN = r"(gaussian|laplace)_[0-9]+(\.[0-9]+)?"
+CLEAN_SCANS = "test"
 
 
 @dataclass(frozen=True)
@@ -34,10 +40,26 @@ class Method:
     model: str | None  # the trained model it needs (models/<garment>/<model>/)
     coarse: str | None  # the coarse method whose targets it starts from
     keypoints: int = 0  # N_k ground-truth vertices it sees instead of coarse targets
+    scans: str = CLEAN_SCANS  # the scan set it registers: test, or test_<noise>
 
     @property
     def needs_coarse(self) -> bool:
         return self.coarse is not None
+
+    @property
+    def bare(self) -> str:
+        """The name without its scan set (``ours`` of ``ours@gaussian_2``)."""
+        return self.name.partition(SCAN_SET_MARK)[0]
+
+
+def on_scans(name: str, noise: str | None) -> str:
+    """The method ``name`` on a noisy scan set (``noise``: e.g. gaussian_2; None: clean)."""
+    return f"{name}{SCAN_SET_MARK}{noise}" if noise else name
+
+
+def scan_set_of(name: str) -> str | None:
+    """The noise tag of a name (``gaussian_2`` of ``ours@gaussian_2``), None when clean."""
+    return name.partition(SCAN_SET_MARK)[2] or None
 
 
 @dataclass(frozen=True)
@@ -113,6 +135,13 @@ def resolve(name: str, variants: Mapping[str, Mapping[str, Any]] | None = None,
             kind: str | None = None, where: str = "method") -> Method:
     """The method a name stands for; ``variants``: each registration variant's settings
     (the config's ``registration.defaults`` overlaid by its own keys)."""
+    bare, mark, noise = name.partition(SCAN_SET_MARK)
+    if mark:
+        if not re.fullmatch(NOISE_PATTERN, noise):
+            raise ConfigError(f"{where}: {name!r}: {noise!r} is not a noisy scan set "
+                              "(gaussian_<sigma> or laplace_<b>, mm)")
+        return replace(resolve(bare, variants, kind, where), name=name,
+                       scans=f"{CLEAN_SCANS}_{noise}")
     found = [m for m in (entry.match(name) for entry in ENTRIES) if m]
     if name in (variants or {}):
         if found:

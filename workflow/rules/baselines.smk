@@ -39,9 +39,9 @@ rule run_baseline:
     input:
         unpack(baseline_run_inputs),
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
-        scans=f"{RESULTS}/scans/{{garment}}/test.npz",
+        scans=f"{RESULTS}/scans/{{garment}}/{{scanset}}.npz",
     output:
-        f"{RESULTS}/baselines/{{method}}/{{garment}}/test.npz",
+        f"{RESULTS}/baselines/{{method}}/{{garment}}/{{scanset}}.npz",
     params:
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         model=lambda wc: (
@@ -54,11 +54,12 @@ rule run_baseline:
     wildcard_constraints:
         method=name_pattern("baseline"),
         garment=wildcard_choice(GARMENTS),
+        scanset=TEST_SCAN_SETS,
     threads: BASELINES["threads"]
     log:
-        f"{LOGS}/run_baseline/{{method}}_{{garment}}.log",
+        f"{LOGS}/run_baseline/{{method}}_{{garment}}_{{scanset}}.log",
     benchmark:
-        f"{RESULTS}/benchmarks/run_baseline/{{method}}_{{garment}}.tsv",
+        f"{RESULTS}/benchmarks/run_baseline/{{method}}_{{garment}}_{{scanset}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:

@@ -49,7 +49,7 @@ rule infer_coarse:
     wildcard_constraints:
         method=wildcard_choice(COARSE_METHODS),
         garment=wildcard_choice(GARMENTS),
-        scanset=r"validation|test(_(gaussian|laplace)_[0-9]+(\.[0-9]+)?)?",
+        scanset=f"validation|{TEST_SCAN_SETS}",
     # on the critical path: SyNoRiM -> its targets -> register_shard
     priority: 10
     threads: SYNORIM["threads"]

@@ -8,8 +8,9 @@ from pathlib import Path
 import pandas as pd
 
 from clothreg.errors import ConfigError
-from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, name_pattern, resolve,
-                             table_rows)
+from clothreg.experiments import STUDIES
+from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, NOISE_PATTERN, SCAN_SET_MARK,
+                             name_pattern, on_scans, resolve, table_rows)
 
 RUN = config["run"]
 RESULTS = f"results/{RUN}"
@@ -89,6 +90,12 @@ def scan_set(garment, variant="test"):
     return f"{RESULTS}/scans/{garment}/{variant}.npz"
 
 
+# The scan sets a method's results are named by (coarse/ and baselines/ files), and the
+# optional "@<noise>" of a method name that puts it on a noisy one (clothreg.methods).
+TEST_SCAN_SETS = rf"test(_{NOISE_PATTERN})?"
+ON_NOISY_SCANS = rf"({SCAN_SET_MARK}{NOISE_PATTERN})?"
+
+
 # --- registration and evaluation (registration.smk) --------------------------------
 REG = f"{RESULTS}/registration/{{method}}/{{garment}}"
 VARIANTS = config["registration"]["variants"]
@@ -96,7 +103,8 @@ EVALUATED = config["evaluation"]["methods"]
 
 
 def variant_settings(method):
-    return {**config["registration"]["defaults"], **VARIANTS[method]}
+    """A registration variant's settings (of ``ours`` for ``ours@gaussian_2``)."""
+    return {**config["registration"]["defaults"], **VARIANTS[method.partition(SCAN_SET_MARK)[0]]}
 
 
 VARIANT_SETTINGS = {name: variant_settings(name) for name in VARIANTS}
@@ -118,10 +126,15 @@ except ConfigError as exc:
 
 
 def variant_inputs(wildcards):
-    coarse = method_of(wildcards.method).coarse
-    if coarse is None:
+    method = method_of(wildcards.method)
+    if method.coarse is None:
         return {}
-    return {"coarse": f"{RESULTS}/coarse/{coarse}/{wildcards.garment}/test.npz"}
+    return {"coarse": f"{RESULTS}/coarse/{method.coarse}/{wildcards.garment}/{method.scans}.npz"}
+
+
+def method_scans(wildcards):
+    """The scan set a registration variant registers (test, or a noisy test_<noise>)."""
+    return scan_set(wildcards.garment, method_of(wildcards.method).scans)
 
 
 def registration_shards(method, garment):
@@ -136,12 +149,11 @@ def registration_shards(method, garment):
 
 def results_of(method, garment):
     """The result files of any evaluated method (coarse, registration variant, baseline)."""
-    kind = method_of(method).kind
-    if kind == "ours":
+    spec = method_of(method)
+    if spec.kind == "ours":
         return registration_shards(method, garment)
-    if kind == "coarse":
-        return [f"{RESULTS}/coarse/{method}/{garment}/test.npz"]
-    return [f"{RESULTS}/baselines/{method}/{garment}/test.npz"]
+    folder = "coarse" if spec.kind == "coarse" else "baselines"
+    return [f"{RESULTS}/{folder}/{spec.bare}/{garment}/{spec.scans}.npz"]
 
 
 def model_of(method):
@@ -173,12 +185,61 @@ def baseline_run_inputs(wildcards):
     if method.model:
         inputs["model"] = f"{RESULTS}/models/{wildcards.garment}/{method.model}/model.safetensors"
     if method.coarse:
-        inputs["coarse"] = f"{RESULTS}/coarse/{method.coarse}/{wildcards.garment}/test.npz"
+        inputs["coarse"] = (f"{RESULTS}/coarse/{method.coarse}/{wildcards.garment}/"
+                            f"{wildcards.scanset}.npz")
     return inputs
 
 
 def table_methods(table):
     return table_rows(table, VARIANTS)
+
+
+# --- the studies beside Table 2 (experiments.smk) ----------------------------------
+EXPERIMENTS = config["experiments"]
+STUDY_GARMENTS = EXPERIMENTS["garments"] or GARMENTS
+STUDY_NAMES = list(STUDIES)
+
+
+def study_methods(study):
+    """A study's metrics rows: noise puts each method on the clean and every noisy set."""
+    if study == "noise":
+        return [on_scans(m, noise) for m in EXPERIMENTS["noise"]
+                for noise in [None, *SCAN_NOISE_VARIANTS]]
+    return list(EXPERIMENTS[study])
+
+
+def study_tables(wildcards):
+    """The per-method metrics of a study's rows on its garments."""
+    study = wildcards.study
+    if not EXPERIMENTS[study] or (study == "noise" and not SCAN_NOISE_VARIANTS):
+        needs = " and scans/noise levels" if study == "noise" else ""
+        raise WorkflowError(f"the {study} target: this config names no rows "
+                            f"(experiments/{study}{needs})")
+    return expand(f"{RESULTS}/metrics/{{method}}/{{garment}}.parquet",
+                  method=study_methods(study), garment=STUDY_GARMENTS)
+
+
+def study_shards(wildcards):
+    """The seams study's registration shards, which carry the seam gaps."""
+    if wildcards.study != "seams":
+        return []
+    return [f for m in study_methods("seams") for g in STUDY_GARMENTS
+            for f in registration_shards(m, g)]
+
+
+# Every row of a study names a method the run can make; a registration variant where the
+# study varies a registration setting.
+try:
+    for _study in STUDY_NAMES:
+        for _name in study_methods(_study):
+            resolve(_name, VARIANT_SETTINGS, kind=None if _study == "noise" else "ours",
+                    where=f"experiments/{_study}")
+except ConfigError as exc:
+    raise WorkflowError(f"invalid config: {exc}") from None
+
+
+def study_target(study):
+    return [f"{RESULTS}/metrics/{study}.md", f"{RESULTS}/figures/{study}.png"]
 
 
 # --- coarse registration (coarse.smk) ------------------------------------------------

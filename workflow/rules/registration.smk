@@ -5,7 +5,7 @@ rule register_shard:
     input:
         unpack(variant_inputs),
         prior=f"{RESULTS}/models/{{garment}}/prior/model.safetensors",
-        scans=f"{RESULTS}/scans/{{garment}}/test.npz",
+        scans=method_scans,
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
     output:
@@ -19,7 +19,7 @@ rule register_shard:
         frames_per_job=config["registration"]["frames_per_job"],
         seed=config["seed"],
     wildcard_constraints:
-        method=wildcard_choice(list(VARIANTS)),
+        method=f"({wildcard_choice(list(VARIANTS))}){ON_NOISY_SCANS}",
         garment=wildcard_choice(GARMENTS),
         shard=r"\d+",
     # see infer_coarse

@@ -898,6 +898,44 @@ properties:
           opt_iterations: {type: integer, minimum: 0, default: 100, description: "3dcoded_opt: Adam iterations on the code for the Chamfer distance"}
           opt_lr: {type: number, exclusiveMinimum: 0, default: 5.0e-3}
           opt_points: {type: integer, minimum: 1, default: 4096, description: scan points of the Chamfer distance}
+  experiments:
+    type: object
+    description: >-
+      the paper's studies beside Table 2, one target each (workflow/rules/experiments.smk),
+      writing metrics/<study>.{parquet,md} and figures/<study>.png: `noise` (each method on
+      the clean and every noisy scan set of scans.noise), `table3` (the tau ablation) and
+      `seams` (registration with and without seam stitching, with the seams' opening)
+    additionalProperties: false
+    default: {}
+    properties:
+      garments:
+        type: array
+        items: {type: string}
+        default: []
+        description: garments of every study (the paper's is tshirt1); empty = every garment
+      noise:
+        type: array
+        items: {type: string}
+        default: []
+        description: >-
+          methods of the noise study (coarse methods, registration variants, baselines),
+          each run as <method>@<kind>_<level> on every noisy scan set of scans.noise
+      table3:
+        type: array
+        items: {type: string}
+        default: []
+        description: registration variants that differ in tau (the paper's 40, 30, 20, 10, 0)
+      seams:
+        type: array
+        items: {type: string}
+        default: []
+        description: registration variants with and without seam stitching (their `stitch`)
+      in_all:
+        type: boolean
+        default: false
+        description: >-
+          build every study with the default target too (the smoke config, so that CI
+          runs their wiring); otherwise `snakemake noise`, `table3`, `seams`
 $defs:
   registration_variant:
     type: object

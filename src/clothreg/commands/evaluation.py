@@ -37,6 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                          help="result files, each at <...>/<method>/<garment>/<name>.npz")
     renders.add_argument("--per-split", type=int, default=2, help="frames per split")
     register_floors(sub)
+    register_study(sub)
 
 
 def register_floors(sub: argparse._SubParsersAction) -> None:
@@ -59,6 +60,20 @@ def register_floors(sub: argparse._SubParsersAction) -> None:
     table.add_argument("--method", default="ours")
     table.add_argument("--out-md", required=True)
     table.add_argument("--out-png", required=True)
+
+
+def register_study(sub: argparse._SubParsersAction) -> None:
+    study = add_command(sub, "study", run_study,
+                        "one study's table and E_v plot (noise, table3, seams)")
+    study.add_argument("--study", required=True, help="noise, table3 or seams")
+    study.add_argument("--tables", nargs="+", required=True,
+                       help="per-method metrics (metrics/<method>/<garment>.parquet)")
+    study.add_argument("--results", nargs="*", default=[],
+                       help="registration shards with seam gaps (seams)")
+    add_settings(study, "registration", "its variants: tau, stitch")
+    study.add_argument("--out", required=True, help="output parquet")
+    study.add_argument("--out-md", required=True)
+    study.add_argument("--plot", required=True, help="output PNG: E_v against the setting")
 
 
 def run_evaluate(args: argparse.Namespace) -> None:
@@ -163,3 +178,36 @@ def run_floors_table(args: argparse.Namespace) -> None:
     table = floors_summary(floors, pd.read_parquet(args.summary), args.method)
     save_text(args.out_md, "# Error floors (E_v, mm)\n\n" + floors_markdown(table))
     floors_plot(table, args.method, args.out_png)
+
+
+def run_study(args: argparse.Namespace) -> None:
+    """A study of the paper beside Table 2: E_v, E_pt, E_ps per method and setting (noise
+    level, tau or stitching), and the seams' opening for the seams study."""
+    from clothreg.atomic import save_parquet, save_text
+    from clothreg.errors import ConfigError
+    from clothreg.evaluation import read_tables
+    from clothreg.experiments import (
+        STUDIES,
+        plot_layout,
+        seam_gap_frames,
+        study_markdown,
+        summarize_study,
+        with_settings,
+    )
+    from clothreg.figures import setting_plot
+    from clothreg.registration.settings import RegistrationBlock
+
+    if args.study not in STUDIES:
+        raise ConfigError(f"--study: {args.study!r} is not a study ({', '.join(STUDIES)})")
+    block = RegistrationBlock.from_json(args.settings)
+    variants = {name: block.variant(name) for name in block.variants}
+    frames = with_settings(read_tables(args.tables), args.study, variants)
+    if args.study == "seams":
+        frames = frames.merge(seam_gap_frames(args.results), on=["method", "garment", "frame"],
+                              how="left", validate="one_to_one")
+    summary = summarize_study(frames, args.study)
+    save_parquet(args.out, summary)
+    title = STUDIES[args.study]
+    save_text(args.out_md, f"# {title} (mm)\n\n" + study_markdown(summary, args.study))
+    rows, axes = plot_layout(summary, args.study)
+    setting_plot(rows, args.plot, title=title, **axes)

@@ -4,6 +4,7 @@ points each frame uses, and batched guided sampling with the multi-stage schedul
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -44,13 +45,16 @@ def subsample_scans(points: np.ndarray, normals: np.ndarray, frames: np.ndarray,
 def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
                     early_targets: np.ndarray, settings: RegistrationSettings, seed: int,
                     target_indices: np.ndarray | None = None, progress: bool = True,
-                    targets_throughout: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                    targets_throughout: bool = False,
+                    on_maps: Callable[[torch.Tensor], Any] | None = None,
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Register a batch of scans; returns vertices [N, V, 3] (mm, normalised) and seconds [N].
 
     ``early_targets`` [N, K, 3] are target positions of all template vertices (K = V) or
     of ``target_indices`` (sparse keypoints). ``targets_throughout``: the targets guide
     every step, the final repeats too, and the scans none (the prior floor: how close
-    the sampler gets to known vertex positions).
+    the sampler gets to known vertex positions). ``on_maps`` sees each batch's x0 maps
+    [B, C, R, R] before Ψ merges the seams' wedges.
     """
     prior = prior.with_precision(settings.precision)
     device = next(prior.unet.parameters()).device
@@ -77,5 +81,7 @@ def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals:
         x0 = guided_sample(prior, schedule, noise[start:stop].to(device), settings.guidance())
         with torch.no_grad():
             vertices.append(prior.layout.to_vertices(x0).cpu().numpy())
+        if on_maps is not None:
+            on_maps(x0)
         seconds += [(time.perf_counter() - begin) / (stop - start)] * (stop - start)
     return np.concatenate(vertices).astype(np.float32), np.asarray(seconds)

@@ -19,6 +19,7 @@ from clothreg.coarse.data import load_coarse
 from clothreg.device import resolve_device
 from clothreg.errors import ConfigError
 from clothreg.io.read import read_parquet
+from clothreg.prior.quality import seam_gaps
 from clothreg.registration.inputs import read_scan, read_targets
 from clothreg.registration.pipeline import register_frames
 from clothreg.registration.placement import align_scan
@@ -80,14 +81,25 @@ def register_shard_stage(prior_dir: str | os.PathLike[str], scans_path: str | os
             raise ConfigError("registration: a coarse method's targets are needed")
         early = load_coarse(coarse_path, frames)
     prior = load_prior(prior_dir, device=resolve_device(settings.device)).requires_grad_(False)
-    vertices, seconds = register_frames(prior, frames, scans.points[rows], scans.normals[rows],
-                                        early, settings, seed, indices)
+    gaps: list[np.ndarray] = []  # [B, S] per batch: the seams' opening (the seams study)
+    vertices, seconds = register_frames(
+        prior, frames, scans.points[rows], scans.normals[rows], early, settings, seed, indices,
+        on_maps=lambda maps: gaps.append(seam_gaps(maps.detach().float().cpu(), prior.layout)))
     rotations, translations = load_transforms(normalized_dir)
     write_meshes(mesh_dir, frames, vertices, truth.template.faces, rotations, translations,
                  overwrite)
-    save_npz(out, frames=frames, vertices=vertices, seconds=seconds)
+    save_npz(out, frames=frames, vertices=vertices, seconds=seconds, **seam_gap_columns(gaps))
     return {"frames": len(frames), "seconds_per_frame": float(np.mean(seconds)) if len(frames)
             else 0.0, **asdict(settings)}
+
+
+def seam_gap_columns(gaps: list[np.ndarray]) -> dict[str, np.ndarray]:
+    """Per frame, the mean and the largest seam gap (mm) of [B, S] batches; zeros for a
+    template without seams."""
+    table = np.concatenate(gaps) if gaps else np.zeros((0, 0))
+    if table.shape[1] == 0:
+        table = np.zeros((len(table), 1))
+    return {"seam_gap_mean_mm": table.mean(1), "seam_gap_max_mm": table.max(1)}
 
 
 # --------------------------------------------------------------------------- a user's scan

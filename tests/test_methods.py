@@ -11,6 +11,7 @@ import os
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -52,8 +53,8 @@ def workflow_names(wf: dict) -> list[str]:
                                config["evaluation"]["floor_method"], *wf["COARSE_METHODS"]]))
 
 
-def wildcards(method: str) -> SimpleNamespace:
-    return SimpleNamespace(method=method, garment=GARMENT)
+def wildcards(method: str, scanset: str = "test") -> SimpleNamespace:
+    return SimpleNamespace(method=method, garment=GARMENT, scanset=scanset)
 
 
 @pytest.fixture(scope="module", params=CONFIGS, ids=lambda path: path.stem)
@@ -87,6 +88,57 @@ def test_workflow_inputs_are_the_registry_s(wf):
         coarse = f"{results}/coarse/{method.coarse}/{GARMENT}/test.npz"
         assert inputs.get("model") == (model if method.model and method.kind != "ours" else None)
         assert inputs.get("coarse") == (coarse if method.needs_coarse else None)
+
+
+def test_a_method_on_noisy_scans_reads_them_everywhere(wf):
+    """``<name>@<noise>``: its registration scans, coarse targets and result files are
+    those of the noisy scan set; its model and settings those of ``<name>``."""
+    results = wf["RESULTS"]
+    for name in workflow_names(wf):
+        noisy = f"{name}@gaussian_2.5"
+        method = resolve(noisy, wf["VARIANT_SETTINGS"])
+        assert (method.name, method.bare, method.scans) == (noisy, name, "test_gaussian_2.5")
+        assert replace(method, name=name, scans="test") == resolve(name, wf["VARIANT_SETTINGS"])
+        coarse = f"{results}/coarse/{method.coarse}/{GARMENT}/test_gaussian_2.5.npz"
+        if method.kind == "ours":
+            assert wf["results_of"](noisy, GARMENT) == [f"shards of {noisy}"]
+            assert wf["method_scans"](wildcards(noisy)) == \
+                f"{results}/scans/{GARMENT}/test_gaussian_2.5.npz"
+            assert wf["variant_inputs"](wildcards(noisy)).get("coarse") == \
+                (coarse if method.needs_coarse else None)
+            assert wf["variant_settings"](noisy) == wf["variant_settings"](name)
+            assert re.fullmatch(f"({'|'.join(wf['VARIANTS'])}){wf['ON_NOISY_SCANS']}", noisy)
+        else:
+            folder = "coarse" if method.kind == "coarse" else "baselines"
+            assert wf["results_of"](noisy, GARMENT) == \
+                [f"{results}/{folder}/{name}/{GARMENT}/test_gaussian_2.5.npz"]
+            assert re.fullmatch(wf["TEST_SCAN_SETS"], method.scans)
+        if method.kind == "baseline":
+            inputs = wf["baseline_run_inputs"](wildcards(name, "test_gaussian_2.5"))
+            assert inputs.get("coarse") == (coarse if method.needs_coarse else None)
+
+
+@pytest.mark.parametrize("name,words", [
+    ("ours@gauss_2", "'gauss_2' is not a noisy scan set"),
+    ("ours@gaussian_", "'gaussian_' is not a noisy scan set"),
+    ("nope@laplace_3", "unknown method 'nope'"),
+])
+def test_bad_noisy_names_are_config_errors(name, words):
+    with pytest.raises(ConfigError, match=words):
+        resolve(name, {"ours": {}})
+
+
+def test_study_rows_of_every_config(wf):
+    """Each study's rows resolve (registration variants where the study varies one), and
+    the noise study puts each of its methods on the clean and every noisy scan set."""
+    experiments = wf["EXPERIMENTS"]
+    noisy = wf["SCAN_NOISE_VARIANTS"]
+    assert wf["study_methods"]("noise") == [
+        m if n is None else f"{m}@{n}" for m in experiments["noise"] for n in [None, *noisy]]
+    for study in ("table3", "seams"):
+        rows = wf["study_methods"](study)
+        assert all(resolve(r, wf["VARIANT_SETTINGS"]).kind == "ours" for r in rows)
+        assert set(wf["STUDY_GARMENTS"]) <= set(wf["GARMENTS"])
 
 
 def _stage_demand(name: str, template, **files) -> str:

@@ -86,6 +86,27 @@ def test_keypoint_variant_needs_no_coarse_targets(tiny_prior, garment_case):
         assert np.isfinite(data["vertices"]).all()
 
 
+def test_shards_carry_the_seam_gaps_that_stitching_closes(tiny_prior, garment_case):
+    """Each shard has per-frame seam gaps; registering without stitching leaves the
+    wedges of the grid's seam apart, with it they meet."""
+    prior_dir, _ = tiny_prior
+    work, _ = garment_case
+    gaps = {}
+    for stitch in (True, False):
+        settings = RegistrationSettings.from_dict({**SETTINGS, "stitch": stitch})
+        out = work / f"stitch_{stitch}.npz"
+        register_shard_stage(prior_dir, work / "test.npz", work / "splits.parquet",
+                             work / "normalized", 0, 2, settings, seed=0, out=out,
+                             mesh_dir=work / f"stitch_{stitch}_meshes",
+                             coarse_path=work / "coarse.npz")
+        with np.load(out) as data:
+            gaps[stitch] = (data["seam_gap_mean_mm"], data["seam_gap_max_mm"])
+    for mean, largest in gaps.values():
+        assert mean.shape == largest.shape == (2,)
+        assert (largest >= mean).all() and (mean >= 0).all()
+    assert gaps[False][0].min() > 10 * max(gaps[True][0].max(), 1e-3)
+
+
 def write_scan(path, points, normals=None):
     cloud = trimesh.PointCloud(points)
     if normals is not None:

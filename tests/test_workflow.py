@@ -40,6 +40,23 @@ def test_lint_is_clean(name):
     assert "Congratulations" in result.stdout + result.stderr
 
 
+def test_smoke_config_schedules_every_study():
+    """`snakemake noise table3 seams` builds its DAG at smoke scale; the noise study
+    registers on the noisy scans, a config that names no rows says so."""
+    result = snakemake("noise", "table3", "seams", "-n", "--nolock", "--configfile",
+                       "config/smoke.yaml")
+    out = result.stdout + result.stderr
+    assert result.returncode == 0, out
+    for study in ("noise", "table3", "seams"):
+        assert f"results/smoke/metrics/{study}.md" in out and f"study={study}" in out
+    assert "results/smoke/metrics/ours@gaussian_2/tshirt1.parquet" in out
+    assert "output: results/smoke/baselines/lap_reg/tshirt1/test_gaussian_2.npz" in out
+    demo = snakemake("seams", "-n", "--nolock", "--configfile", "config/config.yaml")
+    assert demo.returncode != 0
+    assert "the seams target: this config names no rows (experiments/seams)" in \
+        demo.stdout + demo.stderr
+
+
 def test_invalid_config_stops_with_the_key(tmp_path):
     config = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
     config["normalize"]["max_itre"] = 3

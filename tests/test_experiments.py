@@ -1,0 +1,119 @@
+"""The studies beside Table 2 (`clothreg study`): the noise, tau and seams tables, their
+markdown and plot, from per-method metrics and registration shards."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from clothreg.cli import main
+from clothreg.evaluation import FRAME_COLUMNS
+from clothreg.experiments import study_markdown, summarize_study, with_settings
+from clothreg.registration.settings import RegistrationBlock
+
+SPLITS = ["interpolation", "interpolation", "extrapolation", "extrapolation"]
+REGISTRATION = {"defaults": {"sample_steps": 50, "tau": 20},
+                "variants": {"ours": {}, "ours_tau40": {"tau": 40},
+                             "ours_nostitch": {"stitch": False}}}
+
+
+def metrics(method: str, offset: float) -> pd.DataFrame:
+    """Four frames of one method; E_v = offset + frame (mean per split: offset + 1.5 / 3.5)."""
+    frames = np.arange(4)
+    return pd.DataFrame({"method": method, "garment": "g", "split": SPLITS, "frame": frames,
+                         "E_v": offset + frames, "E_pt": offset / 2, "E_ps": offset / 4,
+                         "seconds": 1.0})[FRAME_COLUMNS]
+
+
+def write_tables(folder, offsets: dict[str, float]) -> list[str]:
+    paths = []
+    for method, offset in offsets.items():
+        path = folder / f"{method}.parquet"
+        metrics(method, offset).to_parquet(path)
+        paths.append(str(path))
+    return paths
+
+
+def run_study(tmp_path, study: str, tables: list[str], *extra: str) -> int:
+    return main(["study", "--study", study, "--tables", *tables, *extra,
+                 "--settings", json.dumps(REGISTRATION), "--out", str(tmp_path / "t.parquet"),
+                 "--out-md", str(tmp_path / "t.md"), "--plot", str(tmp_path / "t.png")])
+
+
+def test_noise_rows_are_method_by_noise_level(tmp_path):
+    offsets = {"ours": 1.0, "ours@gaussian_2": 3.0, "ours@laplace_3": 4.0, "pca": 2.0,
+               "pca@gaussian_2": 5.0, "pca@laplace_3": 6.0}
+    assert run_study(tmp_path, "noise", write_tables(tmp_path, offsets)) == 0
+    table = pd.read_parquet(tmp_path / "t.parquet")
+    assert list(dict.fromkeys(zip(table["method"], table["noise"], table["level_mm"],
+                                  strict=True))) == [
+        ("ours", "none", 0.0), ("ours", "gaussian", 2.0), ("ours", "laplace", 3.0),
+        ("pca", "none", 0.0), ("pca", "gaussian", 2.0), ("pca", "laplace", 3.0)]
+    for name, offset in offsets.items():
+        method, _, noise = name.partition("@")
+        kind = noise.rpartition("_")[0] or "none"
+        rows = table[(table["method"] == method) & (table["noise"] == kind)]
+        means = rows.set_index("split")["E_v"]
+        assert means["interpolation"] == pytest.approx(offset + 0.5)
+        assert means["extrapolation"] == pytest.approx(offset + 2.5)
+        assert (rows["frames"] == 2).all()
+    text = (tmp_path / "t.md").read_text()
+    assert "| ours · clean | **1.50** | 0.50/0.25 |" in text
+    assert "| pca · laplace 3 mm | 6.50 | 3.00/1.50 |" in text
+    assert (tmp_path / "t.png").stat().st_size > 1000
+
+
+def test_table3_reads_tau_from_the_variants(tmp_path):
+    assert run_study(tmp_path, "table3",
+                     write_tables(tmp_path, {"ours_tau40": 2.0, "ours": 1.0})) == 0
+    table = pd.read_parquet(tmp_path / "t.parquet")
+    block = RegistrationBlock.from_dict(REGISTRATION)
+    assert dict(zip(table["method"], table["tau"], strict=False)) == {
+        "ours_tau40": block.variant("ours_tau40").tau, "ours": block.variant("ours").tau}
+    assert "| ours_tau40 · τ = 40 |" in (tmp_path / "t.md").read_text()
+
+
+def test_seams_join_the_shards_seam_gaps(tmp_path):
+    tables = write_tables(tmp_path, {"ours": 1.0, "ours_nostitch": 2.0})
+    shards = []
+    for method, scale in (("ours", 0.0), ("ours_nostitch", 1.0)):
+        folder = tmp_path / "registration" / method / "g"
+        folder.mkdir(parents=True)
+        for shard, frames in enumerate((np.arange(2), np.arange(2, 4))):
+            np.savez(folder / f"shard_{shard}.npz", frames=frames,
+                     vertices=np.zeros((2, 3, 3)), seam_gap_mean_mm=scale * (frames + 1.0),
+                     seam_gap_max_mm=scale * (frames + 1.0) * 2)
+            shards.append(str(folder / f"shard_{shard}.npz"))
+    assert run_study(tmp_path, "seams", tables, "--results", *shards) == 0
+    table = pd.read_parquet(tmp_path / "t.parquet").set_index(["method", "split"])
+    loose = table.loc[("ours_nostitch", "extrapolation")]
+    assert not loose["stitch"] and table.loc[("ours", "interpolation"), "stitch"]
+    # frames 2, 3: gaps 3, 4 (mean 3.5), largest 2 * 4
+    assert (loose["seam_gap_mean_mm"], loose["seam_gap_max_mm"]) == (3.5, 8.0)
+    assert table.loc[("ours", "extrapolation"), "seam_gap_max_mm"] == 0.0
+    text = (tmp_path / "t.md").read_text()
+    assert "seam gap mean/max" in text and "| ours_nostitch · not stitched |" in text
+
+
+def test_bad_study_inputs_end_in_one_line(tmp_path, capsys):
+    tables = write_tables(tmp_path, {"ours": 1.0})
+    assert run_study(tmp_path, "nope", tables) == 1
+    assert "'nope' is not a study" in capsys.readouterr().err
+    np.savez(tmp_path / "old.npz", frames=np.arange(4), vertices=np.zeros((4, 3, 3)))
+    assert run_study(tmp_path, "seams", tables, "--results", str(tmp_path / "old.npz")) == 1
+    assert "old.npz: no seam gaps" in capsys.readouterr().err
+
+
+def test_summary_keeps_the_rows_in_the_given_order():
+    frames = pd.concat([metrics("ours_tau40", 2.0), metrics("ours", 1.0)])
+    variants = RegistrationBlock.from_dict(REGISTRATION)
+    with_tau = with_settings(frames, "table3", {n: variants.variant(n)
+                                                for n in variants.variants})
+    summary = summarize_study(with_tau, "table3")
+    assert list(dict.fromkeys(summary["method"])) == ["ours_tau40", "ours"]
+    lines = study_markdown(summary, "table3").splitlines()
+    assert lines[2].startswith("| ours_tau40 · τ = 40 | 2.50 |")
+    assert lines[3].startswith("| ours · τ = 20 | **1.50** |")  # the column's lowest E_v

@@ -65,8 +65,7 @@ registration:  # tiny: 10 DDIM steps instead of the paper's 50
   defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4, precision: bf16}
   variants:
     ours: {}
-    ours_tau8: {tau: 8}  # the tau ablation at 10 steps: 8, 4 (ours), 0
-    ours_tau0: {tau: 0}
+    ours_tau0: {tau: 0}  # the tau ablation at 10 steps: 4 (ours), 0
     ours_nostitch: {stitch: false}
 user_scans:  # a user's capture: three tshirt1 test scans exported as world-coordinate PLYs
   tshirt1: results/smoke/scan_ply/tshirt1/test_3
@@ -79,10 +78,10 @@ tune:  # the wiring only: one swept value, two iteration counts, two frames per 
   frames_per_split: 2
   registration: {rho: [0.1]}
   coarse_iterations: [1, 2]
-experiments:  # every study on tshirt1, in the default target (CI runs their wiring)
-  garments: [tshirt1]
+experiments:  # every study on tshirt1 in the default target (CI runs the wiring): 3 more
+  garments: [tshirt1]  # registration variants (~40 CPU-s each), one noisy coarse + lap_reg
   noise: [synorim, lap_reg, ours]  # on the clean scans and scans.noise (gaussian 2 mm)
-  table3: [ours_tau8, ours, ours_tau0]
+  table3: [ours, ours_tau0]
   seams: [ours, ours_nostitch]
   in_all: true
 baselines:  # tiny: only lap_reg and pca are evaluated in the smoke run (seconds)

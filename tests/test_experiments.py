@@ -4,12 +4,16 @@ markdown and plot, from per-method metrics and registration shards."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+import yaml
 
 from clothreg.cli import main
+from clothreg.config import validate_config
+from clothreg.errors import ConfigError
 from clothreg.evaluation import FRAME_COLUMNS
 from clothreg.experiments import study_markdown, summarize_study, with_settings
 from clothreg.registration.settings import RegistrationBlock
@@ -102,6 +106,8 @@ def test_bad_study_inputs_end_in_one_line(tmp_path, capsys):
     tables = write_tables(tmp_path, {"ours": 1.0})
     assert run_study(tmp_path, "nope", tables) == 1
     assert "'nope' is not a study" in capsys.readouterr().err
+    assert run_study(tmp_path, "table3", write_tables(tmp_path, {"pca": 1.0})) == 1
+    assert "table3: 'pca' is not a registration variant" in capsys.readouterr().err
     np.savez(tmp_path / "old.npz", frames=np.arange(4), vertices=np.zeros((4, 3, 3)))
     assert run_study(tmp_path, "seams", tables, "--results", str(tmp_path / "old.npz")) == 1
     assert "old.npz: no seam gaps" in capsys.readouterr().err
@@ -117,3 +123,11 @@ def test_summary_keeps_the_rows_in_the_given_order():
     lines = study_markdown(summary, "table3").splitlines()
     assert lines[2].startswith("| ours_tau40 · τ = 40 | 2.50 |")
     assert lines[3].startswith("| ours · τ = 20 | **1.50** |")  # the column's lowest E_v
+
+
+def test_a_study_on_a_garment_the_run_lacks_is_a_config_error():
+    config = yaml.safe_load((Path(__file__).resolve().parents[1] / "config/smoke.yaml")
+                            .read_text())
+    config["experiments"]["garments"] = ["tshirt1", "skirt9"]
+    with pytest.raises(ConfigError, match="experiments/garments: 'skirt9' is not a garment"):
+        validate_config(config)

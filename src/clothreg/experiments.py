@@ -24,10 +24,10 @@ import numpy as np
 import pandas as pd
 
 from clothreg.config import Settings
-from clothreg.errors import InputError
+from clothreg.errors import ConfigError, InputError
 from clothreg.evaluation import table2_markdown
 from clothreg.io.read import load_npz
-from clothreg.methods import scan_set_of
+from clothreg.methods import SCAN_SET_MARK, scan_set_of
 
 STUDIES = {"noise": "Registration errors on noisy scans", "table3": "The τ ablation (Table 3)",
            "seams": "Registration with and without seam stitching"}  # name -> title
@@ -56,7 +56,7 @@ def noise_setting(method: str) -> tuple[str, str, float]:
     if noise is None:
         return method, CLEAN, 0.0
     kind, _, level = noise.rpartition("_")
-    return method.partition("@")[0], kind, float(level)
+    return method.partition(SCAN_SET_MARK)[0], kind, float(level)
 
 
 def with_settings(frames: pd.DataFrame, study: str,
@@ -71,6 +71,10 @@ def with_settings(frames: pd.DataFrame, study: str,
         frames["level_mm"] = [p[2] for p in parsed]
         return frames
     key = SETTING_COLUMNS[study][0]  # a registration setting: tau or stitch
+    unknown = sorted(set(frames["method"]) - set(variants or {}))
+    if unknown:
+        raise ConfigError(f"{study}: {unknown[0]!r} is not a registration variant of the "
+                          f"settings (has {sorted(variants or {})})")
     frames[key] = [getattr(variants[m], key) for m in frames["method"]]
     return frames
 

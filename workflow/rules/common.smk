@@ -104,7 +104,8 @@ EVALUATED = config["evaluation"]["methods"]
 
 def variant_settings(method):
     """A registration variant's settings (of ``ours`` for ``ours@gaussian_2``)."""
-    return {**config["registration"]["defaults"], **VARIANTS[method.partition(SCAN_SET_MARK)[0]]}
+    variant = method.partition(SCAN_SET_MARK)[0]
+    return {**config["registration"]["defaults"], **VARIANTS[variant]}
 
 
 VARIANT_SETTINGS = {name: variant_settings(name) for name in VARIANTS}

@@ -72,13 +72,18 @@ def prior_training(device: torch.device, quick: bool) -> dict[str, Any]:
 
     from clothreg.prior.settings import PriorSettings
 
-    settings = PriorSettings.from_dict({**PAPER["prior"], "device": str(device)})
+    paper = PriorSettings.from_dict({**PAPER["prior"], "device": str(device)})
     resolution = int(PAPER["uv"]["resolution"])
+    # On the CPU a batch of 16 at 256x256 needs over 22 GB of activations (measured: the
+    # kernel killed it on a 24 GB machine): one sample a step there, scaled by the batch.
+    settings = paper.replace(batch_size=1) if quick else paper
     reset_peak(device)
-    per_step, parameters = time_training(settings, resolution, device,
-                                         steps=1 if quick else 20, warmup=1 if quick else 3)
+    per_sample, parameters = time_training(settings, resolution, device,
+                                           steps=1 if quick else 20, warmup=1 if quick else 3)
+    per_step = per_sample * paper.batch_size / settings.batch_size
     return {"name": "prior training step", "resolution": resolution,
-            "batch_size": settings.batch_size, "parameters": parameters,
+            "batch_size": paper.batch_size, "parameters": parameters,
+            "extrapolated_from_batch": None if quick is False else settings.batch_size,
             "amp": settings.amp, "seconds_per_step": round(per_step, 4),
             "steps_per_second": round(1 / per_step, 3),
             "hours_for_100k_steps": round(100_000 * per_step / 3600, 2),

@@ -46,6 +46,8 @@ prior:  # 128x128 maps, a mid-size U-Net; a GPU workstation trains it in about a
   sample_steps: 50
   eta: 0.0
   quality_samples: 32
+prior_variants:  # the prediction study's second prior: the prior block, predicting x0
+  prior_x0: {prediction: sample}
 splits:
   stride: 20
   offset: 0
@@ -84,17 +86,19 @@ registration:
     ours_kp100: {keypoints: 100}
     ours_kp200: {keypoints: 200}
     ours_nostitch: {stitch: false}  # the seams study
+    ours_x0: {prior: prior_x0}
 evaluation:
   methods: [mean, icp, synorim, ours, ours_tau50, ours_tau40, ours_tau30, ours_tau10, ours_tau0,
             ours_kp50, ours_kp100, ours_kp200, lap_reg, lap_precond, arap, 3dcoded,
             3dcoded_opt, pca, vae, pca_kp50, pca_kp100, pca_kp200, vae_kp50, vae_kp100,
             vae_kp200]
   figure_frames: 2
-experiments:  # the studies beside Table 2, on T-shirt 1 (`snakemake noise`, `table3`, `seams`)
+experiments:  # the studies beside Table 2, on T-shirt 1 (`snakemake noise`, `table3`, `seams`, `prediction`)
   garments: [tshirt1]
   noise: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]  # on every level of scans.noise
   table3: [ours_tau40, ours_tau30, ours, ours_tau10, ours_tau0]  # tau 40 .. 0 (ours: 20)
   seams: [ours, ours_nostitch]
+  prediction: [ours, ours_x0]  # the epsilon-prediction prior against prior_x0
 baselines:  # every Table-2 row and the Table-4 keypoint variants, workstation scale
   threads: 2
   refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, scan_points: 16384, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}

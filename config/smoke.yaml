@@ -37,6 +37,8 @@ prior:  # tiny: a few dozen steps of a 0.16M-parameter U-Net at 32x32 (seconds)
   sample_steps: 10
   grid_samples: 4
   quality_samples: 4
+prior_variants:  # the prediction study's second prior: the same, predicting x0
+  prior_x0: {prediction: sample}
 splits:
   stride: 20
   offset: 0
@@ -67,6 +69,7 @@ registration:  # tiny: 10 DDIM steps instead of the paper's 50
     ours: {}
     ours_tau0: {tau: 0}  # the tau ablation at 10 steps: 4 (ours), 0
     ours_nostitch: {stitch: false}
+    ours_x0: {prior: prior_x0}  # the prediction study: the x0-prediction prior below
 user_scans:  # a user's capture: three tshirt1 test scans exported as world-coordinate PLYs
   tshirt1: results/smoke/scan_ply/tshirt1/test_3
 evaluation:
@@ -83,6 +86,7 @@ experiments:  # every study on tshirt1 in the default target (CI runs the wiring
   noise: [synorim, lap_reg, ours]  # on the clean scans and scans.noise (gaussian 2 mm)
   table3: [ours, ours_tau0]
   seams: [ours, ours_nostitch]
+  prediction: [ours, ours_x0]
   in_all: true
 baselines:  # tiny: only lap_reg and pca are evaluated in the smoke run (seconds)
   threads: 1

@@ -21,7 +21,8 @@ from clothreg.registration.settings import RegistrationBlock
 SPLITS = ["interpolation", "interpolation", "extrapolation", "extrapolation"]
 REGISTRATION = {"defaults": {"sample_steps": 50, "tau": 20},
                 "variants": {"ours": {}, "ours_tau40": {"tau": 40},
-                             "ours_nostitch": {"stitch": False}}}
+                             "ours_nostitch": {"stitch": False},
+                             "ours_x0": {"prior": "prior_x0"}}}
 
 
 def metrics(method: str, offset: float) -> pd.DataFrame:
@@ -130,4 +131,36 @@ def test_a_study_on_a_garment_the_run_lacks_is_a_config_error():
                             .read_text())
     config["experiments"]["garments"] = ["tshirt1", "skirt9"]
     with pytest.raises(ConfigError, match="experiments/garments: 'skirt9' is not a garment"):
+        validate_config(config)
+
+
+def test_prediction_rows_name_the_prior_each_variant_samples(tmp_path):
+    assert run_study(tmp_path, "prediction",
+                     write_tables(tmp_path, {"ours": 1.0, "ours_x0": 3.0})) == 0
+    table = pd.read_parquet(tmp_path / "t.parquet")
+    assert dict(zip(table["method"], table["prior"], strict=False)) == {
+        "ours": "prior", "ours_x0": "prior_x0"}
+    text = (tmp_path / "t.md").read_text()
+    assert "| ours · prior |" in text and "| ours_x0 · prior_x0 |" in text
+
+
+def smoke_config() -> dict:
+    return yaml.safe_load((Path(__file__).resolve().parents[1] / "config/smoke.yaml")
+                          .read_text())
+
+
+def test_a_variant_naming_a_prior_the_config_lacks_is_a_config_error():
+    config = smoke_config()
+    config["registration"]["variants"]["ours_x0"] = {"prior": "prior_v"}
+    with pytest.raises(ConfigError, match="ours_x0: prior 'prior_v' is neither"):
+        validate_config(config)
+
+
+def test_prior_variants_are_checked_like_the_prior_block():
+    config = smoke_config()
+    config["prior_variants"] = {"prior_x0": {"prediction": "x0"}}
+    with pytest.raises(ConfigError, match="prior_variants/prior_x0"):
+        validate_config(config)
+    config["prior_variants"] = {"x0": {"prediction": "sample"}}
+    with pytest.raises(ConfigError, match="x0"):
         validate_config(config)

@@ -23,8 +23,9 @@ from clothreg.registration.settings import RegistrationBlock
 
 REPO = Path(__file__).resolve().parents[1]
 SCHEMA = yaml.safe_load((REPO / "workflow/schemas/config.schema.yaml").read_text())
-# Top-level mappings that are not settings blocks: per-garment maps the schema checks.
-NOT_BLOCKS = {"garments", "user_scans"}
+# Top-level mappings that are not settings blocks: per-garment maps the schema checks, and
+# the per-name prior overrides that check_config_values builds into PriorSettings.
+NOT_BLOCKS = {"garments", "user_scans", "prior_variants"}
 BOUNDS = ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum")
 MINIMAL = {"run": "x", "garments": {"g": {"source": "simulate", "pattern": "skirt1"}}}
 

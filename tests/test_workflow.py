@@ -41,13 +41,13 @@ def test_lint_is_clean(name):
 
 
 def test_smoke_config_schedules_every_study():
-    """`snakemake noise table3 seams` builds its DAG at smoke scale; the noise study
-    registers on the noisy scans, a config that names no rows says so."""
-    result = snakemake("noise", "table3", "seams", "-n", "--nolock", "--configfile",
-                       "config/smoke.yaml")
+    """`snakemake noise table3 seams prediction` builds its DAG at smoke scale; the noise
+    study registers on the noisy scans, a config that names no rows says so."""
+    result = snakemake("noise", "table3", "seams", "prediction", "-n", "--nolock",
+                       "--configfile", "config/smoke.yaml")
     out = result.stdout + result.stderr
     assert result.returncode == 0, out
-    for study in ("noise", "table3", "seams"):
+    for study in ("noise", "table3", "seams", "prediction"):
         assert f"results/smoke/metrics/{study}.md" in out and f"study={study}" in out
     assert "results/smoke/metrics/ours@gaussian_2/tshirt1.parquet" in out
     assert "output: results/smoke/baselines/lap_reg/tshirt1/test_gaussian_2.npz" in out

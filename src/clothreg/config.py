@@ -105,12 +105,26 @@ def check_config_values(config: Mapping[str, Any]) -> None:
     if floor not in registration.variants:
         raise ConfigError(f"evaluation/floor_method: {floor!r} is not a registration variant "
                           f"(has {sorted(registration.variants)})")
+    priors = {"prior": prior, **prior_variant_settings(config)}
     for name in registration.variants:
         settings = registration.variant(name)
-        if settings.sample_steps > prior.train_timesteps:
-            raise ConfigError(f"registration/variants/{name}: sample_steps="
-                              f"{settings.sample_steps} exceeds prior/train_timesteps="
-                              f"{prior.train_timesteps}")
+        where = f"registration/variants/{name}"
+        if settings.prior not in priors:
+            raise ConfigError(f"{where}: prior {settings.prior!r} is neither the prior nor a "
+                              f"prior_variants entry (has {sorted(priors)})")
+        steps = priors[settings.prior].train_timesteps
+        if settings.sample_steps > steps:
+            raise ConfigError(f"{where}: sample_steps={settings.sample_steps} exceeds "
+                              f"the train_timesteps={steps} of {settings.prior}")
+
+
+def prior_variant_settings(config: Mapping[str, Any]) -> dict[str, Any]:
+    """Each ``prior_variants`` entry: the prior block with its keys overridden, checked."""
+    from clothreg.prior.settings import PriorSettings
+
+    return {name: PriorSettings.from_dict({**config.get("prior", {}), **overrides},
+                                          where=f"prior_variants/{name}")
+            for name, overrides in config.get("prior_variants", {}).items()}
 
 
 def parse_json_object(text: str, where: str) -> dict[str, Any]:

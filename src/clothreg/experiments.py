@@ -3,6 +3,8 @@
 * ``noise``: every method of the study on the clean and on each noisy scan set
   (supplementary, "Registration to noisy point cloud"); rows ``<method>@<noise>``.
 * ``table3``: registration variants that differ in τ (paper Table 3).
+* ``prediction``: registration variants that sample different priors (the paper's
+  ε-prediction prior against an x0-prediction one, a ``prior_variants`` entry).
 * ``seams``: registration with and without seam stitching, with the seams' opening: the
   distance between the positions that the UV wedges of one seam vertex read before Ψ
   merges them (per frame, in the registration shards).
@@ -30,9 +32,11 @@ from clothreg.io.read import load_npz
 from clothreg.methods import SCAN_SET_MARK, scan_set_of
 
 STUDIES = {"noise": "Registration errors on noisy scans", "table3": "The τ ablation (Table 3)",
-           "seams": "Registration with and without seam stitching"}  # name -> title
+           "seams": "Registration with and without seam stitching",
+           "prediction": "ε- against x0-prediction priors"}  # name -> title
 # The columns that name a study's setting, after the method.
-SETTING_COLUMNS = {"noise": ["noise", "level_mm"], "table3": ["tau"], "seams": ["stitch"]}
+SETTING_COLUMNS = {"noise": ["noise", "level_mm"], "table3": ["tau"], "seams": ["stitch"],
+                   "prediction": ["prior"]}
 SEAM_COLUMNS = ["seam_gap_mean_mm", "seam_gap_max_mm"]
 CLEAN = "none"  # the noise column of the clean scan set
 
@@ -47,6 +51,7 @@ class ExperimentSettings(Settings):
     noise: tuple[str, ...] = ()  # methods run on every noisy scan set of scans.noise
     table3: tuple[str, ...] = ()  # registration variants that differ in tau
     seams: tuple[str, ...] = ()  # registration variants with and without stitching
+    prediction: tuple[str, ...] = ()  # registration variants that differ in their prior
     in_all: bool = False  # build every study with the default target too
 
 
@@ -70,7 +75,7 @@ def with_settings(frames: pd.DataFrame, study: str,
         frames["noise"] = [p[1] for p in parsed]
         frames["level_mm"] = [p[2] for p in parsed]
         return frames
-    key = SETTING_COLUMNS[study][0]  # a registration setting: tau or stitch
+    key = SETTING_COLUMNS[study][0]  # a registration setting: tau, stitch or prior
     unknown = sorted(set(frames["method"]) - set(variants or {}))
     if unknown:
         raise ConfigError(f"{study}: {unknown[0]!r} is not a registration variant of the "
@@ -113,6 +118,8 @@ def row_label(study: str, row: Mapping[str, Any]) -> str:
         setting = "clean" if row["noise"] == CLEAN else f"{row['noise']} {row['level_mm']:g} mm"
     elif study == "table3":
         setting = f"τ = {row['tau']}"
+    elif study == "prediction":
+        setting = row["prior"]
     else:
         setting = "stitched" if row["stitch"] else "not stitched"
     return f"{row['method']} · {setting}"
@@ -139,5 +146,7 @@ def plot_layout(summary: pd.DataFrame, study: str) -> tuple[pd.DataFrame, dict[s
                       "panels": "noise", "xlabel": "noise level (σ or b, mm)"}
     if study == "table3":
         return summary, {"x": "tau", "lines": ["garment", "split"], "xlabel": "τ"}
+    if study == "prediction":
+        return summary, {"x": "prior", "lines": ["garment", "split"], "xlabel": "prior"}
     return summary.assign(stitch=summary["stitch"].map({True: "stitched", False: "not stitched"})
                           ), {"x": "stitch", "lines": ["garment", "split"], "xlabel": ""}

@@ -111,6 +111,19 @@ def variant_settings(method):
 
 VARIANT_SETTINGS = {name: variant_settings(name) for name in VARIANTS}
 
+# The priors: the prior block's, and one per prior_variants entry (its keys overridden).
+PRIOR_VARIANTS = config["prior_variants"]
+PRIOR_NAMES = ["prior", *PRIOR_VARIANTS]
+
+
+def prior_block(name):
+    return {**config["prior"], **PRIOR_VARIANTS.get(name, {})}
+
+
+def prior_folder(method, garment):
+    """The prior a registration variant samples (models/<garment>/<prior>)."""
+    return f"{RESULTS}/models/{garment}/{variant_settings(method).get('prior', 'prior')}"
+
 
 def method_of(name, where="method"):
     """A method name as the package reads it (clothreg.methods), given this run's variants."""

@@ -1,5 +1,5 @@
 # The paper's studies beside Table 2, one target each: `snakemake noise`, `table3`,
-# `seams` (config `experiments`). Their rows are the existing rules' wildcards: a noisy
+# `seams`, `prediction` (config `experiments`). Their rows are the existing rules' wildcards: a noisy
 # scan set is a method name `<method>@<noise>` (clothreg.methods), a tau or a stitching
 # variant a registration variant; every row is evaluated by rule evaluate.
 rule study_table:
@@ -33,6 +33,7 @@ localrules:
     noise,
     table3,
     seams,
+    prediction,
 
 
 rule noise:
@@ -50,6 +51,12 @@ rule table3:
 rule seams:
     input:
         study_target("seams"),
+    default_target: False
+
+
+rule prediction:
+    input:
+        study_target("prediction"),
     default_target: False
 
 

@@ -1,6 +1,8 @@
 # Stage: the diffusion shape prior (paper Sec. 3.2): a DDPM per garment on its UV
 # displacement maps, then a prior-quality report of unconditional samples.
 
+# The prior (`prior`) and any prior_variants entry (`prior_x0`, ...) share one rule.
+PRIORS = f"{RESULTS}/models/{{garment}}/{{prior}}"
 PRIOR = f"{RESULTS}/models/{{garment}}/prior"
 PRIOR_DEVICE = config["prior"].get("device", "auto")
 
@@ -10,40 +12,45 @@ rule train_prior:
         layout=f"{RESULTS}/uv/{{garment}}/layout.safetensors",
         maps=f"{RESULTS}/uv/{{garment}}/maps.npy",
     output:
-        model=f"{PRIOR}/model.safetensors",
-        config=f"{PRIOR}/config.json",
-        layout=f"{PRIOR}/layout.safetensors",
-        losses=f"{PRIOR}/losses.parquet",
+        model=f"{PRIORS}/model.safetensors",
+        config=f"{PRIORS}/config.json",
+        layout=f"{PRIORS}/layout.safetensors",
+        losses=f"{PRIORS}/losses.parquet",
         loss=report(
-            f"{PRIOR}/loss.png",
+            f"{PRIORS}/loss.png",
             caption="../report/prior_loss.rst",
             category="Shape prior",
             subcategory="{garment}",
         ),
         samples=report(
-            f"{PRIOR}/samples.png",
+            f"{PRIORS}/samples.png",
             caption="../report/prior_samples.rst",
             category="Shape prior",
             subcategory="{garment}",
         ),
     params:
-        out=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
-        settings=settings_json(config["prior"]),
+        out=lambda wc: f"{RESULTS}/models/{wc.garment}/{wc.prior}",
+        settings=lambda wc: settings_json(prior_block(wc.prior)),
+        # MLflow's name of the run: the garment, and the variant's name beside it
+        name=lambda wc: wc.garment if wc.prior == "prior" else f"{wc.garment}/{wc.prior}",
         seed=config["seed"],
+    wildcard_constraints:
+        garment=wildcard_choice(GARMENTS),
+        prior=wildcard_choice(PRIOR_NAMES),
     # after SyNoRiM's training, before the baselines' (see train_synorim)
     priority: 20
     threads: config["prior"]["threads"]
     resources:
-        gpu=gpus_for(PRIOR_DEVICE),
+        gpu=lambda wc: gpus_for(prior_block(wc.prior).get("device", "auto")),
     log:
-        f"{LOGS}/train_prior/{{garment}}.log",
+        f"{LOGS}/train_prior/{{garment}}_{{prior}}.log",
     benchmark:
-        f"{RESULTS}/benchmarks/train_prior/{{garment}}.tsv",
+        f"{RESULTS}/benchmarks/train_prior/{{garment}}_{{prior}}.tsv",
     conda:
         "../../envs/torch.yaml"
     shell:
         "python -m clothreg train-prior --layout {input.layout} --maps {input.maps} "
-        "--out {params.out} --settings {params.settings:q} --seed {params.seed} --garment {wildcards.garment} "
+        "--out {params.out} --settings {params.settings:q} --seed {params.seed} --garment {params.name} "
         "--threads {threads} > {log} 2>&1"
 
 

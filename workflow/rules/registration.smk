@@ -4,7 +4,7 @@
 rule register_shard:
     input:
         unpack(variant_inputs),
-        prior=f"{RESULTS}/models/{{garment}}/prior/model.safetensors",
+        prior=lambda wc: f"{prior_folder(wc.method, wc.garment)}/model.safetensors",
         scans=method_scans,
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
@@ -12,7 +12,7 @@ rule register_shard:
         shard=f"{REG}/shard_{{shard}}.npz",
         meshes=directory(f"{REG}/meshes/shard_{{shard}}"),
     params:
-        prior=lambda wc: f"{RESULTS}/models/{wc.garment}/prior",
+        prior=lambda wc: prior_folder(wc.method, wc.garment),
         normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         coarse=lambda wc, input: f"--coarse {input.coarse}" if "coarse" in input.keys() else "",
         settings=lambda wc: settings_json(variant_settings(wc.method)),

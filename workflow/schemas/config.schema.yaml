@@ -910,13 +910,24 @@ properties:
           opt_iterations: {type: integer, minimum: 0, default: 100, description: "3dcoded_opt: Adam iterations on the code for the Chamfer distance"}
           opt_lr: {type: number, exclusiveMinimum: 0, default: 5.0e-3}
           opt_points: {type: integer, minimum: 1, default: 4096, description: scan points of the Chamfer distance}
+  prior_variants:
+    type: object
+    default: {}
+    description: >-
+      further priors per garment, each the prior block with these keys overridden (e.g.
+      prior_x0: {prediction: sample}, the x0-prediction prior of the prediction study),
+      trained into models/<garment>/<name>/ and sampled by registration variants that
+      name it (`prior: prior_x0`)
+    propertyNames: {pattern: "^prior_[A-Za-z0-9]+$"}
+    additionalProperties: {type: object}
   experiments:
     type: object
     description: >-
       the paper's studies beside Table 2, one target each (workflow/rules/experiments.smk),
       writing metrics/<study>.{parquet,md} and figures/<study>.png: `noise` (each method on
       the clean and every noisy scan set of scans.noise), `table3` (the tau ablation) and
-      `seams` (registration with and without seam stitching, with the seams' opening)
+      `seams` (registration with and without seam stitching, with the seams' opening) and
+      `prediction` (priors of different prediction targets)
     additionalProperties: false
     default: {}
     properties:
@@ -942,6 +953,13 @@ properties:
         items: {type: string}
         default: []
         description: registration variants with and without seam stitching (their `stitch`)
+      prediction:
+        type: array
+        items: {type: string}
+        default: []
+        description: >-
+          registration variants that differ in their prior (`prior`: the epsilon-prediction
+          prior against a prior_variants entry such as x0-prediction)
       in_all:
         type: boolean
         default: false
@@ -956,6 +974,12 @@ $defs:
       coarse:
         type: string
         description: coarse method whose targets guide the steps k > tau (default synorim)
+      prior:
+        type: string
+        pattern: "^prior(_[A-Za-z0-9]+)?$"
+        description: >-
+          the prior it samples: models/<garment>/<prior>/, "prior" (the prior block) or a
+          prior_variants entry (e.g. prior_x0 of the prediction study)
       keypoints:
         type: integer
         minimum: 0

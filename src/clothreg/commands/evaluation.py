@@ -64,13 +64,13 @@ def register_floors(sub: argparse._SubParsersAction) -> None:
 
 def register_study(sub: argparse._SubParsersAction) -> None:
     study = add_command(sub, "study", run_study,
-                        "one study's table and E_v plot (noise, table3, seams)")
-    study.add_argument("--study", required=True, help="noise, table3 or seams")
+                        "one study's table and E_v plot (noise, table3, seams, prediction)")
+    study.add_argument("--study", required=True, help="noise, table3, seams or prediction")
     study.add_argument("--tables", nargs="+", required=True,
                        help="per-method metrics (metrics/<method>/<garment>.parquet)")
     study.add_argument("--results", nargs="*", default=[],
                        help="registration shards with seam gaps (seams)")
-    add_settings(study, "registration", "its variants: tau, stitch")
+    add_settings(study, "registration", "its variants: tau, stitch, prior")
     study.add_argument("--out", required=True, help="output parquet")
     study.add_argument("--out-md", required=True)
     study.add_argument("--plot", required=True, help="output PNG: E_v against the setting")

@@ -39,6 +39,7 @@ class RegistrationSettings(Settings):
     CHOICES: ClassVar = {"precision": PRECISIONS}
 
     coarse: str = "synorim"  # source of the early-stage targets: a coarse method
+    prior: str = "prior"  # the prior: models/<garment>/<prior>/ (a prior_variants entry)
     keypoints: int = 0  # > 0: N_k ground-truth vertices replace the coarse targets
     sample_steps: int = 50  # S
     tau: int = 20  # steps k > tau use the early targets, k <= tau point-to-plane

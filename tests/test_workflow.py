@@ -50,6 +50,8 @@ def test_smoke_config_schedules_every_study():
     for study in ("noise", "table3", "seams", "prediction"):
         assert f"results/smoke/metrics/{study}.md" in out and f"study={study}" in out
     assert "results/smoke/metrics/ours@gaussian_2/tshirt1.parquet" in out
+    for study in ("prediction", "seams"):  # rendered beside the ground truth too
+        assert f"output: results/smoke/figures/{study}_tshirt1_renders.png" in out
     assert "output: results/smoke/baselines/lap_reg/tshirt1/test_gaussian_2.npz" in out
     demo = snakemake("seams", "-n", "--nolock", "--configfile", "config/config.yaml")
     assert demo.returncode != 0

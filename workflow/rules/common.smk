@@ -258,8 +258,24 @@ except ConfigError as exc:
     raise WorkflowError(f"invalid config: {exc}") from None
 
 
+# Studies whose effect is seen rather than read (wrinkles, open seams): their rows are
+# also rendered beside the ground truth, per garment.
+RENDERED_STUDIES = ("prediction", "seams")
+
+
 def study_target(study):
-    return [f"{RESULTS}/metrics/{study}.md", f"{RESULTS}/figures/{study}.png"]
+    renders = [f"{RESULTS}/figures/{study}_{garment}_renders.png"
+               for garment in STUDY_GARMENTS] if study in RENDERED_STUDIES else []
+    return [f"{RESULTS}/metrics/{study}.md", f"{RESULTS}/figures/{study}.png", *renders]
+
+
+def study_results(wildcards):
+    return [f for m in study_methods(wildcards.study) for f in results_of(m, wildcards.garment)]
+
+
+def study_frames_table(wildcards):
+    """The frames to render: the first row's test frames (every row has the same)."""
+    return f"{RESULTS}/metrics/{study_methods(wildcards.study)[0]}/{wildcards.garment}.parquet"
 
 
 # --- coarse registration (coarse.smk) ------------------------------------------------

@@ -28,6 +28,34 @@ rule study_table:
         "--out-md {output.markdown} --plot {output.plot} > {log} 2>&1"
 
 
+rule study_renders:
+    input:
+        results=study_results,
+        table=study_frames_table,
+        scans=f"{RESULTS}/scans/{{garment}}/test.npz",
+        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+    output:
+        report(f"{RESULTS}/figures/{{study}}_{{garment}}_renders.png",
+               caption="../report/experiments.rst", category="Experiments",
+               subcategory="{study}"),
+    params:
+        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        per_split=config["evaluation"]["figure_frames"],
+    wildcard_constraints:
+        study=wildcard_choice(list(RENDERED_STUDIES)),
+        garment=wildcard_choice(STUDY_GARMENTS),
+    log:
+        f"{LOGS}/experiments/{{study}}_{{garment}}_renders.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/experiments/{{study}}_{{garment}}_renders.tsv",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "python -m clothreg figures --frames-table {input.table} --garment {wildcards.garment} "
+        "--normalized {params.normalized} --scans {input.scans} --results {input.results} "
+        "--per-split {params.per_split} --renders {output} > {log} 2>&1"
+
+
 localrules:
     study_table,
     noise,

@@ -348,14 +348,16 @@ properties:
           pixels beyond the chart borders that are filled with the nearest triangle's value,
           so every wedge's bilinear footprint reads baked pixels
       refine:
-        enum: [none, exact, lsq, auto]
+        enum: [none, exact, lsq, smooth, auto]
         default: auto
         description: >-
           none = plain barycentric bake; exact = the smallest correction of the bake after
           which every wedge reads its vertex exactly (exact round trip and seams, idempotent
           stitch); lsq = the same with a ridge (least-squares compromise at coarse R);
-          auto = exact when there are >= 4 baked pixels per wedge, lsq for small meshes at
-          coarser R, else none
+          smooth = least squares with a smoothness regulariser on the correction (near
+          exact below 4 pixels a wedge, for large meshes); auto = exact when there are
+          >= 4 baked pixels per wedge, else lsq at >= 0.75 for up to 6000 wedges, smooth at
+          >= 2 for more, else none
       fit_box:
         type: boolean
         default: false

@@ -13,15 +13,20 @@ from clothreg.errors import InputError
 from clothreg.template import Template
 from clothreg.uv.raster import bilinear_footprints, pixel_coords, rasterize, wedge_charts
 from clothreg.uv.settings import REFINE_MODES
+from clothreg.uv.smooth import chart_differences, smooth_correction
 
 # refine="auto" solves the exact bake only when there are this many baked pixels per
 # wedge: below it footprints overlap so much that the corrections blow up. Between
 # LSQ_PIXELS_PER_WEDGE and that, small meshes get the ridge-regularised compromise
-# ("lsq"), whose corrections stay below a few times the bake's weights; large meshes at
-# coarse R would make one huge coupled system (minutes), so they keep the plain bake.
+# ("lsq"), whose corrections stay below a few times the bake's weights; large meshes
+# (the paper's 10k vertices at 256²: 2.3-3.3 pixels a wedge) get the smoothness-
+# regularised least squares ("smooth", clothreg.uv.smooth: a sparse factorisation per
+# chart instead of huge coupled wedge groups) from SMOOTH_PIXELS_PER_WEDGE up, where it
+# was measured (below it, e.g. the real T-shirt at R = 128, the reads conflict).
 AUTO_PIXELS_PER_WEDGE = 4.0
 LSQ_PIXELS_PER_WEDGE = 0.75
 LSQ_MAX_WEDGES = 6000
+SMOOTH_PIXELS_PER_WEDGE = 2.0
 LSQ_RIDGE = 1e-2
 LSQ_PRUNE = 1e-4
 
@@ -31,9 +36,9 @@ def auto_refine(mask_pixels: int, n_wedges: int) -> str:
     ratio = mask_pixels / max(n_wedges, 1)
     if ratio >= AUTO_PIXELS_PER_WEDGE:
         return "exact"
-    if ratio >= LSQ_PIXELS_PER_WEDGE and n_wedges <= LSQ_MAX_WEDGES:
-        return "lsq"
-    return "none"
+    if n_wedges <= LSQ_MAX_WEDGES:
+        return "lsq" if ratio >= LSQ_PIXELS_PER_WEDGE else "none"
+    return "smooth" if ratio >= SMOOTH_PIXELS_PER_WEDGE else "none"
 
 
 def build_operators(template: Template, resolution: int, dilation: float,
@@ -68,6 +73,9 @@ def build_operators(template: Template, resolution: int, dilation: float,
     elif refine == "lsq":
         phi = _refine_exact(bake, sample, template.wedge_vertex, n_vert, LSQ_RIDGE,
                             max(prune, LSQ_PRUNE))
+    elif refine == "smooth":
+        phi = smooth_correction(bake, sample, _wedge_assignment(template.wedge_vertex, n_vert),
+                                chart_differences(mask, pixel_chart, resolution), mask)
     elif refine != "none":
         raise InputError(f"uv refine must be one of {REFINE_MODES}, got {refine!r}")
     if refine_iterations > 0:

@@ -8,8 +8,9 @@ from typing import ClassVar
 from clothreg.config import Range, Settings
 
 # none: the plain barycentric bake; exact / lsq: its corrections (clothreg.uv.operators);
-# auto: chosen from the baked pixels per wedge.
-REFINE_MODES = ("none", "exact", "lsq", "auto")
+# smooth: the least-squares correction with a smoothness regulariser (clothreg.uv.smooth);
+# auto: chosen from the baked pixels per wedge and the number of wedges.
+REFINE_MODES = ("none", "exact", "lsq", "smooth", "auto")
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,9 @@ The prior lives on R×R images of the displacement of a mesh from the mean shape
   wedges give back the vertex values: the round trip becomes exact, the wedges of a seam
   vertex read the same value and stitch is idempotent. Φ is one sparse matrix [R², V].
   At coarser R, ``refine="lsq"`` solves the same with a ridge (a least-squares
-  compromise); ``refine="auto"`` chooses (see :func:`auto_refine`).
+  compromise) and ``refine="smooth"`` with a smoothness regulariser, factorised once per
+  chart (large meshes below 4 pixels a wedge, the paper's scale); ``refine="auto"``
+  chooses (see :func:`auto_refine`).
 * **Ψ** (``to_vertices``) samples the map bilinearly at every wedge's UV and averages the
   wedges of each vertex (the paper's rule for seam vertices): a sparse matrix [V, R²].
   A wedge ignores footprint pixels baked from another UV chart (no bleeding between
@@ -30,6 +32,7 @@ device and floating dtype; they are cached per (device, dtype).
 
 Modules, one job each: ``raster`` (UV triangles at the pixel centres, bilinear
 footprints; numpy only), ``operators`` (building Φ and the wedge sampling, the sparse
-autograd product), ``layout`` (:class:`~clothreg.uv.layout.UVLayout`, its persistence,
-batched baking), ``previews`` (PNGs) and ``stage`` (the ``bake_uv`` stage).
+autograd product), ``smooth`` (the ``refine="smooth"`` correction), ``layout``
+(:class:`~clothreg.uv.layout.UVLayout`, its persistence, batched baking), ``previews``
+(PNGs) and ``stage`` (the ``bake_uv`` stage).
 """

@@ -58,8 +58,11 @@ class UVLayout:
         bake), ``"exact"`` (the smallest correction of the bake after which every wedge
         reads exactly its vertex's value: exact round trip and seams), ``"lsq"`` (the
         same with a ridge: a least-squares compromise where pixels are too coarse for
-        exactness) or ``"auto"`` (exact when there are >= 4 baked pixels per wedge,
-        lsq for small meshes at coarser R, else none; see :func:`auto_refine`).
+        exactness), ``"smooth"`` (least squares with a smoothness regulariser on the
+        correction: near exact below 4 pixels a wedge, for large meshes; see
+        :mod:`clothreg.uv.smooth`) or ``"auto"`` (exact when there are >= 4 baked pixels
+        per wedge, else lsq for small meshes and smooth for large ones, or none at very
+        coarse R; see :func:`auto_refine`).
         ``refine_iterations``: further Landweber steps towards the same goal (cheap,
         approximate; 0 = none). ``prune``: matrix entries below it are dropped.
         ``fit_box``: stretch the UVs' bounding box (per axis) to ``[box_margin,

@@ -13,7 +13,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     bake.add_argument("--data", required=True, help="normalised garment folder")
     bake.add_argument("--splits", required=True, help="split table (training frames)")
     bake.add_argument("--out", required=True, help="output folder")
-    add_settings(bake, "uv", "resolution R, dilation, refine: none, exact, lsq or auto, "
+    add_settings(bake, "uv", "resolution R, dilation, refine: none, exact, lsq, smooth or auto, "
                  "fit_box, previews")
     add_shared(bake, "threads", "garment")
 

@@ -172,6 +172,7 @@ def load_bundle(path: str | os.PathLike[str], device: str | None = None) -> Bund
         raise InputError(f"{path / TEMPLATE_FILE}: {template.n_vertices} vertices, the "
                          f"prior's layout has {prior.layout.n_vertices}")
     return Bundle(path=path, garment=garment, fingerprint=fingerprint,
-                  prior=prior.requires_grad_(False), synorim=load_model(path / "synorim"),
+                  prior=prior.requires_grad_(False),
+                  synorim=load_model(path / "synorim").to(prior.device),  # the prior's device
                   template=template, settings=settings, synorim_params=synorim_params,
                   seed=seed, meta=meta)

@@ -1,15 +1,35 @@
 # Stage 1 (embedded default): garments simulated with MuJoCo, one job per garment,
 # and their quality report (strain, body penetration, jumps, wrinkles, renders).
+# A garment with a `template` is that mesh simulated as given (its `pattern`, default
+# tshirt1, names the cloth), the mannequin fitted into it.
+TEMPLATE_CLOTH = "tshirt1"
+
+
+# A missing template stops the run at its start, in one line naming the file.
+for _garment in garments_with_source("simulate"):
+    _template = config["garments"][_garment].get("template")
+    if _template and not Path(_template).is_file():
+        raise WorkflowError(
+            f"invalid config: garments/{_garment}/template: {_template}: no such file "
+            f"(relative to {Path.cwd()})"
+        )
 
 
 rule simulate:
     # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
     priority: 40
+    input:
+        unpack(lambda wc: {k: v for k, v in garment_config(wc).items() if k == "template"}),
     output:
         **dataset_files(f"{RESULTS}/data/{{garment}}"),
     params:
         settings=settings_json(config.get("simulation", {})),
-        pattern=lambda wc: garment_config(wc)["pattern"],
+        pattern=lambda wc: garment_config(wc).get("pattern", TEMPLATE_CLOTH),
+        template=lambda wc: (
+            f"--template {shlex.quote(garment_config(wc)['template'])}"
+            if garment_config(wc).get("template")
+            else ""
+        ),
         seed=config["seed"],
         out=lambda wc: f"{RESULTS}/data/{wc.garment}",
     wildcard_constraints:
@@ -23,6 +43,7 @@ rule simulate:
         "../../envs/sim.yaml"
     shell:
         "python -m clothreg simulate --garment {wildcards.garment} --pattern {params.pattern} "
+        "{params.template} "
         "--settings {params.settings:q} --seed {params.seed} --out {params.out} > {log} 2>&1"
 
 

@@ -991,13 +991,22 @@ $defs:
         description: simulate = the embedded default (MuJoCo); ingest = your own registered frames
       pattern:
         enum: [tshirt1, tshirt2, skirt1, skirt2]
-        description: sewing pattern of a simulated garment (tshirt1, tshirt2, skirt1, skirt2)
+        description: >-
+          sewing pattern of a simulated garment (tshirt1, tshirt2, skirt1, skirt2); with
+          `template`, the pattern whose cloth (material, garment kind) it is made of (default
+          tshirt1)
       frames:
         type: string
         description: ingest only; directory of per-frame OBJ/PLY meshes in the template's vertex order
       template:
         type: string
-        description: ingest only; template OBJ with per-corner UVs
+        minLength: 1
+        description: >-
+          template OBJ with per-corner UVs, in mm. ingest: the frames' template; simulate
+          (optional): simulate this garment mesh as given (vertex order, UV wedges) instead
+          of the sewn pattern, the mannequin fitted into it (a T-shirt: neck, waist and two
+          sleeve openings). A relative path is relative to the working directory (the
+          repository root)
       table:
         type: [string, "null"]
         default: null
@@ -1009,5 +1018,5 @@ $defs:
     allOf:
       - if: {properties: {source: {const: ingest}}}
         then: {required: [frames, template]}
-      - if: {properties: {source: {const: simulate}}}
+      - if: {properties: {source: {const: simulate}}, not: {required: [template]}}
         then: {required: [pattern]}

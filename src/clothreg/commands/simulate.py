@@ -13,7 +13,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                       "simulate a garment with MuJoCo (embedded dataset)")
     sim.add_argument("--garment", required=True, help="garment name (dataset folder name)")
     sim.add_argument("--pattern", required=True,
-                     help="sewing pattern: tshirt1, tshirt2, skirt1 or skirt2")
+                     help="sewing pattern: tshirt1, tshirt2, skirt1 or skirt2 (with --template: "
+                          "the pattern whose cloth the template is made of)")
+    sim.add_argument("--template", help="simulate this garment mesh (OBJ with UVs, mm) as given "
+                                        "instead of the sewn pattern")
     source = sim.add_mutually_exclusive_group()
     source.add_argument("--config", help="workflow config YAML; its `simulation` block is used")
     source.add_argument("--settings", metavar="JSON", help="the `simulation` block as JSON")
@@ -44,9 +47,9 @@ def _settings(args: argparse.Namespace):
 
 
 def run_simulate(args: argparse.Namespace) -> None:
-    """Sew a garment from its pattern, dress the mannequin, play the motion clips on every
-    subject with MuJoCo and write the garment folder in the clothreg dataset format
-    (millimetres)."""
+    """Sew a garment from its pattern (or take the user's --template and fit the mannequin
+    into it), dress the mannequin, play the motion clips on every subject with MuJoCo and
+    write the garment folder in the clothreg dataset format (millimetres)."""
     import time
 
     from clothreg.atomic import check_output_dir
@@ -55,13 +58,18 @@ def run_simulate(args: argparse.Namespace) -> None:
 
     settings, seed = _settings(args)
     resolved = resolve_settings(settings, args.pattern)  # fails before any work
+    if args.template:
+        from clothreg.sim.user_template import load_user_template
+
+        load_user_template(args.template)
     check_output_dir(args.out, overwrite=args.overwrite)
     start = time.perf_counter()
-    result = simulate(args.garment, args.pattern, settings, seed, progress=not args.no_progress)
+    result = simulate(args.garment, args.pattern, settings, seed, progress=not args.no_progress,
+                      template=args.template)
     seconds = time.perf_counter() - start
     # As sim.simulate.write_simulation, with the user's --overwrite.
     write_garment(args.out, result.data, extra=result.extras(), overwrite=args.overwrite)
-    params = {"pattern": args.pattern, "seed": seed,
+    params = {"pattern": args.pattern, "template": args.template, "seed": seed,
               **{k: v for k, v in resolved.items() if k not in ("clips", "kind")}}
     with tracking.start_run("simulate", args.garment, params=params) as mlflow:
         mlflow.log_metrics({"frames": len(result.data.vertices),

@@ -18,6 +18,7 @@ import pandas as pd
 
 from clothreg.dataset import GarmentData, write_garment
 from clothreg.errors import ConfigError
+from clothreg.sim.fitting import Dressing, fit_mannequin
 from clothreg.sim.mannequin import Subject, envelope_subject, get_subject, signed_distance
 from clothreg.sim.motions import (
     BASE_POSE,
@@ -29,6 +30,7 @@ from clothreg.sim.motions import (
 from clothreg.sim.mujoco_sim import ClothSim, Material, SimSettings
 from clothreg.sim.patterns import GarmentMesh, make_pattern, sew
 from clothreg.sim.settings import SimulationSettings
+from clothreg.sim.user_template import load_user_template, tshirt_openings
 from clothreg.template import Template
 
 # The cloth of each pattern; `simulation.materials` overrides some of its values.
@@ -98,15 +100,23 @@ def _scaled(pose: dict, factor: float) -> dict:
 
 
 def simulate(garment_name: str, pattern_name: str, settings: SimulationSettings, seed: int,
-             progress: bool = True) -> Simulation:
-    """Run the whole simulation of one garment (pure: returns arrays, writes nothing)."""
+             progress: bool = True, template: str | None = None) -> Simulation:
+    """Run the whole simulation of one garment (pure: returns arrays, writes nothing).
+
+    The garment is sewn from ``pattern_name``, or with ``template`` (an OBJ with UVs, mm)
+    it is that mesh as given, the pattern naming its cloth; the mannequin is fitted into
+    it (:mod:`clothreg.sim.fitting`)."""
     from tqdm import tqdm
 
     cfg = resolve_settings(settings, pattern_name)
     kind = cfg["kind"]
     rng = np.random.default_rng([seed, zlib.crc32(garment_name.encode())])
     envelope = envelope_subject()
-    garment = sew(make_pattern(pattern_name, envelope), int(cfg["resolution"]))
+    if template is None:
+        garment = sew(make_pattern(pattern_name, envelope), int(cfg["resolution"]))
+        dressings, fitted = _pattern_dressings(garment, cfg["subjects"], envelope, rng), {}
+    else:
+        garment, dressings, fitted = _template_dressings(template, kind, cfg["subjects"])
     material = Material.from_dict(cfg["material"])
     physics = SimSettings(dt=float(cfg["dt"]), fps=float(cfg["fps"]),
                           settle_s=float(cfg["settle_s"]),
@@ -119,18 +129,12 @@ def simulate(garment_name: str, pattern_name: str, settings: SimulationSettings,
     bar = tqdm(total=steps_total, desc=f"simulate {garment_name}", unit="step",
                disable=not progress, mininterval=2.0)
 
-    # A sub-millimetre jitter breaks the mirror symmetry, so folds differ per seed; it is
-    # drawn once: every subject wears the very same garment (same rest lengths).
-    sewn = garment.vertices + rng.normal(scale=2e-4, size=garment.vertices.shape)
     frames, rows, bodies, sizes = [], [], [], []
     template_vertices = rest = None
-    for _s_index, subject_name in enumerate(cfg["subjects"]):
-        subject = get_subject(subject_name)
-        start = sewn.copy()
-        start[:, 2] += _anchor_height(subject, kind) - _anchor_height(envelope, kind)
-        _check_dressing(start, subject, DRESS_POSES[kind], subject_name)
-        sim = ClothSim(garment, start, subject, DRESS_POSES[kind], material, physics)
-        dress, hold = DRESS_POSES[kind], 0.4 * physics.settle_s
+    for dressing in dressings:
+        subject, start, subject_name = dressing.subject, dressing.vertices, dressing.subject.name
+        sim = ClothSim(garment, start, subject, dressing.pose, material, physics)
+        dress, hold = dressing.pose, 0.4 * physics.settle_s
         for _ in sim.play(lambda t, d=dress, h=hold: blend_poses(
                 d, BASE_POSE, float(np.clip((t - h) / h, 0.0, 1.0))), physics.settle_s):
             pass
@@ -161,18 +165,60 @@ def simulate(garment_name: str, pattern_name: str, settings: SimulationSettings,
 
     table = pd.DataFrame(rows)
     table.insert(0, "frame", np.arange(len(table)))
-    template = Template.from_arrays(template_vertices, garment.faces, garment.uvs,
-                                    garment.face_uvs)
+    template_out = Template.from_arrays(template_vertices, garment.faces, garment.uvs,
+                                        garment.face_uvs)
     meta = {"garment": garment_name, "source": "clothreg.sim mujoco", "pattern": pattern_name,
             "kind": kind, "fps": physics.fps, "dt": physics.dt, "seed": seed,
             "subjects": list(cfg["subjects"]), "clips": clips,
             "extrapolation_clip": cfg["rare_clip"], "validation_clip": cfg["validation_clip"],
             "material": cfg["material"],
             "panels": list(garment.panel_names), "attached_vertices": len(garment.attached),
-            "frames_per_clip": n_frames, "axes": "z up, body faces +y"}
-    data = GarmentData(template, np.asarray(frames, dtype=np.float32), table, meta)
+            "frames_per_clip": n_frames, "axes": "z up, body faces +y", **fitted}
+    data = GarmentData(template_out, np.asarray(frames, dtype=np.float32), table, meta)
     return Simulation(data, garment, rest, np.asarray(bodies), np.asarray(sizes),
                       np.array([g[1] for g in envelope.geom_table]))
+
+
+def _pattern_dressings(garment: GarmentMesh, subjects: list[str], envelope: Subject,
+                       rng: np.random.Generator) -> list[Dressing]:
+    """Every subject in the sewn garment, moved up or down to its shoulders (or waist)."""
+    # A sub-millimetre jitter breaks the mirror symmetry, so folds differ per seed; it is
+    # drawn once: every subject wears the very same garment (same rest lengths).
+    sewn = garment.vertices + rng.normal(scale=2e-4, size=garment.vertices.shape)
+    pose = DRESS_POSES[garment.kind]
+    dressings = []
+    for name in subjects:
+        subject = get_subject(name)
+        start = sewn.copy()
+        start[:, 2] += _anchor_height(subject, garment.kind) \
+            - _anchor_height(envelope, garment.kind)
+        _check_dressing(start, subject, pose, name)
+        dressings.append(Dressing(subject, start, pose, float("nan")))
+    return dressings
+
+
+def _template_dressings(path: str, kind: str, subjects: list[str]
+                        ) -> tuple[GarmentMesh, list[Dressing], dict]:
+    """A user's template as the garment, every subject fitted into it, and the fit (meta:
+    the body scale and the 4x4 map of template millimetres to simulation millimetres)."""
+    if kind != "tshirt":
+        raise ConfigError(f"{path}: only T-shirt templates can be simulated (pattern must be a "
+                          "T-shirt's, it names the cloth)")
+    template = load_user_template(path)
+    openings = tshirt_openings(template, path)
+    dressings = fit_mannequin(template.vertices, openings, [get_subject(s) for s in subjects],
+                              path)
+    placement = np.eye(4)  # template mm -> simulation mm (the first subject's frame)
+    placement[:3, :3] = openings.rotation
+    placement[:3, 3] = dressings[0].vertices[0] * 1000.0 \
+        - openings.rotation @ template.vertices[0]
+    garment = GarmentMesh(
+        vertices=dressings[0].vertices, faces=template.faces, uvs=template.uvs,
+        face_uvs=template.face_wedges, face_panel=np.zeros(len(template.faces), dtype=np.int64),
+        panel_names=("template",), attached=np.zeros(0, dtype=np.int64), kind=kind)
+    fitted = {"template": str(path), "mannequin_scale": dressings[0].subject.height
+              / get_subject(subjects[0]).height, "template_placement": placement.tolist()}
+    return garment, dressings, fitted
 
 
 def _check_dressing(vertices: np.ndarray, subject: Subject, pose: dict, name: str) -> None:

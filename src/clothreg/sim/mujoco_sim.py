@@ -11,6 +11,7 @@ vertices are held to the pelvis by ``connect`` equalities.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -90,6 +91,12 @@ def build_xml(garment: GarmentMesh, vertices: np.ndarray, subject: Subject, pose
 </mujoco>"""
 
 
+def _log_warning(message: str) -> None:
+    # Into the job's log: MuJoCo's own handler writes MUJOCO_LOG.TXT into the working
+    # directory (the repository, for a workflow job).
+    print(f"mujoco: warning: {message.strip()}", file=sys.stderr)
+
+
 def _surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
     a, b, c = (vertices[faces[:, k]] for k in range(3))
     return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
@@ -103,6 +110,7 @@ class ClothSim:
         import mujoco
 
         self.mujoco = mujoco
+        mujoco.set_mju_user_warning(_log_warning)
         self.subject = subject
         self.settings = settings
         self.model = mujoco.MjModel.from_xml_string(

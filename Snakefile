@@ -22,11 +22,16 @@ validate(config, "workflow/schemas/config.schema.yaml")
 sys.path.insert(0, str(Path(workflow.basedir) / "src"))
 from clothreg.config import check_config_values
 from clothreg.errors import ConfigError
+from clothreg.gpus import gpus_here
 
 try:
     check_config_values(config)
 except ConfigError as exc:
     raise WorkflowError(f"invalid config: {exc}") from None
+try:
+    gpus_here()  # the GPUs the rules' `gpu` resources count on (CLOTHREG_GPUS or nvidia-smi)
+except ConfigError as exc:
+    raise WorkflowError(str(exc)) from None
 
 
 include: "workflow/rules/common.smk"

@@ -106,3 +106,16 @@ def test_bench_gpu_stops_in_one_line_without_a_gpu():
     assert done.stdout == ""
     assert len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert "no CUDA GPU" in done.stderr and "--device cpu" in done.stderr
+
+
+def test_a_gpu_count_that_is_not_a_number_is_refused_in_one_line(monkeypatch):
+    from clothreg.errors import ConfigError
+    from clothreg.gpus import gpus_here
+
+    monkeypatch.setenv("CLOTHREG_GPUS", "two")
+    gpus_here.cache_clear()
+    try:
+        with pytest.raises(ConfigError, match="CLOTHREG_GPUS='two': expected a number"):
+            gpus_here()
+    finally:
+        gpus_here.cache_clear()

@@ -7,14 +7,19 @@ import os
 import subprocess
 from functools import cache
 
+from clothreg.errors import ConfigError
+
 
 @cache
 def gpus_here() -> int:
     """GPUs the jobs of this run may use: ``CLOTHREG_GPUS`` when set (a SLURM login node
     has none, its GPU nodes do), else the CUDA devices nvidia-smi lists (within
     ``CUDA_VISIBLE_DEVICES``), 0 without nvidia-smi."""
-    if os.environ.get("CLOTHREG_GPUS", "").strip():
-        return int(os.environ["CLOTHREG_GPUS"])
+    given = os.environ.get("CLOTHREG_GPUS", "").strip()
+    if given:
+        if not given.isdigit():
+            raise ConfigError(f"CLOTHREG_GPUS={given!r}: expected a number of GPUs (0, 1, ...)")
+        return int(given)
     try:
         listed = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True,
                                 timeout=20)

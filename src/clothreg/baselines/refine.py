@@ -32,7 +32,6 @@ CUDA, as largesteps uses it).
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,6 +43,7 @@ from clothreg.baselines.settings import RefineSettings
 from clothreg.errors import ConfigError
 from clothreg.neighbours import nearest_index
 from clothreg.registration.guidance import huber
+from clothreg.sparse import to_torch_csr
 
 REFINEMENTS = ("lap_reg", "lap_precond", "arap")
 
@@ -78,22 +78,6 @@ def uniform_laplacian(n_vertices: int, faces: np.ndarray) -> sp.csr_matrix:
 def precond_matrix(n_vertices: int, faces: np.ndarray, lam: float) -> sp.csc_matrix:
     """(I + λL) of Nicolet et al. 2021 (Eq. 14), L combinatorial."""
     return sp.csc_matrix(sp.identity(n_vertices) + lam * uniform_laplacian(n_vertices, faces))
-
-
-def sparse_tensor(matrix: sp.spmatrix, device: torch.device | str = "cpu") -> torch.Tensor:
-    """A scipy matrix as a float64 torch CSR matrix on ``device``.
-
-    CSR rather than COO: its product with [V, 3] is 10x faster on the CPU (as fast as
-    scipy's, and the same float64 sums); torch warns that CSR support is "beta".
-    """
-    csr = sp.csr_matrix(matrix)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(
-            torch.from_numpy(csr.indptr.astype(np.int64)),
-            torch.from_numpy(csr.indices.astype(np.int64)),
-            torch.from_numpy(csr.data.astype(np.float64)), csr.shape,
-            check_invariants=True).to(device)
 
 
 def cholesky_solver(matrix: sp.spmatrix, device: torch.device | str = "cpu") -> Any:
@@ -208,10 +192,10 @@ class Refiner:
         device = self.device
         self._rest = torch.as_tensor(self.rest / unit, dtype=torch.float32, device=device)
         if self.method == "lap_reg":
-            self._laplacian = sparse_tensor(cotan_laplacian(self.rest, self.faces), device)
+            self._laplacian = to_torch_csr(cotan_laplacian(self.rest, self.faces), device)
         elif self.method == "lap_precond":
             matrix = precond_matrix(n, self.faces, self.settings.lambda_precond)
-            self._matrix = sparse_tensor(matrix, device)
+            self._matrix = to_torch_csr(matrix, device)
             self._solver = cholesky_solver(matrix, device)
         else:
             i, j, w = arap_edges(self.rest, self.faces)

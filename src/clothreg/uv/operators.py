@@ -3,13 +3,12 @@ and applying a fixed sparse matrix to torch tensors, differentiably, on any devi
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import scipy.sparse as sp
 import torch
 
 from clothreg.errors import InputError
+from clothreg.sparse import to_torch_csr
 from clothreg.template import Template
 from clothreg.uv.raster import bilinear_footprints, pixel_coords, rasterize, wedge_charts
 from clothreg.uv.settings import REFINE_MODES
@@ -188,19 +187,6 @@ def _refine_bake(bake: sp.csr_matrix, sample: sp.csr_matrix, wedge_vertex: np.nd
     return phi
 
 
-def _to_torch_csr(matrix: sp.csr_matrix, device: torch.device,
-                  dtype: torch.dtype) -> torch.Tensor:
-    matrix = matrix.tocsr()
-    with warnings.catch_warnings():  # "CSR support is in beta": the ops used here are stable
-        warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(
-            torch.from_numpy(matrix.indptr.astype(np.int64)),
-            torch.from_numpy(matrix.indices.astype(np.int64)),
-            torch.from_numpy(matrix.data.astype(np.float64)), size=matrix.shape,
-            check_invariants=False,
-        ).to(device=device, dtype=dtype)
-
-
 class SparseOperator:
     """A fixed sparse matrix applied to dense tensors on any device and dtype.
 
@@ -238,7 +224,7 @@ class SparseOperator:
                 np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
                 self._copies[key] = self.matrix.astype(np_dtype)
             else:
-                self._copies[key] = _to_torch_csr(self.matrix, device, dtype)
+                self._copies[key] = to_torch_csr(self.matrix, device, dtype)
         return self._copies[key]
 
     def apply_rows(self, x: torch.Tensor) -> torch.Tensor:

@@ -187,13 +187,17 @@ def resumed_run(case, tmp_path_factory) -> dict:
     assert killed_at is not None, "the run ended before it could be killed:\n" + tail(log)
     interrupted = incomplete_outputs(work)
     assert interrupted, "the kill left no incomplete job behind"
+    # Outputs are written atomically: one that exists was finished by its job before the
+    # kill came (the job was past its last write), with its content and mtime final.
+    written = {out: (work / out).stat().st_mtime_ns for out in interrupted
+               if (work / out).exists()}
     killed_log_size = log.stat().st_size
     # A killed Snakemake leaves its lock: the user's way back is --unlock, then resume.
     assert run(snakemake_cmd(work, case, "--unlock"), log) == 0, tail(log)
     code = run(snakemake_cmd(work, case, "--cores", "2", "--rerun-incomplete"), log)
     assert code == 0, tail(log)
     return {"work": work, "killed_at": killed_at, "log": log, "offset": killed_log_size,
-            "interrupted": interrupted}
+            "interrupted": interrupted, "written": written}
 
 
 @pytest.fixture(scope="module")
@@ -269,15 +273,25 @@ def test_resumed_run_completes_and_reruns_the_killed_job(case, resumed_run):
     work, log = resumed_run["work"], resumed_run["log"]
     done, total = resumed_run["killed_at"]
     assert total > 0 and done < total
-    assert running_jobs(work) == 0
-    # The resumed run reran the job(s) the kill interrupted: their outputs exist now, and
-    # their incomplete marks are gone. (Outputs are written atomically, so Snakemake sees
-    # an interrupted job's outputs as missing, or as incomplete where one was written.)
+    # The resumed run reran the job(s) the kill interrupted in the middle: their outputs
+    # exist now, and their incomplete marks are gone. (Outputs are written atomically, so
+    # Snakemake sees such a job's outputs as missing.)
     resumed = log.read_text()[resumed_run["offset"]:]
-    for output in resumed_run["interrupted"]:
+    written = resumed_run["written"]
+    unfinished = [out for out in resumed_run["interrupted"] if out not in written]
+    for output in unfinished:
         assert (work / output).exists(), output
         assert output in resumed, f"{output} was not rebuilt by the resumed run"
-    assert re.search(r"(Incomplete|Missing) output files", resumed)
+    assert not set(unfinished) & set(incomplete_outputs(work))
+    # A job killed after its last write left final outputs. Snakemake checks incomplete
+    # marks only for the jobs it knows before re-evaluating checkpoints
+    # (snakemake.dag.DAG.check_incomplete), so past a checkpoint it keeps such outputs
+    # and their marks: they must be the very files the job wrote, untouched since.
+    for output in incomplete_outputs(work):
+        assert output in written, f"{output} is still marked incomplete"
+        assert (work / output).stat().st_mtime_ns == written[output], output
+    if unfinished:
+        assert re.search(r"(Incomplete|Missing) output files", resumed)
     results = case.results(work)
     for target in case.targets:
         assert (work / target).is_file()

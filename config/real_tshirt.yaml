@@ -1,14 +1,23 @@
-# The real T-shirt (issue 19, first version): its own 10,186-vertex template simulated on
-# the mannequin fitted into it (source: simulate with template), then the demo's chain.
+# The real T-shirt (issue 19): its own 10,186-vertex template simulated on the mannequin
+# fitted into it (source: simulate with template), then the demo's chain; the test set is
+# the two real frames (test_frames): Procrustes-aligned to the simulated mean shape,
+# scanned by the 7-view rig and registered by every Table-2 row (split `capture`); the
+# simulated frames feed training and validation only. `snakemake noise` adds every row
+# on the scans with 2 mm Gaussian noise. Walk-through: docs/real-data.md.
 # Needs ../shared/data/patterned_tshirt/ (see its README.md); without it the dry run stops
-# naming the missing file. The real frames are not yet in the splits.
+# naming the missing file.
 run: real_tshirt
 seed: 0
 mlflow:
   tracking_uri: null  # null: $MLFLOW_TRACKING_URI, else sqlite:///results/real_tshirt/mlflow.db
 garments:
   # the path is relative to the working directory, the repository root (as user_scans)
-  real_tshirt: {source: simulate, template: ../shared/data/patterned_tshirt/template.obj, pattern: tshirt1}
+  real_tshirt: {source: simulate, template: ../shared/data/patterned_tshirt/template.obj, pattern: tshirt1,
+                test_frames: real_tshirt_capture}
+  # the real tracked frame 4046 and the skinned frame 4396, in the template's vertex order;
+  # only real_tshirt's test set (nothing is trained on it)
+  real_tshirt_capture: {source: ingest, frames: ../shared/data/patterned_tshirt, files: "frame_*.ply",
+                        template: ../shared/data/patterned_tshirt/template.obj}
 # The template's 10,186 vertices, measured on 2 shared cores: ~2 min to fit the mannequin
 # and build the MuJoCo model (its bending), then 0.16 s per step: 0.62 s per frame at
 # dt 10 ms (1.6 s at 4 ms, same quality checks passed): 8 clips x 40 frames in ~6 min.
@@ -23,14 +32,21 @@ simulation:
 normalize:
   tol_mm: 1.0e-4
   max_iter: 100
-uv:  # demo: 64x64 maps
-  resolution: 64
+# The map resolution from the UV round trip |Ψ(Φ(V)) - V| of the two real frames (mean mm,
+# frame 4046 / skinned; benchmarks/uv_real_resolution.py): auto applies no refinement
+# below 2 pixels a wedge: 64: 0.23 / 0.84, 96: 0.14 / 0.55, 128: 0.10 / 0.41; smooth:
+# 64: 0.079 / 0.55, 96: 0.018 / 0.19, 128: 0.0012 / 0.0019 (10 s build). 128 with smooth
+# is the only one within 0.1 mm on both; it costs the prior (and the VAE) about 4x their
+# 64x64 training (docs/prior.md: 378 CPU-s for 800 steps at 64, so ~25 CPU-min, not
+# measured on this garment).
+uv:
+  resolution: 128
   dilation: 2.0
-  refine: auto
-  fit_box: true  # stretch the UV charts over the map: ~6x more pixels per wedge at 64x64
+  refine: smooth
+  fit_box: true  # stretch the UV charts over the map: 1.33 pixels per wedge at 128x128
   previews: 8
   threads: 1
-prior:  # slim 1M-parameter U-Net at 64x64, batch 16; recipe from the validation study (docs/prior.md)
+prior:  # slim 1M-parameter U-Net (128x128 maps), batch 16; recipe from the validation study (docs/prior.md)
   block_out_channels: [16, 32, 64, 64]
   layers_per_block: 1
   norm_num_groups: 8
@@ -49,10 +65,12 @@ prior:  # slim 1M-parameter U-Net at 64x64, batch 16; recipe from the validation
   grid_samples: 8
   quality_samples: 12
 splits:
-  stride: 20  # paper: every 20th frame of the ordinary clips is an interpolation frame
+  # the test set is the real frames (split capture): the simulated frames' interpolation and
+  # extrapolation positions are training frames; validation as in the demo
+  stride: 20
   offset: 0
   extrapolation_clips: []  # besides frames flagged 'extrapolation' by the simulator
-  extrapolation_stride: 2  # every other frame of the 40-frame rare clip (80 ms apart): 20 test frames
+  extrapolation_stride: 2
   validation_offset: -1  # interpolation validation frames half a stride after the test ones
   validation_clips: []  # besides frames flagged 'validation' by the simulator
 scans:
@@ -65,7 +83,7 @@ scans:
   validation_frames: 12  # per validation split: what the tune target reads
   quality_every: 10
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 300.0, fy: 300.0, up_axis: auto}
-  noise: {gaussian: [], laplace: [], reestimate_normals: true}  # the noise study: config/full.yaml
+  noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}  # the smoke run's: `snakemake noise`
 synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/frame
   threads: 1
   n_basis: 24
@@ -80,7 +98,7 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   test_passes: 4
   test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
 registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
-  frames_per_job: 32  # one shard per variant and garment (12 + 20 test frames)
+  frames_per_job: 32  # one shard per variant: the 2 real test frames
   # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio, max_points
   # precision and final_correspondence_every from the validation sweeps (docs/registration.md:
   # benchmarks/results/tune_demo/)
@@ -92,6 +110,8 @@ evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as 
   methods: [mean, icp, synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
   figure_frames: 2
   floor_frames: 4  # test frames per split of the error floors (report)
+experiments:  # `snakemake noise`: every Table-2 row on the clean and the noisy real frames
+  noise: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
   frames_per_split: 8
   registration:  # rounds 1-5 of docs/registration.md swept these around the base of their time

@@ -92,14 +92,15 @@ def check_config_values(config: Mapping[str, Any]) -> None:
     the Snakefile runs them right after the schema, so ``snakemake -n`` refuses a bad
     config before any job starts."""
     blocks = config_settings(config)
-    unknown = sorted(set(config.get("user_scans", {})) - set(config.get("garments", {})))
+    garments = run_garments(config)
+    unknown = sorted(set(config.get("user_scans", {})) - set(garments))
     if unknown:
         raise ConfigError(f"user_scans/{unknown[0]}: not a garment of this config (garments: "
-                          f"{sorted(config.get('garments', {}))})")
-    outside = sorted(set(blocks["experiments"].garments) - set(config.get("garments", {})))
+                          f"{garments})")
+    outside = sorted(set(blocks["experiments"].garments) - set(garments))
     if outside:
         raise ConfigError(f"experiments/garments: {outside[0]!r} is not a garment of this "
-                          f"config (garments: {sorted(config.get('garments', {}))})")
+                          f"config (garments: {garments})")
     registration, prior = blocks["registration"], blocks["prior"]
     floor = blocks["evaluation"].floor_method
     if floor not in registration.variants:
@@ -116,6 +117,32 @@ def check_config_values(config: Mapping[str, Any]) -> None:
         if settings.sample_steps > steps:
             raise ConfigError(f"{where}: sample_steps={settings.sample_steps} exceeds "
                               f"the train_timesteps={steps} of {settings.prior}")
+
+
+def test_captures(config: Mapping[str, Any]) -> dict[str, str]:
+    """Garment -> the ``source: ingest`` garment whose frames are its test set
+    (``garments/<name>/test_frames``), checked."""
+    garments = config.get("garments", {})
+    captures = {name: spec["test_frames"] for name, spec in garments.items()
+                if spec.get("test_frames") is not None}
+    for garment, capture in captures.items():
+        where = f"garments/{garment}/test_frames"
+        if capture not in garments or capture == garment:
+            raise ConfigError(f"{where}: {capture!r} must name another garment of this config "
+                              f"(garments: {sorted(garments)})")
+        if garments[capture].get("source") != "ingest":
+            raise ConfigError(f"{where}: {capture!r} has source "
+                              f"{garments[capture].get('source')!r}; test frames are a garment "
+                              "with source ingest")
+        if capture in captures:
+            raise ConfigError(f"{where}: {capture!r} has test_frames of its own")
+    return captures
+
+
+def run_garments(config: Mapping[str, Any]) -> list[str]:
+    """The garments a run trains and evaluates, sorted: all but those that are only another
+    garment's test frames."""
+    return sorted(set(config.get("garments", {})) - set(test_captures(config).values()))
 
 
 def prior_variant_settings(config: Mapping[str, Any]) -> dict[str, Any]:

@@ -21,9 +21,10 @@ from clothreg.config import Range, Settings
 from clothreg.errors import ConfigError, InputError
 from clothreg.io.read import load_npz, read_parquet, reading
 from clothreg.metrics import frame_metrics
+from clothreg.splits import TEST_SPLITS
 
 FRAME_COLUMNS = ["method", "garment", "split", "frame", "E_v", "E_pt", "E_ps", "seconds"]
-SPLIT_ORDER = ["interpolation", "extrapolation"]
+SPLIT_ORDER = list(TEST_SPLITS)
 
 
 @dataclass(frozen=True)

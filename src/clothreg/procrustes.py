@@ -11,11 +11,14 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+import pandas as pd
 
 from clothreg.atomic import check_output_dir
 from clothreg.config import Range, Settings
 from clothreg.dataset import GarmentData, load_garment, write_garment
+from clothreg.errors import InputError
 from clothreg.io.read import load_npy
+from clothreg.template import Template
 
 
 def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,10 +114,16 @@ def generalized_procrustes(frames: np.ndarray, reference: np.ndarray | None = No
         new_mean = apply_rigid(new_mean, pin_rot, pin_trans)
         shift = float(np.abs(new_mean - mean).max())
         mean, iterations = new_mean, iterations + 1
-    rot, trans = kabsch(frames, mean[None])
-    aligned = apply_rigid(frames, rot, trans)
-    rot_world, trans_world = invert_rigid(rot, trans)
+    aligned, rot_world, trans_world = align_to(frames, mean)
     return ProcrustesResult(mean, aligned, rot_world, trans_world, iterations)
+
+
+def align_to(frames: np.ndarray, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frames [F, V, 3] rigidly aligned to a fixed ``shape`` [V, 3], with their
+    normalised -> world rotations [F, 3, 3] and translations [F, 3]."""
+    rot, trans = kabsch(np.asarray(frames, dtype=np.float64), np.asarray(shape)[None])
+    rot_world, trans_world = invert_rigid(rot, trans)
+    return apply_rigid(frames, rot, trans), rot_world, trans_world
 
 
 @dataclass(frozen=True)
@@ -130,9 +139,15 @@ class NormalizeSettings(Settings):
 
 def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                       settings: NormalizeSettings = NormalizeSettings(),
-                      overwrite: bool = False) -> ProcrustesResult:
-    """Stage: Procrustes-normalise a garment folder; the template becomes the mean shape."""
-    check_output_dir(out_dir, inputs=(data_dir,), overwrite=overwrite)
+                      overwrite: bool = False,
+                      capture_dir: str | os.PathLike[str] | None = None) -> ProcrustesResult:
+    """Stage: Procrustes-normalise a garment folder; the template becomes the mean shape.
+
+    ``capture_dir``: a garment folder of real frames in the same topology (the garment's
+    ``test_frames``), aligned to that mean shape (they do not move it) and appended after
+    the garment's frames, flagged ``capture`` (the test set, :mod:`clothreg.splits`).
+    """
+    check_output_dir(out_dir, inputs=(data_dir, capture_dir), overwrite=overwrite)
     data = load_garment(data_dir)
     result = generalized_procrustes(data.vertices, reference=data.template.vertices,
                                     tol=settings.tol_mm, max_iter=settings.max_iter)
@@ -142,10 +157,45 @@ def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLi
         frames=data.frames,
         meta={**data.meta, "normalized": True, "procrustes_iterations": result.iterations},
     )
-    write_garment(out_dir, normalized, extra={"rotations": result.rotations,
-                                              "translations": result.translations},
-                  overwrite=overwrite)
+    transforms = {"rotations": result.rotations, "translations": result.translations}
+    if capture_dir is not None:
+        normalized, transforms = with_capture(normalized, transforms, capture_dir)
+    write_garment(out_dir, normalized, extra=transforms, overwrite=overwrite)
     return result
+
+
+def with_capture(normalized: GarmentData, transforms: dict[str, np.ndarray],
+                 capture_dir: str | os.PathLike[str]
+                 ) -> tuple[GarmentData, dict[str, np.ndarray]]:
+    """The normalised garment and its transforms with the capture's frames appended,
+    each aligned to the garment's mean shape (its template)."""
+    capture = load_garment(capture_dir)
+    check_same_topology(capture.template, normalized.template, capture_dir)
+    aligned, rotations, translations = align_to(capture.vertices, normalized.template.vertices)
+    vertices = np.concatenate([normalized.vertices, aligned.astype(np.float32)])
+    meta = {**normalized.meta, "num_frames": len(vertices),
+            "capture": {"source": capture.meta.get("source"), "frames": len(aligned)}}
+    garment = GarmentData(normalized.template, vertices,
+                          with_capture_rows(normalized.frames, capture.frames), meta)
+    return garment, {"rotations": np.concatenate([transforms["rotations"], rotations]),
+                     "translations": np.concatenate([transforms["translations"], translations])}
+
+
+def check_same_topology(template: Template, reference: Template,
+                        where: str | os.PathLike[str]) -> None:
+    """Refuse frames of another mesh: E_v compares vertex by vertex."""
+    if template.n_vertices != reference.n_vertices or not np.array_equal(template.faces,
+                                                                         reference.faces):
+        raise InputError(f"{where}: template has {template.n_vertices} vertices and "
+                         f"{len(template.faces)} faces, the garment's {reference.n_vertices} "
+                         f"and {len(reference.faces)} (test frames must be in its topology)")
+
+
+def with_capture_rows(frames: pd.DataFrame, capture: pd.DataFrame) -> pd.DataFrame:
+    """``frames`` and then the capture's rows, numbered on and flagged ``capture``."""
+    start = len(frames)
+    rows = capture.assign(frame=np.arange(start, start + len(capture)), capture=True)
+    return pd.concat([frames.assign(capture=False), rows], ignore_index=True)
 
 
 def load_transforms(normalized_dir: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:

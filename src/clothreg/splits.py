@@ -13,7 +13,11 @@
   True, or whose clip is listed), simulated like the rare test clip but different;
 * train: the rest;
 * unused: rare-clip frames left out by ``extrapolation_stride``: in no set, trained on by
-  nothing.
+  nothing;
+* capture: frames whose ``capture`` column is True: real frames of the garment (a
+  garment's ``test_frames``, Procrustes-aligned to its mean shape by the normalize
+  stage). When a garment has them they are its only test set: the simulated frames keep
+  their validation sets and every other simulated frame is a training frame.
 
 The validation sets are held out of every training and are the only frames on which
 settings are chosen; the test sets are evaluated once with the chosen settings.
@@ -39,7 +43,8 @@ from clothreg.atomic import save_parquet
 from clothreg.config import Range, Settings
 from clothreg.errors import ConfigError, InputError
 
-TEST_SPLITS = ("interpolation", "extrapolation")
+CAPTURE = "capture"  # the frames-table column and the split of a garment's real test frames
+TEST_SPLITS = ("interpolation", "extrapolation", CAPTURE)
 VALIDATION_SPLITS = ("validation_interpolation", "validation_extrapolation")
 UNUSED = "unused"
 SPLITS = ("train", *TEST_SPLITS, *VALIDATION_SPLITS, UNUSED)
@@ -124,13 +129,18 @@ def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
     ``validation_offset``: -1 = :func:`default_validation_offset`, None = no
     interpolation validation frames. ``extrapolation_stride``: every n-th rare-clip frame
     is tested, the others are unused (a rare clip's neighbouring frames, 1/fps apart,
-    differ little, and each test frame costs every method a registration).
+    differ little, and each test frame costs every method a registration). Frames
+    flagged ``capture`` are the test set alone when there are any (module docstring).
     """
     table = _sorted_frames(frames)
     extra = extrapolation_mask(table, extrapolation_clips)
     held = flagged_mask(table, "validation", validation_clips)
+    captured = flagged_mask(table, CAPTURE)
     if (extra & held).any():
         raise InputError("splits: some frames are marked both extrapolation and validation")
+    if (captured & (extra | held)).any():
+        raise InputError("splits: some capture frames are also marked extrapolation or "
+                         "validation")
     if validation_offset == -1:
         validation_offset = default_validation_offset(stride, offset)
     if validation_offset == offset:
@@ -139,12 +149,15 @@ def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
     split = np.full(len(table), "train", dtype=object)
     if extrapolation_stride < 1:
         raise InputError(f"splits: extrapolation_stride must be >= 1 (got {extrapolation_stride})")
-    rare = np.flatnonzero(extra)
-    split[rare] = UNUSED
-    split[rare[every_nth(len(rare), extrapolation_stride, 0)]] = "extrapolation"
     split[held] = "validation_extrapolation"
-    ordinary = np.flatnonzero(~extra & ~held)
-    split[ordinary[every_nth(len(ordinary), stride, offset)]] = "interpolation"
+    ordinary = np.flatnonzero(~extra & ~held & ~captured)
+    if captured.any():  # real test frames: the simulated test sets become training frames
+        split[captured] = CAPTURE
+    else:
+        rare = np.flatnonzero(extra)
+        split[rare] = UNUSED
+        split[rare[every_nth(len(rare), extrapolation_stride, 0)]] = "extrapolation"
+        split[ordinary[every_nth(len(ordinary), stride, offset)]] = "interpolation"
     if validation_offset is not None:
         chosen = ordinary[every_nth(len(ordinary), stride, validation_offset)]
         split[chosen] = "validation_interpolation"
@@ -160,9 +173,11 @@ def cross_subject_folds(frames: pd.DataFrame, stride: int = 20,
 
     A frame appears in several folds (train in every fold but its subject's); frames of
     the validation subject that are not every ``stride``-th are in no set of that fold.
-    Fewer than two subjects: no folds (an empty table with the same columns).
+    Fewer than two subjects: no folds (an empty table with the same columns). Capture
+    frames (real test frames) are in no fold.
     """
     table = _sorted_frames(frames)
+    table = table[~flagged_mask(table, CAPTURE)]
     subjects = sorted(table["subject"].astype(str).unique())
     columns = {"frame": np.int64, "subject": str, "fold": np.int64, "split": str}
     if len(subjects) < 2:
@@ -262,7 +277,7 @@ def splits_markdown(tables: dict[str, pd.DataFrame]) -> str:
     for garment, table in tables.items():
         for split in SPLITS:
             rows = table[table["split"] == split]
-            if split == UNUSED and not len(rows):
+            if split in (UNUSED, CAPTURE) and not len(rows):
                 continue
             clips = ", ".join(sorted(set(rows["clip"].astype(str)))) if "clip" in rows else ""
             numbers = frame_ranges(rows["frame"].to_numpy()) if split != "train" else \

@@ -7,17 +7,22 @@ from pathlib import Path
 
 import pandas as pd
 
+from clothreg.config import run_garments, test_captures
 from clothreg.errors import ConfigError
 from clothreg.experiments import STUDIES
 from clothreg.gpus import gpus_for
 from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, NOISE_PATTERN, SCAN_SET_MARK,
                              name_pattern, on_scans, resolve, table_rows)
+from clothreg.splits import TEST_SPLITS
 
 RUN = config["run"]
 RESULTS = f"results/{RUN}"
 REPORTS = f"reports/{RUN}"
 LOGS = f"{RESULTS}/logs"
-GARMENTS = sorted(config["garments"])
+# The garments trained and evaluated; a garment named by another's test_frames is only
+# that garment's test set (its frames join the other's normalized data, normalize.smk).
+GARMENTS = run_garments(config)
+TEST_CAPTURES = test_captures(config)
 SRC = str(Path(workflow.basedir) / "src")
 # Rules call the package through its CLI (`python -m clothreg ...`), from src/ (below).
 
@@ -52,7 +57,8 @@ def dataset_files(folder):
 
 
 def garments_with_source(source):
-    return [g for g in GARMENTS if config["garments"][g]["source"] == source]
+    """Every dataset of that source, test-frame garments included."""
+    return sorted(g for g, spec in config["garments"].items() if spec["source"] == source)
 
 
 def settings_json(block):
@@ -156,7 +162,7 @@ def registration_shards(method, garment):
     """Shard files of a variant; their number follows the test split (a checkpoint)."""
     split = checkpoints.splits.get(garment=garment).output.splits
     tests = pd.read_parquet(split, columns=["split"])["split"]
-    count = int(tests.isin(["interpolation", "extrapolation"]).sum())
+    count = int(tests.isin(TEST_SPLITS).sum())
     shards = max(1, math.ceil(count / config["registration"]["frames_per_job"]))
     return expand(f"{RESULTS}/registration/{method}/{garment}/shard_{{shard}}.npz",
                   shard=range(shards))

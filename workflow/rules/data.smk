@@ -15,6 +15,10 @@ rule ingest:
             f"--table {garment_config(wc)['table']}" if garment_config(wc)["table"] else ""
         ),
         units=lambda wc: garment_config(wc)["units"],
+        files=lambda wc: (
+            f"--pattern {shlex.quote(garment_config(wc)['files'])}"
+            if garment_config(wc).get("files") else ""
+        ),
         out=lambda wc: f"{RESULTS}/data/{wc.garment}",
     wildcard_constraints:
         garment=wildcard_choice(garments_with_source("ingest")),
@@ -25,5 +29,5 @@ rule ingest:
     conda:
         "../../envs/core.yaml"
     shell:
-        "python -m clothreg ingest --frames {input.frames} --template {input.template} {params.table} "
+        "python -m clothreg ingest --frames {input.frames} --template {input.template} {params.table} {params.files} "
         "--units {params.units} --garment {wildcards.garment} --out {params.out} > {log} 2>&1"

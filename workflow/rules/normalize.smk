@@ -1,11 +1,21 @@
-# Stage 2: Procrustes normalisation of every frame to the mean shape.
+# Stage 2: Procrustes normalisation of every frame to the mean shape; a garment's
+# test_frames (real captures, an ingest garment) are aligned to that mean and appended.
+
+
+def normalize_inputs(wildcards):
+    inputs = dataset_files(f"{RESULTS}/data/{wildcards.garment}")
+    capture = TEST_CAPTURES.get(wildcards.garment)
+    if capture:
+        inputs |= {f"capture_{k}": v for k, v in
+                   dataset_files(f"{RESULTS}/data/{capture}").items()}
+    return inputs
 
 
 rule normalize:
     # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
     priority: 40
     input:
-        **dataset_files(f"{RESULTS}/data/{{garment}}"),
+        unpack(normalize_inputs),
     output:
         **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
         rotations=f"{RESULTS}/normalized/{{garment}}/rotations.npy",
@@ -14,6 +24,10 @@ rule normalize:
         data=lambda wc: f"{RESULTS}/data/{wc.garment}",
         out=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         settings=settings_json(config["normalize"]),
+        capture=lambda wc: (
+            f"--capture {RESULTS}/data/{TEST_CAPTURES[wc.garment]}"
+            if wc.garment in TEST_CAPTURES else ""
+        ),
     log:
         f"{LOGS}/normalize/{{garment}}.log",
     benchmark:
@@ -22,7 +36,8 @@ rule normalize:
         "../../envs/core.yaml"
     shell:
         "python -m clothreg normalize --data {params.data} --out {params.out} "
-        "--settings {params.settings:q} --garment {wildcards.garment} > {log} 2>&1"
+        "--settings {params.settings:q} {params.capture} --garment {wildcards.garment} "
+        "> {log} 2>&1"
 
 
 FINAL_TARGETS.extend(

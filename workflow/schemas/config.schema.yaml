@@ -1091,6 +1091,21 @@ $defs:
         enum: [mm, cm, m]
         default: mm
         description: ingest only; units of the input meshes (stored in millimetres)
+      files:
+        type: [string, "null"]
+        default: null
+        description: >-
+          ingest only; glob of the frame files in `frames` (null = every .obj/.ply), e.g.
+          'frame_*.ply' when the template or other meshes lie there
+      test_frames:
+        type: [string, "null"]
+        default: null
+        description: >-
+          another garment of this config, with source ingest and the same topology, whose
+          frames (real captures) are this garment's test set: Procrustes-aligned to its mean
+          shape, scanned and registered by every method (split `capture`); its simulated
+          frames then feed training and validation only. That garment is only this test
+          set: nothing is trained on it
     allOf:
       - if: {properties: {source: {const: ingest}}}
         then: {required: [frames, template]}

@@ -29,6 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     norm = add_command(sub, "normalize", run_normalize, "Procrustes-normalise a garment folder")
     norm.add_argument("--data", required=True, help="garment folder in the dataset format")
     norm.add_argument("--out", required=True, help="output folder")
+    norm.add_argument("--capture", help="garment folder of real frames in the same topology: "
+                      "aligned to the mean shape and appended as the test frames")
     add_settings(norm, "normalize", "tol_mm: the convergence threshold in mm, max_iter")
     add_shared(norm, "garment", "overwrite")
 
@@ -50,11 +52,12 @@ def run_ingest(args: argparse.Namespace) -> None:
 def run_normalize(args: argparse.Namespace) -> None:
     """Generalised Procrustes analysis (rotation and translation) of every frame to the mean
     shape; writes the normalised garment folder with per-frame transforms back to world
-    coordinates."""
+    coordinates. With --capture, the real frames there follow, aligned to that mean."""
     from clothreg.procrustes import NormalizeSettings, normalize_garment
 
     settings = NormalizeSettings.from_json(args.settings)
-    result = normalize_garment(args.data, args.out, settings, overwrite=args.overwrite)
+    result = normalize_garment(args.data, args.out, settings, overwrite=args.overwrite,
+                               capture_dir=args.capture)
     residual = np.linalg.norm(result.aligned - result.mean, axis=-1).mean()
     with tracking.start_run("normalize", args.garment, params=vars_of(args)) as mlflow:
         mlflow.log_metrics({"iterations": result.iterations,

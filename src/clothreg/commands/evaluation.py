@@ -123,6 +123,7 @@ def run_figures(args: argparse.Namespace) -> None:
     from clothreg.figures import error_plot, error_renders, spread_frames
     from clothreg.scans import load_scans
     from clothreg.scans.rig import parse_axis, resolve_up_axis
+    from clothreg.splits import TEST_SPLITS
 
     table = pd.read_parquet(args.frames_table)
     if args.error_plot:
@@ -131,7 +132,7 @@ def run_figures(args: argparse.Namespace) -> None:
         return
     truth = load_garment(args.normalized)
     ours = table[table["garment"] == args.garment]
-    frames = [f for split in ("interpolation", "extrapolation")
+    frames = [f for split in TEST_SPLITS
               for f in spread_frames(ours.loc[ours["split"] == split, "frame"], args.per_split)]
     results: dict[str, dict[int, np.ndarray]] = {}
     for path in args.results:

@@ -175,24 +175,34 @@ def test_schema_accepts_a_template_without_a_pattern():
         validate_config({"run": "x", "garments": {"a": {"source": "simulate"}}})
 
 
-def _dry_run(configfile: Path) -> subprocess.CompletedProcess:
+def _dry_run(configfile: Path, *args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
     return subprocess.run([sys.executable, "-m", "snakemake", "-s", str(REPO / "Snakefile"),
-                           "-n", "-q", "--nolock", "--configfile", str(configfile)],
+                           "-n", "--nolock", "--configfile", str(configfile), *args],
                           cwd=REPO, capture_output=True, text=True, env=env, timeout=600)
 
 
 @pytest.mark.skipif(not REAL.is_file(), reason="../shared/data/patterned_tshirt is absent")
-def test_real_tshirt_config_dry_run():
+def test_real_tshirt_config_dry_run_schedules_the_real_frames_as_its_test_set():
     result = _dry_run(REPO / "config" / "real_tshirt.yaml")
-    assert result.returncode == 0, result.stdout + result.stderr
+    out = result.stdout + result.stderr
+    assert result.returncode == 0, out
+    # the real frames are ingested (only the frame files), join real_tshirt's
+    # normalisation (its test split, tests/test_capture.py) and nothing else is run on them
+    capture = "results/real_tshirt/data/real_tshirt_capture"
+    assert f"--pattern 'frame_*.ply' --units mm --garment real_tshirt_capture --out {capture}" \
+        in out
+    assert f"--capture {capture} --garment real_tshirt " in out
+    jobs = [line.strip() for line in out.splitlines() if "real_tshirt_capture" in line
+            and "wildcards:" in line]
+    assert jobs == ["wildcards: garment=real_tshirt_capture"]
 
 
 def test_missing_template_stops_the_dry_run_naming_it(tmp_path):
     config = yaml.safe_load((REPO / "config" / "real_tshirt.yaml").read_text())
     config["garments"]["real_tshirt"]["template"] = str(tmp_path / "absent" / "template.obj")
     (tmp_path / "missing.yaml").write_text(yaml.safe_dump(config))
-    result = _dry_run(tmp_path / "missing.yaml")
+    result = _dry_run(tmp_path / "missing.yaml", "-q")
     assert result.returncode != 0
     lines = [ln for ln in (result.stdout + result.stderr).splitlines()
              if "absent/template.obj" in ln]

@@ -8,6 +8,7 @@ import pytest
 
 from clothreg.errors import InputError
 from clothreg.splits import (
+    CAPTURE,
     SPLITS,
     SplitSettings,
     cross_subject_folds,
@@ -35,7 +36,7 @@ def test_sets_are_disjoint_and_cover_every_frame():
                         validation_clips=["rare2"], extrapolation_stride=2)
     assert len(table) == len(frames)
     assert not table["frame"].duplicated().any()
-    assert set(table["split"]) == set(SPLITS)
+    assert set(table["split"]) == set(SPLITS) - {CAPTURE}  # no real frames here
     sets = [set(frames_of(table, s)) for s in SPLITS]
     assert sum(len(s) for s in sets) == len(frames)
     assert set.union(*sets) == set(frames["frame"])

@@ -119,7 +119,7 @@ def check_config_values(config: Mapping[str, Any]) -> None:
                               f"the train_timesteps={steps} of {settings.prior}")
 
 
-def test_captures(config: Mapping[str, Any]) -> dict[str, str]:
+def capture_garments(config: Mapping[str, Any]) -> dict[str, str]:
     """Garment -> the ``source: ingest`` garment whose frames are its test set
     (``garments/<name>/test_frames``), checked."""
     garments = config.get("garments", {})
@@ -142,7 +142,7 @@ def test_captures(config: Mapping[str, Any]) -> dict[str, str]:
 def run_garments(config: Mapping[str, Any]) -> list[str]:
     """The garments a run trains and evaluates, sorted: all but those that are only another
     garment's test frames."""
-    return sorted(set(config.get("garments", {})) - set(test_captures(config).values()))
+    return sorted(set(config.get("garments", {})) - set(capture_garments(config).values()))
 
 
 def prior_variant_settings(config: Mapping[str, Any]) -> dict[str, Any]:

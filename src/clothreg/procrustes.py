@@ -18,6 +18,7 @@ from clothreg.config import Range, Settings
 from clothreg.dataset import GarmentData, load_garment, write_garment
 from clothreg.errors import InputError
 from clothreg.io.read import load_npy
+from clothreg.splits import CAPTURE
 from clothreg.template import Template
 
 
@@ -159,14 +160,14 @@ def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLi
     )
     transforms = {"rotations": result.rotations, "translations": result.translations}
     if capture_dir is not None:
-        normalized, transforms = with_capture(normalized, transforms, capture_dir)
+        normalized, transforms = append_capture(normalized, transforms, capture_dir)
     write_garment(out_dir, normalized, extra=transforms, overwrite=overwrite)
     return result
 
 
-def with_capture(normalized: GarmentData, transforms: dict[str, np.ndarray],
-                 capture_dir: str | os.PathLike[str]
-                 ) -> tuple[GarmentData, dict[str, np.ndarray]]:
+def append_capture(normalized: GarmentData, transforms: dict[str, np.ndarray],
+                   capture_dir: str | os.PathLike[str]
+                   ) -> tuple[GarmentData, dict[str, np.ndarray]]:
     """The normalised garment and its transforms with the capture's frames appended,
     each aligned to the garment's mean shape (its template)."""
     capture = load_garment(capture_dir)
@@ -192,10 +193,10 @@ def check_same_topology(template: Template, reference: Template,
 
 
 def with_capture_rows(frames: pd.DataFrame, capture: pd.DataFrame) -> pd.DataFrame:
-    """``frames`` and then the capture's rows, numbered on and flagged ``capture``."""
+    """``frames`` and then the capture's rows, numbered on and flagged :data:`CAPTURE`."""
     start = len(frames)
-    rows = capture.assign(frame=np.arange(start, start + len(capture)), capture=True)
-    return pd.concat([frames.assign(capture=False), rows], ignore_index=True)
+    rows = capture.assign(frame=np.arange(start, start + len(capture)), **{CAPTURE: True})
+    return pd.concat([frames.assign(**{CAPTURE: False}), rows], ignore_index=True)
 
 
 def load_transforms(normalized_dir: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from clothreg.config import run_garments, test_captures
+from clothreg.config import capture_garments, run_garments
 from clothreg.errors import ConfigError
 from clothreg.experiments import STUDIES
 from clothreg.gpus import gpus_for
@@ -22,7 +22,7 @@ LOGS = f"{RESULTS}/logs"
 # The garments trained and evaluated; a garment named by another's test_frames is only
 # that garment's test set (its frames join the other's normalized data, normalize.smk).
 GARMENTS = run_garments(config)
-TEST_CAPTURES = test_captures(config)
+TEST_CAPTURES = capture_garments(config)
 SRC = str(Path(workflow.basedir) / "src")
 # Rules call the package through its CLI (`python -m clothreg ...`), from src/ (below).
 

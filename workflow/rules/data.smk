@@ -29,5 +29,5 @@ rule ingest:
     conda:
         "../../envs/core.yaml"
     shell:
-        "python -m clothreg ingest --frames {input.frames} --template {input.template} {params.table} {params.files} "
-        "--units {params.units} --garment {wildcards.garment} --out {params.out} > {log} 2>&1"
+        "python -m clothreg ingest --frames {input.frames} --template {input.template} {params.table} "
+        "{params.files} --units {params.units} --garment {wildcards.garment} --out {params.out} > {log} 2>&1"

@@ -46,17 +46,21 @@ def measure(resolution: int, refine: str, uv: dict) -> list[str]:
     return rows
 
 
+def header(uv: dict) -> list[str]:
+    return ["# UV round trip of the real T-shirt template (benchmarks/uv_real_resolution.py)",
+            "", f"config/real_tshirt.yaml's dilation ({uv['dilation']}) and fit_box "
+            f"({uv['fit_box']}); |Ψ(Φ(V)) − V| in mm; build seconds on 1 thread.", "",
+            "| R | frame | refine (applied) | px/wedge | build s | mean | p99 | max |",
+            "|---:|---|---|---:|---:|---:|---:|---:|"]
+
+
 def main() -> None:
     if not (TSHIRT / "template.obj").is_file():
         print(f"skipped: {TSHIRT} missing")
         return
     torch.set_num_threads(1)
     uv = yaml.safe_load((REPO / "config" / "real_tshirt.yaml").read_text())["uv"]
-    lines = ["# UV round trip of the real T-shirt template (benchmarks/uv_real_resolution.py)",
-             "", f"config/real_tshirt.yaml's dilation ({uv['dilation']}) and fit_box "
-             f"({uv['fit_box']}); |Ψ(Φ(V)) − V| in mm; build seconds on 1 thread.", "",
-             "| R | frame | refine (applied) | px/wedge | build s | mean | p99 | max |",
-             "|---:|---|---|---:|---:|---:|---:|---:|"]
+    lines = header(uv)
     for resolution in RESOLUTIONS:
         for refine in REFINES:
             lines += measure(resolution, refine, uv)

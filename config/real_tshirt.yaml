@@ -35,7 +35,7 @@ normalize:
 # The map resolution from the UV round trip |Ψ(Φ(V)) - V| of the two real frames (mean mm,
 # frame 4046 / skinned; benchmarks/uv_real_resolution.py): auto applies no refinement
 # below 2 pixels a wedge: 64: 0.23 / 0.84, 96: 0.14 / 0.55, 128: 0.10 / 0.41; smooth:
-# 64: 0.079 / 0.55, 96: 0.018 / 0.19, 128: 0.0012 / 0.0019 (10 s build). 128 with smooth
+# 64: 0.079 / 0.55, 96: 0.018 / 0.19, 128: 0.0012 / 0.0019 (10-33 s build). 128 with smooth
 # is the only one within 0.1 mm on both; it costs the prior (and the VAE) about 4x their
 # 64x64 training (docs/prior.md: 378 CPU-s for 800 steps at 64, so ~25 CPU-min, not
 # measured on this garment).

@@ -27,7 +27,9 @@ properties:
   garments:
     type: object
     minProperties: 1
-    description: garments of this run, by name
+    description: >-
+      garments of this run, by name; a garment named by another's test_frames is only
+      that garment's test set
     propertyNames:
       pattern: "^[A-Za-z0-9_]+$"
     additionalProperties:

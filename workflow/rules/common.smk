@@ -56,6 +56,16 @@ def dataset_files(folder):
     return {Path(name).stem: f"{folder}/{name}" for name in DATASET_FILES}
 
 
+def normalize_inputs(wildcards):
+    """A garment's dataset, and that of its test_frames garment if it has one."""
+    inputs = dataset_files(f"{RESULTS}/data/{wildcards.garment}")
+    capture = TEST_CAPTURES.get(wildcards.garment)
+    if capture:
+        inputs |= {f"capture_{k}": v for k, v in
+                   dataset_files(f"{RESULTS}/data/{capture}").items()}
+    return inputs
+
+
 def garments_with_source(source):
     """Every dataset of that source, test-frame garments included."""
     return sorted(g for g, spec in config["garments"].items() if spec["source"] == source)

@@ -2,15 +2,6 @@
 # test_frames (real captures, an ingest garment) are aligned to that mean and appended.
 
 
-def normalize_inputs(wildcards):
-    inputs = dataset_files(f"{RESULTS}/data/{wildcards.garment}")
-    capture = TEST_CAPTURES.get(wildcards.garment)
-    if capture:
-        inputs |= {f"capture_{k}": v for k, v in
-                   dataset_files(f"{RESULTS}/data/{capture}").items()}
-    return inputs
-
-
 rule normalize:
     # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
     priority: 40

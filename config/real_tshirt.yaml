@@ -32,13 +32,14 @@ simulation:
 normalize:
   tol_mm: 1.0e-4
   max_iter: 100
-# The map resolution from the UV round trip |Ψ(Φ(V)) - V| of the two real frames (mean mm,
-# frame 4046 / skinned; benchmarks/uv_real_resolution.py): auto applies no refinement
-# below 2 pixels a wedge: 64: 0.23 / 0.84, 96: 0.14 / 0.55, 128: 0.10 / 0.41; smooth:
-# 64: 0.079 / 0.55, 96: 0.018 / 0.19, 128: 0.0012 / 0.0019 (10-33 s build). 128 with smooth
-# is the only one within 0.1 mm on both; it costs the prior (and the VAE) about 4x their
-# 64x64 training (docs/prior.md: 378 CPU-s for 800 steps at 64, so ~25 CPU-min, not
-# measured on this garment).
+# The map resolution from the UV round trip |Ψ(Φ(V)) - V| on 80 frames simulated from this
+# template with this simulation block (clips arm_raise and arms_crossed_overhead only), never
+# on the real frames, the test set (mean mm; benchmarks/uv_real_resolution.py, its results
+# in benchmarks/results/uv_real_resolution.md): auto applies no refinement below 2 pixels a
+# wedge: 64: 0.91, 96: 0.60, 128: 0.44; smooth: 64: 0.57, 96: 0.22, 128: 0.0023 (2-7 s
+# build). 128 with smooth is the only one within 0.1 mm; it costs the prior (and the VAE)
+# about 4x their 64x64 training (docs/prior.md: 378 CPU-s for 800 steps at 64, so ~25
+# CPU-min, not measured on this garment).
 uv:
   resolution: 128
   dilation: 2.0

@@ -63,7 +63,7 @@ synorim:  # tiny: a few dozen steps of 16-channel networks on 256-point subsets
   basis_steps: 100
   checkpoint_every: 50
 registration:  # tiny: 10 DDIM steps instead of the paper's 50
-  frames_per_job: 8
+  frames_per_job: 16  # one shard per variant and garment (each job pays ~5 s of imports)
   defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4, precision: bf16}
   variants:
     ours: {}

@@ -93,12 +93,14 @@ evaluation:
             3dcoded_opt, pca, vae, pca_kp50, pca_kp100, pca_kp200, vae_kp50, vae_kp100,
             vae_kp200]
   figure_frames: 2
-experiments:  # the studies beside Table 2, on T-shirt 1 (`snakemake noise`, `table3`, `seams`, `prediction`)
+experiments:  # the studies beside Table 2, on T-shirt 1 (`snakemake noise`, `table3`, `seams`, `prediction`, `cross_subject`)
   garments: [tshirt1]
   noise: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]  # on every level of scans.noise
   table3: [ours_tau40, ours_tau30, ours, ours_tau10, ours_tau0]  # tau 40 .. 0 (ours: 20)
   seams: [ours, ours_nostitch]
   prediction: [ours, ours_x0]  # the epsilon-prediction prior against prior_x0
+  # 4 folds (tshirt1-fold0 .. 3): every model trained on 3 subjects, tested on the 4th
+  cross_subject: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
 baselines:  # every Table-2 row and the Table-4 keypoint variants, workstation scale
   threads: 2
   refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, scan_points: 16384, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}

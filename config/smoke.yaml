@@ -6,9 +6,9 @@ mlflow:
 garments:
   tshirt1: {source: simulate, pattern: tshirt1}
   skirt1: {source: simulate, pattern: skirt1}
-simulation:  # tiny: ~300 vertices, 2 clips + the rare one, 12 frames each, one subject
+simulation:  # tiny: ~300 vertices, 2 clips + the rare ones, 12 frames each, 2 subjects
   resolution: 300
-  subjects: [subject_00]
+  subjects: [subject_00, subject_01]  # the second only for the cross-subject study
   clips: {tshirt: [arm_raise, torso_twist], skirt: [walk, torso_twist]}
   frames_per_clip: 12
   fps: 12.0
@@ -43,6 +43,7 @@ splits:
   stride: 20
   offset: 0
   extrapolation_clips: []
+  subjects: [subject_00]  # Table 2 and the other studies: one subject, as in the paper
 scans:
   backend: osmesa
   normals: image
@@ -87,6 +88,7 @@ experiments:  # every study on tshirt1 in the default target (CI runs the wiring
   table3: [ours, ours_tau0]
   seams: [ours, ours_nostitch]
   prediction: [ours, ours_x0]
+  cross_subject: [lap_reg, ours]  # 2 folds: each trains a prior and SyNoRiM (2 test frames)
   in_all: true
 baselines:  # tiny: only lap_reg and pca are evaluated in the smoke run (seconds)
   threads: 1

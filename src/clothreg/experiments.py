@@ -8,6 +8,9 @@
 * ``seams``: registration with and without seam stitching, with the seams' opening: the
   distance between the positions that the UV wedges of one seam vertex read before Ψ
   merges them (per frame, in the registration shards).
+* ``cross_subject``: every method on each cross-subject fold of a garment (supplementary,
+  "Cross-subject generalization"); a fold is a garment of its own, ``<garment>-fold<k>``,
+  trained on every subject but the k-th and tested on it; rows per fold and their mean.
 
 The tables are long (one row per method × setting × garment × split); their markdown
 is laid out like Table 2, a row per method and setting. Torch-free: the Snakefile
@@ -33,12 +36,16 @@ from clothreg.methods import SCAN_SET_MARK, scan_set_of
 
 STUDIES = {"noise": "Registration errors on noisy scans", "table3": "The τ ablation (Table 3)",
            "seams": "Registration with and without seam stitching",
-           "prediction": "ε- against x0-prediction priors"}  # name -> title
+           "prediction": "ε- against x0-prediction priors",
+           "cross_subject": "Cross-subject generalization"}  # name -> title
 # The columns that name a study's setting, after the method.
 SETTING_COLUMNS = {"noise": ["noise", "level_mm"], "table3": ["tau"], "seams": ["stitch"],
-                   "prediction": ["prior"]}
+                   "prediction": ["prior"], "cross_subject": ["fold", "subject"]}
 SEAM_COLUMNS = ["seam_gap_mean_mm", "seam_gap_max_mm"]
 CLEAN = "none"  # the noise column of the clean scan set
+# A cross-subject fold's garment name: <garment>-fold<k> (a garment's name has no '-').
+FOLD_MARK = "-fold"
+FOLD_MEAN = "mean"  # the subject column of the rows that average the folds
 
 
 @dataclass(frozen=True)
@@ -52,6 +59,7 @@ class ExperimentSettings(Settings):
     table3: tuple[str, ...] = ()  # registration variants that differ in tau
     seams: tuple[str, ...] = ()  # registration variants with and without stitching
     prediction: tuple[str, ...] = ()  # registration variants that differ in their prior
+    cross_subject: tuple[str, ...] = ()  # methods trained and tested on each subject fold
     in_all: bool = False  # build every study with the default target too
 
 
@@ -64,11 +72,40 @@ def noise_setting(method: str) -> tuple[str, str, float]:
     return method.partition(SCAN_SET_MARK)[0], kind, float(level)
 
 
-def with_settings(frames: pd.DataFrame, study: str,
-                  variants: Mapping[str, Any] | None = None) -> pd.DataFrame:
+def fold_garment(garment: str, fold: int) -> str:
+    """The garment name of a cross-subject fold (``tshirt1-fold0``)."""
+    return f"{garment}{FOLD_MARK}{fold}"
+
+
+def parse_fold(name: str) -> tuple[str, int | None]:
+    """(base garment, fold) of a garment name; fold None for a garment that is no fold."""
+    garment, mark, fold = name.partition(FOLD_MARK)
+    return (garment, int(fold)) if mark and fold.isdigit() else (name, None)
+
+
+def held_out_subject(split_table: pd.DataFrame, where: str = "fold") -> str:
+    """The subject of a fold's test frames (a split table of :func:`clothreg.splits.fold_splits`)."""
+    subjects = set(split_table.loc[split_table["split"] != "train", "subject"].astype(str))
+    if len(subjects) != 1:
+        raise InputError(f"{where}: expected one held-out subject, found {sorted(subjects)}")
+    return subjects.pop()
+
+
+def with_settings(frames: pd.DataFrame, study: str, variants: Mapping[str, Any] | None = None,
+                  held_out: Mapping[str, str] | None = None) -> pd.DataFrame:
     """Per-frame metrics with the study's setting columns; ``variants``: the registration
-    variants' settings by name (``table3``, ``seams``)."""
+    variants' settings by name (``table3``, ``seams``); ``held_out``: each fold garment's
+    held-out subject (``cross_subject``)."""
     frames = frames.copy()
+    if study == "cross_subject":
+        unknown = sorted(set(frames["garment"]) - set(held_out or {}))
+        if unknown:
+            raise InputError(f"cross_subject: no held-out subject given for {unknown[0]!r}")
+        parsed = [parse_fold(g) for g in frames["garment"]]
+        frames["subject"] = [held_out[g] for g in frames["garment"]]
+        frames["garment"] = [p[0] for p in parsed]
+        frames["fold"] = [p[1] for p in parsed]
+        return frames
     if study == "noise":
         parsed = [noise_setting(m) for m in frames["method"]]
         frames["method"] = [p[0] for p in parsed]
@@ -109,7 +146,21 @@ def summarize_study(frames: pd.DataFrame, study: str) -> pd.DataFrame:
     if "seam_gap_mean_mm" in frames:
         stats |= {"seam_gap_mean_mm": ("seam_gap_mean_mm", "mean"),
                   "seam_gap_max_mm": ("seam_gap_max_mm", "max")}
-    return frames.groupby(keys, sort=False).agg(**stats, frames=("frame", "count")).reset_index()
+    summary = frames.groupby(keys, sort=False).agg(**stats, frames=("frame", "count"))
+    summary = summary.reset_index()
+    return with_fold_means(summary) if study == "cross_subject" else summary
+
+
+def with_fold_means(summary: pd.DataFrame) -> pd.DataFrame:
+    """The per-fold rows, then per method × garment × split the mean of its folds (each
+    fold weighs the same), subject ``mean`` and no fold."""
+    keys = ["method", "garment", "split"]
+    means = summary.groupby(keys, sort=False).agg(
+        E_v=("E_v", "mean"), E_pt=("E_pt", "mean"), E_ps=("E_ps", "mean"),
+        frames=("frames", "sum")).reset_index().assign(fold=pd.NA, subject=FOLD_MEAN)
+    table = pd.concat([summary, means[summary.columns]], ignore_index=True)
+    table["fold"] = table["fold"].astype("Int64")
+    return table
 
 
 def row_label(study: str, row: Mapping[str, Any]) -> str:
@@ -120,6 +171,8 @@ def row_label(study: str, row: Mapping[str, Any]) -> str:
         setting = f"τ = {row['tau']}"
     elif study == "prediction":
         setting = row["prior"]
+    elif study == "cross_subject":
+        return str(row["method"])
     else:
         setting = "stitched" if row["stitch"] else "not stitched"
     return f"{row['method']} · {setting}"
@@ -130,6 +183,8 @@ def study_markdown(summary: pd.DataFrame, study: str) -> str:
     E_pt/E_ps and, for the seams, the seam gap mean/max (mm)."""
     labelled = summary.assign(method=[row_label(study, row)
                                       for row in summary.to_dict("records")])
+    if study == "cross_subject":  # a column per held-out subject, then their mean
+        labelled["garment"] = labelled["garment"] + " · " + labelled["subject"]
     pairs = {"seam gap mean/max": tuple(SEAM_COLUMNS)} if SEAM_COLUMNS[0] in summary else {}
     return table2_markdown(labelled, pairs=pairs)
 
@@ -148,5 +203,8 @@ def plot_layout(summary: pd.DataFrame, study: str) -> tuple[pd.DataFrame, dict[s
         return summary, {"x": "tau", "lines": ["garment", "split"], "xlabel": "τ"}
     if study == "prediction":
         return summary, {"x": "prior", "lines": ["garment", "split"], "xlabel": "prior"}
+    if study == "cross_subject":
+        return summary[summary["subject"] != FOLD_MEAN], {
+            "x": "subject", "lines": ["method", "garment"], "xlabel": "held-out subject"}
     return summary.assign(stitch=summary["stitch"].map({True: "stitched", False: "not stitched"})
                           ), {"x": "stitch", "lines": ["garment", "split"], "xlabel": ""}

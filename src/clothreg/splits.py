@@ -12,15 +12,17 @@
 * validation_extrapolation: a second rare clip (frames whose ``validation`` column is
   True, or whose clip is listed), simulated like the rare test clip but different;
 * train: the rest;
-* unused: rare-clip frames left out by ``extrapolation_stride``: in no set, trained on by
-  nothing.
+* unused: rare-clip frames left out by ``extrapolation_stride``, and with ``subjects``
+  every frame of the other subjects (those of the cross-subject study only): in no set,
+  trained on by nothing.
 
 The validation sets are held out of every training and are the only frames on which
 settings are chosen; the test sets are evaluated once with the chosen settings.
 
 Cross-subject folds (supplementary "Cross-subject generalization"): one fold per
 subject; fold k trains on *all* frames of the other subjects and validates on every
-``stride``-th frame of subject k.
+``stride``-th frame of subject k. :func:`fold_splits` makes a fold's table a split table
+like a garment's (its held-out frames the test set), so that every stage runs on a fold.
 
 Pure functions on a frames table; :func:`write_splits` is the stage that reads and writes.
 """
@@ -61,6 +63,7 @@ class SplitSettings(Settings):
     extrapolation_stride: int = 1  # every n-th rare frame is tested; the others 'unused'
     validation_offset: int | None = -1  # -1: half a stride after offset; None: none
     validation_clips: tuple[str, ...] = ()  # besides frames flagged 'validation'
+    subjects: tuple[str, ...] = ()  # of the main sets (the others unused); empty: every one
 
     def check_values(self, where: str) -> None:
         if self.offset >= self.stride:
@@ -115,20 +118,35 @@ def _sorted_frames(frames: pd.DataFrame) -> pd.DataFrame:
     return frames.sort_values("frame").reset_index(drop=True)
 
 
+def subject_mask(frames: pd.DataFrame, subjects: Sequence[str] = ()) -> np.ndarray:
+    """[F] bool: frames of the listed subjects (every frame when none is listed)."""
+    names = frames["subject"].astype(str)
+    if not subjects:
+        return np.ones(len(frames), dtype=bool)
+    unknown = sorted(set(subjects) - set(names))
+    if unknown:
+        raise InputError(f"splits: subject(s) {unknown} not in the frames table "
+                         f"(subjects: {sorted(set(names))})")
+    return names.isin(list(subjects)).to_numpy()
+
+
 def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
                 extrapolation_clips: Sequence[str] = (), validation_offset: int | None = -1,
                 validation_clips: Sequence[str] = (),
-                extrapolation_stride: int = 1) -> pd.DataFrame:
+                extrapolation_stride: int = 1, subjects: Sequence[str] = ()) -> pd.DataFrame:
     """One row per frame: frame, clip, subject, split (one of :data:`SPLITS`).
 
     ``validation_offset``: -1 = :func:`default_validation_offset`, None = no
     interpolation validation frames. ``extrapolation_stride``: every n-th rare-clip frame
     is tested, the others are unused (a rare clip's neighbouring frames, 1/fps apart,
-    differ little, and each test frame costs every method a registration).
+    differ little, and each test frame costs every method a registration). ``subjects``:
+    the sets are drawn from these subjects' frames only, the others' are unused (the
+    paper's Table 2 is one subject's; the others serve the cross-subject study).
     """
     table = _sorted_frames(frames)
-    extra = extrapolation_mask(table, extrapolation_clips)
-    held = flagged_mask(table, "validation", validation_clips)
+    others = ~subject_mask(table, subjects)
+    extra = extrapolation_mask(table, extrapolation_clips) & ~others
+    held = flagged_mask(table, "validation", validation_clips) & ~others
     if (extra & held).any():
         raise InputError("splits: some frames are marked both extrapolation and validation")
     if validation_offset == -1:
@@ -143,7 +161,8 @@ def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
     split[rare] = UNUSED
     split[rare[every_nth(len(rare), extrapolation_stride, 0)]] = "extrapolation"
     split[held] = "validation_extrapolation"
-    ordinary = np.flatnonzero(~extra & ~held)
+    split[others] = UNUSED
+    ordinary = np.flatnonzero(~extra & ~held & ~others)
     split[ordinary[every_nth(len(ordinary), stride, offset)]] = "interpolation"
     if validation_offset is not None:
         chosen = ordinary[every_nth(len(ordinary), stride, validation_offset)]
@@ -178,6 +197,21 @@ def cross_subject_folds(frames: pd.DataFrame, stride: int = 20,
                                        "subject": rows["subject"].astype(str).to_numpy(),
                                        "fold": np.int64(fold), "split": split}))
     return pd.concat(parts, ignore_index=True)
+
+
+def fold_splits(folds: pd.DataFrame, fold: int) -> pd.DataFrame:
+    """Fold ``fold`` of :func:`cross_subject_folds` as a split table (frame, subject,
+    split): its training frames ``train``, its held-out subject's frames the test set
+    (``interpolation``: the motions are the trained ones, the body is new)."""
+    rows = folds[folds["fold"].to_numpy() == fold]
+    if not len(rows):
+        raise InputError(f"cross-subject folds: no fold {fold} "
+                         f"(folds: {sorted(set(folds['fold'].astype(int)))})")
+    split = rows["split"].map({"train": "train", "validation": TEST_SPLITS[0]})
+    table = pd.DataFrame({"frame": rows["frame"].to_numpy(dtype=np.int64),
+                          "subject": rows["subject"].astype(str).to_numpy(),
+                          "split": split.astype(str).to_numpy()})
+    return table.sort_values("frame").reset_index(drop=True)
 
 
 def frames_of(split_table: pd.DataFrame, split: str | Sequence[str]) -> np.ndarray:
@@ -231,7 +265,8 @@ def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str
         raise InputError(f"{frames_path}: no frames")
     s = settings
     splits = make_splits(frames, s.stride, s.offset, s.extrapolation_clips,
-                         s.validation_offset, s.validation_clips, s.extrapolation_stride)
+                         s.validation_offset, s.validation_clips, s.extrapolation_stride,
+                         s.subjects)
     folds = cross_subject_folds(frames, s.stride, s.offset)
     if not (splits["split"] == "train").any():
         raise InputError(f"{frames_path}: the split leaves no training frame "

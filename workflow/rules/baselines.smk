@@ -3,15 +3,15 @@
 # Laplacian-preconditioned / ARAP refinement, PCA, compositional VAE, 3D-CODED (+ opt.).
 rule train_baseline:
     input:
+        unpack(normalized_files),
         unpack(baseline_training_inputs),
-        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
     output:
         model=f"{RESULTS}/models/{{garment}}/{{model}}/model.safetensors",
         config=f"{RESULTS}/models/{{garment}}/{{model}}/config.json",
         summary=f"{RESULTS}/models/{{garment}}/{{model}}/summary.json",
     params:
-        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        normalized=normalized_folder,
         out=lambda wc: f"{RESULTS}/models/{wc.garment}/{wc.model}",
         extra=lambda wc, input: (
             f"--uv {RESULTS}/uv/{wc.garment}" if wc.model == "vae"
@@ -21,7 +21,7 @@ rule train_baseline:
         seed=config["seed"],
     wildcard_constraints:
         model=wildcard_choice(BASELINE_MODELS),
-        garment=wildcard_choice(GARMENTS),
+        garment=MODEL_GARMENTS,
     threads: BASELINES["threads"]
     resources:
         gpu=lambda wc: baseline_gpus(wc.model),
@@ -39,13 +39,13 @@ rule train_baseline:
 
 rule run_baseline:
     input:
+        unpack(normalized_files),
         unpack(baseline_run_inputs),
-        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
         scans=f"{RESULTS}/scans/{{garment}}/{{scanset}}.npz",
     output:
         f"{RESULTS}/baselines/{{method}}/{{garment}}/{{scanset}}.npz",
     params:
-        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        normalized=normalized_folder,
         model=lambda wc: (
             f"--model {RESULTS}/models/{wc.garment}/{model_of(wc.method)}"
             if model_of(wc.method) else ""
@@ -55,7 +55,7 @@ rule run_baseline:
         seed=config["seed"],
     wildcard_constraints:
         method=name_pattern("baseline"),
-        garment=wildcard_choice(GARMENTS),
+        garment=MODEL_GARMENTS,
         scanset=TEST_SCAN_SETS,
     threads: BASELINES["threads"]
     resources:

@@ -3,19 +3,19 @@
 # every scan set, by SyNoRiM and by the simple baselines (mean shape, rigid ICP + snap).
 rule train_synorim:
     input:
-        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+        unpack(normalized_files),
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
         scans=f"{RESULTS}/scans/{{garment}}/train.npz",
     output:
         model=f"{RESULTS}/models/{{garment}}/synorim/model.safetensors",
         config=f"{RESULTS}/models/{{garment}}/synorim/config.json",
     params:
-        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        normalized=normalized_folder,
         out=lambda wc: f"{RESULTS}/models/{wc.garment}/synorim",
         settings=settings_json(SYNORIM),
         seed=config["seed"],
     wildcard_constraints:
-        garment=wildcard_choice(GARMENTS),
+        garment=MODEL_GARMENTS,
     # the longest jobs start first: on 2 cores a late one sets the run's wall time
     priority: 30
     threads: SYNORIM["threads"]
@@ -35,13 +35,13 @@ rule train_synorim:
 
 rule infer_coarse:
     input:
+        unpack(normalized_files),
         unpack(coarse_model),
-        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
         scans=f"{RESULTS}/scans/{{garment}}/{{scanset}}.npz",
     output:
         f"{RESULTS}/coarse/{{method}}/{{garment}}/{{scanset}}.npz",
     params:
-        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        normalized=normalized_folder,
         model=lambda wc: (
             f"--model {RESULTS}/models/{wc.garment}/{model_of(wc.method)}"
             if model_of(wc.method) else ""
@@ -50,7 +50,7 @@ rule infer_coarse:
         seed=config["seed"],
     wildcard_constraints:
         method=wildcard_choice(COARSE_METHODS),
-        garment=wildcard_choice(GARMENTS),
+        garment=MODEL_GARMENTS,
         scanset=f"validation|{TEST_SCAN_SETS}",
     # on the critical path: SyNoRiM -> its targets -> register_shard
     priority: 10

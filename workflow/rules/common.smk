@@ -8,10 +8,11 @@ from pathlib import Path
 import pandas as pd
 
 from clothreg.errors import ConfigError
-from clothreg.experiments import STUDIES
+from clothreg.experiments import FOLD_MARK, STUDIES, fold_garment, parse_fold
 from clothreg.gpus import gpus_for
 from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, NOISE_PATTERN, SCAN_SET_MARK,
                              name_pattern, on_scans, resolve, table_rows)
+from clothreg.splits import TEST_SPLITS, fold_splits
 
 RUN = config["run"]
 RESULTS = f"results/{RUN}"
@@ -49,6 +50,16 @@ DATASET_FILES = ("template.obj", "vertices.npy", "frames.parquet", "meta.json")
 
 def dataset_files(folder):
     return {Path(name).stem: f"{folder}/{name}" for name in DATASET_FILES}
+
+
+def normalized_folder(wildcards):
+    """A garment's normalized frames; a cross-subject fold (<garment>-fold<k>) reads its
+    garment's: a fold differs from its garment only in its split table."""
+    return f"{RESULTS}/normalized/{parse_fold(wildcards.garment)[0]}"
+
+
+def normalized_files(wildcards):
+    return dataset_files(normalized_folder(wildcards))
 
 
 def garments_with_source(source):
@@ -152,11 +163,21 @@ def method_scans(wildcards):
     return scan_set(wildcards.garment, method_of(wildcards.method).scans)
 
 
+def test_frame_count(garment):
+    """The test frames of a garment's split table, or of a fold's (both after the splits
+    checkpoint of the garment)."""
+    base, fold = parse_fold(garment)
+    outputs = checkpoints.splits.get(garment=base).output
+    if fold is None:
+        table = pd.read_parquet(outputs.splits, columns=["split"])
+    else:
+        table = fold_splits(pd.read_parquet(outputs.cross), fold)
+    return int(table["split"].isin(TEST_SPLITS).sum())
+
+
 def registration_shards(method, garment):
     """Shard files of a variant; their number follows the test split (a checkpoint)."""
-    split = checkpoints.splits.get(garment=garment).output.splits
-    tests = pd.read_parquet(split, columns=["split"])["split"]
-    count = int(tests.isin(["interpolation", "extrapolation"]).sum())
+    count = test_frame_count(garment)
     shards = max(1, math.ceil(count / config["registration"]["frames_per_job"]))
     return expand(f"{RESULTS}/registration/{method}/{garment}/shard_{{shard}}.npz",
                   shard=range(shards))
@@ -220,6 +241,53 @@ STUDY_GARMENTS = EXPERIMENTS["garments"] or GARMENTS
 STUDY_NAMES = list(STUDIES)
 
 
+# The cross-subject study's folds: a fold of garment g is the garment g-fold<k> (a
+# garment's name has no '-'), trained on every subject but the k-th and tested on it. The
+# rules that train, scan, register and evaluate run on folds as on garments.
+CROSS_SUBJECT_GARMENTS = STUDY_GARMENTS if EXPERIMENTS["cross_subject"] else []
+
+
+def simulated_subjects(garment):
+    """A simulated garment's subjects (the config's); None for an ingested one."""
+    if config["garments"][garment]["source"] != "simulate":
+        return None
+    return sorted(set(config["simulation"]["subjects"]))
+
+
+def too_few_subjects(garment, count):
+    return WorkflowError(f"invalid config: experiments/cross_subject: {garment} has {count} "
+                         "subject(s); the cross-subject study needs at least 2 "
+                         "(simulation/subjects, or the subject column of its frames)")
+
+
+for _garment in CROSS_SUBJECT_GARMENTS:
+    if _garment not in config["garments"]:
+        raise WorkflowError(f"invalid config: experiments/garments: {_garment!r} is not a "
+                            f"garment of this run ({', '.join(GARMENTS)})")
+    _subjects = simulated_subjects(_garment)
+    if _subjects is not None and len(_subjects) < 2:
+        raise too_few_subjects(_garment, len(_subjects))
+
+
+def garment_folds(garment):
+    """The fold garments of a garment, one per subject (an ingested garment's subjects
+    are known once it is split: a checkpoint)."""
+    subjects = simulated_subjects(garment)
+    if subjects is None:
+        cross = checkpoints.splits.get(garment=garment).output.cross
+        count = pd.read_parquet(cross, columns=["fold"])["fold"].nunique()
+        if count < 2:
+            raise too_few_subjects(garment, max(count, 1))
+    else:
+        count = len(subjects)
+    return [fold_garment(garment, k) for k in range(count)]
+
+
+FOLD_GARMENTS = "|".join(f"{g}{FOLD_MARK}[0-9]+" for g in CROSS_SUBJECT_GARMENTS)
+# The garments of the rules that train, scan, register and evaluate: the run's and the folds.
+MODEL_GARMENTS = "|".join(filter(None, [wildcard_choice(GARMENTS), FOLD_GARMENTS]))
+
+
 def study_methods(study):
     """A study's metrics rows: noise puts each method on the clean and every noisy set."""
     if study == "noise":
@@ -235,8 +303,23 @@ def study_tables(wildcards):
         needs = " and scans/noise levels" if study == "noise" else ""
         raise WorkflowError(f"the {study} target: this config names no rows "
                             f"(experiments/{study}{needs})")
+    garments = study_garments(study)
     return expand(f"{RESULTS}/metrics/{{method}}/{{garment}}.parquet",
-                  method=study_methods(study), garment=STUDY_GARMENTS)
+                  method=study_methods(study), garment=garments)
+
+
+def study_garments(study):
+    """The garments of a study's rows: for cross_subject, the folds of each."""
+    if study != "cross_subject":
+        return STUDY_GARMENTS
+    return [fold for g in CROSS_SUBJECT_GARMENTS for fold in garment_folds(g)]
+
+
+def study_splits(wildcards):
+    """The folds' split tables, which name their held-out subjects (cross_subject)."""
+    if wildcards.study != "cross_subject":
+        return []
+    return [f"{RESULTS}/splits/{fold}.parquet" for fold in study_garments("cross_subject")]
 
 
 def study_shards(wildcards):
@@ -252,7 +335,8 @@ def study_shards(wildcards):
 try:
     for _study in STUDY_NAMES:
         for _name in study_methods(_study):
-            resolve(_name, VARIANT_SETTINGS, kind=None if _study == "noise" else "ours",
+            resolve(_name, VARIANT_SETTINGS,
+                    kind=None if _study in ("noise", "cross_subject") else "ours",
                     where=f"experiments/{_study}")
 except ConfigError as exc:
     raise WorkflowError(f"invalid config: {exc}") from None

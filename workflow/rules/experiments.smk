@@ -1,11 +1,34 @@
 # The paper's studies beside Table 2, one target each: `snakemake noise`, `table3`,
-# `seams`, `prediction` (config `experiments`). Their rows are the existing rules' wildcards: a noisy
-# scan set is a method name `<method>@<noise>` (clothreg.methods), a tau or a stitching
-# variant a registration variant; every row is evaluated by rule evaluate.
+# `seams`, `prediction`, `cross_subject` (config `experiments`). Their rows are the existing
+# rules' wildcards: a noisy scan set is a method name `<method>@<noise>` (clothreg.methods),
+# a tau or a stitching variant a registration variant, a cross-subject fold a garment
+# `<garment>-fold<k>` (its split table below, its data its garment's); every row is
+# evaluated by rule evaluate.
+rule fold_splits:
+    input:
+        folds=lambda wc: f"{RESULTS}/splits/{parse_fold(wc.garment)[0]}_cross_subject.parquet",
+    output:
+        f"{RESULTS}/splits/{{garment}}.parquet",
+    params:
+        fold=lambda wc: parse_fold(wc.garment)[1],
+    wildcard_constraints:
+        garment=FOLD_GARMENTS or wildcard_choice([]),
+    log:
+        f"{LOGS}/splits/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/splits/{{garment}}.tsv",
+    conda:
+        "../../envs/core.yaml"
+    shell:
+        "python -m clothreg fold-splits --folds {input.folds} --fold {params.fold} "
+        "--out {output} > {log} 2>&1"
+
+
 rule study_table:
     input:
         tables=study_tables,
         results=study_shards,
+        splits=study_splits,
     output:
         table=f"{RESULTS}/metrics/{{study}}.parquet",
         markdown=report(f"{RESULTS}/metrics/{{study}}.md", caption="../report/experiments.rst",
@@ -24,7 +47,8 @@ rule study_table:
         "../../envs/core.yaml"
     shell:
         "python -m clothreg study --study {wildcards.study} --tables {input.tables} "
-        "--results {input.results} --settings {params.settings:q} --out {output.table} "
+        "--results {input.results} --splits {input.splits} --settings {params.settings:q} "
+        "--out {output.table} "
         "--out-md {output.markdown} --plot {output.plot} > {log} 2>&1"
 
 
@@ -57,11 +81,13 @@ rule study_renders:
 
 
 localrules:
+    fold_splits,
     study_table,
     noise,
     table3,
     seams,
     prediction,
+    cross_subject,
 
 
 rule noise:
@@ -88,5 +114,12 @@ rule prediction:
     default_target: False
 
 
-if EXPERIMENTS["in_all"]:
-    FINAL_TARGETS.extend(f for study in STUDY_NAMES for f in study_target(study))
+rule cross_subject:
+    input:
+        study_target("cross_subject"),
+    default_target: False
+
+
+if EXPERIMENTS["in_all"]:  # every study the config gives rows
+    FINAL_TARGETS.extend(f for study in STUDY_NAMES if EXPERIMENTS[study]
+                         for f in study_target(study))

@@ -35,7 +35,7 @@ rule train_prior:
         name=lambda wc: wc.garment if wc.prior == "prior" else f"{wc.garment}/{wc.prior}",
         seed=config["seed"],
     wildcard_constraints:
-        garment=wildcard_choice(GARMENTS),
+        garment=MODEL_GARMENTS,
         prior=wildcard_choice(PRIOR_NAMES),
     # after SyNoRiM's training, before the baselines' (see train_synorim)
     priority: 20

@@ -3,24 +3,24 @@
 # paper's metrics for every method and their aggregation into Table 2.
 rule register_shard:
     input:
+        unpack(normalized_files),
         unpack(variant_inputs),
         prior=lambda wc: f"{prior_folder(wc.method, wc.garment)}/model.safetensors",
         scans=method_scans,
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
-        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
     output:
         shard=f"{REG}/shard_{{shard}}.npz",
         meshes=directory(f"{REG}/meshes/shard_{{shard}}"),
     params:
         prior=lambda wc: prior_folder(wc.method, wc.garment),
-        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        normalized=normalized_folder,
         coarse=lambda wc, input: f"--coarse {input.coarse}" if "coarse" in input.keys() else "",
         settings=lambda wc: settings_json(variant_settings(wc.method)),
         frames_per_job=config["registration"]["frames_per_job"],
         seed=config["seed"],
     wildcard_constraints:
         method=f"({wildcard_choice(list(VARIANTS))}){ON_NOISY_SCANS}",
-        garment=wildcard_choice(GARMENTS),
+        garment=MODEL_GARMENTS,
         shard=r"\d+",
     # see infer_coarse
     priority: 10
@@ -44,15 +44,15 @@ rule register_shard:
 
 rule evaluate:
     input:
+        unpack(normalized_files),
         results=method_results,
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
-        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
     output:
         f"{RESULTS}/metrics/{{method}}/{{garment}}.parquet",
     params:
-        normalized=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        normalized=normalized_folder,
     wildcard_constraints:
-        garment=wildcard_choice(GARMENTS),
+        garment=MODEL_GARMENTS,
     log:
         f"{LOGS}/evaluate/{{method}}_{{garment}}.log",
     benchmark:

@@ -8,7 +8,7 @@ rule scans:
     # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
     priority: 40
     input:
-        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+        unpack(normalized_files),
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
     output:
         test=f"{SCANS}/test.npz",
@@ -22,12 +22,12 @@ rule scans:
             subcategory="{garment}",
         ),
     params:
-        data=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        data=normalized_folder,
         out=lambda wc: f"{RESULTS}/scans/{wc.garment}",
         settings=settings_json(config["scans"]),
         seed=config["seed"],
     wildcard_constraints:
-        garment=wildcard_choice(GARMENTS),
+        garment=MODEL_GARMENTS,
     resources:
         # pyrender's EGL backend renders on the GPU (osmesa on the CPU)
         gpu=1 if config["scans"]["backend"] == "egl" else 0,

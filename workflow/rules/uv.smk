@@ -8,7 +8,7 @@ rule bake_uv:
     # before the long trainings (priority 30 and less): it unlocks a garment's whole chain
     priority: 40
     input:
-        **dataset_files(f"{RESULTS}/normalized/{{garment}}"),
+        unpack(normalized_files),
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
     output:
         layout=f"{UV}/layout.safetensors",
@@ -28,11 +28,11 @@ rule bake_uv:
             subcategory="{garment}",
         ),
     params:
-        data=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
+        data=normalized_folder,
         out=lambda wc: f"{RESULTS}/uv/{wc.garment}",
         settings=settings_json(config["uv"]),
     wildcard_constraints:
-        garment=wildcard_choice(GARMENTS),
+        garment=MODEL_GARMENTS,
     threads: config["uv"]["threads"]
     log:
         f"{LOGS}/bake_uv/{{garment}}.log",

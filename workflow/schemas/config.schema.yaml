@@ -197,6 +197,14 @@ properties:
         items: {type: string}
         default: []
         description: clips of the extrapolation validation set, besides frames flagged 'validation' in frames.parquet
+      subjects:
+        type: array
+        items: {type: string}
+        description: >-
+          subjects whose frames make the sets above (the paper's Table 2: one); the other
+          subjects' frames are 'unused' there and serve the cross-subject study only.
+          Absent or empty = every subject (no default here: the splits' settings of a run
+          that does not name it stay as they were, so its results stay valid)
   scans:
     type: object
     description: >-
@@ -927,9 +935,10 @@ properties:
     description: >-
       the paper's studies beside Table 2, one target each (workflow/rules/experiments.smk),
       writing metrics/<study>.{parquet,md} and figures/<study>.png: `noise` (each method on
-      the clean and every noisy scan set of scans.noise), `table3` (the tau ablation) and
-      `seams` (registration with and without seam stitching, with the seams' opening) and
-      `prediction` (priors of different prediction targets)
+      the clean and every noisy scan set of scans.noise), `table3` (the tau ablation),
+      `seams` (registration with and without seam stitching, with the seams' opening),
+      `prediction` (priors of different prediction targets) and `cross_subject` (every
+      method trained on all subjects but one and tested on that one)
     additionalProperties: false
     default: {}
     properties:
@@ -962,12 +971,23 @@ properties:
         description: >-
           registration variants that differ in their prior (`prior`: the epsilon-prediction
           prior against a prior_variants entry such as x0-prediction)
+      cross_subject:
+        type: array
+        items: {type: string}
+        default: []
+        description: >-
+          methods of the cross-subject study (supplementary, "Cross-subject
+          generalization"): on each garment of the studies, one fold per subject (fold k:
+          the garment <garment>-fold<k>), every model trained on the other subjects'
+          frames and tested on every splits.stride-th frame of subject k; needs at least
+          two subjects
       in_all:
         type: boolean
         default: false
         description: >-
           build every study with the default target too (the smoke config, so that CI
-          runs their wiring); otherwise `snakemake noise`, `table3`, `seams`
+          runs their wiring); otherwise `snakemake noise`, `table3`, `seams`,
+          `prediction`, `cross_subject`
 $defs:
   registration_variant:
     type: object

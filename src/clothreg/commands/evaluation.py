@@ -64,12 +64,17 @@ def register_floors(sub: argparse._SubParsersAction) -> None:
 
 def register_study(sub: argparse._SubParsersAction) -> None:
     study = add_command(sub, "study", run_study,
-                        "one study's table and E_v plot (noise, table3, seams, prediction)")
-    study.add_argument("--study", required=True, help="noise, table3, seams or prediction")
+                        "one study's table and E_v plot (noise, table3, seams, prediction, "
+                        "cross_subject)")
+    study.add_argument("--study", required=True,
+                       help="noise, table3, seams, prediction or cross_subject")
     study.add_argument("--tables", nargs="+", required=True,
                        help="per-method metrics (metrics/<method>/<garment>.parquet)")
     study.add_argument("--results", nargs="*", default=[],
                        help="registration shards with seam gaps (seams)")
+    study.add_argument("--splits", nargs="*", default=[],
+                       help="the folds' split tables, splits/<garment>-fold<k>.parquet "
+                            "(cross_subject: their held-out subjects)")
     add_settings(study, "registration", "its variants: tau, stitch, prior")
     study.add_argument("--out", required=True, help="output parquet")
     study.add_argument("--out-md", required=True)
@@ -182,12 +187,16 @@ def run_floors_table(args: argparse.Namespace) -> None:
 
 def run_study(args: argparse.Namespace) -> None:
     """A study of the paper beside Table 2: E_v, E_pt, E_ps per method and setting (noise
-    level, tau or stitching), and the seams' opening for the seams study."""
+    level, tau, stitching, prior or held-out subject), and the seams' opening for the
+    seams study."""
+    from pathlib import Path
+
     from clothreg.atomic import save_parquet, save_text
     from clothreg.errors import ConfigError
     from clothreg.evaluation import read_tables
     from clothreg.experiments import (
         STUDIES,
+        held_out_subject,
         plot_layout,
         seam_gap_frames,
         study_markdown,
@@ -196,12 +205,14 @@ def run_study(args: argparse.Namespace) -> None:
     )
     from clothreg.figures import setting_plot
     from clothreg.registration.settings import RegistrationBlock
+    from clothreg.splits import load_splits
 
     if args.study not in STUDIES:
         raise ConfigError(f"--study: {args.study!r} is not a study ({', '.join(STUDIES)})")
     block = RegistrationBlock.from_json(args.settings)
     variants = {name: block.variant(name) for name in block.variants}
-    frames = with_settings(read_tables(args.tables), args.study, variants)
+    held_out = {Path(p).stem: held_out_subject(load_splits(p), p) for p in args.splits}
+    frames = with_settings(read_tables(args.tables), args.study, variants, held_out)
     if args.study == "seams":
         frames = frames.merge(seam_gap_frames(args.results), on=["method", "garment", "frame"],
                               how="left", validate="one_to_one")

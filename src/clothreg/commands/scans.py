@@ -19,6 +19,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                  "validation_clips")
     add_shared(splits, "garment")
 
+    fold = add_command(sub, "fold-splits", run_fold_splits,
+                       "one cross-subject fold as a split table (its held-out frames the test set)")
+    fold.add_argument("--folds", required=True, help="splits/<garment>_cross_subject.parquet")
+    fold.add_argument("--fold", required=True, type=int, help="fold number k (subject k held out)")
+    fold.add_argument("--out", required=True, help="output split table (.parquet)")
+
     table = add_command(sub, "splits-table", run_splits_table,
                         "which frames are in which set (markdown)")
     table.add_argument("--splits", nargs="+", required=True, help="splits/<garment>.parquet")
@@ -61,6 +67,15 @@ def run_splits(args: argparse.Namespace) -> None:
         mlflow.log_metrics({f"frames_{name}": int(counts.get(name, 0)) for name in SPLITS}
                            | {"cross_subject_folds": int(folds["fold"].nunique())})
     print(", ".join(f"{name}: {int(counts.get(name, 0))}" for name in SPLITS))
+
+
+def run_fold_splits(args: argparse.Namespace) -> None:
+    from clothreg.atomic import save_parquet
+    from clothreg.splits import fold_splits, load_splits
+
+    table = fold_splits(load_splits(args.folds), args.fold)
+    save_parquet(args.out, table)
+    print(table["split"].value_counts().to_string())
 
 
 def run_splits_table(args: argparse.Namespace) -> None:

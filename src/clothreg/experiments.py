@@ -84,7 +84,7 @@ def parse_fold(name: str) -> tuple[str, int | None]:
 
 
 def held_out_subject(split_table: pd.DataFrame, where: str = "fold") -> str:
-    """The subject of a fold's test frames (a split table of :func:`clothreg.splits.fold_splits`)."""
+    """The subject of a fold's test frames (a table of :func:`clothreg.splits.fold_splits`)."""
     subjects = set(split_table.loc[split_table["split"] != "train", "subject"].astype(str))
     if len(subjects) != 1:
         raise InputError(f"{where}: expected one held-out subject, found {sorted(subjects)}")

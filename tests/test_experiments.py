@@ -1,5 +1,6 @@
-"""The studies beside Table 2 (`clothreg study`): the noise, tau and seams tables, their
-markdown and plot, from per-method metrics and registration shards."""
+"""The studies beside Table 2 (`clothreg study`): the noise, tau, seams, prediction and
+cross-subject tables, their markdown and plot, from per-method metrics and registration
+shards."""
 
 from __future__ import annotations
 
@@ -163,4 +164,42 @@ def test_prior_variants_are_checked_like_the_prior_block():
         validate_config(config)
     config["prior_variants"] = {"x0": {"prediction": "sample"}}
     with pytest.raises(ConfigError, match="x0"):
+        validate_config(config)
+
+
+def test_cross_subject_rows_are_methods_by_held_out_subject_and_their_mean(tmp_path):
+    tables, splits = [], []
+    for fold, subject in enumerate(("subject_00", "subject_01")):
+        garment = f"g-fold{fold}"
+        for method, offset in (("ours", 1.0 + fold), ("lap_reg", 3.0)):
+            path = tmp_path / f"{method}_{fold}.parquet"
+            rows = metrics(method, offset).assign(garment=garment, split="interpolation")
+            rows.to_parquet(path)
+            tables.append(str(path))
+        table = pd.DataFrame({"frame": np.arange(6), "subject": [subject] * 4 + ["other"] * 2,
+                              "split": ["interpolation"] * 4 + ["train"] * 2})
+        table.to_parquet(tmp_path / f"{garment}.parquet")
+        splits.append(str(tmp_path / f"{garment}.parquet"))
+    assert run_study(tmp_path, "cross_subject", tables, "--splits", *splits) == 0
+    table = pd.read_parquet(tmp_path / "t.parquet")
+    e_v = table.set_index(["method", "subject"])["E_v"]
+    assert e_v[("ours", "subject_00")] == pytest.approx(2.5)  # offset 1 + mean frame 1.5
+    assert e_v[("ours", "subject_01")] == pytest.approx(3.5)
+    assert e_v[("ours", "mean")] == pytest.approx(3.0)
+    assert set(table["garment"]) == {"g"}
+    assert table.loc[table["subject"] == "subject_01", "fold"].tolist() == [1, 1]
+    text = (tmp_path / "t.md").read_text()
+    assert "g · subject_00 int. E_v" in text and "g · mean int. E_v" in text
+    assert "| ours | **2.50** | 0.50/0.25 | **3.50** | 1.00/0.50 | **3.00** | 0.75/0.38 |" in text
+    assert run_study(tmp_path, "cross_subject", tables, "--splits", splits[0]) == 1
+
+
+def test_the_cross_subject_study_needs_two_subjects():
+    config = smoke_config()
+    config["simulation"]["subjects"] = ["subject_00"]
+    with pytest.raises(ConfigError, match=r"tshirt1 has 1 subject .*needs at least 2"):
+        validate_config(config)
+    config = smoke_config()
+    config["splits"]["subjects"] = ["subject_04"]
+    with pytest.raises(ConfigError, match="splits/subjects: 'subject_04' is not simulated"):
         validate_config(config)

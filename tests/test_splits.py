@@ -12,6 +12,7 @@ from clothreg.splits import (
     SplitSettings,
     cross_subject_folds,
     evenly_spread,
+    fold_splits,
     frames_of,
     held_out_frames,
     load_splits,
@@ -136,6 +137,41 @@ def test_cross_subject_folds():
         assert train == set(others)  # all frames of the other three subjects
         np.testing.assert_array_equal(np.sort(val), own[::20])
         assert not train & set(val)
+
+
+def two_subjects() -> pd.DataFrame:
+    return pd.concat([frame_table({"walk": 50, "rare": 12}, subject="subject_00"),
+                      frame_table({"walk": 41, "rare": 12}, subject="subject_01", start=62)],
+                     ignore_index=True)
+
+
+def test_a_fold_is_a_split_table_testing_on_the_held_out_subject():
+    frames = two_subjects()
+    folds = cross_subject_folds(frames, stride=20)
+    for fold, held_out in enumerate(("subject_00", "subject_01")):
+        table = fold_splits(folds, fold)
+        train, test = frames_of(table, "train"), held_out_frames(table)
+        own = frames.loc[frames["subject"] == held_out, "frame"].to_numpy()
+        assert not set(train) & set(test)
+        assert set(table.loc[table["split"] != "train", "subject"]) == {held_out}
+        assert held_out not in set(table.loc[table["split"] == "train", "subject"])
+        np.testing.assert_array_equal(test, own[::20])
+        np.testing.assert_array_equal(train, np.setdiff1d(frames["frame"], own))
+    with pytest.raises(InputError, match="no fold 2"):
+        fold_splits(folds, 2)
+
+
+def test_the_main_sets_can_be_drawn_from_some_subjects_only():
+    frames = two_subjects()
+    table = make_splits(frames, stride=20, extrapolation_clips=["rare"],
+                        subjects=["subject_00"])
+    other = table["subject"] == "subject_01"
+    assert (table.loc[other, "split"] == "unused").all()
+    alone = make_splits(frames[frames["subject"] == "subject_00"], stride=20,
+                        extrapolation_clips=["rare"])
+    pd.testing.assert_frame_equal(table[~other].reset_index(drop=True), alone)
+    with pytest.raises(InputError, match="subject_07"):
+        make_splits(frames, subjects=["subject_07"])
 
 
 def test_single_subject_has_no_folds():

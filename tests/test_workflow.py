@@ -59,6 +59,32 @@ def test_smoke_config_schedules_every_study():
         demo.stdout + demo.stderr
 
 
+def test_smoke_config_schedules_the_cross_subject_study(tmp_path):
+    """`snakemake cross_subject`: a fold garment per subject, with its own split table,
+    scans and models on its garment's frames; a garment of one subject is refused."""
+    result = snakemake("cross_subject", "-n", "--nolock", "-d", str(tmp_path / "run"),
+                       "--configfile", str(REPO / "config/smoke.yaml"))
+    out = result.stdout + result.stderr
+    assert result.returncode == 0, out
+    for fold in ("tshirt1-fold0", "tshirt1-fold1"):
+        assert f"output: results/smoke/splits/{fold}.parquet" in out
+        assert f"output: results/smoke/models/{fold}/synorim/model.safetensors" in out
+        assert f"output: results/smoke/metrics/lap_reg/{fold}.parquet" in out
+        assert (f"--normalized results/smoke/normalized/tshirt1 --splits "
+                f"results/smoke/splits/{fold}.parquet") in out  # its garment's frames
+    assert "tshirt1-fold2" not in out and "skirt1-fold" not in out
+    assert "results/smoke/metrics/cross_subject.md" in out and "study=cross_subject" in out
+    config = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
+    config["simulation"]["subjects"] = ["subject_00"]
+    (tmp_path / "one.yaml").write_text(yaml.safe_dump(config))
+    refused = snakemake("cross_subject", "-n", "--nolock", "-d", str(tmp_path / "run"),
+                        "--configfile", str(tmp_path / "one.yaml"))
+    assert refused.returncode != 0
+    assert ("invalid config: experiments/cross_subject: tshirt1 has 1 subject "
+            "(simulation/subjects); the cross-subject study needs at least 2\n") in \
+        refused.stdout + refused.stderr
+
+
 def test_invalid_config_stops_with_the_key(tmp_path):
     config = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
     config["normalize"]["max_itre"] = 3

@@ -100,6 +100,7 @@ def check_config_values(config: Mapping[str, Any]) -> None:
     if outside:
         raise ConfigError(f"experiments/garments: {outside[0]!r} is not a garment of this "
                           f"config (garments: {sorted(config.get('garments', {}))})")
+    check_subjects(config, blocks)
     registration, prior = blocks["registration"], blocks["prior"]
     floor = blocks["evaluation"].floor_method
     if floor not in registration.variants:
@@ -116,6 +117,26 @@ def check_config_values(config: Mapping[str, Any]) -> None:
         if settings.sample_steps > steps:
             raise ConfigError(f"{where}: sample_steps={settings.sample_steps} exceeds "
                               f"the train_timesteps={steps} of {settings.prior}")
+
+
+def check_subjects(config: Mapping[str, Any], blocks: Mapping[str, Settings]) -> None:
+    """The simulated subjects cover splits/subjects, and the cross-subject study has two
+    or more on each of its garments (an ingested garment's are known once it is split)."""
+    garments = config.get("garments", {})
+    simulated = [g for g in garments if garments[g].get("source") == "simulate"]
+    subjects = set(config.get("simulation", {}).get("subjects", ["subject_00"]))
+    missing = sorted(set(blocks["splits"].subjects) - subjects) if simulated else []
+    if missing:
+        raise ConfigError(f"splits/subjects: {missing[0]!r} is not simulated "
+                          f"(simulation/subjects: {sorted(subjects)})")
+    experiments = blocks["experiments"]
+    if not experiments.cross_subject:
+        return
+    for garment in experiments.garments or list(garments):
+        if garment in simulated and len(subjects) < 2:
+            raise ConfigError(f"experiments/cross_subject: {garment} has {len(subjects)} "
+                              "subject (simulation/subjects); the cross-subject study needs "
+                              "at least 2")
 
 
 def prior_variant_settings(config: Mapping[str, Any]) -> dict[str, Any]:

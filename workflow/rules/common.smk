@@ -254,30 +254,17 @@ def simulated_subjects(garment):
     return sorted(set(config["simulation"]["subjects"]))
 
 
-def too_few_subjects(garment, count):
-    return WorkflowError(f"invalid config: experiments/cross_subject: {garment} has {count} "
-                         "subject(s); the cross-subject study needs at least 2 "
-                         "(simulation/subjects, or the subject column of its frames)")
-
-
-for _garment in CROSS_SUBJECT_GARMENTS:
-    if _garment not in config["garments"]:
-        raise WorkflowError(f"invalid config: experiments/garments: {_garment!r} is not a "
-                            f"garment of this run ({', '.join(GARMENTS)})")
-    _subjects = simulated_subjects(_garment)
-    if _subjects is not None and len(_subjects) < 2:
-        raise too_few_subjects(_garment, len(_subjects))
-
-
 def garment_folds(garment):
-    """The fold garments of a garment, one per subject (an ingested garment's subjects
-    are known once it is split: a checkpoint)."""
+    """The fold garments of a garment, one per subject (a simulated garment's are checked
+    with the config, an ingested garment's are known once it is split: a checkpoint)."""
     subjects = simulated_subjects(garment)
     if subjects is None:
         cross = checkpoints.splits.get(garment=garment).output.cross
         count = pd.read_parquet(cross, columns=["fold"])["fold"].nunique()
         if count < 2:
-            raise too_few_subjects(garment, max(count, 1))
+            raise WorkflowError(f"experiments/cross_subject: {garment} has one subject in "
+                                f"{cross} (its frames' subject column); the cross-subject "
+                                "study needs at least 2")
     else:
         count = len(subjects)
     return [fold_garment(garment, k) for k in range(count)]

@@ -75,6 +75,15 @@ def test_capture_frames_are_in_no_cross_subject_fold():
     assert not set(folds["frame"]) & {80, 81}
 
 
+def test_splits_subjects_leave_the_capture_frames_the_test_set():
+    frames = with_capture(simulated_table({"walk": 40}, subjects=("s0", "s1")), 2)
+    table = make_splits(frames, stride=4, subjects=["s0"])
+    assert set(frames_of(table, CAPTURE)) == {80, 81}
+    # the other subject's frames are in no set, not even training
+    assert set(frames_of(table, "unused")) == set(range(40, 80))
+    assert set(frames_of(table, "train")) <= set(range(40))
+
+
 def test_a_capture_frame_marked_validation_is_refused():
     frames = with_capture(simulated_table({"walk": 40}), 2)
     frames.loc[frames.index[-1], "validation"] = True

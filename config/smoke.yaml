@@ -4,11 +4,12 @@ seed: 0
 mlflow:
   tracking_uri: null
 garments:
-  tshirt1: {source: simulate, pattern: tshirt1}
+  # the second subject only for the cross-subject study
+  tshirt1: {source: simulate, pattern: tshirt1, subjects: [subject_00, subject_01]}
   skirt1: {source: simulate, pattern: skirt1}
-simulation:  # tiny: ~300 vertices, 2 clips + the rare ones, 12 frames each, 2 subjects
+simulation:  # tiny: ~300 vertices, 2 clips + the rare ones, 12 frames each
   resolution: 300
-  subjects: [subject_00, subject_01]  # the second only for the cross-subject study
+  subjects: [subject_00]
   clips: {tshirt: [arm_raise, torso_twist], skirt: [walk, torso_twist]}
   frames_per_clip: 12
   fps: 12.0

@@ -196,10 +196,18 @@ def test_cross_subject_rows_are_methods_by_held_out_subject_and_their_mean(tmp_p
 
 def test_the_cross_subject_study_needs_two_subjects():
     config = smoke_config()
-    config["simulation"]["subjects"] = ["subject_00"]
-    with pytest.raises(ConfigError, match=r"tshirt1 has 1 subject .*needs at least 2"):
+    config["garments"]["tshirt1"]["subjects"] = ["subject_00"]
+    with pytest.raises(ConfigError, match=r"tshirt1 has 1 subject \(garments/tshirt1/subjects\)"
+                       r".*needs at least 2"):
         validate_config(config)
     config = smoke_config()
-    config["splits"]["subjects"] = ["subject_04"]
-    with pytest.raises(ConfigError, match="splits/subjects: 'subject_04' is not simulated"):
+    del config["garments"]["tshirt1"]["subjects"]  # then simulation/subjects: one
+    with pytest.raises(ConfigError, match=r"tshirt1 has 1 subject \(simulation/subjects\)"):
         validate_config(config)
+    config = smoke_config()
+    config["splits"]["subjects"] = ["subject_01"]  # tshirt1 has it, skirt1 does not
+    with pytest.raises(ConfigError, match="splits/subjects: 'subject_01' is not simulated "
+                       "for skirt1"):
+        validate_config(config)
+    config["simulation"]["subjects"] = ["subject_01"]
+    validate_config(config)  # every garment has it now

@@ -74,14 +74,20 @@ def test_smoke_config_schedules_the_cross_subject_study(tmp_path):
                 f"results/smoke/splits/{fold}.parquet") in out  # its garment's frames
     assert "tshirt1-fold2" not in out and "skirt1-fold" not in out
     assert "results/smoke/metrics/cross_subject.md" in out and "study=cross_subject" in out
+    # only tshirt1 lists a second subject (garments/tshirt1/subjects)
+    assert '"subjects": ["subject_00", "subject_01"]' in out
+    skirt = snakemake("results/smoke/data/skirt1/meta.json", "-n", "--nolock", "-d",
+                      str(tmp_path / "run"), "--configfile", str(REPO / "config/smoke.yaml"))
+    assert skirt.returncode == 0, skirt.stdout + skirt.stderr
+    assert '"subjects": ["subject_00"]' in skirt.stdout + skirt.stderr
     config = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
-    config["simulation"]["subjects"] = ["subject_00"]
+    config["garments"]["tshirt1"]["subjects"] = ["subject_00"]
     (tmp_path / "one.yaml").write_text(yaml.safe_dump(config))
     refused = snakemake("cross_subject", "-n", "--nolock", "-d", str(tmp_path / "run"),
                         "--configfile", str(tmp_path / "one.yaml"))
     assert refused.returncode != 0
     assert ("invalid config: experiments/cross_subject: tshirt1 has 1 subject "
-            "(simulation/subjects); the cross-subject study needs at least 2\n") in \
+            "(garments/tshirt1/subjects); the cross-subject study needs at least 2\n") in \
         refused.stdout + refused.stderr
 
 

@@ -146,24 +146,41 @@ def run_garments(config: Mapping[str, Any]) -> list[str]:
     return sorted(set(config.get("garments", {})) - set(capture_garments(config).values()))
 
 
+def garment_subjects(config: Mapping[str, Any], garment: str) -> list[str]:
+    """A simulated garment's mannequins: ``garments/<name>/subjects``, else
+    ``simulation/subjects``."""
+    default = config.get("simulation", {}).get("subjects", ["subject_00"])
+    return list(config["garments"][garment].get("subjects", default))
+
+
 def check_subjects(config: Mapping[str, Any], blocks: Mapping[str, Settings]) -> None:
-    """The simulated subjects cover splits/subjects, and the cross-subject study has two
-    or more on each of its garments (an ingested garment's are known once it is split)."""
+    """Each simulated garment's subjects cover splits/subjects, and the cross-subject study
+    has two or more on each of its garments (an ingested garment's are known once it is
+    split)."""
     garments = config.get("garments", {})
-    simulated = [g for g in garments if garments[g].get("source") == "simulate"]
-    subjects = set(config.get("simulation", {}).get("subjects", ["subject_00"]))
-    missing = sorted(set(blocks["splits"].subjects) - subjects) if simulated else []
-    if missing:
-        raise ConfigError(f"splits/subjects: {missing[0]!r} is not simulated "
-                          f"(simulation/subjects: {sorted(subjects)})")
+    simulated = {g: set(garment_subjects(config, g)) for g in garments
+                 if garments[g].get("source") == "simulate"}
+    for garment, subjects in simulated.items():
+        missing = sorted(set(blocks["splits"].subjects) - subjects)
+        if missing:
+            raise ConfigError(f"splits/subjects: {missing[0]!r} is not simulated for "
+                              f"{garment} ({subject_key(garments, garment)}: "
+                              f"{sorted(subjects)})")
     experiments = blocks["experiments"]
     if not experiments.cross_subject:
         return
     for garment in experiments.garments or list(garments):
-        if garment in simulated and len(subjects) < 2:
-            raise ConfigError(f"experiments/cross_subject: {garment} has {len(subjects)} "
-                              "subject (simulation/subjects); the cross-subject study needs "
-                              "at least 2")
+        if garment in simulated and len(simulated[garment]) < 2:
+            raise ConfigError(f"experiments/cross_subject: {garment} has "
+                              f"{len(simulated[garment])} subject "
+                              f"({subject_key(garments, garment)}); the cross-subject study "
+                              "needs at least 2")
+
+
+def subject_key(garments: Mapping[str, Any], garment: str) -> str:
+    """Where a garment's subjects come from, for messages."""
+    return (f"garments/{garment}/subjects" if "subjects" in garments[garment]
+            else "simulation/subjects")
 
 
 def prior_variant_settings(config: Mapping[str, Any]) -> dict[str, Any]:

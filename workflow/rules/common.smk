@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from clothreg.config import capture_garments, run_garments
+from clothreg.config import capture_garments, garment_subjects, run_garments
 from clothreg.errors import ConfigError
 from clothreg.experiments import FOLD_MARK, STUDIES, fold_garment, parse_fold
 from clothreg.gpus import gpus_for
@@ -263,10 +263,18 @@ CROSS_SUBJECT_GARMENTS = STUDY_GARMENTS if EXPERIMENTS["cross_subject"] else []
 
 
 def simulated_subjects(garment):
-    """A simulated garment's subjects (the config's); None for an ingested one."""
+    """A simulated garment's subjects (its own, else the config's); None for an ingested one."""
     if config["garments"][garment]["source"] != "simulate":
         return None
-    return sorted(set(config["simulation"]["subjects"]))
+    return sorted(set(garment_subjects(config, garment)))
+
+
+def simulation_settings(garment):
+    """The simulation block of a garment: its own subjects where it lists them."""
+    block = config.get("simulation", {})
+    if "subjects" in config["garments"][garment]:
+        block = {**block, "subjects": garment_subjects(config, garment)}
+    return settings_json(block)
 
 
 def garment_folds(garment):

@@ -23,7 +23,7 @@ rule simulate:
     output:
         **dataset_files(f"{RESULTS}/data/{{garment}}"),
     params:
-        settings=settings_json(config.get("simulation", {})),
+        settings=lambda wc: simulation_settings(wc.garment),
         pattern=lambda wc: garment_config(wc).get("pattern", TEMPLATE_CLOTH),
         template=lambda wc: (
             f"--template {shlex.quote(garment_config(wc)['template'])}"

@@ -1119,6 +1119,14 @@ $defs:
         description: >-
           ingest only; glob of the frame files in `frames` (null = every .obj/.ply), e.g.
           'frame_*.ply' when the template or other meshes lie there
+      subjects:
+        type: array
+        minItems: 1
+        uniqueItems: true
+        items: {enum: [subject_00, subject_01, subject_02, subject_03, subject_04]}
+        description: >-
+          simulate only; this garment's mannequins instead of simulation/subjects (e.g.
+          four for the garment of the cross-subject study, one for the others)
       test_frames:
         type: [string, "null"]
         default: null
@@ -1130,6 +1138,6 @@ $defs:
           set: nothing is trained on it
     allOf:
       - if: {properties: {source: {const: ingest}}}
-        then: {required: [frames, template]}
+        then: {required: [frames, template], not: {required: [subjects]}}
       - if: {properties: {source: {const: simulate}}, not: {required: [template]}}
         then: {required: [pattern]}

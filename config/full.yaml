@@ -1,109 +1,136 @@
-# Full run: all four garments and every experiment, at a scale a workstation
-# finishes in hours.
+# Full run: the paper's whole protocol on four garments, every table and study
+# (`snakemake paper_tables`), at the demo's recipe (chosen on validation frames,
+# docs/prior.md, docs/coarse.md, docs/registration.md), so that 2 CPU cores finish it
+# from an empty results folder in at most 2.5 hours (README gives the measured time).
+# The paper's own settings, for GPUs and SLURM: config/paper.yaml.
 run: full
 seed: 0
 mlflow:
-  tracking_uri: null
+  tracking_uri: null  # null: $MLFLOW_TRACKING_URI, else sqlite:///results/full/mlflow.db
 garments:
-  tshirt1: {source: simulate, pattern: tshirt1}
+  # T-shirt 1 on four mannequins for the cross-subject study (its other tables: the first)
+  tshirt1: {source: simulate, pattern: tshirt1,
+            subjects: [subject_00, subject_01, subject_02, subject_03]}
   tshirt2: {source: simulate, pattern: tshirt2}
   skirt1: {source: simulate, pattern: skirt1}
   skirt2: {source: simulate, pattern: skirt2}
-simulation:  # 4 subjects x (6 clips + the rare one) x 16 frames = 448 frames per garment, 1.6 s clips
-  resolution: 1300
-  subjects: [subject_00, subject_01, subject_02, subject_03]
+simulation:  # ~1.6k vertices, 6 clips + the rare one, 40 frames each (280 frames per garment)
+  resolution: 1600
+  subjects: [subject_00]  # one mannequin per garment, as the paper's Table 2
   clips:
     tshirt: [arm_swing, arm_raise, torso_twist, torso_bend, reach, walk]
     skirt: [walk, kick, squat, torso_twist, torso_bend, arm_swing]
-  frames_per_clip: 16
-  fps: 10.0
+  frames_per_clip: 40
+  fps: 25.0
   dt: 0.004
-  settle_s: 0.8
+  settle_s: 1.0
 normalize:
   tol_mm: 1.0e-4
   max_iter: 100
-uv:  # 128x128 maps
-  resolution: 128
+uv:  # demo: 64x64 maps
+  resolution: 64
   dilation: 2.0
   refine: auto
-  fit_box: false
+  fit_box: true  # stretch the UV charts over the map: ~6x more pixels per wedge at 64x64
   previews: 8
   threads: 1
-prior:  # 128x128 maps, a mid-size U-Net; a GPU workstation trains it in about an hour
-  block_out_channels: [32, 64, 128, 128, 256]
-  layers_per_block: 2
-  attention_levels: [4]
-  mid_attention: true
-  norm_num_groups: 32
-  steps: 30000
+prior:  # slim 1M-parameter U-Net at 64x64, batch 16; recipe from the validation study (docs/prior.md)
+  block_out_channels: [16, 32, 64, 64]
+  layers_per_block: 1
+  norm_num_groups: 8
+  loss_weighting: min_snr  # the paper's epsilon-prediction, min-SNR-5 weighted
+  cpu_bf16: true  # bf16 autocast where the CPU has it: 800 steps in ~4 CPU-min
+  steps: 800
   batch_size: 16
-  lr: 2.0e-4
-  lr_warmup: 500
-  ema_decay: 0.9995
-  checkpoint_every: 1000
-  log_every: 50
-  threads: 4
+  lr: 2.0e-3
+  lr_warmup: 50
+  ema_decay: 0.995
+  checkpoint_every: 100
+  log_every: 10
+  threads: 1
   sample_steps: 50
   eta: 0.0
-  quality_samples: 32
-prior_variants:  # the prediction study's second prior: the prior block, predicting x0
+  grid_samples: 8
+  quality_samples: 12
+prior_variants:  # the prediction study's second prior: the same recipe, predicting x0
   prior_x0: {prediction: sample}
 splits:
-  stride: 20
+  stride: 20  # paper: every 20th frame of the ordinary clips is an interpolation frame
   offset: 0
-  extrapolation_clips: []
+  extrapolation_clips: []  # besides frames flagged 'extrapolation' by the simulator
+  extrapolation_stride: 2  # every other frame of the 40-frame rare clip (80 ms apart): 20 test frames
+  validation_offset: -1  # interpolation validation frames half a stride after the test ones
+  validation_clips: []  # besides frames flagged 'validation' by the simulator
+  subjects: [subject_00]  # Table 2, 3, 4 and the studies: one subject (tshirt1's others: cross_subject)
 scans:
   backend: osmesa
   normals: image
   points: 24000
-  voxel_mm: 2.5
-  normal_neighbours: 16
-  train_frames: 1000
+  voxel_mm: 3.0
+  normal_neighbours: 12
+  train_frames: 150
+  validation_frames: 12  # per validation split: what the tune target reads
   quality_every: 10
-  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 320, height: 320, fx: 375.0, fy: 375.0, up_axis: auto}
-  noise: {gaussian: [1.0, 2.0, 3.0, 4.0, 5.0], laplace: [3.0, 4.0, 5.0], reestimate_normals: true}
-synorim:
-  threads: 4
+  rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 300.0, fy: 300.0, up_axis: auto}
+  noise: {gaussian: [1.0, 2.0, 3.0, 4.0, 5.0], laplace: [3.0, 4.0, 5.0], reestimate_normals: true}  # the supplementary's levels
+synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/frame
+  threads: 1
   n_basis: 24
-  width: 64
-  k: 16
-  source_points: 1024
-  target_points: 1024
-  descriptor_steps: 2000
-  basis_steps: 6000
-  checkpoint_every: 500
-registration:
-  frames_per_job: 16
-  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 5, batch_frames: 8}
+  width: 48
+  k: 12
+  source_points: 512
+  target_points: 512
+  descriptor_steps: 4000  # the descriptors' matches limit the extrapolation sets
+  basis_steps: 2400  # half of them restarted from the model's own result (bootstrap_prob)
+  gt_align_prob: 0.3
+  checkpoint_every: 100
+  test_passes: 4
+  test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
+registration:  # the paper's sampler (S = 50, tau = 20), and the variants of Tables 3 and 4 and the studies
+  frames_per_job: 32  # one shard per variant and garment (12 + 20 test frames)
+  # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio, max_points
+  # precision and final_correspondence_every from the validation sweeps (docs/registration.md:
+  # benchmarks/results/tune_demo/)
+  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 100, final_rho_ratio: 0.1,
+             max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5}
   variants:
     ours: {}
-    ours_tau50: {tau: 50}
-    ours_tau40: {tau: 40}
+    ours_tau40: {tau: 40}  # Table 3: tau 40 .. 0
     ours_tau30: {tau: 30}
     ours_tau10: {tau: 10}
     ours_tau0: {tau: 0}
-    ours_kp50: {keypoints: 50}
+    ours_kp50: {keypoints: 50}  # Table 4: N_k ground-truth keypoints instead of SyNoRiM's
     ours_kp100: {keypoints: 100}
     ours_kp200: {keypoints: 200}
     ours_nostitch: {stitch: false}  # the seams study
-    ours_x0: {prior: prior_x0}
-evaluation:
-  methods: [mean, icp, synorim, ours, ours_tau50, ours_tau40, ours_tau30, ours_tau10, ours_tau0,
-            ours_kp50, ours_kp100, ours_kp200, lap_reg, lap_precond, arap, 3dcoded,
-            3dcoded_opt, pca, vae, pca_kp50, pca_kp100, pca_kp200, vae_kp50, vae_kp100,
-            vae_kp200]
+    ours_x0: {prior: prior_x0}  # the prediction study
+evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
+  methods: [mean, icp, synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
   figure_frames: 2
-experiments:  # the studies beside Table 2, on T-shirt 1 (`snakemake noise`, `table3`, `seams`, `prediction`, `cross_subject`)
+  floor_frames: 4  # test frames per split of the error floors (report)
+experiments:  # the studies beside Table 2, on T-shirt 1, in the default target
   garments: [tshirt1]
-  noise: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]  # on every level of scans.noise
+  noise: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]  # every level of scans.noise
   table3: [ours_tau40, ours_tau30, ours, ours_tau10, ours_tau0]  # tau 40 .. 0 (ours: 20)
   seams: [ours, ours_nostitch]
   prediction: [ours, ours_x0]  # the epsilon-prediction prior against prior_x0
   # 4 folds (tshirt1-fold0 .. 3): every model trained on 3 subjects, tested on the 4th
   cross_subject: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
-baselines:  # every Table-2 row and the Table-4 keypoint variants, workstation scale
-  threads: 2
-  refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, scan_points: 16384, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}
+  in_all: true
+tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
+  frames_per_split: 8
+  registration:  # rounds 1-5 of docs/registration.md swept these around the base of their time
+    rho: [0.15, 0.6]
+    rho_late: [0.1, 1.0]
+    final_repeats: [40, 60]
+    final_rho_ratio: [1.0, 0.3, 0.03]
+    max_points: [4096, 16384]
+    huber_coarse_mm: [3.0, 30.0]
+    max_step_rms: [0.5]
+  coarse_iterations: [1, 2, 3, 4]
+baselines:  # every Table-2 row; <= 6 min for both garments on 2 cores (docs/baselines.md)
+  threads: 1
+  refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, huber_mm: 2.0, correspondence_every: 10, scan_points: 8192, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}
   pca: {variance: 0.95}
-  vae: {channels: [16, 32, 64, 128, 128], latent_channels: [16, 8, 4], steps: 5000, batch_size: 16, fit_iterations: 200, keypoint_iterations: 200, scan_points: 16384}
-  coded: {latent: 512, encoder_width: 64, decoder_width: 512, input_points: 2500, decoder_vertices: 4096, steps: 5000, batch_size: 16, opt_iterations: 200, opt_points: 8192}
+  vae: {channels: [16, 32, 64, 64], latent_channels: [8, 4], steps: 500, batch_size: 16, lr: 2.0e-3, kl_weight: 1.0e-3, checkpoint_every: 100, fit_iterations: 60, keypoint_iterations: 60, scan_points: 8192}
+  coded: {latent: 256, encoder_width: 64, decoder_width: 128, input_points: 1024, decoder_vertices: 512, steps: 500, batch_size: 8, lr: 1.0e-3, checkpoint_every: 100, opt_iterations: 50, opt_points: 2048}

@@ -6,13 +6,16 @@ seed: 0
 mlflow:
   tracking_uri: null
 garments:
-  tshirt1: {source: simulate, pattern: tshirt1}
+  # T-shirt 1 on four mannequins: the supplementary's cross-subject study; its other tables,
+  # like every other garment's, on one (the paper's Table 2 is one subject per garment)
+  tshirt1: {source: simulate, pattern: tshirt1,
+            subjects: [subject_00, subject_01, subject_02, subject_03]}
   tshirt2: {source: simulate, pattern: tshirt2}
   skirt1: {source: simulate, pattern: skirt1}
   skirt2: {source: simulate, pattern: skirt2}
-simulation:  # paper-like: ~10k vertices (the real template has 10186), every clip, 4 subjects
+simulation:  # paper-like: ~10k vertices (the real template has 10186), every clip
   resolution: 10000
-  subjects: [subject_00, subject_01, subject_02, subject_03]
+  subjects: [subject_00]
   clips: null
   frames_per_clip: 120
   fps: 30.0
@@ -58,6 +61,7 @@ splits:
   stride: 20
   offset: 0
   extrapolation_clips: []
+  subjects: [subject_00]  # Tables 2-4 and the studies; tshirt1's others: cross_subject
 scans:
   backend: egl
   normals: image
@@ -106,6 +110,8 @@ experiments:  # the studies beside Table 2, on T-shirt 1 (`snakemake noise`, `ta
   table3: [ours_tau40, ours_tau30, ours, ours_tau10, ours_tau0]  # tau 40 .. 0 (ours: 20)
   seams: [ours, ours_nostitch]
   prediction: [ours, ours_x0]  # the epsilon-prediction prior against prior_x0
+  # 4 folds (tshirt1-fold0 .. 3): every model trained on 3 subjects, tested on the 4th
+  cross_subject: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
 baselines:  # the supplementary's refinement settings; learned baselines at full size
   threads: 4
   device: cuda

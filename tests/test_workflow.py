@@ -91,6 +91,27 @@ def test_smoke_config_schedules_the_cross_subject_study(tmp_path):
         refused.stdout + refused.stderr
 
 
+def test_paper_tables_of_the_full_config(tmp_path):
+    """`snakemake paper_tables` (config/full.yaml): Table 2 on every garment, Table 4 and
+    the studies on T-shirt 1, the cross-subject folds on its four subjects."""
+    result = snakemake("paper_tables", "-n", "--nolock", "-d", str(tmp_path / "run"),
+                       "--configfile", str(REPO / "config/full.yaml"))
+    out = result.stdout + result.stderr
+    assert result.returncode == 0, out
+    for table in ("table2/summary.md", "table4/summary.md", "noise.md", "table3.md",
+                  "seams.md", "prediction.md", "cross_subject.md"):
+        assert f"results/full/metrics/{table}" in out, table
+    for garment in ("tshirt1", "tshirt2", "skirt1", "skirt2"):
+        assert f"output: results/full/metrics/3dcoded/{garment}.parquet" in out
+    assert "output: results/full/metrics/pca_kp50/tshirt1.parquet" in out
+    assert "pca_kp50/skirt2" not in out
+    assert "tshirt1-fold3" in out and "tshirt1-fold4" not in out and "tshirt2-fold" not in out
+    demo = snakemake("paper_tables", "-n", "--nolock", "-d", str(tmp_path / "demo"),
+                     "--configfile", str(REPO / "config/config.yaml"))
+    assert demo.returncode != 0
+    assert "this config names no rows" in demo.stdout + demo.stderr
+
+
 def test_invalid_config_stops_with_the_key(tmp_path):
     config = yaml.safe_load((REPO / "config" / "smoke.yaml").read_text())
     config["normalize"]["max_itre"] = 3

@@ -79,7 +79,7 @@ rule run_baseline:
 rule aggregate_table:
     input:
         lambda wc: expand(f"{RESULTS}/metrics/{{method}}/{{garment}}.parquet",
-                          method=table_methods(wc.table), garment=GARMENTS),
+                          method=table_methods(wc.table), garment=table_garments(wc.table)),
     output:
         frames=f"{RESULTS}/metrics/{{table}}/frames.parquet",
         summary=f"{RESULTS}/metrics/{{table}}/summary.parquet",

@@ -250,6 +250,12 @@ def table_methods(table):
     return table_rows(table, VARIANTS)
 
 
+def table_garments(table):
+    """Table 2 is every garment's; Table 4 (sparse keypoints), like the paper's, is on the
+    studies' garments (experiments.garments: T-shirt 1)."""
+    return STUDY_GARMENTS if table == "table4" else GARMENTS
+
+
 # --- the studies beside Table 2 (experiments.smk) ----------------------------------
 EXPERIMENTS = config["experiments"]
 STUDY_GARMENTS = EXPERIMENTS["garments"] or GARMENTS

@@ -88,6 +88,7 @@ localrules:
     seams,
     prediction,
     cross_subject,
+    paper_tables,
 
 
 rule noise:
@@ -117,6 +118,16 @@ rule prediction:
 rule cross_subject:
     input:
         study_target("cross_subject"),
+    default_target: False
+
+
+# Every table of the paper and its supplementary: Table 2, Table 3 (tau), Table 4 (sparse
+# keypoints) and each study. A config that names no rows for one says so in one line.
+rule paper_tables:
+    input:
+        f"{RESULTS}/metrics/table2/summary.md",
+        f"{RESULTS}/metrics/table4/summary.md",
+        [f for study in STUDY_NAMES for f in study_target(study)],
     default_target: False
 
 

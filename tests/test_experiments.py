@@ -211,3 +211,8 @@ def test_the_cross_subject_study_needs_two_subjects():
         validate_config(config)
     config["simulation"]["subjects"] = ["subject_01"]
     validate_config(config)  # every garment has it now
+    config = smoke_config()
+    config["garments"]["skirt1"] = {"source": "ingest", "frames": "f", "template": "t.obj",
+                                    "subjects": ["subject_00"]}
+    with pytest.raises(ConfigError, match="garments/skirt1/subjects: only for source simulate"):
+        validate_config(config)

@@ -160,6 +160,10 @@ def check_subjects(config: Mapping[str, Any], blocks: Mapping[str, Settings]) ->
     garments = config.get("garments", {})
     simulated = {g: set(garment_subjects(config, g)) for g in garments
                  if garments[g].get("source") == "simulate"}
+    listed = sorted(g for g in garments if "subjects" in garments[g] and g not in simulated)
+    if listed:  # an ingested garment's subjects are its frames' subject column
+        raise ConfigError(f"garments/{listed[0]}/subjects: only for source simulate (an "
+                          "ingested garment's subjects come from its frames table)")
     for garment, subjects in simulated.items():
         missing = sorted(set(blocks["splits"].subjects) - subjects)
         if missing:

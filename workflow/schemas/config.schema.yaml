@@ -1138,6 +1138,6 @@ $defs:
           set: nothing is trained on it
     allOf:
       - if: {properties: {source: {const: ingest}}}
-        then: {required: [frames, template], not: {required: [subjects]}}
+        then: {required: [frames, template]}
       - if: {properties: {source: {const: simulate}}, not: {required: [template]}}
         then: {required: [pattern]}

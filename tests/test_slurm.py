@@ -18,8 +18,10 @@ float tolerance (another process layout). When the smoke config cannot build its
 from __future__ import annotations
 
 import base64
+import html
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -352,3 +354,24 @@ def test_compare_cli_on_two_smoke_runs(case, local_run, resumed_run, capsys):
     mismatch = metrics[~np.isclose(metrics.a.astype(float), metrics.b.astype(float),
                                    rtol=0, atol=0, equal_nan=True)]
     assert mismatch.empty, mismatch.to_string()
+
+
+def test_report_opens_on_the_results_table(case, local_run, tmp_path):
+    """The smoke run's report, rendered by a real browser, shows the summary table on its
+    first page, outside the page's scripts (where it sits before rendering)."""
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        pytest.skip("no headless browser (Debian: apt-get install chromium)")
+    summary = case.results(local_run) / "metrics" / "summary.md"
+    if not summary.is_file():
+        pytest.skip(f"ran {case.note}: no summary table")
+    report, log = tmp_path / "report.html", tmp_path / "report.log"
+    command = snakemake_cmd(local_run, case, "--cores", "1", "--nolock", "--report", str(report))
+    assert run(command, log) == 0, tail(log)
+    page = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu",
+                           "--virtual-time-budget=20000", "--dump-dom", report.as_uri()],
+                          capture_output=True, text=True, timeout=300)
+    assert page.returncode == 0, page.stderr[-2000:]
+    rendered = re.sub(r"<script\b.*?</script>", "", page.stdout, flags=re.S)
+    ours = next(line for line in summary.read_text().splitlines() if line.startswith("| ours"))
+    assert html.escape(ours, quote=False) in rendered

@@ -99,7 +99,7 @@ def test_paper_tables_of_the_full_config(tmp_path):
     out = result.stdout + result.stderr
     assert result.returncode == 0, out
     for table in ("table2/summary.md", "table4/summary.md", "noise.md", "table3.md",
-                  "seams.md", "prediction.md", "cross_subject.md"):
+                  "seams.md", "prediction.md", "cross_subject.md", "summary.md", "floors.md"):
         assert f"results/full/metrics/{table}" in out, table
     for garment in ("tshirt1", "tshirt2", "skirt1", "skirt2"):
         assert f"output: results/full/metrics/3dcoded/{garment}.parquet" in out

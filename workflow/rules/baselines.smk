@@ -83,7 +83,9 @@ rule aggregate_table:
     output:
         frames=f"{RESULTS}/metrics/{{table}}/frames.parquet",
         summary=f"{RESULTS}/metrics/{{table}}/summary.parquet",
-        table=f"{RESULTS}/metrics/{{table}}/summary.md",
+        table=report(f"{RESULTS}/metrics/{{table}}/summary.md",
+                     caption="../report/paper_table.rst", category="Experiments",
+                     subcategory="{table}"),
     params:
         methods=lambda wc: " ".join(table_methods(wc.table)),
         out=lambda wc: f"{RESULTS}/metrics/{wc.table}",

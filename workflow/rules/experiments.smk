@@ -123,8 +123,11 @@ rule cross_subject:
 
 # Every table of the paper and its supplementary: Table 2, Table 3 (tau), Table 4 (sparse
 # keypoints) and each study. A config that names no rows for one says so in one line.
+# The run's summary and error floors too: the report of this target opens on them.
 rule paper_tables:
     input:
+        f"{RESULTS}/metrics/summary.md",
+        f"{RESULTS}/metrics/floors.md",
         f"{RESULTS}/metrics/table2/summary.md",
         f"{RESULTS}/metrics/table4/summary.md",
         [f for study in STUDY_NAMES for f in study_target(study)],

@@ -58,6 +58,8 @@ RECIPES: dict[str, dict] = {
     "eps_bf16_800": {"steps": 800, "cpu_bf16": True},
     "eps_bf16_1200": {"steps": 1200, "cpu_bf16": True},
     "eps_minsnr_bf16_800": {"steps": 800, "cpu_bf16": True, "loss_weighting": "min_snr"},
+    "eps_minsnr_bf16_1200": {"steps": 1200, "cpu_bf16": True, "loss_weighting": "min_snr"},
+    "eps_minsnr_bf16_1600": {"steps": 1600, "cpu_bf16": True, "loss_weighting": "min_snr"},
 }
 
 
@@ -121,7 +123,8 @@ def score(prior, config: dict, paths: dict[str, Path], per_split: int) -> list[d
     frames, targets, _ = load_result(paths["coarse"])
     coarse = dict(zip(frames.tolist(), targets, strict=True))
     rows = []
-    for split, chosen in validation_sets(load_splits(paths["splits"]), per_split).items():
+    for split, chosen in validation_sets(load_splits(paths["splits"]), per_split,
+                                         scans.frames).items():
         gt = np.asarray(truth.vertices[chosen], np.float32)
         rows_of = [scans.row(f) for f in chosen]
         floor = prior_floor(prior, chosen, gt, settings, int(config["seed"]))

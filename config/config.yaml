@@ -80,10 +80,11 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
 registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
   frames_per_job: 32  # one shard per variant and garment (12 + 20 test frames)
   # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio, max_points
-  # precision and final_correspondence_every from the validation sweeps (docs/registration.md:
-  # benchmarks/results/tune_demo/)
+  # precision, final_correspondence_every and huber_coarse_mm from the validation sweeps
+  # (docs/registration.md: benchmarks/results/tune_demo/)
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 100, final_rho_ratio: 0.1,
-             max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5}
+             max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
+             huber_coarse_mm: 30.0}
   variants:
     ours: {}
 evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
@@ -92,13 +93,14 @@ evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as 
   floor_frames: 4  # test frames per split of the error floors (report)
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
   frames_per_split: 8
-  registration:  # rounds 1-5 of docs/registration.md swept these around the base of their time
-    rho: [0.15, 0.6]
+  registration:  # rounds 1-8 of docs/registration.md swept these around the base of their time
+    rho: [0.15, 0.45, 0.6]
     rho_late: [0.1, 1.0]
     final_repeats: [40, 60]
     final_rho_ratio: [1.0, 0.3, 0.03]
     max_points: [4096, 16384]
-    huber_coarse_mm: [3.0, 30.0]
+    huber_coarse_mm: [10.0, 100.0, 300.0]
+    tau: [15, 25]
     max_step_rms: [0.5]
   coarse_iterations: [1, 2, 3, 4]
 baselines:  # every Table-2 row; <= 6 min for both garments on 2 cores (docs/baselines.md)

@@ -92,7 +92,8 @@ registration:  # the paper's sampler (S = 50, tau = 20), and the variants of Tab
   # precision and final_correspondence_every from the validation sweeps (docs/registration.md:
   # benchmarks/results/tune_demo/)
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 100, final_rho_ratio: 0.1,
-             max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5}
+             max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
+             huber_coarse_mm: 10.0}  # measured so; the demo's round 8 (30 mm) came after
   variants:
     ours: {}
     ours_tau40: {tau: 40}  # Table 3: tau 40 .. 0

@@ -98,14 +98,18 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   checkpoint_every: 100
   test_passes: 4
   test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
-registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
+registration:  # the paper's sampler (S = 50); tau and rho chosen on this garment's validation frames
   frames_per_job: 32  # one shard per variant: the 2 real test frames
-  # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio, max_points
-  # precision and final_correspondence_every from the validation sweeps (docs/registration.md:
-  # benchmarks/results/tune_demo/)
-  defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 100, final_rho_ratio: 0.1,
+  # S = 50 is the paper's; final_repeats, final_rho_ratio, max_points, precision and
+  # final_correspondence_every from the demo's validation sweeps (docs/registration.md).
+  # tau and rho from this garment's own validation frames (docs/real-data.md, "Choosing the
+  # settings"; simulated frames only, where SyNoRiM is 19 mm off as on the real frames),
+  # mean E_v (mm): tau 30: 25.47, 20: 19.11, 10: 18.05, 5: 17.90, 0: 17.82; then at tau 0
+  # rho 0.6: 18.24, 0.3: 17.82, 0.15: 17.72, 0.1: 17.66 (E_pt 0.84 -> 0.94 -> 1.11 mm, past
+  # ARAP's 0.95: 0.15 kept); huber_coarse_mm 3/10/30 within 0.01 at tau 0 (10 kept)
+  defaults: {sample_steps: 50, tau: 0, rho: 0.15, final_repeats: 100, final_rho_ratio: 0.1,
              max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
-             huber_coarse_mm: 10.0}  # measured so; the demo's round 8 (30 mm) came after
+             huber_coarse_mm: 10.0}
   variants:
     ours: {}
 evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
@@ -116,8 +120,9 @@ experiments:  # `snakemake noise`: every Table-2 row on the clean and the noisy 
   noise: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
   frames_per_split: 8
-  registration:  # rounds 1-5 of docs/registration.md swept these around the base of their time
-    rho: [0.15, 0.6]
+  registration:  # the demo's rounds 1-5 (docs/registration.md) and this garment's (docs/real-data.md)
+    tau: [5, 10, 20, 30]
+    rho: [0.1, 0.3, 0.6]
     rho_late: [0.1, 1.0]
     final_repeats: [40, 60]
     final_rho_ratio: [1.0, 0.3, 0.03]

@@ -184,7 +184,8 @@ def _dry_run(configfile: Path, *args: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.skipif(not REAL.is_file(), reason="../shared/data/patterned_tshirt is absent")
 def test_real_tshirt_config_dry_run_schedules_the_real_frames_as_its_test_set():
-    result = _dry_run(REPO / "config" / "real_tshirt.yaml")
+    # --forceall: the jobs are listed even where a results folder of this config exists
+    result = _dry_run(REPO / "config" / "real_tshirt.yaml", "--forceall")
     out = result.stdout + result.stderr
     assert result.returncode == 0, out
     # the real frames are ingested (only the frame files), join real_tshirt's

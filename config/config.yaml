@@ -93,14 +93,14 @@ evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as 
   floor_frames: 4  # test frames per split of the error floors (report)
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
   frames_per_split: 8
-  registration:  # rounds 1-11 of docs/registration.md swept these around the base of their time
+  registration:  # rounds 1-12 of docs/registration.md swept these around the base of their time
     rho: [0.15, 0.45, 0.6]
     rho_late: [0.1, 1.0]
     final_repeats: [40, 60]
     final_rho_ratio: [1.0, 0.3, 0.03]
     max_points: [4096, 16384]
     huber_coarse_mm: [10.0, 100.0, 300.0]
-    tau: [15, 25]
+    tau: [0, 10, 15, 25]
     huber_p2p_mm: [1.0, 5.0]
     max_step_rms: [0.1, 0.5]
   coarse_iterations: [1, 2, 3, 4]

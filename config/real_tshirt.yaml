@@ -102,11 +102,9 @@ registration:  # the paper's sampler (S = 50); tau and rho chosen on this garmen
   frames_per_job: 32  # one shard per variant: the 2 real test frames
   # S = 50 is the paper's; final_repeats, final_rho_ratio, max_points, precision and
   # final_correspondence_every from the demo's validation sweeps (docs/registration.md).
-  # tau and rho from this garment's own validation frames (docs/real-data.md, "Choosing the
-  # settings"; simulated frames only, where SyNoRiM is 19 mm off as on the real frames),
-  # mean E_v (mm): tau 30: 25.47, 20: 19.11, 10: 18.05, 5: 17.90, 0: 17.82; then at tau 0
-  # rho 0.6: 18.24, 0.3: 17.82, 0.15: 17.72, 0.1: 17.66 (E_pt 0.84 -> 0.94 -> 1.11 mm, past
-  # ARAP's 0.95: 0.15 kept); huber_coarse_mm 3/10/30 within 0.01 at tau 0 (10 kept)
+  # tau and rho from this garment's own validation frames (simulated; SyNoRiM is 19 mm off
+  # there as on the real frames): tau 20 -> 0 took the mean E_v 19.11 -> 17.82 mm, rho 0.15
+  # 17.72; the curves in docs/real-data.md, "Choosing the settings"
   defaults: {sample_steps: 50, tau: 0, rho: 0.15, final_repeats: 100, final_rho_ratio: 0.1,
              max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
              huber_coarse_mm: 10.0}

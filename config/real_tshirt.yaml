@@ -97,7 +97,7 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   gt_align_prob: 0.3
   checkpoint_every: 100
   test_passes: 4
-  test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
+  test_iterations: 2  # the demo's choice; on this garment's validation frames too (docs/real-data.md)
 registration:  # the paper's sampler (S = 50); tau and rho chosen on this garment's validation frames
   frames_per_job: 32  # one shard per variant: the 2 real test frames
   # S = 50 is the paper's; final_repeats, final_rho_ratio, max_points, precision and

@@ -52,8 +52,10 @@ prior:  # slim 1M-parameter U-Net (128x128 maps), batch 16; recipe from the vali
   layers_per_block: 1
   norm_num_groups: 8
   loss_weighting: min_snr  # the paper's epsilon-prediction, min-SNR-5 weighted
-  cpu_bf16: true  # bf16 autocast where the CPU has it: 800 steps in ~4 CPU-min
-  steps: 800
+  cpu_bf16: true  # bf16 autocast where the CPU has it
+  # 1600 steps (25 min of one idle core here) instead of the demo's 800: on this garment's
+  # validation frames ours 15.10 -> 14.74 mm (docs/real-data.md, "Choosing the settings")
+  steps: 1600
   batch_size: 16
   lr: 2.0e-3
   lr_warmup: 50
@@ -92,8 +94,9 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   k: 12
   source_points: 512
   target_points: 512
-  descriptor_steps: 4000  # the descriptors' matches limit the extrapolation sets
-  basis_steps: 2400  # half of them restarted from the model's own result (bootstrap_prob)
+  # twice the demo's steps (8.5 min of one core): SyNoRiM's own validation E_v 19.19 -> 16.81 mm
+  descriptor_steps: 8000  # the descriptors' matches limit the extrapolation sets
+  basis_steps: 4800  # half of them restarted from the model's own result (bootstrap_prob)
   gt_align_prob: 0.3
   checkpoint_every: 100
   test_passes: 4
@@ -102,10 +105,10 @@ registration:  # the paper's sampler (S = 50); tau and rho chosen on this garmen
   frames_per_job: 32  # one shard per variant: the 2 real test frames
   # S = 50 is the paper's; final_repeats, final_rho_ratio, max_points, precision and
   # final_correspondence_every from the demo's validation sweeps (docs/registration.md).
-  # tau and rho from this garment's own validation frames (simulated; SyNoRiM is 19 mm off
-  # there as on the real frames): tau 20 -> 0 took the mean E_v 19.11 -> 17.82 mm, rho 0.15
-  # 17.72; the curves in docs/real-data.md, "Choosing the settings"
-  defaults: {sample_steps: 50, tau: 0, rho: 0.15, final_repeats: 100, final_rho_ratio: 0.1,
+  # tau and rho from this garment's own validation frames (simulated; SyNoRiM is 17-19 mm
+  # off there as on the real frames), with the prior and SyNoRiM above: tau 20 (the paper's)
+  # and rho 0.15; the curves in docs/real-data.md, "Choosing the settings"
+  defaults: {sample_steps: 50, tau: 20, rho: 0.15, final_repeats: 100, final_rho_ratio: 0.1,
              max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
              huber_coarse_mm: 10.0}
   variants:
@@ -119,7 +122,7 @@ experiments:  # `snakemake noise`: every Table-2 row on the clean and the noisy 
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
   frames_per_split: 8
   registration:  # the demo's rounds 1-5 (docs/registration.md) and this garment's (docs/real-data.md)
-    tau: [5, 10, 20, 30]
+    tau: [0, 5, 10, 30]
     rho: [0.1, 0.3, 0.6]
     rho_late: [0.1, 1.0]
     final_repeats: [40, 60]

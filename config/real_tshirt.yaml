@@ -38,8 +38,7 @@ normalize:
 # in benchmarks/results/uv_real_resolution.md): auto applies no refinement below 2 pixels a
 # wedge: 64: 0.91, 96: 0.60, 128: 0.44; smooth: 64: 0.57, 96: 0.22, 128: 0.0023 (2-7 s
 # build). 128 with smooth is the only one within 0.1 mm; it costs the prior (and the VAE)
-# about 4x their 64x64 training (docs/prior.md: 378 CPU-s for 800 steps at 64, so ~25
-# CPU-min, not measured on this garment).
+# about 3x their 64x64 training (800 steps: 378 CPU-s at 64, 17 CPU-min here).
 uv:
   resolution: 128
   dilation: 2.0

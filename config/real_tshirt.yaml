@@ -86,7 +86,7 @@ scans:
   quality_every: 10
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 300.0, fy: 300.0, up_axis: auto}
   noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}  # the smoke run's: `snakemake noise`
-synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/frame
+synorim:  # SyNoRiM coarse registration: ~8.5 min training, ~1.5 s/frame here
   threads: 1
   n_basis: 24
   width: 48
@@ -104,8 +104,8 @@ registration:  # the paper's sampler (S = 50); tau and rho chosen on this garmen
   frames_per_job: 32  # one shard per variant: the 2 real test frames
   # S = 50 is the paper's; final_repeats, final_rho_ratio, max_points, precision and
   # final_correspondence_every from the demo's validation sweeps (docs/registration.md).
-  # tau and rho from this garment's own validation frames (simulated; SyNoRiM is 17-19 mm
-  # off there as on the real frames), with the prior and SyNoRiM above: tau 20 (the paper's)
+  # tau and rho from this garment's own validation frames (simulated; SyNoRiM is 16-18 mm
+  # off there, 16-22 on the real frames), with the prior and SyNoRiM above: tau 20 (the paper's)
   # and rho 0.15; the curves in docs/real-data.md, "Choosing the settings"
   defaults: {sample_steps: 50, tau: 20, rho: 0.15, final_repeats: 100, final_rho_ratio: 0.1,
              max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,

@@ -52,8 +52,8 @@ prior:  # slim 1M-parameter U-Net (128x128 maps), batch 16; recipe from the vali
   norm_num_groups: 8
   loss_weighting: min_snr  # the paper's epsilon-prediction, min-SNR-5 weighted
   cpu_bf16: true  # bf16 autocast where the CPU has it
-  # 1600 steps (25 min of one idle core here) instead of the demo's 800: on this garment's
-  # validation frames ours 15.10 -> 14.74 mm (docs/real-data.md, "Choosing the settings")
+  # twice the demo's steps, chosen on this garment's validation frames (docs/real-data.md,
+  # "Choosing the settings", round 2)
   steps: 1600
   batch_size: 16
   lr: 2.0e-3
@@ -93,7 +93,7 @@ synorim:  # SyNoRiM coarse registration: ~8.5 min training, ~1.5 s/frame here
   k: 12
   source_points: 512
   target_points: 512
-  # twice the demo's steps (8.5 min of one core): SyNoRiM's own validation E_v 19.19 -> 16.81 mm
+  # twice the demo's steps, chosen on this garment's validation frames (docs/real-data.md, round 2)
   descriptor_steps: 8000  # the descriptors' matches limit the extrapolation sets
   basis_steps: 4800  # half of them restarted from the model's own result (bootstrap_prob)
   gt_align_prob: 0.3
@@ -104,9 +104,8 @@ registration:  # the paper's sampler (S = 50); tau and rho chosen on this garmen
   frames_per_job: 32  # one shard per variant: the 2 real test frames
   # S = 50 is the paper's; final_repeats, final_rho_ratio, max_points, precision and
   # final_correspondence_every from the demo's validation sweeps (docs/registration.md).
-  # tau and rho from this garment's own validation frames (simulated; SyNoRiM is 16-18 mm
-  # off there, 16-22 on the real frames), with the prior and SyNoRiM above: tau 20 (the paper's)
-  # and rho 0.15; the curves in docs/real-data.md, "Choosing the settings"
+  # tau and rho from this garment's own validation frames, with the prior and SyNoRiM above:
+  # tau 20 (the paper's) and rho 0.15; the curves in docs/real-data.md, "Choosing the settings"
   defaults: {sample_steps: 50, tau: 20, rho: 0.15, final_repeats: 100, final_rho_ratio: 0.1,
              max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
              huber_coarse_mm: 10.0}

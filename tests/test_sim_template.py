@@ -201,7 +201,8 @@ def test_real_tshirt_config_dry_run_schedules_the_real_frames_as_its_test_set():
 
 def test_missing_template_stops_the_dry_run_naming_it(tmp_path):
     config = yaml.safe_load((REPO / "config" / "real_tshirt.yaml").read_text())
-    config["garments"]["real_tshirt"]["template"] = str(tmp_path / "absent" / "template.obj")
+    for garment in ("real_tshirt", "real_tshirt_capture"):  # as without ../shared
+        config["garments"][garment]["template"] = str(tmp_path / "absent" / "template.obj")
     (tmp_path / "missing.yaml").write_text(yaml.safe_dump(config))
     result = _dry_run(tmp_path / "missing.yaml", "-q")
     assert result.returncode != 0

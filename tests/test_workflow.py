@@ -201,3 +201,58 @@ def test_rerun_replaces_the_tools_folder_and_quotes_the_tracking_uri(ingest_run)
     assert result.returncode == 0, result.stdout + result.stderr
     assert (work / "results/tiny/data/grid" / OUTPUT_MARKER).is_file()
     assert (odd / "mlflow.db").is_file()
+
+
+def _planned_jobs(work: Path) -> str:
+    result = snakemake("-n", "--configfile", str(work / "copy.yaml"), "-d", str(work),
+                       "results/copy/data/grid/meta.json")
+    assert result.returncode == 0, result.stdout + result.stderr
+    return result.stdout
+
+
+def test_a_capture_copied_again_does_not_rerun_but_an_edited_one_does(tmp_path):
+    """A capture folder copied again (same bytes, new modification times) leaves the
+    results as they are; an edited frame or template reruns ingest. The template is padded
+    past Snakemake's default 1 MB checksum limit, as a real 10k-vertex template is."""
+    from conftest import write_ingest_inputs
+
+    write_ingest_inputs(tmp_path)
+    template = tmp_path / "template.obj"
+    with template.open("a") as obj:
+        obj.write(("# " + "x" * 98 + "\n") * 12_000)  # 1.2 MB of comment lines
+    config = {"run": "copy", "garments": {"grid": {
+        "source": "ingest", "frames": str(tmp_path / "frames"), "template": str(template)}}}
+    (tmp_path / "copy.yaml").write_text(yaml.safe_dump(config))
+    result = snakemake("--cores", "1", "--configfile", str(tmp_path / "copy.yaml"),
+                       "-d", str(tmp_path), "results/copy/data/grid/meta.json",
+                       env={"MLFLOW_TRACKING_URI": ""})
+    assert result.returncode == 0, result.stdout + result.stderr
+
+    later = template.stat().st_mtime + 3600
+    inputs = [template, tmp_path / "frames", *(tmp_path / "frames").iterdir()]
+    for path in inputs:
+        os.utime(path, (later, later))
+    assert "Nothing to be done" in _planned_jobs(tmp_path)
+
+    frame = tmp_path / "frames" / "f001.ply"
+    edited = trimesh.load(frame, process=False)
+    edited.vertices[0] += 5.0
+    edited.export(frame)
+    os.utime(frame, (later + 60, later + 60))
+    assert "ingest" in _planned_jobs(tmp_path)
+
+
+def test_a_missing_frames_folder_stops_the_dry_run_in_one_line(tmp_path):
+    from conftest import write_ingest_inputs
+
+    write_ingest_inputs(tmp_path)
+    config = {"run": "gone", "garments": {"grid": {
+        "source": "ingest", "frames": str(tmp_path / "absent"),
+        "template": str(tmp_path / "template.obj")}}}
+    (tmp_path / "gone.yaml").write_text(yaml.safe_dump(config))
+    result = snakemake("-n", "-q", "--configfile", str(tmp_path / "gone.yaml"), "-d", str(tmp_path))
+    out = result.stdout + result.stderr
+    assert result.returncode != 0
+    lines = [line for line in out.splitlines() if "absent" in line]
+    assert lines and "garments/grid/frames" in lines[0] and "does not exist" in lines[0]
+    assert "Traceback" not in out

@@ -5,3 +5,7 @@ cores: all
 printshellcmds: true
 rerun-incomplete: true
 show-failed-logs: true
+# Inputs up to this size are compared by checksum when their modification time changes
+# (Snakemake's default is 1 MB): a template or capture copied again, unchanged, does not
+# rerun its chain; an edited one does.
+max-checksum-file-size: 16MB

@@ -8,9 +8,10 @@ from pathlib import Path
 import pandas as pd
 
 from clothreg.config import capture_garments, garment_subjects, run_garments
-from clothreg.errors import ConfigError
+from clothreg.errors import ConfigError, InputError
 from clothreg.experiments import FOLD_MARK, STUDIES, fold_garment, parse_fold
 from clothreg.gpus import gpus_for
+from clothreg.ingest import list_frame_files
 from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, NOISE_PATTERN, SCAN_SET_MARK,
                              name_pattern, on_scans, resolve, table_rows)
 from clothreg.splits import TEST_SPLITS, fold_splits
@@ -93,6 +94,20 @@ def wildcard_choice(names):
 
 def garment_config(wildcards):
     return config["garments"][wildcards.garment]
+
+
+def listed_frames(garment: str) -> list[str]:
+    """An ingested garment's frame files; a missing or empty folder or template stops the
+    run at its start, in one line naming it."""
+    settings = config["garments"][garment]
+    if not Path(settings["template"]).is_file():
+        raise WorkflowError(f"invalid config: garments/{garment}/template: "
+                            f"{settings['template']}: no such file (relative to {Path.cwd()})")
+    try:
+        files = list_frame_files(settings["frames"], settings.get("files"), settings["template"])
+    except InputError as error:
+        raise WorkflowError(f"invalid config: garments/{garment}/frames: {error}") from None
+    return [str(path) for path in files]
 
 
 # Each stage appends the outputs that `snakemake` (rule all) should build.

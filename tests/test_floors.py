@@ -19,7 +19,13 @@ from clothreg.registration.floors import (
     uv_round_trip,
 )
 from clothreg.registration.settings import RegistrationSettings
-from clothreg.registration.tune import candidates, sweep_registration, sweeps_markdown
+from clothreg.registration.tune import (
+    COARSE_SETTING,
+    candidates,
+    changes_from_base,
+    sweep_registration,
+    sweeps_markdown,
+)
 from clothreg.scans import ScanSet
 
 FLOOR_SETTINGS = RegistrationSettings(sample_steps=10, tau=4, final_repeats=2, batch_frames=4,
@@ -128,3 +134,31 @@ def test_sweeps_take_only_the_scanned_validation_frames(trained_prior):
 def test_sweep_of_an_unknown_setting_is_refused():
     with pytest.raises(ConfigError, match="not a registration setting"):
         candidates(RegistrationSettings(), {"rhoo": [1.0]})
+
+
+def _summary() -> pd.DataFrame:
+    rows = [("base", "", "skirt1", "validation_interpolation", 4.0),
+            ("base", "", "skirt1", "validation_extrapolation", 20.0),
+            ("base", "", "tshirt1", "validation_interpolation", 6.0),
+            ("rho", "0.6", "tshirt1", "validation_interpolation", 5.5),
+            ("rho", "0.6", "skirt1", "validation_extrapolation", 20.3),
+            ("rho", "0.6", "skirt1", "validation_interpolation", 4.1),
+            (COARSE_SETTING, "2", "skirt1", "validation_interpolation", 7.5)]
+    return pd.DataFrame(rows, columns=["setting", "value", "garment", "split", "E_v"])
+
+
+def test_sweep_changes_are_taken_from_the_same_cell_of_the_base():
+    changes = changes_from_base(_summary())
+    rho = changes[changes["setting"] == "rho"].set_index(["garment", "split"])["change"]
+    assert rho[("tshirt1", "validation_interpolation")] == pytest.approx(-0.5)
+    assert rho[("skirt1", "validation_extrapolation")] == pytest.approx(0.3)
+    assert rho[("skirt1", "validation_interpolation")] == pytest.approx(0.1)
+    assert "base" not in set(changes["setting"])
+    assert changes.loc[changes["setting"] == COARSE_SETTING, "change"].isna().all()
+
+
+def test_sweep_curves_draw_every_setting(tmp_path):
+    from clothreg.figures import sweep_curves
+
+    sweep_curves(_summary(), tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").stat().st_size > 10_000

@@ -5,6 +5,7 @@ Drawn with matplotlib (no GL context needed, so the report builds anywhere).
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Iterable
 from pathlib import Path
@@ -62,28 +63,47 @@ def floors_plot(table: pd.DataFrame, method: str, path: str | os.PathLike[str]) 
     _save(fig, path)
 
 
+SWEEP_COLUMNS = 5  # panels per row of the sweep figure
+
+
 def sweep_curves(summary: pd.DataFrame, path: str | os.PathLike[str]) -> None:
-    """One panel per swept setting: validation E_v against the value, a line per
-    garment × validation split (the base settings are the 'base' row of each)."""
-    sweeps = [s for s in dict.fromkeys(summary["setting"]) if s != "base"]
-    base = summary[summary["setting"] == "base"]
-    fig, axes = plt.subplots(1, max(len(sweeps), 1), figsize=(4.2 * max(len(sweeps), 1), 3.6),
+    """One panel per swept setting, a line per garment × validation split: the change of
+    validation E_v from the base settings (0 at "base"), so that a 0.1 mm effect shows
+    beside a 20 mm cell; the coarse stage's sweep, which has no base, in mm."""
+    from clothreg.registration.tune import changes_from_base
+
+    rows = changes_from_base(summary)
+    cells = dict.fromkeys(zip(summary["garment"], summary["split"], strict=True))
+    colours = {cell: method_colour(i) for i, cell in enumerate(cells)}  # same in every panel
+    sweeps = list(dict.fromkeys(rows["setting"])) or ["(no sweep)"]
+    n_rows = math.ceil(len(sweeps) / SWEEP_COLUMNS)
+    n_cols = min(len(sweeps), SWEEP_COLUMNS)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.6 * n_cols, 3.2 * n_rows),
                              squeeze=False)
-    for ax, setting in zip(axes[0], sweeps, strict=False):
-        rows = summary[summary["setting"] == setting]
-        for i, ((garment, split), line) in enumerate(rows.groupby(["garment", "split"],
-                                                                  sort=False)):
-            label = f"{garment} {split.removeprefix('validation_')[:3]}."
-            ax.plot(line["value"].astype(str), line["E_v"], "o-", color=method_colour(i),
-                    label=label)
-            here = base[(base["garment"] == garment) & (base["split"] == split)]
-            if len(here):
-                ax.axhline(float(here["E_v"].iloc[0]), color=method_colour(i), ls=":", lw=1)
-        ax.set(title=setting, xlabel="value", ylabel="validation E_v (mm)")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    fig.suptitle("Validation sweeps (dotted: the base settings)")
+    for ax, setting in zip(axes.flat, sweeps, strict=False):
+        _sweep_panel(ax, rows[rows["setting"] == setting], setting, colours)
+    for ax in axes.flat[len(sweeps):]:
+        ax.set_visible(False)
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle("Validation sweeps: E_v minus the base settings' (below 0 is better)")
+    fig.tight_layout()
     _save(fig, path)
+
+
+def _sweep_panel(ax, rows: pd.DataFrame, setting: str, colours: dict) -> None:
+    absolute = rows["change"].isna().all()
+    for (garment, split), line in rows.groupby(["garment", "split"], sort=False):
+        label = f"{garment} {split.removeprefix('validation_')[:3]}."
+        values = line["value"].astype(str).tolist()
+        errors = line["E_v" if absolute else "change"].tolist()
+        if not absolute:
+            values, errors = ["base", *values], [0.0, *errors]
+        ax.plot(values, errors, "o-", color=colours[(garment, split)], label=label)
+    if not absolute:
+        ax.axhline(0.0, color="k", lw=0.8)
+    ax.set(title=setting, xlabel="value",
+           ylabel="validation E_v (mm)" if absolute else "change of E_v (mm)")
+    ax.grid(alpha=0.3)
 
 
 def error_plot(frames: pd.DataFrame, path: str | os.PathLike[str]) -> None:

@@ -101,13 +101,27 @@ def sweep_summary(table: pd.DataFrame) -> pd.DataFrame:
             .mean().reset_index())
 
 
+COARSE_SETTING = "synorim.test_iterations"  # another stage's sweep: no registration base
+
+
 def coarse_sweep(table: pd.DataFrame) -> pd.DataFrame:
     """eval-coarse summaries of ``iterations_<k>`` results -> rows of a sweep summary."""
     rows = table[table["method"].str.startswith("iterations_")]
-    return pd.DataFrame({"setting": "synorim.test_iterations",
+    return pd.DataFrame({"setting": COARSE_SETTING,
                          "value": rows["method"].str.removeprefix("iterations_"),
                          "split": rows["split"], "E_v": rows["E_v"], "E_pt": np.nan,
                          "E_ps": np.nan})
+
+
+def changes_from_base(summary: pd.DataFrame) -> pd.DataFrame:
+    """The candidates' rows of a sweep summary with ``change``: E_v minus the base
+    settings' E_v on the same garment and split (NaN for the coarse stage's sweep, whose
+    errors are SyNoRiM's own, not the registration's)."""
+    base = summary[summary["setting"] == "base"].set_index(["garment", "split"])["E_v"]
+    rows = summary[summary["setting"] != "base"].reset_index(drop=True)
+    keys = pd.MultiIndex.from_frame(rows[["garment", "split"]])
+    change = rows["E_v"].to_numpy() - base.reindex(keys).to_numpy(dtype=float)
+    return rows.assign(change=np.where(rows["setting"] == COARSE_SETTING, np.nan, change))
 
 
 def sweeps_markdown(summary: pd.DataFrame) -> str:

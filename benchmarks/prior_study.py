@@ -166,6 +166,8 @@ def report(garment: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from clothreg.atomic import atomic_path, save_text
+
     out = OUT / garment
     table = pd.DataFrame([r for p in sorted(out.glob("*.json")) for r in json.loads(p.read_text())])
     pivot = table.pivot_table(index=["recipe", "train_cpu_s"], columns=["measure", "split"],
@@ -176,7 +178,7 @@ def report(garment: str) -> None:
     for row in pivot.itertuples(index=False):
         lines.append(f"| {row[0]} | {row[1]:.0f} | "
                      + " | ".join(f"{v:.2f}" for v in row[2:]) + " |")
-    (out / "study.md").write_text("\n".join(lines) + "\n")
+    save_text(out / "study.md", "\n".join(lines) + "\n")
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=False)
     for ax, measure in zip(axes, ("prior_floor", "ours"), strict=True):
         rows = table[table["measure"] == measure]
@@ -191,7 +193,9 @@ def report(garment: str) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "study.png", dpi=110)
+    with atomic_path(out / "study.png") as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
     print((out / "study.md").read_text())
 
 

@@ -96,13 +96,20 @@ def garment_config(wildcards):
     return config["garments"][wildcards.garment]
 
 
+def require_template(garment: str) -> None:
+    """A garment's template, if it names one, exists: else the run stops at its start, in
+    one line naming the file."""
+    template = config["garments"][garment].get("template")
+    if template and not Path(template).is_file():
+        raise WorkflowError(f"invalid config: garments/{garment}/template: {template}: "
+                            f"no such file (relative to {Path.cwd()})")
+
+
 def listed_frames(garment: str) -> list[str]:
     """An ingested garment's frame files; a missing or empty folder or template stops the
     run at its start, in one line naming it."""
     settings = config["garments"][garment]
-    if not Path(settings["template"]).is_file():
-        raise WorkflowError(f"invalid config: garments/{garment}/template: "
-                            f"{settings['template']}: no such file (relative to {Path.cwd()})")
+    require_template(garment)
     try:
         files = list_frame_files(settings["frames"], settings.get("files"), settings["template"])
     except InputError as error:

@@ -7,12 +7,7 @@ TEMPLATE_CLOTH = "tshirt1"
 
 # A missing template stops the run at its start, in one line naming the file.
 for _garment in garments_with_source("simulate"):
-    _template = config["garments"][_garment].get("template")
-    if _template and not Path(_template).is_file():
-        raise WorkflowError(
-            f"invalid config: garments/{_garment}/template: {_template}: no such file "
-            f"(relative to {Path.cwd()})"
-        )
+    require_template(_garment)
 
 
 rule simulate:

@@ -102,13 +102,15 @@ synorim:  # SyNoRiM coarse registration: ~8.5 min training, ~1.5 s/frame here
   test_iterations: 2  # the demo's choice; on this garment's validation frames too (docs/real-data.md)
 registration:  # the paper's sampler (S = 50); tau and rho chosen on this garment's validation frames
   frames_per_job: 32  # one shard per variant: the 2 real test frames
-  # S = 50 is the paper's; final_repeats, final_rho_ratio, max_points, precision and
+  # S = 50 is the paper's; final_rho_ratio, max_points, precision and
   # final_correspondence_every from the demo's validation sweeps (docs/registration.md).
-  # tau and rho from this garment's own validation frames, with the prior and SyNoRiM above:
-  # tau 20 (the paper's) and rho 0.15; the curves in docs/real-data.md, "Choosing the settings"
-  defaults: {sample_steps: 50, tau: 20, rho: 0.15, final_repeats: 100, final_rho_ratio: 0.1,
+  # tau, rho, final_repeats and huber_coarse_mm from this garment's own validation frames,
+  # with the prior and SyNoRiM above: tau 20 (the paper's), rho 0.15 (round 2), 40 final
+  # repeats and a 3 mm coarse Huber width (round 3); the curves in docs/real-data.md,
+  # "Choosing the settings"
+  defaults: {sample_steps: 50, tau: 20, rho: 0.15, final_repeats: 40, final_rho_ratio: 0.1,
              max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
-             huber_coarse_mm: 10.0}
+             huber_coarse_mm: 3.0}
   variants:
     ours: {}
 evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
@@ -119,15 +121,16 @@ experiments:  # `snakemake noise`: every Table-2 row on the clean and the noisy 
   noise: [synorim, lap_reg, lap_precond, arap, 3dcoded, 3dcoded_opt, pca, vae, ours]
 tune:  # `snakemake tune`: one setting at a time around `ours`, validation frames only
   frames_per_split: 8
-  registration:  # the demo's rounds 1-5 (docs/registration.md) and this garment's (docs/real-data.md)
+  registration:  # the demo's rounds 1-5 (docs/registration.md) and this garment's rounds 1-3 (docs/real-data.md)
     tau: [0, 5, 10, 30]
     rho: [0.1, 0.3, 0.6]
     rho_late: [0.1, 1.0]
-    final_repeats: [40, 60]
+    final_repeats: [20, 30, 100]
     final_rho_ratio: [1.0, 0.3, 0.03]
     max_points: [4096, 16384]
-    huber_coarse_mm: [3.0, 30.0]
+    huber_coarse_mm: [10.0, 30.0]
     max_step_rms: [0.5]
+    samples: [2]
   coarse_iterations: [1, 2, 3, 4]
 baselines:  # every Table-2 row; <= 6 min for both garments on 2 cores (docs/baselines.md)
   threads: 1

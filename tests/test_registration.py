@@ -226,3 +226,36 @@ def test_read_scan_keeps_a_seeded_subset_and_estimates_its_normals(tmp_path):
     o3d.io.write_point_cloud(str(tmp_path / "with_normals.ply"), cloud)
     points, normals = read_scan(tmp_path / "with_normals.ply", max_points=2000, seed=3)
     np.testing.assert_allclose(normals, points / 300.0, atol=1e-5)  # the file's own normals
+
+
+def test_samples_average_independent_guided_samples(tiny_prior, garment_case, monkeypatch):
+    """``samples: 2`` is the vertex-wise mean of two single-sample runs, one from each
+    seeded x_T (sample 0 is the single sample), so its E_v is at most their mean."""
+    import clothreg.registration.pipeline as pipeline
+    from clothreg.prior.model import load_prior
+
+    prior = load_prior(tiny_prior[0], device="cpu").requires_grad_(False)
+    _, truth = garment_case
+    normals = np.stack([area_weighted_vertex_normals(v, tiny_prior[1].faces) for v in truth])
+    targets = truth + np.random.default_rng(1).normal(scale=3.0, size=truth.shape)
+    frames = np.arange(3)
+
+    def register(samples: int) -> np.ndarray:
+        settings = RegistrationSettings.from_dict({**SETTINGS, "samples": samples})
+        return pipeline.register_frames(prior, frames, truth[:3], normals[:3], targets[:3],
+                                        settings, seed=5, progress=False)[0]
+
+    both = register(2)
+    first = register(1)
+    original = pipeline.frame_noise
+    monkeypatch.setattr(pipeline, "frame_noise",
+                        lambda shape, frames, seed, sample=0: original(shape, frames, seed,
+                                                                       sample + 1))
+    second = register(1)
+    assert np.abs(first - second).max() > 1.0  # two different samples
+    np.testing.assert_allclose(both, (first + second) / 2, atol=1e-3)
+
+    def error(vertices):
+        return np.linalg.norm(vertices - truth[:3], axis=-1).mean(1)
+
+    assert (error(both) <= (error(first) + error(second)) / 2 + 1e-4).all()

@@ -1060,6 +1060,13 @@ $defs:
         type: integer
         minimum: 100
         description: scan points used by the point-to-plane guidance (a seeded subset per frame)
+      samples:
+        type: integer
+        minimum: 1
+        description: >-
+          guided samples per frame, each from its own seeded x_T; the result is their
+          vertex-wise mean, the posterior mean's estimate (1 = the paper's single sample;
+          K costs K times the sampling)
       device:
         type: string
         pattern: "^(auto|cpu|mps|cuda(:[0-9]+)?)$"

@@ -21,12 +21,15 @@ from clothreg.registration.sampler import guided_sample
 from clothreg.registration.settings import RegistrationSettings
 
 
-def frame_noise(shape: tuple[int, ...], frames: np.ndarray, seed: int) -> torch.Tensor:
-    """x_T per frame, seeded by (seed, frame): results do not depend on sharding or batching."""
+def frame_noise(shape: tuple[int, ...], frames: np.ndarray, seed: int,
+                sample: int = 0) -> torch.Tensor:
+    """x_T per frame, seeded by (seed, frame, sample): results do not depend on sharding or
+    batching, and sample 0 is the single sample of ``samples: 1``."""
     out = torch.empty((len(frames), *shape))
     for i, frame in enumerate(frames):
-        generator = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(frame))
-        out[i] = torch.randn(shape, generator=generator)
+        state = (int(seed) * 1_000_003 + int(frame) if sample == 0 else
+                 int(np.random.SeedSequence([seed, int(frame), sample]).generate_state(1)[0]))
+        out[i] = torch.randn(shape, generator=torch.Generator().manual_seed(state))
     return out
 
 
@@ -42,6 +45,20 @@ def subsample_scans(points: np.ndarray, normals: np.ndarray, frames: np.ndarray,
             np.stack([n[r] for n, r in zip(normals, rows, strict=True)]))
 
 
+def schedule(batch: list[torch.Tensor], settings: RegistrationSettings,
+             indices: torch.Tensor | None, targets_throughout: bool) -> MultiStageSchedule:
+    """The guidance of one batch of (points, normals, early targets); fresh per sample,
+    since the final term caches its correspondences."""
+    points, normals, targets = batch
+    early: GuidanceTerm = VertexTargets(targets, settings.huber_coarse_mm, indices)
+    if targets_throughout:
+        return MultiStageSchedule(early=early, late=early, tau=0, final=early)
+    late = PointToPlane(points, normals, delta=settings.huber_p2p_mm)
+    final = PointToPlane(points, normals, delta=settings.huber_p2p_mm,
+                         correspondence_every=settings.final_correspondence_every)
+    return MultiStageSchedule(early=early, late=late, tau=settings.tau, final=final)
+
+
 def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
                     early_targets: np.ndarray, settings: RegistrationSettings, seed: int,
                     target_indices: np.ndarray | None = None, progress: bool = True,
@@ -53,15 +70,16 @@ def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals:
     ``early_targets`` [N, K, 3] are target positions of all template vertices (K = V) or
     of ``target_indices`` (sparse keypoints). ``targets_throughout``: the targets guide
     every step, the final repeats too, and the scans none (the prior floor: how close
-    the sampler gets to known vertex positions). ``on_maps`` sees each batch's x0 maps
-    [B, C, R, R] before Ψ merges the seams' wedges.
+    the sampler gets to known vertex positions). ``settings.samples`` > 1 averages that
+    many guided samples per frame. ``on_maps`` sees each batch's x0 maps [B, C, R, R]
+    (the samples' mean) before Ψ merges the seams' wedges.
     """
     prior = prior.with_precision(settings.precision)
     device = next(prior.unet.parameters()).device
     shape = (prior.unet.config.in_channels, prior.resolution, prior.resolution)
     points, normals = subsample_scans(np.asarray(points), np.asarray(normals), frames,
                                       settings.max_points, seed)
-    noise = frame_noise(shape, frames, seed)
+    noise = [frame_noise(shape, frames, seed, k) for k in range(settings.samples)]
     indices = None if target_indices is None else torch.as_tensor(target_indices, device=device)
     vertices, seconds = [], []
     batches = range(0, len(frames), settings.batch_frames)
@@ -69,16 +87,12 @@ def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals:
         stop = min(start + settings.batch_frames, len(frames))
         batch = [torch.as_tensor(np.asarray(a[start:stop]), dtype=torch.float32, device=device)
                  for a in (points, normals, early_targets)]
-        early: GuidanceTerm = VertexTargets(batch[2], settings.huber_coarse_mm, indices)
-        if targets_throughout:
-            schedule = MultiStageSchedule(early=early, late=early, tau=0, final=early)
-        else:
-            late = PointToPlane(batch[0], batch[1], delta=settings.huber_p2p_mm)
-            final = PointToPlane(batch[0], batch[1], delta=settings.huber_p2p_mm,
-                                 correspondence_every=settings.final_correspondence_every)
-            schedule = MultiStageSchedule(early=early, late=late, tau=settings.tau, final=final)
         begin = time.perf_counter()
-        x0 = guided_sample(prior, schedule, noise[start:stop].to(device), settings.guidance())
+        # The vertex-wise mean of the samples (Ψ is affine: the mean of their maps).
+        x0 = torch.stack([guided_sample(prior, schedule(batch, settings, indices,
+                                                        targets_throughout),
+                                        x_T[start:stop].to(device), settings.guidance())
+                          for x_T in noise]).mean(0)
         with torch.no_grad():
             vertices.append(prior.layout.to_vertices(x0).cpu().numpy())
         if on_maps is not None:

@@ -27,6 +27,7 @@ RANGES = {
     "huber_p2p_mm": Range(exclusive_minimum=0),
     "batch_frames": Range(minimum=1),
     "max_points": Range(minimum=100),
+    "samples": Range(minimum=1),
 }
 
 
@@ -53,6 +54,7 @@ class RegistrationSettings(Settings):
     huber_p2p_mm: float = 2.0
     batch_frames: int = 4  # frames per network pass
     max_points: int = 8192  # scan points used by point-to-plane guidance (a seeded subset)
+    samples: int = 1  # guided samples per frame, each from its own x_T, averaged (1: paper)
     device: str = "auto"
     precision: str = "fp32"  # bf16: the network under bf16 autocast where the device has it
     stitch: bool = True  # Φ∘Ψ after every step; false: the seams' wedges drift apart

@@ -75,7 +75,7 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   basis_steps: 2400  # half of them restarted from the model's own result (bootstrap_prob)
   gt_align_prob: 0.3
   checkpoint_every: 100
-  test_passes: 4
+  test_passes: 16  # averaged random scan subsets; chosen on the validation frames (docs/coarse.md: 4 -> 14.75, 8 -> 14.31, 16 -> 14.13, 32 -> 14.03 mm at twice the cost)
   test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)
 registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
   frames_per_job: 32  # one shard per variant and garment (12 + 20 test frames)

@@ -98,7 +98,7 @@ synorim:  # SyNoRiM coarse registration: ~8.5 min training, ~1.5 s/frame here
   basis_steps: 4800  # half of them restarted from the model's own result (bootstrap_prob)
   gt_align_prob: 0.3
   checkpoint_every: 100
-  test_passes: 4
+  test_passes: 16  # averaged random scan subsets; chosen on validation (docs/coarse.md: 4 -> 16.81, 8 -> 16.44, 16 -> 16.26 mm)
   test_iterations: 2  # the demo's choice; on this garment's validation frames too (docs/real-data.md)
 registration:  # the paper's sampler (S = 50); tau and rho chosen on this garment's validation frames
   frames_per_job: 32  # one shard per variant: the 2 real test frames

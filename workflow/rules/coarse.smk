@@ -12,7 +12,7 @@ rule train_synorim:
     params:
         normalized=normalized_folder,
         out=lambda wc: f"{RESULTS}/models/{wc.garment}/synorim",
-        settings=settings_json(SYNORIM),
+        settings=settings_json(SYNORIM_TRAINING),
         seed=config["seed"],
     wildcard_constraints:
         garment=MODEL_GARMENTS,

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from clothreg.coarse.settings import INFER_KEYS
 from clothreg.config import capture_garments, garment_subjects, run_garments
 from clothreg.errors import ConfigError, InputError
 from clothreg.experiments import FOLD_MARK, STUDIES, fold_garment, parse_fold
@@ -402,6 +403,9 @@ def study_frames_table(wildcards):
 
 # --- coarse registration (coarse.smk) ------------------------------------------------
 SYNORIM = config["synorim"]
+# Training reads the block without its test-time keys, so that changing SyNoRiM's test
+# passes or iterations reruns inference only, not the training.
+SYNORIM_TRAINING = {k: v for k, v in SYNORIM.items() if k not in INFER_KEYS}
 
 
 def coarse_gpus(method):

@@ -256,3 +256,17 @@ def test_a_missing_frames_folder_stops_the_dry_run_in_one_line(tmp_path):
     lines = [line for line in out.splitlines() if "absent" in line]
     assert lines and "garments/grid/frames" in lines[0] and "does not exist" in lines[0]
     assert "Traceback" not in out
+
+
+def test_synorim_training_does_not_read_its_test_time_settings():
+    """train_synorim's settings leave out SyNoRiM's test-time keys (a change of
+    test_passes reruns inference only), which infer_coarse's keep."""
+    result = snakemake("-n", "-p", "--nolock", "--forcerun", "train_synorim", "infer_coarse",
+                       "--configfile", "config/smoke.yaml")
+    out = result.stdout + result.stderr
+    assert result.returncode == 0, out
+    train = [line for line in out.splitlines() if "clothreg train-synorim" in line]
+    infer = [line for line in out.splitlines() if "infer-coarse --method synorim" in line]
+    assert train and infer, out
+    assert all('"test_passes"' not in line and '"descriptor_steps"' in line for line in train)
+    assert all('"test_passes"' in line for line in infer)

@@ -4,6 +4,7 @@
 #   tests/slurm/cluster.sh start STATE_DIR   install (Debian, as root) and start munged,
 #                                            slurmctld and slurmd; prints `export SLURM_CONF=...`
 #   tests/slurm/cluster.sh stop STATE_DIR    stop the daemons started from STATE_DIR
+#   tests/slurm/cluster.sh link STATE_DIR    only link the system config (tests/test_slurm_harness.py)
 #
 # Everything (config, keys, sockets, spool, logs) lives in STATE_DIR; the system's munge
 # is not used. The one thing outside it: /etc/slurm/slurm.conf becomes a link to the
@@ -27,7 +28,7 @@ GPUS=${GPUS:-1}
 PACKAGES="slurmctld slurmd slurm-client munge"
 NODE=$(hostname -s)
 CONF="$STATE/etc/slurm.conf"
-SYSTEM_CONF=/etc/slurm/slurm.conf
+SYSTEM_CONF=${CLUSTER_SYSTEM_CONF:-/etc/slurm/slurm.conf}  # overridden by the harness's own test
 SOCKET="$STATE/munge/munge.socket"
 
 skip() { echo "SKIP: $*" >&2; exit 77; }
@@ -129,12 +130,20 @@ wait_idle() {
     skip "node $NODE did not become idle within 60 s (state: '${state:-unknown}')"
 }
 
+# Whether the test cluster of a state folder still runs: a killed test run leaves its link
+# and state folder behind, with its slurmctld gone; only then is the link taken over.
+cluster_running() {
+    local pidfile="$1/slurmctld.pid"
+    [ -f "$pidfile" ] && kill -0 "$(cat "$pidfile")" 2>/dev/null
+}
+
 link_system_conf() {
     if [ -e "$SYSTEM_CONF" ] || [ -L "$SYSTEM_CONF" ]; then
         local target
         target=$(readlink "$SYSTEM_CONF" || true)
         case "$target" in
             */etc/slurm.conf) [ -e "$target" ] && [ "$target" != "$CONF" ] \
+                && cluster_running "${target%/etc/slurm.conf}" \
                 && skip "$SYSTEM_CONF links to another running test cluster ($target)" ;;
             *) skip "$SYSTEM_CONF exists (a real SLURM installation): not touching it" ;;
         esac
@@ -179,5 +188,6 @@ stop() {
 case "$ACTION" in
     start) start ;;
     stop) stop ;;
-    *) echo "usage: cluster.sh start|stop STATE_DIR" >&2; exit 2 ;;
+    link) link_system_conf ;;  # the system config's link alone (what start does first)
+    *) echo "usage: cluster.sh start|stop|link STATE_DIR" >&2; exit 2 ;;
 esac

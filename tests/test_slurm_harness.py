@@ -27,6 +27,13 @@ def _link(state: Path, system_conf: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=30)
 
 
+@pytest.fixture
+def system_conf(tmp_path: Path) -> Path:
+    """Where the system config would be, its folder made."""
+    (tmp_path / "system").mkdir()
+    return tmp_path / "system" / "slurm.conf"
+
+
 def _other_cluster(tmp_path: Path, slurmctld_pid: int | None) -> Path:
     state = tmp_path / "other"
     (state / "etc").mkdir(parents=True)
@@ -36,18 +43,14 @@ def _other_cluster(tmp_path: Path, slurmctld_pid: int | None) -> Path:
     return state / "etc" / "slurm.conf"
 
 
-def test_a_stale_link_of_a_killed_test_cluster_is_taken_over(tmp_path):
-    system_conf = tmp_path / "system" / "slurm.conf"
-    system_conf.parent.mkdir()
+def test_a_stale_link_of_a_killed_test_cluster_is_taken_over(tmp_path, system_conf):
     system_conf.symlink_to(_other_cluster(tmp_path, slurmctld_pid=None))
     run = _link(tmp_path / "ours", system_conf)
     assert run.returncode == 0, run.stderr
     assert os.readlink(system_conf) == str(tmp_path / "ours" / "etc" / "slurm.conf")
 
 
-def test_a_link_of_a_running_test_cluster_is_left_alone(tmp_path):
-    system_conf = tmp_path / "system" / "slurm.conf"
-    system_conf.parent.mkdir()
+def test_a_link_of_a_running_test_cluster_is_left_alone(tmp_path, system_conf):
     other = _other_cluster(tmp_path, slurmctld_pid=os.getpid())  # a live process
     system_conf.symlink_to(other)
     run = _link(tmp_path / "ours", system_conf)
@@ -56,9 +59,7 @@ def test_a_link_of_a_running_test_cluster_is_left_alone(tmp_path):
     assert os.readlink(system_conf) == str(other)
 
 
-def test_a_real_slurm_config_is_never_touched(tmp_path):
-    system_conf = tmp_path / "system" / "slurm.conf"
-    system_conf.parent.mkdir()
+def test_a_real_slurm_config_is_never_touched(tmp_path, system_conf):
     system_conf.write_text("ClusterName=production\n")
     run = _link(tmp_path / "ours", system_conf)
     assert run.returncode == SKIPPED

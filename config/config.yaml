@@ -74,6 +74,7 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
   descriptor_steps: 4000  # the descriptors' matches limit the extrapolation sets
   basis_steps: 2400  # half of them restarted from the model's own result (bootstrap_prob)
   gt_align_prob: 0.3
+  articulate_prob: 0.0  # no articulation augmentation: chosen on the validation frames (docs/coarse.md: 0.8 -> 14.97, 0.5 -> 14.25, 0.3 -> 14.00, 0.15 -> 13.70, 0 -> 13.56 mm)
   checkpoint_every: 100
   test_passes: 16  # averaged random scan subsets; chosen on the validation frames (docs/coarse.md: 4 -> 14.75, 8 -> 14.31, 16 -> 14.13, 32 -> 14.03 mm at twice the cost)
   test_iterations: 2  # chosen on the validation frames (tune/summary.md: 1 -> 15.2, 2 -> 15.1, 3 -> 16.1 mm)

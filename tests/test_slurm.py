@@ -8,7 +8,11 @@ directory, are shared by the tests of this module:
   unlocked and resumed with ``--rerun-incomplete``;
 - ``slurm_run``: a run through ``profiles/slurm`` on a one-node SLURM cluster started on
   localhost by ``tests/slurm/cluster.sh`` (Debian's slurmctld/slurmd/munge, installed
-  when missing). Skipped, with the reason, where SLURM daemons cannot run.
+  when missing), of one garment's Table-2 chain (simulation to every method's metrics,
+  grouped jobs and the splits checkpoint included): every SLURM job pays its own
+  Snakemake start and the status polls, so the whole DAG through the queue took 3-4x the
+  local run and most of CI's time limit. Skipped, with the reason, where SLURM daemons
+  cannot run.
 
 The same seed must give the same outputs: local and resumed bit for bit; SLURM within
 float tolerance (another process layout). When the smoke config cannot build its DAG yet
@@ -62,6 +66,13 @@ class Case:
     run: str
     targets: list[str] = field(default_factory=list)
     note: str = ""
+    slurm_targets: list[str] | None = None  # None: the same as targets
+
+    def through_slurm(self) -> Case:
+        """The case the SLURM run builds (a subset of the local runs' DAG)."""
+        if self.slurm_targets is None:
+            return self
+        return Case(self.config, self.run, self.slurm_targets, self.note)
 
     def results(self, work: Path) -> Path:
         return work / "results" / self.run
@@ -117,6 +128,16 @@ def tiny_case(work: Path, reason: str) -> Case:
     return Case(work / "tiny.yaml", "tiny", targets, note=f"tiny ingest config ({reason})")
 
 
+def smoke_case(garment: str = "skirt1") -> Case:
+    """The smoke config (rule all); through SLURM, every evaluated method on ``garment``."""
+    config = yaml.safe_load(SMOKE.read_text())
+    run_name = config["run"]
+    methods = config["evaluation"]["methods"]
+    slurm_targets = [f"results/{run_name}/metrics/{method}/{garment}.parquet"
+                     for method in methods]
+    return Case(SMOKE, run_name, slurm_targets=slurm_targets)
+
+
 @pytest.fixture(scope="module")
 def case(tmp_path_factory) -> Case:
     if os.environ.get("CLOTHREG_E2E_CASE") == "tiny":  # a quick check of the machinery
@@ -125,7 +146,7 @@ def case(tmp_path_factory) -> Case:
     dry = subprocess.run(snakemake_cmd(work, Case(SMOKE, "smoke"), "-n", "-q"),
                          capture_output=True, text=True, env=run_env(), timeout=300)
     if dry.returncode == 0:
-        return Case(SMOKE, yaml.safe_load(SMOKE.read_text())["run"])
+        return smoke_case()
     reason = (dry.stdout + dry.stderr).strip().splitlines()[-1:] or ["?"]
     warnings.warn(f"smoke config does not build its DAG ({reason[0]}); testing a tiny "
                   "ingest config instead", stacklevel=1)
@@ -240,7 +261,7 @@ def slurm_run(case, slurm_cluster, tmp_path_factory) -> Path:
     log = work / "snakemake.log"
     # The profile unchanged; only how many jobs this small machine takes at once, and how
     # often the one-node test cluster is polled (its jobs take seconds, not hours).
-    cmd = snakemake_cmd(work, case, "--profile", str(PROFILE), "--jobs", "2",
+    cmd = snakemake_cmd(work, case.through_slurm(), "--profile", str(PROFILE), "--jobs", "2",
                         "--slurm-init-seconds-before-status-checks", "2",
                         "--seconds-between-status-checks", "2",
                         "--slurm-keep-successful-logs")
@@ -312,11 +333,17 @@ def test_same_seed_same_outputs_after_kill_and_resume(case, local_run, resumed_r
 
 
 def test_slurm_run_matches_local_run(case, local_run, slurm_run):
+    """Every output the SLURM run made is the local run's, within float tolerance; it
+    made all its targets and nothing the local run lacks."""
     a, b = case.results(local_run), case.results(slurm_run)
+    for target in case.through_slurm().targets:
+        assert (slurm_run / target).is_file(), target
     diffs = diff_outputs(a, b, SLURM_TOLERANCE)
+    if case.slurm_targets is not None:  # a subset of the DAG: the rest is only local
+        diffs = [d for d in diffs if not d.endswith(f": only in {a}")]
     assert diffs == [], "\n".join(diffs[:30])
     table_a, table_b = metrics_table(a), metrics_table(b)
-    if table_a is not None:
+    if table_a is not None and table_b is not None:
         numeric = table_a.select_dtypes("number").columns
         np.testing.assert_allclose(table_b[numeric].to_numpy(float),
                                    table_a[numeric].to_numpy(float), rtol=1e-4, atol=1e-5)

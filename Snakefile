@@ -61,6 +61,15 @@ rule all:
     default_target: True
 
 
+# With mlflow.live: false the jobs spool their MLflow runs; the workflow's end writes them.
+onsuccess:
+    flush_tracking()
+
+
+onerror:
+    flush_tracking()
+
+
 include: "workflow/rules/data.smk"
 include: "workflow/rules/normalize.smk"
 include: "workflow/rules/prior.smk"

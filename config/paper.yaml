@@ -5,6 +5,7 @@ run: paper
 seed: 0
 mlflow:
   tracking_uri: null
+  live: true  # hours-long jobs: their runs and training curves in the store as they go
 garments:
   # T-shirt 1 on four mannequins: the supplementary's cross-subject study; its other tables,
   # like every other garment's, on one (the paper's Table 2 is one subject per garment)

@@ -34,6 +34,7 @@ COMMAND_MODULES = (
     "clothreg.commands.coarse",
     "clothreg.commands.baselines",
     "clothreg.commands.bundle",
+    "clothreg.commands.tracking",
 )
 DEBUG_HELP = "show the traceback of an error (also CLOTHREG_DEBUG=1)"
 

@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 
 from clothreg.config import Settings
 from clothreg.errors import InputError
+from clothreg.tracking_spool import spool_folder, spooled_run
 
 RUN_ENV = "CLOTHREG_RUN"
 RESULTS_ENV = "CLOTHREG_RESULTS"
@@ -36,6 +37,8 @@ class MlflowSettings(Settings):
     BLOCK: ClassVar[str] = "mlflow"
 
     tracking_uri: str | None = None  # None: $MLFLOW_TRACKING_URI or results/<run>/mlflow.db
+    # False: the workflow's jobs spool their runs and its end writes them (clothreg.tracking_spool)
+    live: bool = False
 
 
 def run_name() -> str:
@@ -130,35 +133,59 @@ def _flatten(params: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 @contextlib.contextmanager
+def store_session(uri: str) -> Iterator[None]:
+    """The store's errors as :class:`InputError`, with first-time creation serialised."""
+    with _store_errors(uri), _store_lock(uri):
+        yield
+
+
+def ensure_experiment(mlflow: Any, uri: str, experiment: str) -> str:
+    """The id of ``experiment`` in the store at ``uri``, made if missing (a SQLite store's
+    artifacts beside it, in ``mlartifacts/``); call inside :func:`store_session`."""
+    mlflow.set_tracking_uri(uri)
+    found = mlflow.get_experiment_by_name(experiment)
+    if found is not None:
+        return found.experiment_id
+    location = None
+    if uri.startswith("sqlite:///"):
+        location = (Path(uri.removeprefix("sqlite:///")).parent / "mlartifacts").as_uri()
+    return mlflow.create_experiment(experiment, artifact_location=location)
+
+
+@contextlib.contextmanager
 def start_run(stage: str, garment: str | None = None, params: Mapping[str, Any] | None = None,
               run: str | None = None) -> Iterator[Any]:
     """Open an MLflow run for one stage (and garment); yields the ``mlflow`` module.
 
-    Inside, log with ``mlflow.log_metric``/``log_artifact`` as usual.
+    Inside, log with ``mlflow.log_metric``/``log_artifact`` as usual. In a workflow with
+    ``mlflow.live: false`` it yields a :class:`~clothreg.tracking_spool.SpooledRun` with the
+    same calls instead, written into the store when the workflow ends.
     """
-    import mlflow  # slow import: only for stages that log
-
     run = run or run_name()
     uri = tracking_uri(run)
     tags = {"clothreg.config": run, "clothreg.stage": stage,
             "clothreg.garment": garment or "", "mlflow.source.git.commit": git_commit(),
             "clothreg.git_commit": git_commit()}
     name = f"{stage}/{garment}" if garment else stage
+    experiment = f"clothreg-{run}"
+    logged_params = {k: str(v)[:500] for k, v in _flatten(params or {}).items()}
+    spool = spool_folder()
+    if spool is not None:
+        check_sqlite_store(uri)  # a broken store is refused now, not at the workflow's end
+        with spooled_run(spool, uri, experiment, name, tags, logged_params) as recorder:
+            yield recorder
+        return
+
+    import mlflow  # slow import: only for stages that log
+
+    with store_session(uri):
+        ensure_experiment(mlflow, uri, experiment)
+        mlflow.set_experiment(experiment)
     with _store_errors(uri):
-        with _store_lock(uri):
-            mlflow.set_tracking_uri(uri)
-            experiment = f"clothreg-{run}"
-            if mlflow.get_experiment_by_name(experiment) is None:
-                location = None
-                if uri.startswith("sqlite:///"):
-                    location = (Path(uri.removeprefix("sqlite:///")).parent
-                                / "mlartifacts").as_uri()
-                mlflow.create_experiment(experiment, artifact_location=location)
-            mlflow.set_experiment(experiment)
         active = mlflow.start_run(run_name=name, tags=tags)
         try:
-            if params:
-                mlflow.log_params({k: str(v)[:500] for k, v in _flatten(params).items()})
+            if logged_params:
+                mlflow.log_params(logged_params)
         except BaseException:
             mlflow.end_run("FAILED")
             raise

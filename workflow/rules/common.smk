@@ -6,6 +6,7 @@ import shlex
 from pathlib import Path
 
 import pandas as pd
+from snakemake.logging import logger
 
 from clothreg.coarse.settings import INFER_KEYS
 from clothreg.config import capture_garments, garment_subjects, run_garments
@@ -36,6 +37,11 @@ _exports = {
 }
 if config["mlflow"]["tracking_uri"]:
     _exports["MLFLOW_TRACKING_URI"] = config["mlflow"]["tracking_uri"]
+# mlflow.live: false: jobs spool their runs here; the workflow's end writes them
+# (flush_tracking, called by the Snakefile's onsuccess/onerror).
+MLFLOW_SPOOL = str(Path(RESULTS, "mlflow_spool").resolve())
+if not config["mlflow"]["live"]:
+    _exports["CLOTHREG_MLFLOW_SPOOL"] = MLFLOW_SPOOL
 
 
 def _shell_word(value):
@@ -49,6 +55,18 @@ shell.prefix(
     + " ".join(f"export {k}={_shell_word(v)};" for k, v in _exports.items())
     + " "
 )
+
+def flush_tracking():
+    """Write the runs the jobs spooled into the MLflow store (the Snakefile's onsuccess and
+    onerror). A store that refuses them leaves them spooled, said in one line."""
+    if not any(Path(MLFLOW_SPOOL).glob("*/record.json")):
+        return
+    try:
+        shell(f"python -m clothreg flush-tracking --spool {_shell_word(MLFLOW_SPOOL)}")
+    except Exception:  # the command printed its one-line reason
+        logger.warning(f"MLflow: the finished jobs' runs stay in {MLFLOW_SPOOL}; "
+                       f"`clothreg flush-tracking --spool {MLFLOW_SPOOL}` writes them")
+
 
 # Files of a garment folder in the dataset format (see README, "Dataset format").
 DATASET_FILES = ("template.obj", "vertices.npy", "frames.parquet", "meta.json")

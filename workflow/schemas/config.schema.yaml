@@ -24,6 +24,14 @@ properties:
         type: [string, "null"]
         default: null
         description: MLflow tracking URI; null = $MLFLOW_TRACKING_URI or sqlite:///results/<run>/mlflow.db
+      live:
+        type: boolean
+        default: false
+        description: >-
+          true: every job writes its run into the store as it goes (training curves
+          visible while they train; each job pays ~6 s opening the store); false: jobs
+          spool their runs to results/<run>/mlflow_spool/ and the workflow's end writes
+          them all at once (`clothreg flush-tracking` does it by hand)
   garments:
     type: object
     minProperties: 1

@@ -23,7 +23,8 @@ import pandas as pd
 from clothreg.errors import InputError
 
 # Never compared: logs, the MLflow store and its artifacts, lock and temporary files.
-IGNORED_PARTS = {"logs", "mlartifacts", ".snakemake", "__pycache__", "benchmarks"}
+IGNORED_PARTS = {"logs", "mlartifacts", "mlflow_spool", ".snakemake", "__pycache__",
+                 "benchmarks"}
 IGNORED_NAMES = re.compile(r"(^mlflow\.db.*|\.lock$|\.log$|\.html$|^\.)")
 # Keys/columns holding measurements of the machine rather than results.
 VOLATILE_KEY = re.compile(

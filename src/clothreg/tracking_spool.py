@@ -21,9 +21,6 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from clothreg.atomic import save_json
-from clothreg.io.read import read_json
-
 SPOOL_ENV = "CLOTHREG_MLFLOW_SPOOL"
 RECORD_FILE = "record.json"
 ARTIFACTS = "artifacts"
@@ -84,6 +81,7 @@ def spooled_run(spool: Path, uri: str, experiment: str, name: str, tags: Mapping
                 params: Mapping[str, str]) -> Iterator[SpooledRun]:
     """A run recorded under ``spool``; its record is written (atomically) when the block
     ends, FINISHED or FAILED, so a job killed in the middle leaves no record to flush."""
+    from clothreg.atomic import save_json  # numpy and pandas: not for the CLI's parser
     folder = spool / uuid.uuid4().hex
     folder.mkdir(parents=True)
     recorder = SpooledRun(folder)
@@ -104,13 +102,14 @@ def pending_records(spool: Path) -> list[Path]:
     """The finished records waiting in ``spool``, oldest first."""
     if not spool.is_dir():
         return []
-    records = [path for path in spool.glob(f"*/{RECORD_FILE}")]
-    return sorted(records, key=lambda path: path.stat().st_mtime_ns)
+    return sorted(spool.glob(f"*/{RECORD_FILE}"), key=lambda path: path.stat().st_mtime_ns)
 
 
 def flush_spool(spool: Path) -> int:
     """Write every finished record of ``spool`` into its MLflow store (each experiment made
     as a live run makes it), remove it, and return how many runs were written."""
+    from clothreg.io.read import read_json
+
     records = [(path, read_json(path)) for path in pending_records(spool)]
     if not records:
         return 0

@@ -38,8 +38,9 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "benchmarks" / "results" / "prior_study"
 WIDE = {"block_out_channels": [32, 64, 128, 128]}
+NARROW = {"block_out_channels": [8, 16, 32, 32]}
 # name -> overrides of the config's prior block: the paper's ε-prediction, x0 and v, the
-# min-SNR weighting, two budgets, a wider net and two learning rates.
+# min-SNR weighting, two budgets, three network widths and two learning rates.
 RECIPES: dict[str, dict] = {
     "eps_400": {"steps": 400},
     "eps_800": {"steps": 800},
@@ -54,6 +55,11 @@ RECIPES: dict[str, dict] = {
     "eps_lr1e-3_400": {"steps": 400, "lr": 1e-3},
     "eps_lr4e-3_400": {"steps": 400, "lr": 4e-3},
     "eps_wide_400": {"steps": 400, **WIDE},
+    # widths at the demo's loss (a quarter and four times its FLOPs per step)
+    "eps_minsnr_narrow_800": {"steps": 800, "loss_weighting": "min_snr", **NARROW},
+    "eps_minsnr_narrow_1600": {"steps": 1600, "loss_weighting": "min_snr", **NARROW},
+    "eps_minsnr_narrow_3200": {"steps": 3200, "loss_weighting": "min_snr", **NARROW},
+    "eps_minsnr_wide_400": {"steps": 400, "loss_weighting": "min_snr", **WIDE},
     # bf16 autocast (AMX / AVX512-BF16 CPUs): more steps in the same CPU time
     "eps_bf16_800": {"steps": 800, "cpu_bf16": True},
     "eps_bf16_1200": {"steps": 1200, "cpu_bf16": True},

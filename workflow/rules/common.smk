@@ -17,6 +17,7 @@ from clothreg.ingest import list_frame_files
 from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, NOISE_PATTERN, SCAN_SET_MARK,
                              name_pattern, on_scans, resolve, table_rows)
 from clothreg.splits import TEST_SPLITS, fold_splits
+from clothreg.tracking_spool import SPOOL_ENV, pending_records
 
 RUN = config["run"]
 RESULTS = f"results/{RUN}"
@@ -41,7 +42,7 @@ if config["mlflow"]["tracking_uri"]:
 # (flush_tracking, called by the Snakefile's onsuccess/onerror).
 MLFLOW_SPOOL = str(Path(RESULTS, "mlflow_spool").resolve())
 if not config["mlflow"]["live"]:
-    _exports["CLOTHREG_MLFLOW_SPOOL"] = MLFLOW_SPOOL
+    _exports[SPOOL_ENV] = MLFLOW_SPOOL
 
 
 def _shell_word(value):
@@ -59,7 +60,7 @@ shell.prefix(
 def flush_tracking():
     """Write the runs the jobs spooled into the MLflow store (the Snakefile's onsuccess and
     onerror). A store that refuses them leaves them spooled, said in one line."""
-    if not any(Path(MLFLOW_SPOOL).glob("*/record.json")):
+    if not pending_records(Path(MLFLOW_SPOOL)):
         return
     try:
         shell(f"python -m clothreg flush-tracking --spool {_shell_word(MLFLOW_SPOOL)}")

@@ -142,3 +142,19 @@ def test_broken_store_refused_in_one_line_and_records_kept(tmp_path, monkeypatch
     assert len(err) == 1 and str(db) in err[0] and "not an SQLite database" in err[0]
     assert len(list(spool.glob(f"*/{RECORD_FILE}"))) == 1
     assert db.read_text() == "not a database"
+
+
+def test_foreign_record_refused_in_one_line_and_nothing_removed(tmp_path, monkeypatch, capsys):
+    spool = tmp_path / "mlflow_spool"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    monkeypatch.setenv(SPOOL_ENV, str(spool))
+    with tracking.start_run("normalize", "shirt", run="tiny") as mlflow:
+        mlflow.log_metric("iterations", 3)
+    foreign = spool / "user_folder" / RECORD_FILE  # not written by spooled_run
+    foreign.parent.mkdir()
+    foreign.write_text(json.dumps({"status": "mine"}))
+    assert main(["flush-tracking", "--spool", str(spool)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(foreign) in err[0] and "not a run" in err[0]
+    assert foreign.read_text() == json.dumps({"status": "mine"})
+    assert len(list(spool.glob(f"*/{RECORD_FILE}"))) == 2

@@ -28,6 +28,8 @@ RECORD_TAG = "clothreg.record_id"  # makes a flush that was cut off safe to repe
 # MLflow's log_batch limits per call.
 METRICS_PER_BATCH = 1000
 PARAMS_PER_BATCH = 100
+RECORD_KEYS = frozenset({"id", "tracking_uri", "experiment", "name", "tags", "params",
+                         "metrics", "start_ms", "end_ms", "status"})
 
 
 def spool_folder() -> Path | None:
@@ -108,9 +110,7 @@ def pending_records(spool: Path) -> list[Path]:
 def flush_spool(spool: Path) -> int:
     """Write every finished record of ``spool`` into its MLflow store (each experiment made
     as a live run makes it), remove it, and return how many runs were written."""
-    from clothreg.io.read import read_json
-
-    records = [(path, read_json(path)) for path in pending_records(spool)]
+    records = [(path, _read_record(path)) for path in pending_records(spool)]
     if not records:
         return 0
     import mlflow
@@ -135,6 +135,19 @@ def flush_spool(spool: Path) -> int:
     with contextlib.suppress(OSError):  # left where a job is spooling right now
         spool.rmdir()
     return written
+
+
+def _read_record(path: Path) -> dict[str, Any]:
+    """A record :func:`spooled_run` wrote; anything else is refused before the flush writes
+    or removes anything (its folder is named by the record's id)."""
+    from clothreg.errors import InputError
+    from clothreg.io.read import read_json
+
+    record = read_json(path, "spooled MLflow run")
+    if (not isinstance(record, dict) or not record.keys() >= RECORD_KEYS
+            or record["id"] != path.parent.name):
+        raise InputError(f"{path}: not a run that clothreg spooled; nothing was flushed")
+    return record
 
 
 def _write_record(client: Any, experiment_id: str, record: Mapping[str, Any],

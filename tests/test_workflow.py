@@ -158,6 +158,41 @@ def test_ingest_and_normalize_rules(ingest_run):
     np.testing.assert_allclose(norm.vertices.mean(axis=0), norm.template.vertices, atol=1e-2)
 
 
+def test_train_frames_join_the_garments_training_set(tmp_path):
+    """A garment's train_frames (an ingest garment) go through ingest, join its normalize
+    job and are training frames of its split table; that garment gets no chain of its own."""
+    from clothreg.dataset import load_garment
+    from clothreg.splits import TRAINING_CAPTURE, load_splits
+
+    template = grid_template(10)
+    write_obj(tmp_path / "template.obj", template.vertices, template.faces, template.uvs,
+              template.face_wedges)
+    for folder, seed in (("frames", 0), ("registered", 5)):
+        (tmp_path / folder).mkdir()
+        for i, verts in enumerate(deforming_sequence(template, n_frames=4, seed=seed)):
+            trimesh.Trimesh(verts + 50.0 * seed, template.faces, process=False).export(
+                tmp_path / folder / f"{i}.ply")
+    garment = {"source": "ingest", "template": str(tmp_path / "template.obj")}
+    config = {"run": "mixed", "splits": {"stride": 2},
+              "garments": {"grid": {**garment, "frames": str(tmp_path / "frames"),
+                                    "train_frames": "reg"},
+                           "reg": {**garment, "frames": str(tmp_path / "registered")}}}
+    (tmp_path / "mixed.yaml").write_text(yaml.safe_dump(config))
+    targets = ["results/mixed/normalized/grid/meta.json", "results/mixed/splits/grid.parquet"]
+    result = snakemake("--cores", "2", "--configfile", str(tmp_path / "mixed.yaml"),
+                       "-d", str(tmp_path), *targets, env={"MLFLOW_TRACKING_URI": ""})
+    assert result.returncode == 0, result.stdout + result.stderr
+    normalized = load_garment(tmp_path / "results/mixed/normalized/grid")
+    assert normalized.frames[TRAINING_CAPTURE].tolist() == [False] * 4 + [True] * 4
+    split_of = load_splits(tmp_path / "results/mixed/splits/grid.parquet").set_index("frame")
+    assert (split_of.loc[[4, 5, 6, 7], "split"] == "train").all()
+    assert (split_of.loc[[0, 1, 2, 3], "split"] != "train").any()
+    planned = snakemake("-n", "--configfile", str(tmp_path / "mixed.yaml"), "-d", str(tmp_path))
+    assert planned.returncode == 0, planned.stdout + planned.stderr
+    assert normalized.meta["training_capture"]["frames"] == 4
+    assert "normalized/reg" not in planned.stdout and "models/reg" not in planned.stdout
+
+
 def test_stages_are_tracked_in_mlflow(ingest_run):
     import mlflow
 

@@ -123,27 +123,52 @@ def check_config_values(config: Mapping[str, Any]) -> None:
 def capture_garments(config: Mapping[str, Any]) -> dict[str, str]:
     """Garment -> the ``source: ingest`` garment whose frames are its test set
     (``garments/<name>/test_frames``), checked."""
+    return linked_ingest_garments(config, "test_frames")
+
+
+def training_capture_garments(config: Mapping[str, Any]) -> dict[str, str]:
+    """Garment -> the ``source: ingest`` garment whose frames (registered real captures)
+    join its training set (``garments/<name>/train_frames``), checked: a garment's frames
+    are trained on or tested, never both."""
+    trained = linked_ingest_garments(config, "train_frames")
+    tested = capture_garments(config)
+    for garment, frames in trained.items():
+        where = f"garments/{garment}/train_frames"
+        if frames in tested.values():
+            raise ConfigError(f"{where}: {frames!r} is also test_frames of "
+                              f"{sorted(g for g, c in tested.items() if c == frames)[0]!r}; "
+                              "a frame is trained on or tested, not both")
+        if frames in tested:
+            raise ConfigError(f"{where}: {frames!r} has test_frames of its own")
+        if garment in tested.values():
+            raise ConfigError(f"{where}: {garment!r} is only another garment's test frames")
+    return trained
+
+
+def linked_ingest_garments(config: Mapping[str, Any], key: str) -> dict[str, str]:
+    """Garment -> the other garment its ``key`` names, which must have source ingest and
+    no ``key`` of its own."""
     garments = config.get("garments", {})
-    captures = {name: spec["test_frames"] for name, spec in garments.items()
-                if spec.get("test_frames") is not None}
-    for garment, capture in captures.items():
-        where = f"garments/{garment}/test_frames"
-        if capture not in garments or capture == garment:
-            raise ConfigError(f"{where}: {capture!r} must name another garment of this config "
+    linked = {name: spec[key] for name, spec in garments.items() if spec.get(key) is not None}
+    for garment, other in linked.items():
+        where = f"garments/{garment}/{key}"
+        if other not in garments or other == garment:
+            raise ConfigError(f"{where}: {other!r} must name another garment of this config "
                               f"(garments: {sorted(garments)})")
-        if garments[capture].get("source") != "ingest":
-            raise ConfigError(f"{where}: {capture!r} has source "
-                              f"{garments[capture].get('source')!r}; test frames are a garment "
-                              "with source ingest")
-        if capture in captures:
-            raise ConfigError(f"{where}: {capture!r} has test_frames of its own")
-    return captures
+        if garments[other].get("source") != "ingest":
+            raise ConfigError(f"{where}: {other!r} has source "
+                              f"{garments[other].get('source')!r}; {key.replace('_', ' ')} "
+                              "are a garment with source ingest")
+        if other in linked:
+            raise ConfigError(f"{where}: {other!r} has {key} of its own")
+    return linked
 
 
 def run_garments(config: Mapping[str, Any]) -> list[str]:
     """The garments a run trains and evaluates, sorted: all but those that are only another
-    garment's test frames."""
-    return sorted(set(config.get("garments", {})) - set(capture_garments(config).values()))
+    garment's test or training frames."""
+    linked = {*capture_garments(config).values(), *training_capture_garments(config).values()}
+    return sorted(set(config.get("garments", {})) - linked)
 
 
 def garment_subjects(config: Mapping[str, Any], garment: str) -> list[str]:

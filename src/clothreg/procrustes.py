@@ -18,7 +18,7 @@ from clothreg.config import Range, Settings
 from clothreg.dataset import GarmentData, load_garment, write_garment
 from clothreg.errors import InputError
 from clothreg.io.read import load_npy
-from clothreg.splits import CAPTURE
+from clothreg.splits import CAPTURE, TRAINING_CAPTURE
 from clothreg.template import Template
 
 
@@ -141,15 +141,22 @@ class NormalizeSettings(Settings):
 def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                       settings: NormalizeSettings = NormalizeSettings(),
                       overwrite: bool = False,
-                      capture_dir: str | os.PathLike[str] | None = None) -> ProcrustesResult:
+                      capture_dir: str | os.PathLike[str] | None = None,
+                      training_dir: str | os.PathLike[str] | None = None) -> ProcrustesResult:
     """Stage: Procrustes-normalise a garment folder; the template becomes the mean shape.
 
+    ``training_dir``: a garment folder of registered real frames in the same topology (the
+    garment's ``train_frames``), appended after the garment's frames before the analysis
+    (they are training data, so they shape the mean) and flagged ``training_capture``
+    (always training frames, :mod:`clothreg.splits`).
     ``capture_dir``: a garment folder of real frames in the same topology (the garment's
     ``test_frames``), aligned to that mean shape (they do not move it) and appended after
     the garment's frames, flagged ``capture`` (the test set, :mod:`clothreg.splits`).
     """
-    check_output_dir(out_dir, inputs=(data_dir, capture_dir), overwrite=overwrite)
+    check_output_dir(out_dir, inputs=(data_dir, capture_dir, training_dir), overwrite=overwrite)
     data = load_garment(data_dir)
+    if training_dir is not None:
+        data = with_training_capture(data, training_dir)
     result = generalized_procrustes(data.vertices, reference=data.template.vertices,
                                     tol=settings.tol_mm, max_iter=settings.max_iter)
     normalized = GarmentData(
@@ -165,6 +172,20 @@ def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLi
     return result
 
 
+def with_training_capture(data: GarmentData, training_dir: str | os.PathLike[str]
+                          ) -> GarmentData:
+    """The garment with the frames of ``training_dir`` appended as they are (world
+    coordinates: the Procrustes analysis aligns them with the rest)."""
+    real = load_garment(training_dir)
+    check_same_topology(real.template, data.template, training_dir)
+    vertices = np.concatenate([np.asarray(data.vertices, np.float32),
+                               np.asarray(real.vertices, np.float32)])
+    meta = {**data.meta, "num_frames": len(vertices),
+            "training_capture": {"source": real.meta.get("source"), "frames": len(real.vertices)}}
+    return GarmentData(data.template, vertices,
+                       with_flagged_rows(data.frames, real.frames, TRAINING_CAPTURE), meta)
+
+
 def append_capture(normalized: GarmentData, transforms: dict[str, np.ndarray],
                    capture_dir: str | os.PathLike[str]
                    ) -> tuple[GarmentData, dict[str, np.ndarray]]:
@@ -177,7 +198,7 @@ def append_capture(normalized: GarmentData, transforms: dict[str, np.ndarray],
     meta = {**normalized.meta, "num_frames": len(vertices),
             "capture": {"source": capture.meta.get("source"), "frames": len(aligned)}}
     garment = GarmentData(normalized.template, vertices,
-                          with_capture_rows(normalized.frames, capture.frames), meta)
+                          with_flagged_rows(normalized.frames, capture.frames, CAPTURE), meta)
     return garment, {"rotations": np.concatenate([transforms["rotations"], rotations]),
                      "translations": np.concatenate([transforms["translations"], translations])}
 
@@ -189,14 +210,18 @@ def check_same_topology(template: Template, reference: Template,
                                                                          reference.faces):
         raise InputError(f"{where}: template has {template.n_vertices} vertices and "
                          f"{len(template.faces)} faces, the garment's {reference.n_vertices} "
-                         f"and {len(reference.faces)} (test frames must be in its topology)")
+                         f"and {len(reference.faces)} (real frames must be in its topology)")
 
 
-def with_capture_rows(frames: pd.DataFrame, capture: pd.DataFrame) -> pd.DataFrame:
-    """``frames`` and then the capture's rows, numbered on and flagged :data:`CAPTURE`."""
+def with_flagged_rows(frames: pd.DataFrame, appended: pd.DataFrame, flag: str) -> pd.DataFrame:
+    """``frames`` and then the ``appended`` rows, numbered on and flagged in column ``flag``
+    (:data:`CAPTURE` or :data:`TRAINING_CAPTURE`)."""
     start = len(frames)
-    rows = capture.assign(frame=np.arange(start, start + len(capture)), **{CAPTURE: True})
-    return pd.concat([frames.assign(**{CAPTURE: False}), rows], ignore_index=True)
+    rows = appended.assign(frame=np.arange(start, start + len(appended)), **{flag: True})
+    table = pd.concat([frames.assign(**{flag: False}), rows], ignore_index=True)
+    for column in {CAPTURE, TRAINING_CAPTURE} & set(table.columns):  # one flag per row
+        table[column] = table[column].astype("boolean").fillna(False).astype(bool)
+    return table
 
 
 def load_transforms(normalized_dir: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:

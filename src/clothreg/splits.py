@@ -18,7 +18,11 @@
 * capture: frames whose ``capture`` column is True: real frames of the garment (a
   garment's ``test_frames``, Procrustes-aligned to its mean shape by the normalize
   stage). When a garment has them they are its only test set: the simulated frames keep
-  their validation sets and every other simulated frame is a training frame.
+  their validation sets and every other simulated frame is a training frame;
+* train also holds every frame whose ``training_capture`` column is True: registered real
+  frames joining a simulated garment's training set (its ``train_frames``). They are in
+  no validation or test set, whatever their clip or subject, and do not shift the
+  ``stride`` positions of the simulated frames.
 
 The validation sets are held out of every training and are the only frames on which
 settings are chosen; the test sets are evaluated once with the chosen settings.
@@ -46,6 +50,7 @@ from clothreg.config import Range, Settings
 from clothreg.errors import ConfigError, InputError
 
 CAPTURE = "capture"  # the frames-table column and the split of a garment's real test frames
+TRAINING_CAPTURE = "training_capture"  # the frames-table column of its real training frames
 TEST_SPLITS = ("interpolation", "extrapolation", CAPTURE)
 VALIDATION_SPLITS = ("validation_interpolation", "validation_extrapolation")
 UNUSED = "unused"
@@ -147,10 +152,38 @@ def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
     differ little, and each test frame costs every method a registration). ``subjects``:
     the sets are drawn from these subjects' frames only, the others' are unused (the
     paper's Table 2 is one subject's; the others serve the cross-subject study).
-    Frames flagged ``capture`` are the test set alone when there are any (module
-    docstring).
+    Frames flagged ``capture`` are the test set alone when there are any, and frames
+    flagged ``training_capture`` are training frames (module docstring).
     """
     table = _sorted_frames(frames)
+    real = flagged_mask(table, TRAINING_CAPTURE)
+    if (real & (flagged_mask(table, CAPTURE) | flagged_mask(table, "extrapolation")
+                | flagged_mask(table, "validation"))).any():
+        raise InputError("splits: some training_capture frames are also marked capture, "
+                         "extrapolation or validation")
+    simulated = simulated_splits(table[~real].reset_index(drop=True), stride, offset,
+                                 extrapolation_clips, validation_offset, validation_clips,
+                                 extrapolation_stride, subjects)
+    if not real.any():
+        return simulated
+    rows = pd.concat([simulated, split_rows(table[real], "train")], ignore_index=True)
+    return rows.sort_values("frame", kind="stable").reset_index(drop=True)
+
+
+def split_rows(table: pd.DataFrame, split: np.ndarray | str) -> pd.DataFrame:
+    """The split table's rows (frame, clip, subject, split) of ``table``'s frames."""
+    return pd.DataFrame({"frame": table["frame"].to_numpy(dtype=np.int64),
+                         "clip": table["clip"].astype(str).to_numpy(dtype=str),
+                         "subject": table["subject"].astype(str).to_numpy(dtype=str),
+                         "split": np.broadcast_to(np.asarray(split, dtype=object),
+                                                  (len(table),)).astype(str)})
+
+
+def simulated_splits(table: pd.DataFrame, stride: int, offset: int,
+                     extrapolation_clips: Sequence[str], validation_offset: int | None,
+                     validation_clips: Sequence[str], extrapolation_stride: int,
+                     subjects: Sequence[str]) -> pd.DataFrame:
+    """:func:`make_splits` of the frames that are not real training frames (sorted)."""
     captured = flagged_mask(table, CAPTURE)
     others = ~subject_mask(table, subjects) & ~captured
     extra = extrapolation_mask(table, extrapolation_clips) & ~others
@@ -181,10 +214,7 @@ def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
     if validation_offset is not None:
         chosen = ordinary[every_nth(len(ordinary), stride, validation_offset)]
         split[chosen] = "validation_interpolation"
-    return pd.DataFrame({"frame": table["frame"].to_numpy(dtype=np.int64),
-                         "clip": table["clip"].astype(str).to_numpy(),
-                         "subject": table["subject"].astype(str).to_numpy(),
-                         "split": split.astype(str)})
+    return split_rows(table, split)
 
 
 def cross_subject_folds(frames: pd.DataFrame, stride: int = 20,
@@ -193,11 +223,11 @@ def cross_subject_folds(frames: pd.DataFrame, stride: int = 20,
 
     A frame appears in several folds (train in every fold but its subject's); frames of
     the validation subject that are not every ``stride``-th are in no set of that fold.
-    Fewer than two subjects: no folds (an empty table with the same columns). Capture
-    frames (real test frames) are in no fold.
+    Fewer than two subjects: no folds (an empty table with the same columns). Real frames
+    (capture and training_capture) are in no fold: the study is across simulated bodies.
     """
     table = _sorted_frames(frames)
-    table = table[~flagged_mask(table, CAPTURE)]
+    table = table[~flagged_mask(table, CAPTURE) & ~flagged_mask(table, TRAINING_CAPTURE)]
     subjects = sorted(table["subject"].astype(str).unique())
     columns = {"frame": np.int64, "subject": str, "fold": np.int64, "split": str}
     if len(subjects) < 2:

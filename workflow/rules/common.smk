@@ -9,7 +9,8 @@ import pandas as pd
 from snakemake.logging import logger
 
 from clothreg.coarse.settings import INFER_KEYS
-from clothreg.config import capture_garments, garment_subjects, run_garments
+from clothreg.config import (capture_garments, garment_subjects, run_garments,
+                             training_capture_garments)
 from clothreg.errors import ConfigError, InputError
 from clothreg.experiments import FOLD_MARK, STUDIES, fold_garment, parse_fold
 from clothreg.gpus import gpus_for
@@ -23,10 +24,12 @@ RUN = config["run"]
 RESULTS = f"results/{RUN}"
 REPORTS = f"reports/{RUN}"
 LOGS = f"{RESULTS}/logs"
-# The garments trained and evaluated; a garment named by another's test_frames is only
-# that garment's test set (its frames join the other's normalized data, normalize.smk).
+# The garments trained and evaluated; a garment named by another's test_frames or
+# train_frames is only that garment's test set or training data (its frames join the
+# other's normalized data, normalize.smk).
 GARMENTS = run_garments(config)
 TEST_CAPTURES = capture_garments(config)
+TRAINING_CAPTURES = training_capture_garments(config)
 SRC = str(Path(workflow.basedir) / "src")
 # Rules call the package through its CLI (`python -m clothreg ...`), from src/ (below).
 
@@ -78,13 +81,22 @@ def dataset_files(folder):
 
 
 def normalize_inputs(wildcards):
-    """A garment's dataset, and that of its test_frames garment if it has one."""
+    """A garment's dataset, and those of its test_frames and train_frames garments."""
     inputs = dataset_files(f"{RESULTS}/data/{wildcards.garment}")
-    capture = TEST_CAPTURES.get(wildcards.garment)
-    if capture:
-        inputs |= {f"capture_{k}": v for k, v in
-                   dataset_files(f"{RESULTS}/data/{capture}").items()}
+    for prefix, linked in (("capture", TEST_CAPTURES), ("training", TRAINING_CAPTURES)):
+        if wildcards.garment in linked:
+            inputs |= {f"{prefix}_{k}": v for k, v in
+                       dataset_files(f"{RESULTS}/data/{linked[wildcards.garment]}").items()}
     return inputs
+
+
+def linked_frames_option(wildcards):
+    """normalize's options naming the garment's test_frames and train_frames folders."""
+    options = [f"{flag} {RESULTS}/data/{linked[wildcards.garment]}"
+               for flag, linked in (("--capture", TEST_CAPTURES),
+                                    ("--train-frames", TRAINING_CAPTURES))
+               if wildcards.garment in linked]
+    return " ".join(options)
 
 
 def normalized_folder(wildcards):

@@ -1,4 +1,5 @@
 # Stage 2: Procrustes normalisation of every frame to the mean shape; a garment's
+# train_frames (registered real frames, an ingest garment) join the analysis, and its
 # test_frames (real captures, an ingest garment) are aligned to that mean and appended.
 
 
@@ -15,10 +16,7 @@ rule normalize:
         data=lambda wc: f"{RESULTS}/data/{wc.garment}",
         out=lambda wc: f"{RESULTS}/normalized/{wc.garment}",
         settings=settings_json(config["normalize"]),
-        capture=lambda wc: (
-            f"--capture {RESULTS}/data/{TEST_CAPTURES[wc.garment]}"
-            if wc.garment in TEST_CAPTURES else ""
-        ),
+        linked=linked_frames_option,
     log:
         f"{LOGS}/normalize/{{garment}}.log",
     benchmark:
@@ -27,7 +25,7 @@ rule normalize:
         "../../envs/core.yaml"
     shell:
         "python -m clothreg normalize --data {params.data} --out {params.out} "
-        "--settings {params.settings:q} {params.capture} --garment {wildcards.garment} "
+        "--settings {params.settings:q} {params.linked} --garment {wildcards.garment} "
         "> {log} 2>&1"
 
 

@@ -1151,6 +1151,16 @@ $defs:
           shape, scanned and registered by every method (split `capture`); its simulated
           frames then feed training and validation only. That garment is only this test
           set: nothing is trained on it
+      train_frames:
+        type: [string, "null"]
+        default: null
+        description: >-
+          another garment of this config, with source ingest and the same topology, whose
+          frames (your registered real captures) join this garment's training set: they
+          enter its Procrustes analysis with its own frames and are always training frames
+          (never validation or test), so the prior, SyNoRiM, PCA, the VAE and 3D-CODED
+          learn from simulated and real frames together. That garment is only this
+          training data; it cannot also be test_frames
     allOf:
       - if: {properties: {source: {const: ingest}}}
         then: {required: [frames, template]}

@@ -31,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     norm.add_argument("--out", required=True, help="output folder")
     norm.add_argument("--capture", help="garment folder of real frames in the same topology: "
                       "aligned to the mean shape and appended as the test frames")
+    norm.add_argument("--train-frames", help="garment folder of registered real frames in the "
+                      "same topology: normalised with the frames of --data, always training "
+                      "frames")
     add_settings(norm, "normalize", "tol_mm: the convergence threshold in mm, max_iter")
     add_shared(norm, "garment", "overwrite")
 
@@ -52,12 +55,14 @@ def run_ingest(args: argparse.Namespace) -> None:
 def run_normalize(args: argparse.Namespace) -> None:
     """Generalised Procrustes analysis (rotation and translation) of every frame to the mean
     shape; writes the normalised garment folder with per-frame transforms back to world
-    coordinates. With --capture, the real frames there follow, aligned to that mean."""
+    coordinates. With --train-frames, the registered real frames there join the analysis
+    (appended, flagged training_capture); with --capture, the real frames there follow,
+    aligned to that mean."""
     from clothreg.procrustes import NormalizeSettings, normalize_garment
 
     settings = NormalizeSettings.from_json(args.settings)
     result = normalize_garment(args.data, args.out, settings, overwrite=args.overwrite,
-                               capture_dir=args.capture)
+                               capture_dir=args.capture, training_dir=args.train_frames)
     residual = np.linalg.norm(result.aligned - result.mean, axis=-1).mean()
     with tracking.start_run("normalize", args.garment, params=vars_of(args)) as mlflow:
         mlflow.log_metrics({"iterations": result.iterations,

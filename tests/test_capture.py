@@ -126,7 +126,8 @@ def test_a_training_capture_frame_marked_validation_or_capture_is_refused():
     for column in ("validation", CAPTURE):
         frames = with_training(simulated_table({"walk": 40}), 2)
         frames.loc[frames.index[-1], column] = True
-        with pytest.raises(InputError, match="training_capture frames"):
+        words = r"1 training_capture frame\(s\) are also marked .* frame 41 \(registered\)"
+        with pytest.raises(InputError, match=words):
             make_splits(frames)
 
 

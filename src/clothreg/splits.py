@@ -157,10 +157,14 @@ def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
     """
     table = _sorted_frames(frames)
     real = flagged_mask(table, TRAINING_CAPTURE)
-    if (real & (flagged_mask(table, CAPTURE) | flagged_mask(table, "extrapolation")
-                | flagged_mask(table, "validation"))).any():
-        raise InputError("splits: some training_capture frames are also marked capture, "
-                         "extrapolation or validation")
+    marked = real & (flagged_mask(table, CAPTURE) | flagged_mask(table, "extrapolation")
+                     | flagged_mask(table, "validation"))
+    if marked.any():
+        first = table[marked].iloc[0]
+        raise InputError(f"splits: {int(marked.sum())} training_capture frame(s) are also "
+                         "marked capture, extrapolation or validation, e.g. frame "
+                         f"{int(first['frame'])} ({first.get('source', 'no source')}); "
+                         "train_frames are training frames only")
     simulated = simulated_splits(table[~real].reset_index(drop=True), stride, offset,
                                  extrapolation_clips, validation_offset, validation_clips,
                                  extrapolation_stride, subjects)

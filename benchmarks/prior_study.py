@@ -60,6 +60,10 @@ RECIPES: dict[str, dict] = {
     "eps_minsnr_narrow_1600": {"steps": 1600, "loss_weighting": "min_snr", **NARROW},
     "eps_minsnr_narrow_3200": {"steps": 3200, "loss_weighting": "min_snr", **NARROW},
     "eps_minsnr_wide_400": {"steps": 400, "loss_weighting": "min_snr", **WIDE},
+    # the demo's net on 2x2 pixel blocks (space to depth): a quarter of its FLOPs a step
+    "eps_minsnr_p2_800": {"steps": 800, "loss_weighting": "min_snr", "patch_size": 2},
+    "eps_minsnr_p2_1600": {"steps": 1600, "loss_weighting": "min_snr", "patch_size": 2},
+    "eps_minsnr_p2_3200": {"steps": 3200, "loss_weighting": "min_snr", "patch_size": 2},
     # bf16 autocast (AMX / AVX512-BF16 CPUs): more steps in the same CPU time
     "eps_bf16_800": {"steps": 800, "cpu_bf16": True},
     "eps_bf16_1200": {"steps": 1200, "cpu_bf16": True},

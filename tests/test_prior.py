@@ -192,7 +192,9 @@ def test_x0_prediction_trains_and_converts_to_eps(tiny_garment, one_thread):
 @pytest.mark.parametrize("recipe", [{"prediction": "v_prediction"},
                                     {"prediction": "epsilon", "loss_weighting": "min_snr"},
                                     {"prediction": "v_prediction", "loss_weighting": "min_snr"},
-                                    {"prediction": "epsilon", "cpu_bf16": True}])
+                                    {"prediction": "epsilon", "cpu_bf16": True},
+                                    {"prediction": "epsilon", "loss_weighting": "min_snr",
+                                     "patch_size": 2}])
 def test_other_recipes_learn_to_denoise_and_sample(tiny_garment, one_thread, recipe):
     """Trained, the network's x̂0 at a mid noise level is much closer to the data than an
     untrained network's (a test that fails when the training loop does nothing), and the
@@ -219,6 +221,37 @@ def test_other_recipes_learn_to_denoise_and_sample(tiny_garment, one_thread, rec
     trained, prior = x0_error(settings.steps)
     assert trained < 0.5 * untrained
     assert torch.isfinite(ddim_sample(prior, 2, seed=0)).all()
+
+
+def test_a_patched_prior_maps_full_maps_and_loads_from_its_folder(tiny_garment, tmp_path,
+                                                                 one_thread):
+    """patch_size 2: the U-Net runs at half the resolution on 12 channels, the prior still
+    maps [B, 3, R, R] maps to maps, and its model folder loads to the same network."""
+    from clothreg.prior.model import DiffusionPrior, load_prior, save_prior, unet_kwargs
+
+    settings = PriorSettings.from_dict({**TINY, "patch_size": 2, "steps": 3})
+    result = train(tiny_garment["maps"], tiny_garment["layout"].mask, settings, seed=0,
+                   progress=False)
+    assert unet_kwargs(settings, 16) == {**unet_kwargs(PriorSettings.from_dict(TINY), 16),
+                                              "sample_size": 8, "in_channels": 12,
+                                              "out_channels": 12}
+    unet = result.ema_unet(settings, 16)
+    save_prior(tmp_path / "prior", unet, settings, 16, result.fingerprint)
+    tiny_garment["layout"].save(tmp_path / "prior" / "layout.safetensors")
+    loaded = load_prior(tmp_path / "prior")
+    prior = DiffusionPrior(unet, tiny_garment["layout"], settings).eval()
+    x_t = torch.randn(2, *prior.map_shape)
+    with torch.no_grad():
+        eps = prior.eps(x_t, 500)
+        torch.testing.assert_close(loaded.eps(x_t, 500), eps)
+    assert eps.shape == x_t.shape == (2, 3, 16, 16)
+    # the output at a pixel depends on the input around it (the shuffles are aligned)
+    row, col = torch.nonzero(prior.mask)[int(prior.mask.sum()) // 2].tolist()
+    x = x_t.clone().requires_grad_(True)
+    prior.eps(x, 500)[0, :, row, col].sum().backward()
+    assert x.grad[0, :, row - 1:row + 2, col - 1:col + 2].abs().sum() > 0
+    with pytest.raises(InputError, match="patch size 3"):
+        unet_kwargs(PriorSettings.from_dict({**TINY, "patch_size": 3}), 16)
 
 
 def test_velocity_conversion_inverts_the_forward_process():

@@ -438,6 +438,15 @@ properties:
         maximum: 1
         default: 0.0
         description: dropout in the ResNet blocks
+      patch_size:
+        type: integer
+        minimum: 1
+        default: 1
+        description: >-
+          the U-Net runs on the map's patch_size x patch_size pixel blocks stacked as
+          channels (space to depth, 3 p² channels at resolution / p): about p² less compute
+          per training and guided step; the diffusion is still over every pixel of the map.
+          1 = the paper's network on the map itself
       prediction:
         enum: [epsilon, sample, v_prediction]
         default: epsilon

@@ -35,19 +35,21 @@ LAYOUT_FILE = "layout.safetensors"
 
 
 def unet_kwargs(settings: PriorSettings, resolution: int) -> dict[str, Any]:
-    """Keyword arguments of ``UNet2DModel`` for the settings (also stored in config.json)."""
+    """Keyword arguments of ``UNet2DModel`` for the settings (also stored in config.json):
+    at ``resolution / patch_size`` with ``3 patch_size²`` channels."""
     levels = len(settings.block_out_channels)
-    factor = 2 ** (levels - 1)
+    patch = settings.patch_size
+    factor = patch * 2 ** (levels - 1)
     if resolution % factor:
         raise InputError(f"UV resolution {resolution} is not divisible by {factor} "
-                         f"({levels} U-Net levels)")
+                         f"({levels} U-Net levels, patch size {patch})")
     attn = set(settings.attention_levels)
     down = [("AttnDownBlock2D" if i in attn else "DownBlock2D") for i in range(levels)]
     up = [("AttnUpBlock2D" if i in attn else "UpBlock2D") for i in reversed(range(levels))]
     return {
-        "sample_size": resolution,
-        "in_channels": 3,
-        "out_channels": 3,
+        "sample_size": resolution // patch,
+        "in_channels": 3 * patch**2,
+        "out_channels": 3 * patch**2,
         "block_out_channels": list(settings.block_out_channels),
         "layers_per_block": settings.layers_per_block,
         "down_block_types": down,
@@ -59,11 +61,30 @@ def unet_kwargs(settings: PriorSettings, resolution: int) -> dict[str, Any]:
     }
 
 
-def build_unet(settings: PriorSettings, resolution: int):
-    """A freshly initialised ``UNet2DModel`` (initialise under ``torch.manual_seed``)."""
+class PatchedUNet(torch.nn.Module):
+    """A ``UNet2DModel`` on the map's p x p pixel blocks stacked as channels: the input
+    goes through ``pixel_unshuffle`` and the output back through ``pixel_shuffle``, so
+    the network maps a full-resolution map to one, as the plain U-Net does. Called like
+    the U-Net (``net(x, t).sample``)."""
+
+    def __init__(self, unet: torch.nn.Module, patch_size: int) -> None:
+        super().__init__()
+        self.unet = unet
+        self.patch_size = patch_size
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor) -> Any:
+        out = self.unet(torch.nn.functional.pixel_unshuffle(sample, self.patch_size), timestep)
+        out.sample = torch.nn.functional.pixel_shuffle(out.sample, self.patch_size)
+        return out
+
+
+def build_unet(settings: PriorSettings, resolution: int) -> torch.nn.Module:
+    """A freshly initialised network (initialise under ``torch.manual_seed``): the plain
+    ``UNet2DModel``, or a :class:`PatchedUNet` for ``patch_size`` > 1."""
     from diffusers import UNet2DModel
 
-    return UNet2DModel(**unet_kwargs(settings, resolution))
+    unet = UNet2DModel(**unet_kwargs(settings, resolution))
+    return unet if settings.patch_size == 1 else PatchedUNet(unet, settings.patch_size)
 
 
 def count_parameters(module: torch.nn.Module) -> int:
@@ -99,6 +120,11 @@ class DiffusionPrior:
     @property
     def resolution(self) -> int:
         return int(self.layout.resolution)
+
+    @property
+    def map_shape(self) -> tuple[int, int, int]:
+        """(C, R, R) of one UV map: x, y, z per pixel."""
+        return (3, self.resolution, self.resolution)
 
     @property
     def mask(self) -> torch.Tensor:

@@ -29,7 +29,7 @@ RANGES = {
     "log_every": Range(minimum=1), "threads": Range(minimum=1),
     "sample_steps": Range(minimum=1), "eta": Range(minimum=0),
     "grid_samples": Range(minimum=1), "quality_samples": Range(minimum=1),
-    "snr_gamma": Range(exclusive_minimum=0),
+    "snr_gamma": Range(exclusive_minimum=0), "patch_size": Range(minimum=1),
 }
 
 
@@ -51,6 +51,9 @@ class PriorSettings(Settings):
     attention_head_dim: int = 8
     norm_num_groups: int = 8
     dropout: float = 0.0
+    # the network sees the map as patch_size x patch_size pixel blocks stacked as channels
+    # (space to depth): patch_size² fewer pixels, so about that much less compute per step
+    patch_size: int = 1
     # diffusion
     prediction: str = "epsilon"
     loss_weighting: str = "none"  # "min_snr": Hang et al. 2023, min(SNR, γ) per timestep

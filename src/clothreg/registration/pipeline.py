@@ -76,7 +76,7 @@ def register_frames(prior: Any, frames: np.ndarray, points: np.ndarray, normals:
     """
     prior = prior.with_precision(settings.precision)
     device = next(prior.unet.parameters()).device
-    shape = (prior.unet.config.in_channels, prior.resolution, prior.resolution)
+    shape = prior.map_shape
     points, normals = subsample_scans(np.asarray(points), np.asarray(normals), frames,
                                       settings.max_points, seed)
     noise = [frame_noise(shape, frames, seed, k) for k in range(settings.samples)]

@@ -168,8 +168,6 @@ def make_splits(frames: pd.DataFrame, stride: int = 20, offset: int = 0,
     simulated = simulated_splits(table[~real].reset_index(drop=True), stride, offset,
                                  extrapolation_clips, validation_offset, validation_clips,
                                  extrapolation_stride, subjects)
-    if not real.any():
-        return simulated
     rows = pd.concat([simulated, split_rows(table[real], "train")], ignore_index=True)
     return rows.sort_values("frame", kind="stable").reset_index(drop=True)
 

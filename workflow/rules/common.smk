@@ -80,10 +80,15 @@ def dataset_files(folder):
     return {Path(name).stem: f"{folder}/{name}" for name in DATASET_FILES}
 
 
+# normalize's linked garments: (input prefix, CLI option, garment -> linked garment)
+LINKED_FRAMES = (("capture", "--capture", TEST_CAPTURES),
+                 ("training", "--train-frames", TRAINING_CAPTURES))
+
+
 def normalize_inputs(wildcards):
     """A garment's dataset, and those of its test_frames and train_frames garments."""
     inputs = dataset_files(f"{RESULTS}/data/{wildcards.garment}")
-    for prefix, linked in (("capture", TEST_CAPTURES), ("training", TRAINING_CAPTURES)):
+    for prefix, _, linked in LINKED_FRAMES:
         if wildcards.garment in linked:
             inputs |= {f"{prefix}_{k}": v for k, v in
                        dataset_files(f"{RESULTS}/data/{linked[wildcards.garment]}").items()}
@@ -92,11 +97,8 @@ def normalize_inputs(wildcards):
 
 def linked_frames_option(wildcards):
     """normalize's options naming the garment's test_frames and train_frames folders."""
-    options = [f"{flag} {RESULTS}/data/{linked[wildcards.garment]}"
-               for flag, linked in (("--capture", TEST_CAPTURES),
-                                    ("--train-frames", TRAINING_CAPTURES))
-               if wildcards.garment in linked]
-    return " ".join(options)
+    return " ".join(f"{option} {RESULTS}/data/{linked[wildcards.garment]}"
+                    for _, option, linked in LINKED_FRAMES if wildcards.garment in linked)
 
 
 def normalized_folder(wildcards):

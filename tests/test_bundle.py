@@ -223,6 +223,65 @@ def test_sequence_resumes(bundle_dir, scan_dir, tmp_path):
     pd.testing.assert_frame_equal(after.iloc[:1], before.iloc[:1])
 
 
+def test_a_new_output_appears_whole_and_a_killed_run_resumes(bundle_dir, scan_dir, tmp_path,
+                                                             monkeypatch):
+    from clothreg.registration import user_scans
+
+    real_save = user_scans.save_parquet
+    saves = []
+
+    def killed_at_the_last_table(*args, **kwargs):
+        saves.append(args[0])
+        if len(saves) == 2:  # the batch's table is written; the final one is not
+            raise KeyboardInterrupt
+        return real_save(*args, **kwargs)
+
+    monkeypatch.setattr(user_scans, "save_parquet", killed_at_the_last_table)
+    out = tmp_path / "out"
+    partial = tmp_path / ".out.partial"
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going") == 130
+    monkeypatch.undo()
+    # The output folder is absent (a workflow reruns the job); the finished scans wait in
+    # the partial folder beside it.
+    assert not out.exists()
+    finished = set(pd.read_parquet(partial / "frames.parquet")["name"])
+    assert finished
+    done = {p.name: p.stat().st_mtime_ns for p in partial.glob("scan_*")
+            if p.stem in finished}
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going") == 0
+    assert not partial.exists()
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("scan_*")
+            if p.stem in finished} == done
+    assert list(pd.read_parquet(out / "frames.parquet")["name"]) == ["scan_0", "scan_1",
+                                                                   "scan_2"]
+    assert not (out / user_scans.RESUME_FILE).exists()
+
+
+def test_a_partial_folder_of_other_settings_is_not_resumed(bundle_dir, scan_dir, tmp_path,
+                                                           monkeypatch):
+    from clothreg.registration import user_scans
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(user_scans, "write_meshes", killed)
+    out = tmp_path / "out"
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going") == 130
+    monkeypatch.undo()
+    partial = tmp_path / ".out.partial"
+    stale = partial / "scan_0.ply"
+    stale.write_text("a mesh of another run")
+    # The same table row as a finished scan, under another run's key: not to be trusted.
+    pd.DataFrame({"name": ["scan_0"]}).to_parquet(partial / "frames.parquet")
+    (partial / "scan_0.obj").write_text("a mesh of another run")
+    (partial / user_scans.RESUME_FILE).write_text("another key\n")
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going") == 0
+    assert not partial.exists()
+    assert trimesh.load(out / "scan_0.ply", process=False).vertices.shape[1] == 3
+    assert list(pd.read_parquet(out / "frames.parquet")["name"]) == ["scan_0", "scan_1",
+                                                                   "scan_2"]
+
+
 def test_shard_gives_the_frames_of_the_whole_sequence(bundle_dir, scan_dir, tmp_path):
     assert register_cli(bundle_dir, scan_dir, tmp_path / "whole", "--keep-going") == 0
     assert register_cli(bundle_dir, scan_dir, tmp_path / "shard", "--keep-going",

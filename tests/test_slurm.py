@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import base64
 import html
+import io
 import os
 import re
 import shutil
@@ -48,6 +49,8 @@ PROFILE = REPO / "profiles" / "slurm"
 # SLURM jobs may lay out threads differently from the local run: floats within this.
 SLURM_TOLERANCE = Tolerance(rtol=1e-4, atol=1e-5, pixel=2)
 RUN_TIMEOUT = 900
+WRITE_HOOK = REPO / "tests" / "hooks"
+WRITE_LOG = "writes.log"
 # Through SLURM every job waits for submission and the queue's polls, on a 2-core node.
 SLURM_RUN_TIMEOUT = 2400
 
@@ -155,11 +158,67 @@ def case(tmp_path_factory) -> Case:
 
 @pytest.fixture(scope="module")
 def local_run(case, tmp_path_factory) -> Path:
+    """The plain run; every job's renames and folder creations logged, in order, by
+    tests/hooks/sitecustomize.py (to ``writes.log``)."""
     work = tmp_path_factory.mktemp("local")
     log = work / "snakemake.log"
-    code = run(snakemake_cmd(work, case, "--cores", "2"), log)
+    python_path = os.pathsep.join(filter(None, [str(WRITE_HOOK), os.environ.get("PYTHONPATH")]))
+    env = run_env(PYTHONPATH=python_path, CLOTHREG_TEST_WRITE_LOG=str(work / WRITE_LOG))
+    code = run(snakemake_cmd(work, case, "--cores", "2"), log, env=env)
     assert code == 0, tail(log)
     return work
+
+
+def job_outputs(work: Path, case: Case) -> tuple[dict[str, list[Path]], set[Path]]:
+    """Every job's outputs (by its log file: one per job) and the files some job reads, from
+    Snakemake's detailed summary of a finished run."""
+    listing = subprocess.run(snakemake_cmd(work, case, "--detailed-summary"),
+                             capture_output=True, text=True, env=run_env(), timeout=300)
+    assert listing.returncode == 0, listing.stderr[-3000:]
+    summary = pd.read_csv(io.StringIO(listing.stdout), sep="\t", dtype=str).fillna("")
+    read = {work / f for files in summary["input-file(s)"] for f in files.split(",") if f}
+    jobs: dict[str, list[Path]] = {}
+    for output, rule, log in zip(summary["output_file"], summary["rule"],
+                                 summary["log-file(s)"], strict=True):
+        jobs.setdefault(f"{rule} ({log})", []).append(work / output)
+    return jobs, read
+
+
+def write_order_problems(work: Path, case: Case) -> list[str]:
+    """Outputs whose writing would let a killed job pass for finished.
+
+    Snakemake decides from what is on disk whether to rerun a job, and after a kill its
+    --rerun-incomplete check misses the jobs it adds behind a checkpoint (here: everything
+    after the splits). Such a job is rerun only if an output another job reads is missing,
+    so: every output appears by a rename (clothreg.atomic), the outputs others read are
+    the job's last writes, and none of those is a folder that exists before it is full."""
+    jobs, read = job_outputs(work, case)
+    renamed: dict[Path, list[int]] = {}
+    made = set()
+    for i, line in enumerate((work / WRITE_LOG).read_text().splitlines()):
+        kind, path = line.split("\t")
+        if kind == "rename":
+            renamed.setdefault(Path(path), []).append(i)
+        else:
+            made.add(Path(path))
+
+    def writes_of(output: Path) -> list[int]:  # the output, a file in it, or a folder around it
+        return sorted(i for path, at in renamed.items()
+                      if path == output or output in path.parents or path in output.parents
+                      for i in at)
+
+    problems = []
+    for job, outputs in jobs.items():
+        writes = {out: writes_of(out) for out in outputs}
+        problems += [f"{job}: {out.name} is not written by a rename" for out in outputs
+                     if not writes[out]]
+        problems += [f"{job}: {out.name} is a folder others read that exists before it is "
+                     "full" for out in outputs if out in read and out in made]
+        needed = [writes[out][0] for out in outputs if out in read and writes[out]]
+        if needed:
+            problems += [f"{job}: {out.name} is written after the outputs others read"
+                         for out in outputs if writes[out] and writes[out][-1] > max(needed)]
+    return problems
 
 
 def progress(log: Path) -> tuple[int, int]:
@@ -319,6 +378,13 @@ def test_resumed_run_completes_and_reruns_the_killed_job(case, resumed_run):
     for target in case.targets:
         assert (work / target).is_file()
     assert results.is_dir() and any(results.rglob("*.parquet"))
+
+
+def test_a_killed_job_leaves_what_others_read_missing(case, local_run):
+    """Whatever job a kill interrupts is rerun on resume: checked for every job of the
+    run from the order of its writes (see write_order_problems)."""
+    problems = write_order_problems(local_run, case)
+    assert problems == [], "\n".join(problems[:30])
 
 
 def test_same_seed_same_outputs_after_kill_and_resume(case, local_run, resumed_run):

@@ -1,7 +1,9 @@
 """Atomic outputs: write under a temporary name in the same folder, then rename.
 
 A killed job therefore never leaves a half-written file (or folder) that looks
-complete to Snakemake or to a later stage.
+complete to Snakemake or to a later stage. A stage with several outputs writes those the
+later stages read last: past a checkpoint Snakemake reruns a killed job only when one of
+them is missing (docs/slurm.md).
 
 Output folders carry a marker file (:data:`OUTPUT_MARKER`): a folder the tool made is
 replaced on a rerun, but a folder of the user's that holds anything is never deleted

@@ -319,9 +319,9 @@ def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str
     if not (splits["split"] == "train").any():
         raise InputError(f"{frames_path}: the split leaves no training frame "
                          f"({len(frames)} frames, stride {s.stride})")
-    save_parquet(out, splits)
     if cross_out is not None:
         save_parquet(cross_out, folds)
+    save_parquet(out, splits)  # last: the table the later stages ask for (clothreg.atomic)
     return splits, folds
 
 

@@ -65,17 +65,21 @@ def train_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
     out = Path(out_dir)
     trainers = {"pca": _train_pca, "vae": _train_vae, "3dcoded": _train_coded}
     set_threads(threads)
-    start = time.perf_counter()
     summary = trainers[method](normalized_dir, splits_path, out, settings, seed, garment,
-                               uv_dir, scans_path, progress)
-    summary["seconds"] = time.perf_counter() - start
-    save_json(out / "summary.json", summary)
+                               uv_dir, scans_path, progress, time.perf_counter())
     print(f"train-baseline {method}: {summary}", file=sys.stderr)
     return summary
 
 
+def write_summary(out: Path, summary: dict[str, Any], started: float) -> None:
+    """summary.json, with the seconds since ``started``: written before the model folder,
+    whose weights (what later stages ask for) are a job's last write."""
+    summary["seconds"] = time.perf_counter() - started
+    save_json(out / "summary.json", summary)
+
+
 def _train_pca(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
-               progress) -> dict[str, Any]:
+               progress, started) -> dict[str, Any]:
     from clothreg.baselines.pca import fit_pca
 
     data, frames = _train_frames(normalized_dir, splits_path)
@@ -91,6 +95,7 @@ def _train_pca(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
                    "garment": garment, "seed": seed}
         key = fingerprint(variance=variance, seed=seed,
                           data=[list(train.shape), float(train.sum())])
+        write_summary(out, summary, started)
         prior.save(out, key, training={"variance": variance, **summary})
         mlflow.log_metrics({"components": prior.n_components, "explained_variance": explained})
     return summary
@@ -99,7 +104,7 @@ def _train_pca(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
 def _run_training(name: str, model: torch.nn.Module, config: dict[str, Any], loss_fn,
                   steps: int, lr: float, checkpoint_every: int, log_every: int, seed: int,
                   key: str, out: Path, params: dict[str, Any], garment: str | None,
-                  progress: bool) -> dict[str, Any]:
+                  progress: bool, started: float) -> dict[str, Any]:
     """Train ``model`` (resuming), then write its model folder (``config`` rebuilds it)."""
     from clothreg.baselines.train import train_loop
     from clothreg.figures import plot_losses
@@ -128,6 +133,7 @@ def _run_training(name: str, model: torch.nn.Module, config: dict[str, Any], los
                    "train_seconds": seconds,
                    "parameters": int(sum(p.numel() for p in model.parameters())),
                    "garment": garment, "seed": seed}
+        write_summary(out, summary, started)
         save_model_folder(out, name, config, model.state_dict(), key, training=summary)
         mlflow.log_metrics({k: float(v) for k, v in summary.items()
                             if isinstance(v, int | float) and not isinstance(v, bool)})
@@ -136,7 +142,7 @@ def _run_training(name: str, model: torch.nn.Module, config: dict[str, Any], los
 
 
 def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
-               progress) -> dict[str, Any]:
+               progress, started) -> dict[str, Any]:
     from clothreg.baselines.vae import build_vae, make_vae_loss
     from clothreg.io.read import load_maps
     from clothreg.prior.train import data_fingerprint
@@ -157,11 +163,11 @@ def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
     layout.save(out / "layout.safetensors")
     return _run_training("vae", model, config, loss_fn, vae.steps, vae.lr,
                          vae.checkpoint_every, vae.log_every, seed, key, out, params, garment,
-                         progress)
+                         progress, started)
 
 
 def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
-                 progress) -> dict[str, Any]:
+                 progress, started) -> dict[str, Any]:
     from clothreg.baselines.coded import build_coded, make_coded_loss
     from clothreg.scans import load_scans
 
@@ -187,7 +193,7 @@ def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_d
     config = {"model": coded.model_dict(), "scale_mm": model.scale_mm}
     return _run_training("3dcoded", model, config, loss_fn, coded.steps, coded.lr,
                          coded.checkpoint_every, coded.log_every, seed, key, out, params,
-                         garment, progress)
+                         garment, progress, started)
 
 
 def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],

@@ -103,10 +103,11 @@ def run_aggregate(args: argparse.Namespace) -> None:
     frames = read_tables(args.tables)
     summary = summarize(frames)
     out = Path(args.out_dir)
-    save_parquet(out / "frames.parquet", frames)
-    save_parquet(out / "summary.parquet", summary)
+    # the tables the later stages ask for last (clothreg.atomic)
     save_text(out / "summary.md", "# Registration errors (mm)\n\n"
               + table2_markdown(summary, args.methods or None))
+    save_parquet(out / "frames.parquet", frames)
+    save_parquet(out / "summary.parquet", summary)
     with tracking.start_run("aggregate", params={"methods": sorted(set(frames["method"]))}) \
             as mlflow:
         for row in summary.itertuples():

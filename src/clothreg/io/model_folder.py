@@ -95,18 +95,21 @@ def _tensors_to_save(tensors: Mapping[str, Any]) -> tuple[Any, dict[str, Any]]:
 def save_model_folder(folder: str | os.PathLike[str], kind: str, config: dict[str, Any],
                       tensors: Mapping[str, Any], fingerprint: str,
                       training: dict[str, Any] | None = None) -> None:
-    """Write ``model.safetensors`` then ``config.json`` (each atomically) into ``folder``."""
+    """Write ``config.json`` then ``model.safetensors`` (each atomically) into ``folder``.
+
+    The weights come last because the workflow's later stages ask for them: a job killed
+    before they are in place is rerun (see the train stages' write order)."""
     if kind not in KINDS:
         raise ValueError(f"unknown model kind {kind!r}")
     folder = Path(folder)
     save_file, contiguous = _tensors_to_save(tensors)
     metadata = {"clothreg": kind, "fingerprint": fingerprint,
                 "format_version": str(FORMAT_VERSION)}
-    with atomic_path(folder / WEIGHTS_FILE) as tmp:
-        save_file(contiguous, str(tmp), metadata=metadata)
     save_json(folder / CONFIG_FILE, {"format": MODEL_FORMAT, "format_version": FORMAT_VERSION,
                                      "kind": kind, "fingerprint": fingerprint,
                                      "config": config, "training": training or {}})
+    with atomic_path(folder / WEIGHTS_FILE) as tmp:
+        save_file(contiguous, str(tmp), metadata=metadata)
 
 
 def load_model_folder(folder: str | os.PathLike[str], kind: str,

@@ -26,6 +26,7 @@ from clothreg.io.model_folder import CHECKPOINT_FILE, CONFIG_FILE, WEIGHTS_FILE
 from clothreg.io.read import load_maps
 from clothreg.prior.model import (
     LAYOUT_FILE,
+    DiffusionPrior,
     count_parameters,
     load_prior,
     save_prior,
@@ -73,12 +74,14 @@ def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.P
                                    "loss": result.losses}))
         plot_losses(out / "loss.png", result.losses, settings.log_every)
 
-        save_prior(out, unet, settings, layout.resolution, result.fingerprint, summary)
-        prior = load_prior(out, dev, layout=layout)
+        prior = DiffusionPrior(unet, layout, settings, dev).eval()
         grid_seconds = write_sample_grid(prior, out / "samples.png", settings.grid_samples,
                                          seed, title=f"{garment or ''} prior samples "
                                          f"(DDIM {settings.sample_steps}, stitched)")
         summary["seconds_per_sample"] = grid_seconds / max(settings.grid_samples, 1)
+        # The weights and config, which the later stages read, are the job's last writes:
+        # a job killed before them leaves them missing, so Snakemake reruns it even where
+        # its --rerun-incomplete check misses it (jobs added behind the splits checkpoint).
         save_prior(out, unet, settings, layout.resolution, result.fingerprint, summary)
         mlflow.log_metrics({k: float(v) for k, v in summary.items()
                             if isinstance(v, int | float) and not isinstance(v, bool)})
@@ -220,7 +223,6 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
         "seam_vertices": int(gaps.shape[1]),
     }
     out = Path(out_dir)
-    save_parquet(out / "quality.parquet", table)
     save_json(out / "quality.json", summary)
     stitched = table[table.stitched]
     shown = min(n, 8)
@@ -234,6 +236,7 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
                 suptitle=f"{garment or ''}: median edge distortion "
                 f"{summary['edge_distortion_median']:.1%}, nearest training frame "
                 f"{summary['nearest_train_mm_median']:.1f} mm")
+    save_parquet(out / "quality.parquet", table)  # last: what the floors table asks for
     with tracking.start_run("prior_quality", garment, params={"samples": n, "seed": seed,
                                                               "prior": str(prior_dir)}) as mlflow:
         mlflow.log_metrics({k: float(v) for k, v in summary.items()

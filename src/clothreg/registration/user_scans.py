@@ -5,7 +5,8 @@ Per scan, the whole method: rigid alignment of the mean shape (ICP), early-stage
 none), then the multi-stage guided sampler with the bundle's settings. Written per scan
 ``<name>.obj`` (the template's UV wedges) and ``<name>.ply``, in the scan's coordinates,
 and one row of ``frames.parquet``: fit residuals, seconds and the failed-fit flag.
-Scans whose two meshes and row exist are skipped, so a killed sequence resumes.
+Scans whose two meshes and row exist are skipped, so a killed sequence resumes: in the
+output folder when it exists, else in the ``.<name>.partial`` folder a new output fills.
 """
 
 from __future__ import annotations
@@ -13,10 +14,11 @@ from __future__ import annotations
 import glob
 import os
 import re
+import shutil
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,8 +26,16 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from clothreg.atomic import atomic_path, open_output_dir, save_parquet
+from clothreg.atomic import (
+    OUTPUT_MARKER,
+    atomic_path,
+    check_output_dir,
+    open_output_dir,
+    save_parquet,
+    save_text,
+)
 from clothreg.errors import ClothregWarning, ConfigError, InputError
+from clothreg.io.model_folder import fingerprint
 from clothreg.io.obj import write_obj
 from clothreg.io.read import read_parquet, reading
 from clothreg.registration.inputs import read_scan, read_targets
@@ -36,6 +46,7 @@ from clothreg.registration.settings import RegistrationSettings
 
 SCAN_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts")
 TABLE_FILE = "frames.parquet"
+RESUME_FILE = ".clothreg-resume"  # in a partial folder: the key its scans were done under
 COLUMNS = ["frame", "name", "scan", "p2p_rms_mm", "within_5mm", "extent_ratio", "seconds",
            "coarse_seconds", "sampler_seconds", "failed", "problem"]
 COARSE_CHOICES = ("synorim", "none")
@@ -267,6 +278,32 @@ def row(frame: int, path: Path, residuals: dict[str, float] | None = None,
             "failed": problem is not None, "problem": problem or ""}
 
 
+def resume_key(bundle: Any, files: list[Path], settings: RegistrationSettings,
+               options: ScanOptions, first_frame: int) -> str:
+    """What a sequence's results depend on: a partial folder is resumed only under it."""
+    kept = {k: v for k, v in asdict(options).items() if k not in ("overwrite", "progress")}
+    return fingerprint(bundle=str(Path(bundle.path).resolve()), settings=settings.to_dict(),
+                       options=kept, files=[str(p.resolve()) for p in files],
+                       first_frame=first_frame)
+
+
+def partial_folder(final: Path, key: str) -> Path:
+    """The folder a new output fills, ``.<name>.partial`` beside it, renamed onto it once
+    every scan is done: the output then appears whole or not at all, so a workflow that
+    lost the job reruns it (Snakemake misses an interrupted job behind a checkpoint), and
+    the rerun resumes the scans the killed one finished when ``key`` is unchanged."""
+    partial = final.with_name(f".{final.name}.partial")
+    marked = (partial / OUTPUT_MARKER).is_file()
+    if marked and (partial / RESUME_FILE).is_file() \
+            and (partial / RESUME_FILE).read_text().strip() == key:
+        return partial
+    if marked:  # another run's: its scans do not count for this one
+        shutil.rmtree(partial)
+    partial = open_output_dir(partial)
+    save_text(partial / RESUME_FILE, key + "\n")
+    return partial
+
+
 def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike[str],
                    settings: RegistrationSettings, options: ScanOptions,
                    first_frame: int = 0) -> pd.DataFrame:
@@ -275,8 +312,14 @@ def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike
     Scan i is frame ``first_frame + i`` of the sequence (its noise seed: a shard gives
     the results of the whole sequence).
     """
-    out = open_output_dir(out_dir, inputs=(bundle.path, *files, options.keypoints),
-                          overwrite=options.overwrite)
+    inputs = (bundle.path, *files, options.keypoints)
+    check_output_dir(out_dir, inputs, overwrite=options.overwrite)
+    final = Path(out_dir)
+    staged = not final.exists()
+    if staged:
+        out = partial_folder(final, resume_key(bundle, files, settings, options, first_frame))
+    else:  # a folder of an earlier run: resumed in place
+        out = open_output_dir(final, inputs=inputs, overwrite=options.overwrite)
     early = EarlyTargets(bundle, options, [p.stem for p in files])
     if not early.guided:  # no coarse stage: point-to-plane at every step (the τ = S row)
         settings = replace(settings, tau=settings.sample_steps)
@@ -301,6 +344,9 @@ def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike
     bar.close()
     table = pd.DataFrame(rows, columns=COLUMNS).sort_values("frame").reset_index(drop=True)
     save_parquet(out / TABLE_FILE, table)
+    if staged:
+        (out / RESUME_FILE).unlink()
+        os.replace(out, final)
     for item in table[table["failed"]].itertuples():
         warnings.warn(f"{item.scan}: failed fit: {item.problem}", ClothregWarning,
                       stacklevel=2)

@@ -167,11 +167,11 @@ def synthesize_scans(normalized_dir: str | os.PathLike[str], splits_path: str | 
     quality = pd.DataFrame(rows, columns=["frame", "seen_pixels", "border_pixels", "coverage",
                                           "within_1mm", "median_distance_mm", "p99_distance_mm"])
     out_dir = Path(out_dir)
-    for name in SCAN_SETS:
-        save_scans(out_dir / f"{name}.npz", sets[name])
     save_parquet(out_dir / "quality.parquet", quality)
     if preview:
         save_preview(out_dir / "preview.png", sets["test"], quality, Path(normalized_dir).name)
+    for name in SCAN_SETS:  # last: the scan sets the later stages ask for (clothreg.atomic)
+        save_scans(out_dir / f"{name}.npz", sets[name])
     return ScanResult(sets["test"], sets["train"], quality, axis, seconds, sets["validation"])
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -48,8 +49,9 @@ def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.P
     layout.fit_scale(train_vertices)
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    maps_path = out_dir / "maps.npy"
-    with atomic_path(maps_path) as tmp:
+    # The layout and the maps, which the later stages ask for, are the last writes
+    # (clothreg.atomic): the maps are committed when this block ends.
+    with atomic_path(out_dir / "maps.npy") as tmp:
         maps = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
                                          shape=(len(train), 3, resolution, resolution))
         bake_maps(layout, train_vertices, out=maps)
@@ -58,18 +60,24 @@ def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.P
         pick = np.unique(np.linspace(0, len(train) - 1, shown).astype(int))
         preview = np.array(maps[pick])
         del maps
-    save_npy(out_dir / "frames.npy", train.astype(np.int64))
-    layout.save(out_dir / layout_name)
-    save_mask_png(out_dir / "mask.png", layout)
-    save_maps_png(out_dir / "maps.png", layout, preview)
+        save_npy(out_dir / "frames.npy", train.astype(np.int64))
+        save_mask_png(out_dir / "mask.png", layout)
+        save_maps_png(out_dir / "maps.png", layout, preview)
+        stats = bake_stats(layout, train_vertices, build_s)
+        save_json(out_dir / "stats.json", stats)
+        layout.save(out_dir / layout_name)
+    return stats
 
-    check = train_vertices[np.unique(np.linspace(0, len(train) - 1, min(16, len(train)))
-                                     .astype(int))]
+
+def bake_stats(layout: UVLayout, train_vertices: np.ndarray, build_s: float) -> dict[str, Any]:
+    """stats.json: the layout's sizes and its round-trip error on up to 16 training frames."""
+    check = train_vertices[np.unique(np.linspace(0, len(train_vertices) - 1,
+                                                 min(16, len(train_vertices))).astype(int))]
     errors = round_trip_errors(layout, check)
     disp_rms = float(np.sqrt(((np.asarray(check, np.float64) - layout.mean_shape) ** 2)
                              .sum(-1).mean()))
-    stats = {
-        "resolution": resolution, "train_frames": len(train),
+    return {
+        "resolution": layout.resolution, "train_frames": len(train_vertices),
         "vertices": layout.n_vertices, "wedges": layout.n_wedges,
         "mask_pixels": int(layout.mask_flat.sum()),
         "covered_pixels": int(layout.coverage_flat.sum()),
@@ -82,5 +90,3 @@ def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.P
         "round_trip_mean_rel": float(errors.mean() / max(disp_rms, 1e-12)),
         "build_seconds": build_s,
     }
-    save_json(out_dir / "stats.json", stats)
-    return stats

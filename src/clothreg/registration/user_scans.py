@@ -313,10 +313,10 @@ def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike
     the results of the whole sequence).
     """
     inputs = (bundle.path, *files, options.keypoints)
-    check_output_dir(out_dir, inputs, overwrite=options.overwrite)
     final = Path(out_dir)
     staged = not final.exists()
     if staged:
+        check_output_dir(final, inputs, overwrite=options.overwrite)
         out = partial_folder(final, resume_key(bundle, files, settings, options, first_frame))
     else:  # a folder of an earlier run: resumed in place
         out = open_output_dir(final, inputs=inputs, overwrite=options.overwrite)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -254,7 +255,44 @@ def test_a_new_output_appears_whole_and_a_killed_run_resumes(bundle_dir, scan_di
             if p.stem in finished} == done
     assert list(pd.read_parquet(out / "frames.parquet")["name"]) == ["scan_0", "scan_1",
                                                                    "scan_2"]
-    assert not (out / user_scans.RESUME_FILE).exists()
+    # The folder keeps the key its scans were registered under (a rerun checks it).
+    assert (out / user_scans.RESUME_FILE).is_file()
+
+
+def test_a_finished_folder_of_other_settings_is_refused_not_mixed(bundle_dir, scan_dir,
+                                                                  tmp_path, capsys):
+    out = tmp_path / "out"
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going") == 0
+    meshes = {p.name: p.stat().st_mtime_ns for p in out.glob("scan_*")}
+    table = pd.read_parquet(out / "frames.parquet")
+    capsys.readouterr()
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going", "--seed", "7") == 1
+    (line,) = error_lines(capsys)
+    assert str(out) in line and "another bundle, settings or options" in line
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("scan_*")} == meshes
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "frames.parquet"), table)
+    # The same settings resume (nothing to do); --overwrite registers everything anew.
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going") == 0
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("scan_*")} == meshes
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going", "--seed", "7",
+                        "--overwrite") == 0
+    assert all(p.stat().st_mtime_ns != meshes[p.name] for p in out.glob("scan_*"))
+    assert register_cli(bundle_dir, scan_dir, out, "--keep-going", "--seed", "7") == 0
+
+
+def test_a_row_of_another_file_of_the_same_name_is_not_reused(bundle_dir, scan_dir,
+                                                              tmp_path):
+    first, second = tmp_path / "first", tmp_path / "second"
+    for folder, source in ((first, "scan_0.ply"), (second, "scan_1.ply")):
+        folder.mkdir()
+        shutil.copy(scan_dir / source, folder / "scan.ply")
+    out = tmp_path / "out"
+    assert register_cli(bundle_dir, first, out, "--keep-going") == 0
+    before = (out / "scan.ply").stat().st_mtime_ns
+    assert register_cli(bundle_dir, second, out, "--keep-going") == 0
+    (row,) = pd.read_parquet(out / "frames.parquet").itertuples()
+    assert Path(row.scan) == second / "scan.ply"
+    assert (out / "scan.ply").stat().st_mtime_ns != before
 
 
 def test_a_partial_folder_of_other_settings_is_not_resumed(bundle_dir, scan_dir, tmp_path,

@@ -6,7 +6,8 @@ none), then the multi-stage guided sampler with the bundle's settings. Written p
 ``<name>.obj`` (the template's UV wedges) and ``<name>.ply``, in the scan's coordinates,
 and one row of ``frames.parquet``: fit residuals, seconds and the failed-fit flag.
 Scans whose two meshes and row exist are skipped, so a killed sequence resumes: in the
-output folder when it exists, else in the ``.<name>.partial`` folder a new output fills.
+output folder when it exists, else in the ``.<name>.partial`` folder a new output fills;
+either only under the bundle, settings and options its scans were registered with.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from clothreg.registration.settings import RegistrationSettings
 
 SCAN_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts")
 TABLE_FILE = "frames.parquet"
-RESUME_FILE = ".clothreg-resume"  # in a partial folder: the key its scans were done under
+RESUME_FILE = ".clothreg-resume"  # the key (bundle, settings, options) of a folder's scans
 COLUMNS = ["frame", "name", "scan", "p2p_rms_mm", "within_5mm", "extent_ratio", "seconds",
            "coarse_seconds", "sampler_seconds", "failed", "problem"]
 COARSE_CHOICES = ("synorim", "none")
@@ -130,15 +131,23 @@ def read_keypoints(path: str | os.PathLike[str], names: list[str],
     return indices, positions
 
 
-def previous_rows(out: Path, names: set[str], overwrite: bool) -> pd.DataFrame:
-    """Rows of an earlier run whose meshes are all there (those scans are skipped)."""
+def previous_rows(out: Path, expected: dict[str, tuple[int, Path]],
+                  overwrite: bool) -> pd.DataFrame:
+    """Rows of an earlier run, of the same scan file at the same place in the sequence
+    (``expected``: name -> frame, file), whose meshes are both there: those are skipped."""
     table_path = out / TABLE_FILE
     if overwrite or not table_path.is_file():
         return pd.DataFrame(columns=COLUMNS)
     table = read_parquet(table_path, "frames table")
-    done = table["name"].isin(names) & table["name"].map(
-        lambda n: (out / f"{n}.obj").is_file() and (out / f"{n}.ply").is_file())
-    return table[done].reset_index(drop=True)
+
+    def finished(item: Any) -> bool:
+        frame, path = expected.get(item.name, (None, None))
+        return (frame == item.frame and Path(item.scan).resolve() == path.resolve()
+                and (out / f"{item.name}.obj").is_file()
+                and (out / f"{item.name}.ply").is_file())
+
+    done = [finished(item) for item in table.itertuples()]
+    return table[np.array(done, dtype=bool)].reset_index(drop=True)
 
 
 class EarlyTargets:
@@ -278,13 +287,12 @@ def row(frame: int, path: Path, residuals: dict[str, float] | None = None,
             "failed": problem is not None, "problem": problem or ""}
 
 
-def resume_key(bundle: Any, files: list[Path], settings: RegistrationSettings,
-               options: ScanOptions, first_frame: int) -> str:
-    """What a sequence's results depend on: a partial folder is resumed only under it."""
+def resume_key(bundle: Any, settings: RegistrationSettings, options: ScanOptions) -> str:
+    """What every scan's result depends on besides its file and place in the sequence
+    (``previous_rows`` checks those): a folder's scans are reused only under it."""
     kept = {k: v for k, v in asdict(options).items() if k not in ("overwrite", "progress")}
     return fingerprint(bundle=str(Path(bundle.path).resolve()), settings=settings.to_dict(),
-                       options=kept, files=[str(p.resolve()) for p in files],
-                       first_frame=first_frame)
+                       options=kept)
 
 
 def partial_folder(final: Path, key: str) -> Path:
@@ -294,14 +302,33 @@ def partial_folder(final: Path, key: str) -> Path:
     the rerun resumes the scans the killed one finished when ``key`` is unchanged."""
     partial = final.with_name(f".{final.name}.partial")
     marked = (partial / OUTPUT_MARKER).is_file()
-    if marked and (partial / RESUME_FILE).is_file() \
-            and (partial / RESUME_FILE).read_text().strip() == key:
+    if marked and saved_key(partial) == key:
         return partial
     if marked:  # another run's: its scans do not count for this one
         shutil.rmtree(partial)
     partial = open_output_dir(partial)
     save_text(partial / RESUME_FILE, key + "\n")
     return partial
+
+
+def saved_key(folder: Path) -> str | None:
+    path = folder / RESUME_FILE
+    return path.read_text().strip() if path.is_file() else None
+
+
+def reopen_finished(final: Path, key: str, inputs: tuple, overwrite: bool) -> Path:
+    """An existing output folder, resumed in place; one whose scans were registered under
+    another bundle, settings or options is refused (its results would be mixed with
+    these), unless ``overwrite`` registers every scan again."""
+    earlier = saved_key(final) if (final / OUTPUT_MARKER).is_file() else None
+    if earlier not in (None, key) and not overwrite:
+        raise ConfigError(f"{final}: its scans were registered with another bundle, "
+                          "settings or options; give another --out, or --overwrite to "
+                          "register every scan again")
+    out = open_output_dir(final, inputs=inputs, overwrite=overwrite)
+    if earlier != key:
+        save_text(out / RESUME_FILE, key + "\n")
+    return out
 
 
 def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike[str],
@@ -315,17 +342,19 @@ def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike
     inputs = (bundle.path, *files, options.keypoints)
     final = Path(out_dir)
     staged = not final.exists()
+    key = resume_key(bundle, settings, options)
     if staged:
         check_output_dir(final, inputs, overwrite=options.overwrite)
-        out = partial_folder(final, resume_key(bundle, files, settings, options, first_frame))
+        out = partial_folder(final, key)
     else:  # a folder of an earlier run: resumed in place
-        out = open_output_dir(final, inputs=inputs, overwrite=options.overwrite)
+        out = reopen_finished(final, key, inputs, options.overwrite)
     early = EarlyTargets(bundle, options, [p.stem for p in files])
     if not early.guided:  # no coarse stage: point-to-plane at every step (the τ = S row)
         settings = replace(settings, tau=settings.sample_steps)
-    table = previous_rows(out, {p.stem for p in files}, options.overwrite)
+    places = {p.stem: (first_frame + i, p) for i, p in enumerate(files)}
+    table = previous_rows(out, places, options.overwrite)
     done = set(table["name"])
-    pending = [(first_frame + i, p) for i, p in enumerate(files) if p.stem not in done]
+    pending = [place for name, place in places.items() if name not in done]
     rows = table.to_dict("records")
     bar = tqdm(total=len(files), initial=len(files) - len(pending), desc="register",
                unit="scan", disable=not options.progress)
@@ -345,7 +374,6 @@ def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike
     table = pd.DataFrame(rows, columns=COLUMNS).sort_values("frame").reset_index(drop=True)
     save_parquet(out / TABLE_FILE, table)
     if staged:
-        (out / RESUME_FILE).unlink()
         os.replace(out, final)
     for item in table[table["failed"]].itertuples():
         warnings.warn(f"{item.scan}: failed fit: {item.problem}", ClothregWarning,

@@ -4,6 +4,7 @@ checked as well as types, and ad-hoc MLflow stores land under the working direct
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -313,6 +314,41 @@ def test_the_command_line_prints_one_line_and_exits_1(tmp_path):
     debug = subprocess.run([*command, "--debug"], capture_output=True, text=True, env=env,
                            cwd=tmp_path)
     assert debug.returncode == 1 and "Traceback" in debug.stderr
+
+
+STAGE_KILLED_MID_WRITE = """
+import sys, time
+import clothreg.commands.data as data
+from clothreg.atomic import atomic_path
+from clothreg.cli import main
+
+def writing(args):
+    with atomic_path(args.out + "/vertices.npy") as tmp:
+        tmp.write_bytes(b"half a file")
+        print("writing", flush=True)
+        time.sleep(60)
+
+data.run_normalize = writing
+sys.exit(main(["normalize", "--data", "d", "--out", sys.argv[1]]))
+"""
+
+
+def test_sigterm_ends_a_command_through_its_cleanup(tmp_path):
+    """Snakemake, scancel and SLURM's time limit send SIGTERM: the command stops like
+    Ctrl-C, with one line and exit 143, and leaves no temporary file."""
+    out = tmp_path / "out"
+    out.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    proc = subprocess.Popen([sys.executable, "-c", STAGE_KILLED_MID_WRITE, str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env, cwd=tmp_path)
+    assert proc.stdout.readline().strip() == "writing"
+    assert [p.name for p in out.iterdir()]  # the temporary file is there
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 143
+    assert stderr.splitlines() == ["clothreg normalize: terminated"]
+    assert list(out.iterdir()) == []
 
 
 # --- 4. values are checked, not only types ---------------------------------------------------

@@ -4,7 +4,9 @@ The error boundary: an expected failure (a :class:`ClothregError`, raised where 
 input is found, or an ``OSError`` of the file system) ends in one line
 ``clothreg <command>: error: <file>: <problem>`` and exit status 1. Anything else is a
 bug and keeps its traceback; ``--debug`` (or ``CLOTHREG_DEBUG=1``) shows the traceback
-of an expected failure too.
+of an expected failure too. SIGTERM (what Snakemake, SLURM's ``scancel`` and its time
+limit send) ends the command like Ctrl-C, through its ``finally`` blocks, so no temporary
+file is left behind and the MLflow run is marked failed; exit status 143.
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ import argparse
 import contextlib
 import importlib
 import os
+import signal
 import sys
+import threading
 import warnings
 from collections.abc import Iterator
 
@@ -77,11 +81,33 @@ def _warnings_as_lines(command: str) -> Iterator[None]:
         yield
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, so that its cleanup runs."""
+
+
+@contextlib.contextmanager
+def _terminate_as_exception() -> Iterator[None]:
+    """Python's default SIGTERM ends the process at once, skipping every ``finally``."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def terminate(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends it at once
+        raise Terminated
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     debug = args.debug or os.environ.get("CLOTHREG_DEBUG", "") not in ("", "0")
     try:
-        with _warnings_as_lines(args.command):
+        with _terminate_as_exception(), _warnings_as_lines(args.command):
             args.func(args)
     except (ClothregError, OSError) as exc:
         if debug:
@@ -89,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         message = describe_os_error(exc) if isinstance(exc, OSError) else str(exc)
         print(f"clothreg {args.command}: error: {message}", file=sys.stderr)
         return 1
+    except Terminated:
+        print(f"clothreg {args.command}: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"clothreg {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -184,6 +184,22 @@ def job_outputs(work: Path, case: Case) -> tuple[dict[str, list[Path]], set[Path
     return jobs, read
 
 
+def requested_files(work: Path, case: Case) -> set[Path]:
+    """What the run's targets ask for: the inputs of its target rules (those without
+    outputs, such as ``all``) and its file targets, from a dry run that forces them."""
+    forced = [t for t in case.targets if "/" not in t] or ["all"]
+    dry = subprocess.run([*snakemake_cmd(work, case, "-n"), "--forcerun", *forced],
+                         capture_output=True, text=True, env=run_env(), timeout=300)
+    assert dry.returncode == 0, dry.stderr[-3000:]
+    requested = {work / t for t in case.targets if "/" in t}
+    for job in re.split(r"\n(?=(?:local)?rule \w+:)", dry.stdout + dry.stderr):
+        inputs = re.search(r"\n\s+input: (.+)", job)
+        if inputs and not re.search(r"\n\s+output: ", job):
+            requested |= {work / f for f in inputs.group(1).split(", ")}
+    assert requested, "the dry run named no target rule's inputs"
+    return requested
+
+
 def write_order_problems(work: Path, case: Case) -> list[str]:
     """Outputs whose writing would let a killed job pass for finished.
 
@@ -193,6 +209,7 @@ def write_order_problems(work: Path, case: Case) -> list[str]:
     so: every output appears by a rename (clothreg.atomic), the outputs others read are
     the job's last writes, and none of those is a folder that exists before it is full."""
     jobs, read = job_outputs(work, case)
+    read |= requested_files(work, case)  # a job the targets alone read is checked too
     renamed: dict[Path, list[int]] = {}
     made = set()
     for i, line in enumerate((work / WRITE_LOG).read_text().splitlines()):

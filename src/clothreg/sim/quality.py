@@ -184,10 +184,10 @@ def render_frames(folder: str | os.PathLike[str], per_frame: pd.DataFrame,
 def write_quality(folder: str | os.PathLike[str], out: str | os.PathLike[str]) -> pd.DataFrame:
     summary, per_frame = garment_quality(folder)
     out = Path(out)
-    save_parquet(out / "quality.parquet", summary)
     save_parquet(out / "frames.parquet", per_frame)
     overall = summary.iloc[-1].to_dict()
     save_json(out / "summary.json", {k: (v.item() if hasattr(v, "item") else v)
                                      for k, v in overall.items()})
     render_frames(folder, per_frame, out)
+    save_parquet(out / "quality.parquet", summary)  # last: the table the workflow asks for
     return summary

@@ -278,6 +278,16 @@ def test_a_finished_folder_of_other_settings_is_refused_not_mixed(bundle_dir, sc
                         "--overwrite") == 0
     assert all(p.stat().st_mtime_ns != meshes[p.name] for p in out.glob("scan_*"))
     assert register_cli(bundle_dir, scan_dir, out, "--keep-going", "--seed", "7") == 0
+    # A bundle exported again in place (other training, the same path) is another bundle.
+    bundle = tmp_path / "garment.clothreg"
+    shutil.copytree(bundle_dir, bundle)
+    again = tmp_path / "again"
+    assert register_cli(bundle, scan_dir, again, "--keep-going") == 0
+    meta = json.loads((bundle / "bundle.json").read_text())
+    (bundle / "bundle.json").write_text(json.dumps({**meta, "fingerprint": "retrained"}))
+    capsys.readouterr()
+    assert register_cli(bundle, scan_dir, again, "--keep-going") == 1
+    assert "another bundle" in error_lines(capsys)[0]
 
 
 def test_a_row_of_another_file_of_the_same_name_is_not_reused(bundle_dir, scan_dir,

@@ -291,8 +291,10 @@ def resume_key(bundle: Any, settings: RegistrationSettings, options: ScanOptions
     """What every scan's result depends on besides its file and place in the sequence
     (``previous_rows`` checks those): a folder's scans are reused only under it."""
     kept = {k: v for k, v in asdict(options).items() if k not in ("overwrite", "progress")}
-    return fingerprint(bundle=str(Path(bundle.path).resolve()), settings=settings.to_dict(),
-                       options=kept)
+    # bundle.json holds the SHA-256 of every model file: a bundle exported again in place
+    # under the same path is another bundle.
+    return fingerprint(bundle=str(Path(bundle.path).resolve()), bundle_meta=bundle.meta,
+                       settings=settings.to_dict(), options=kept)
 
 
 def partial_folder(final: Path, key: str) -> Path:

@@ -187,11 +187,13 @@ def job_outputs(work: Path, case: Case) -> tuple[dict[str, list[Path]], set[Path
 def requested_files(work: Path, case: Case) -> set[Path]:
     """What the run's targets ask for: the inputs of its target rules (those without
     outputs, such as ``all``) and its file targets, from a dry run that forces them."""
-    forced = [t for t in case.targets if "/" not in t] or ["all"]
-    dry = subprocess.run([*snakemake_cmd(work, case, "-n"), "--forcerun", *forced],
+    rules = [t for t in case.targets if "/" not in t]
+    requested = {work / t for t in case.targets if "/" in t}
+    if case.targets and not rules:  # file targets only: no target rule to ask
+        return requested
+    dry = subprocess.run([*snakemake_cmd(work, case, "-n"), "--forcerun", *(rules or ["all"])],
                          capture_output=True, text=True, env=run_env(), timeout=300)
     assert dry.returncode == 0, dry.stderr[-3000:]
-    requested = {work / t for t in case.targets if "/" in t}
     for job in re.split(r"\n(?=(?:local)?rule \w+:)", dry.stdout + dry.stderr):
         inputs = re.search(r"\n\s+input: (.+)", job)
         if inputs and not re.search(r"\n\s+output: ", job):

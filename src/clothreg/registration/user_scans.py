@@ -303,10 +303,9 @@ def partial_folder(final: Path, key: str) -> Path:
     lost the job reruns it (Snakemake misses an interrupted job behind a checkpoint), and
     the rerun resumes the scans the killed one finished when ``key`` is unchanged."""
     partial = final.with_name(f".{final.name}.partial")
-    marked = (partial / OUTPUT_MARKER).is_file()
-    if marked and saved_key(partial) == key:
+    if saved_key(partial) == key:
         return partial
-    if marked:  # another run's: its scans do not count for this one
+    if (partial / OUTPUT_MARKER).is_file():  # another run's: its scans do not count here
         shutil.rmtree(partial)
     partial = open_output_dir(partial)
     save_text(partial / RESUME_FILE, key + "\n")
@@ -314,15 +313,18 @@ def partial_folder(final: Path, key: str) -> Path:
 
 
 def saved_key(folder: Path) -> str | None:
+    """The key of the scans in an output folder clothreg made (None: none, or not ours)."""
     path = folder / RESUME_FILE
-    return path.read_text().strip() if path.is_file() else None
+    marked = (folder / OUTPUT_MARKER).is_file()
+    return path.read_text().strip() if marked and path.is_file() else None
 
 
-def reopen_finished(final: Path, key: str, inputs: tuple, overwrite: bool) -> Path:
+def reopen_finished(final: Path, key: str, inputs: tuple[str | os.PathLike[str] | None, ...],
+                    overwrite: bool) -> Path:
     """An existing output folder, resumed in place; one whose scans were registered under
     another bundle, settings or options is refused (its results would be mixed with
     these), unless ``overwrite`` registers every scan again."""
-    earlier = saved_key(final) if (final / OUTPUT_MARKER).is_file() else None
+    earlier = saved_key(final)
     if earlier not in (None, key) and not overwrite:
         raise ConfigError(f"{final}: its scans were registered with another bundle, "
                           "settings or options; give another --out, or --overwrite to "

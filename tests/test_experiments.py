@@ -27,11 +27,14 @@ REGISTRATION = {"defaults": {"sample_steps": 50, "tau": 20},
 
 
 def metrics(method: str, offset: float) -> pd.DataFrame:
-    """Four frames of one method; E_v = offset + frame (mean per split: offset + 1.5 / 3.5)."""
+    """Four frames of one method; E_v = offset + frame (mean per split: offset + 1.5 / 3.5);
+    the fits of an offset of 6 mm or more failed."""
     frames = np.arange(4)
     return pd.DataFrame({"method": method, "garment": "g", "split": SPLITS, "frame": frames,
                          "E_v": offset + frames, "E_pt": offset / 2, "E_ps": offset / 4,
-                         "seconds": 1.0})[FRAME_COLUMNS]
+                         "seconds": 1.0, "p2p_rms_mm": 1.0, "within_5mm": 1.0,
+                         "extent_ratio": 1.0, "failed": offset >= 6.0,
+                         "problem": "far off" if offset >= 6.0 else ""})[FRAME_COLUMNS]
 
 
 def write_tables(folder, offsets: dict[str, float]) -> list[str]:
@@ -68,7 +71,8 @@ def test_noise_rows_are_method_by_noise_level(tmp_path):
         assert (rows["frames"] == 2).all()
     text = (tmp_path / "t.md").read_text()
     assert "| ours · clean | **1.50** | 0.50/0.25 |" in text
-    assert "| pca · laplace 3 mm | 6.50 | 3.00/1.50 |" in text
+    assert "| pca · laplace 3 mm | 6.50 (2 failed) | 3.00/1.50 |" in text
+    assert "failed the fit rule" in text and text.count("(2 failed)") == 2
     assert (tmp_path / "t.png").stat().st_size > 1000
 
 

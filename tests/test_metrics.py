@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+import trimesh
 
-from clothreg.evaluation import summarize, table2_markdown
+from clothreg.errors import InputError
+from clothreg.evaluation import evaluate, failed_note, summarize, table2_markdown
 from clothreg.metrics import (
     area_weighted_vertex_normals,
     frame_metrics,
@@ -64,9 +66,42 @@ def test_summary_and_table():
         "method": ["a", "a", "b", "b"], "garment": ["g"] * 4,
         "split": ["interpolation", "interpolation", "interpolation", "extrapolation"],
         "frame": [0, 20, 0, 5], "E_v": [1.0, 3.0, 4.0, 6.0], "E_pt": [0.5] * 4,
-        "E_ps": [0.25] * 4, "seconds": [1.0] * 4})
+        "E_ps": [0.25] * 4, "seconds": [1.0] * 4, "failed": False})
     summary = summarize(frames)
     a = summary[(summary.method == "a")].iloc[0]
-    assert a.E_v == pytest.approx(2.0) and a.frames == 2
+    assert a.E_v == pytest.approx(2.0) and a.frames == 2 and a.failed == 0
     table = table2_markdown(summary)
     assert "**2.00**" in table and "0.50/0.25" in table and "| b | 4.00 |" in table
+    assert "failed" not in table + failed_note(summary)
+
+
+def test_a_fit_off_its_scan_is_flagged_in_the_table(tmp_path):
+    """Of two results of the same frames, the one scaled x1.5 off its scans is flagged on
+    every frame, named in frames.parquet's columns and counted in its Table-2 cell."""
+    grid = trimesh.creation.box(extents=(300.0, 400.0, 20.0)).subdivide().subdivide()
+    truth = np.stack([grid.vertices, grid.vertices + np.array([0.0, 0.0, 5.0])])
+    scan_points = {f: trimesh.Trimesh(truth[f], grid.faces).sample(2000, seed=f)
+                   for f in range(2)}
+    splits = pd.DataFrame({"frame": [0, 1], "split": ["interpolation", "extrapolation"]})
+    tables = []
+    for method, scale in (("good", 1.0), ("off", 1.5)):
+        np.savez(tmp_path / f"{method}.npz", frames=np.arange(2), vertices=truth * scale)
+        tables.append(evaluate(method, "g", [tmp_path / f"{method}.npz"], truth, grid.faces,
+                               splits, scan_points))
+    frames = pd.concat(tables, ignore_index=True)
+    assert list(frames["failed"]) == [False, False, True, True]
+    assert (frames.loc[frames["failed"], "problem"].str.len() > 0).all()
+    assert (frames.loc[~frames["failed"], "within_5mm"] > 0.99).all()
+    summary = summarize(frames)
+    table = table2_markdown(summary)
+    assert table.count("(1 failed)") == 2 and "| good | **0.00** |" in table
+    assert "clothreg register" in failed_note(summary)
+
+
+def test_a_result_of_a_frame_without_a_scan_is_refused(tmp_path):
+    grid = trimesh.creation.box(extents=(300.0, 400.0, 20.0))
+    np.savez(tmp_path / "r.npz", frames=np.arange(2), vertices=np.stack([grid.vertices] * 2))
+    splits = pd.DataFrame({"frame": [0, 1], "split": ["interpolation"] * 2})
+    with pytest.raises(InputError, match=r"r\.npz: frame 1 has no scan"):
+        evaluate("m", "g", [tmp_path / "r.npz"], np.stack([grid.vertices] * 2), grid.faces,
+                 splits, {0: grid.vertices})

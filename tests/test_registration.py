@@ -17,7 +17,7 @@ from clothreg.evaluation import evaluate
 from clothreg.metrics import area_weighted_vertex_normals
 from clothreg.procrustes import apply_rigid
 from clothreg.registration.stage import RegistrationSettings, register_shard_stage
-from clothreg.scans import ScanSet, save_scans
+from clothreg.scans import ScanSet, load_scans, save_scans
 
 SETTINGS = {"sample_steps": 6, "tau": 3, "final_repeats": 1, "batch_frames": 2}
 
@@ -56,8 +56,10 @@ def run_shards(prior_dir, work, frames_per_job: int, tag: str) -> pd.DataFrame:
     from clothreg.dataset import load_garment
 
     truth = load_garment(work / "normalized")
+    scans = load_scans(work / "test.npz")
     return evaluate("ours", "grid", outs, truth.vertices, truth.template.faces,
-                    pd.read_parquet(work / "splits.parquet"))
+                    pd.read_parquet(work / "splits.parquet"),
+                    {int(f): scans.get(f)[0] for f in scans.frames})
 
 
 def test_sharded_run_gives_the_same_metrics(tiny_prior, garment_case):

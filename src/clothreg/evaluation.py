@@ -21,10 +21,14 @@ from clothreg.config import Range, Settings
 from clothreg.errors import ConfigError, InputError
 from clothreg.io.read import load_npz, read_parquet, reading
 from clothreg.metrics import frame_metrics
+from clothreg.registration.residuals import FitThresholds, fit_problem, fit_residuals
 from clothreg.splits import TEST_SPLITS
 
-FRAME_COLUMNS = ["method", "garment", "split", "frame", "E_v", "E_pt", "E_ps", "seconds"]
+FIT_COLUMNS = ["p2p_rms_mm", "within_5mm", "extent_ratio", "failed", "problem"]
+FRAME_COLUMNS = ["method", "garment", "split", "frame", "E_v", "E_pt", "E_ps", "seconds",
+                 *FIT_COLUMNS]
 SPLIT_ORDER = list(TEST_SPLITS)
+FIT_RULE = FitThresholds()  # the failed-fit rule of `clothreg register`, for every row
 
 
 @dataclass(frozen=True)
@@ -57,8 +61,13 @@ def load_result(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, n
 
 
 def evaluate(method: str, garment: str, results: Iterable[str | os.PathLike[str]],
-             truth: np.ndarray, faces: np.ndarray, splits: pd.DataFrame) -> pd.DataFrame:
-    """One row per frame: E_v, E_pt, E_ps (mm) against the ground truth ``truth`` [F, V, 3]."""
+             truth: np.ndarray, faces: np.ndarray, splits: pd.DataFrame,
+             scan_points: Mapping[int, np.ndarray],
+             thresholds: FitThresholds = FIT_RULE) -> pd.DataFrame:
+    """One row per frame: E_v, E_pt, E_ps (mm) against the ground truth ``truth`` [F, V, 3],
+    and the fit's residuals against the frame's scan ``scan_points[frame]`` [P, 3], flagged
+    ``failed`` by the rule ``clothreg register`` applies to a user's scans: a benchmark
+    mean is not reported as done over fits that obviously failed."""
     split_of = dict(zip(splits["frame"].astype(int), splits["split"], strict=True))
     rows = []
     for path in results:
@@ -66,19 +75,30 @@ def evaluate(method: str, garment: str, results: Iterable[str | os.PathLike[str]
         for frame, verts, sec in tqdm(zip(frames, vertices, seconds, strict=True),
                                       total=len(frames), desc=f"metrics {method}/{garment}",
                                       unit="frame", leave=False):
+            if int(frame) not in scan_points:
+                raise InputError(f"{path}: frame {frame} has no scan to check its fit against")
             gt = np.asarray(truth[frame], dtype=np.float64)
             rows.append({"method": method, "garment": garment,
                          "split": split_of.get(int(frame), "unknown"), "frame": int(frame),
-                         **frame_metrics(verts, gt, faces), "seconds": float(sec)})
+                         **frame_metrics(verts, gt, faces), "seconds": float(sec),
+                         **fit_columns(scan_points[int(frame)], verts, faces, thresholds)})
     table = pd.DataFrame(rows, columns=FRAME_COLUMNS)
     return table.sort_values("frame").reset_index(drop=True)
+
+
+def fit_columns(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                thresholds: FitThresholds) -> dict[str, float | bool | str]:
+    residuals = fit_residuals(points, vertices, faces, thresholds.within_mm)
+    problem = fit_problem(residuals, thresholds)
+    return {**residuals, "failed": problem is not None, "problem": problem or ""}
 
 
 def summarize(frames: pd.DataFrame) -> pd.DataFrame:
     """Mean errors per method × garment × split (the cells of the paper's Table 2)."""
     summary = (frames.groupby(["method", "garment", "split"], sort=False)
                .agg(E_v=("E_v", "mean"), E_pt=("E_pt", "mean"), E_ps=("E_ps", "mean"),
-                    seconds=("seconds", "mean"), frames=("frame", "count"))
+                    seconds=("seconds", "mean"), frames=("frame", "count"),
+                    failed=("failed", "sum"))
                .reset_index())
     return summary
 
@@ -105,10 +125,33 @@ def table2_markdown(summary: pd.DataFrame, methods: list[str] | None = None,
                 continue
             cell = cells.loc[(method, *col)]
             e_v = f"{cell['E_v']:.2f}"
-            row += [f"**{e_v}**" if np.isclose(cell["E_v"], best[col]) else e_v,
+            e_v = f"**{e_v}**" if np.isclose(cell["E_v"], best[col]) else e_v
+            row += [e_v + failed_mark(cell),
                     *(f"{cell[a]:.2f}/{cell[b]:.2f}" for a, b in pairs.values())]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
+
+
+def failed_mark(cell: pd.Series) -> str:
+    """`` (k failed)`` after a cell's E_v when k of its fits failed (:func:`fit_columns`)."""
+    failed = int(cell.get("failed", 0))
+    return f" ({failed} failed)" if failed else ""
+
+
+FAILED_NOTE = ("(k failed): k of the cell's frames failed the fit rule of `clothreg register` "
+               "against their clean scan (fewer than {share:.0%} of the scan points within "
+               "{within:g} mm of the mesh, a point-to-plane RMS over {rms:g} mm, or a scan "
+               "whose size is not {low:g}-{high:g} times the mesh's); their errors are in the "
+               "mean, and `frames.parquet` names them (`failed`, `problem`).")
+
+
+def failed_note(summary: pd.DataFrame, thresholds: FitThresholds = FIT_RULE) -> str:
+    """The legend of :func:`failed_mark`, or nothing when no fit failed."""
+    if "failed" not in summary or not summary["failed"].any():
+        return ""
+    low, high = thresholds.extent_ratio
+    return "\n" + FAILED_NOTE.format(share=thresholds.min_within, within=thresholds.within_mm,
+                                     rms=thresholds.max_rms_mm, low=low, high=high) + "\n"
 
 
 def read_tables(paths: Iterable[str | os.PathLike[str]]) -> pd.DataFrame:

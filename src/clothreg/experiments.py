@@ -30,7 +30,7 @@ import pandas as pd
 
 from clothreg.config import Settings
 from clothreg.errors import ConfigError, InputError
-from clothreg.evaluation import table2_markdown
+from clothreg.evaluation import failed_note, table2_markdown
 from clothreg.io.read import load_npz
 from clothreg.methods import SCAN_SET_MARK, scan_set_of
 
@@ -142,7 +142,8 @@ def summarize_study(frames: pd.DataFrame, study: str) -> pd.DataFrame:
     """Mean errors per method × setting × garment × split, rows in the given order; seam
     gaps (when present): the mean of the frames' mean gaps and the largest gap."""
     keys = ["method", *SETTING_COLUMNS[study], "garment", "split"]
-    stats = {"E_v": ("E_v", "mean"), "E_pt": ("E_pt", "mean"), "E_ps": ("E_ps", "mean")}
+    stats = {"E_v": ("E_v", "mean"), "E_pt": ("E_pt", "mean"), "E_ps": ("E_ps", "mean"),
+             "failed": ("failed", "sum")}
     if "seam_gap_mean_mm" in frames:
         stats |= {"seam_gap_mean_mm": ("seam_gap_mean_mm", "mean"),
                   "seam_gap_max_mm": ("seam_gap_max_mm", "max")}
@@ -157,7 +158,8 @@ def with_fold_means(summary: pd.DataFrame) -> pd.DataFrame:
     keys = ["method", "garment", "split"]
     means = summary.groupby(keys, sort=False).agg(
         E_v=("E_v", "mean"), E_pt=("E_pt", "mean"), E_ps=("E_ps", "mean"),
-        frames=("frames", "sum")).reset_index().assign(fold=pd.NA, subject=FOLD_MEAN)
+        failed=("failed", "sum"), frames=("frames", "sum"))
+    means = means.reset_index().assign(fold=pd.NA, subject=FOLD_MEAN)
     table = pd.concat([summary, means[summary.columns]], ignore_index=True)
     table["fold"] = table["fold"].astype("Int64")
     return table
@@ -179,14 +181,15 @@ def row_label(study: str, row: Mapping[str, Any]) -> str:
 
 
 def study_markdown(summary: pd.DataFrame, study: str) -> str:
-    """Rows method × setting; per garment and test split E_v (bold: the column's best),
-    E_pt/E_ps and, for the seams, the seam gap mean/max (mm)."""
+    """Rows method × setting; per garment and test split E_v (bold: the column's best; the
+    count of failed fits beside it), E_pt/E_ps and, for the seams, the seam gap mean/max
+    (mm); the failed-fit rule below when a fit failed."""
     labelled = summary.assign(method=[row_label(study, row)
                                       for row in summary.to_dict("records")])
     if study == "cross_subject":  # a column per held-out subject, then their mean
         labelled["garment"] = labelled["garment"] + " · " + labelled["subject"]
     pairs = {"seam gap mean/max": tuple(SEAM_COLUMNS)} if SEAM_COLUMNS[0] in summary else {}
-    return table2_markdown(labelled, pairs=pairs)
+    return table2_markdown(labelled, pairs=pairs) + failed_note(summary)
 
 
 def plot_layout(summary: pd.DataFrame, study: str) -> tuple[pd.DataFrame, dict[str, Any]]:

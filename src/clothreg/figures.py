@@ -106,19 +106,29 @@ def _sweep_panel(ax, rows: pd.DataFrame, setting: str, colours: dict) -> None:
     ax.grid(alpha=0.3)
 
 
+def error_plot_points(frames: pd.DataFrame) -> pd.DataFrame:
+    """The error plot's points: per garment, method and split the mean E_v and E_pt/E_ps,
+    and a legend label that counts the failed fits (clothreg.evaluation.fit_columns)."""
+    means = (frames.groupby(["garment", "method", "split"], sort=False)
+             .agg(E_v=("E_v", "mean"), E_pt=("E_pt", "mean"), E_ps=("E_ps", "mean"),
+                  failed=("failed", "sum")).reset_index())
+    flagged = [f", {k} failed" if k else "" for k in means["failed"]]
+    means["label"] = [f"{m} ({s[:3]}.{f})"
+                      for m, s, f in zip(means["method"], means["split"], flagged, strict=True)]
+    return means
+
+
 def error_plot(frames: pd.DataFrame, path: str | os.PathLike[str]) -> None:
     """E_v against E_pt/E_ps (mean of both), one point per method and split (paper Fig. 7)."""
     garments = list(dict.fromkeys(frames["garment"]))
     methods = list(dict.fromkeys(frames["method"]))
     colours = {method: method_colour(i) for i, method in enumerate(methods)}
-    means = (frames.groupby(["garment", "method", "split"], sort=False)[["E_v", "E_pt", "E_ps"]]
-             .mean().reset_index())
+    points = error_plot_points(frames)
     fig, axes = plt.subplots(1, len(garments), figsize=(4.5 * len(garments), 4), squeeze=False)
     for ax, garment in zip(axes[0], garments, strict=True):
-        for row in means[means["garment"] == garment].itertuples():
+        for row in points[points["garment"] == garment].itertuples():
             ax.scatter(row.E_v, (row.E_pt + row.E_ps) / 2, color=colours[row.method],
-                       marker=SPLIT_MARKERS.get(row.split, "s"), s=60,
-                       label=f"{row.method} ({row.split[:3]}.)")
+                       marker=SPLIT_MARKERS.get(row.split, "s"), s=60, label=row.label)
         ax.set(title=garment, xlabel="E_v (mm)", ylabel="(E_pt + E_ps) / 2 (mm)")
         ax.set_xlim(left=0)
         ax.set_ylim(bottom=0)

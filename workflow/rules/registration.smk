@@ -47,6 +47,8 @@ rule evaluate:
         unpack(normalized_files),
         results=method_results,
         splits=f"{RESULTS}/splits/{{garment}}.parquet",
+        # every row's fit is checked against the same clean scans, noisy rows' too
+        scans=lambda wc: scan_set(wc.garment),
     output:
         f"{RESULTS}/metrics/{{method}}/{{garment}}.parquet",
     params:
@@ -62,7 +64,7 @@ rule evaluate:
     shell:
         "python -m clothreg evaluate --method {wildcards.method} --garment {wildcards.garment} "
         "--results {input.results} --normalized {params.normalized} --splits {input.splits} "
-        "--out {output} > {log} 2>&1"
+        "--scans {input.scans} --out {output} > {log} 2>&1"
 
 
 rule aggregate:

@@ -4,9 +4,11 @@ metrics of every method, the table, the report's figures and the error floors.""
 from __future__ import annotations
 
 import argparse
+import warnings
 
 from clothreg import tracking
 from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.errors import ClothregWarning
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,6 +18,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--garment", required=True)
     ev.add_argument("--results", nargs="+", required=True, help="result .npz files")
     add_shared(ev, "normalized", "splits")
+    ev.add_argument("--scans", required=True,
+                    help="the clean test scans (scans/<garment>/test.npz): every row's fit is "
+                         "checked against the same points")
     ev.add_argument("--out", required=True, help="per-frame metrics parquet")
 
     agg = add_command(sub, "aggregate", run_aggregate,
@@ -87,31 +92,38 @@ def run_evaluate(args: argparse.Namespace) -> None:
     from clothreg.atomic import save_parquet
     from clothreg.dataset import load_garment
     from clothreg.evaluation import evaluate
+    from clothreg.scans import load_scans
 
     truth = load_garment(args.normalized)
+    scans = load_scans(args.scans)
     table = evaluate(args.method, args.garment, args.results, truth.vertices,
-                     truth.template.faces, pd.read_parquet(args.splits))
+                     truth.template.faces, pd.read_parquet(args.splits),
+                     {int(frame): scans.get(frame)[0] for frame in scans.frames})
     save_parquet(args.out, table)
+    if table["failed"].any():
+        warnings.warn(f"{args.out}: {int(table['failed'].sum())} of {len(table)} fits failed "
+                      f"the fit rule against {args.scans} (column 'failed')", ClothregWarning,
+                      stacklevel=1)
 
 
 def run_aggregate(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     from clothreg.atomic import save_parquet, save_text
-    from clothreg.evaluation import read_tables, summarize, table2_markdown
+    from clothreg.evaluation import failed_note, read_tables, summarize, table2_markdown
 
     frames = read_tables(args.tables)
     summary = summarize(frames)
     out = Path(args.out_dir)
     # the tables the later stages ask for last (clothreg.atomic)
     save_text(out / "summary.md", "# Registration errors (mm)\n\n"
-              + table2_markdown(summary, args.methods or None))
+              + table2_markdown(summary, args.methods or None) + failed_note(summary))
     save_parquet(out / "frames.parquet", frames)
     save_parquet(out / "summary.parquet", summary)
     with tracking.start_run("aggregate", params={"methods": sorted(set(frames["method"]))}) \
             as mlflow:
         for row in summary.itertuples():
-            for metric in ("E_v", "E_pt", "E_ps"):
+            for metric in ("E_v", "E_pt", "E_ps", "failed"):
                 mlflow.log_metric(f"{row.method}.{row.garment}.{row.split}.{metric}",
                                   float(getattr(row, metric)))
         mlflow.log_artifact(str(out / "summary.md"))

@@ -105,3 +105,19 @@ def test_a_result_of_a_frame_without_a_scan_is_refused(tmp_path):
     with pytest.raises(InputError, match=r"r\.npz: frame 1 has no scan"):
         evaluate("m", "g", [tmp_path / "r.npz"], np.stack([grid.vertices] * 2), grid.faces,
                  splits, {0: grid.vertices})
+
+
+def test_a_degenerate_face_counts_its_whole_offset_in_the_fit_residual():
+    """A face whose vertices snapped together (targets, a collapsed fit) has no normal:
+    its points count by their distance, not as NaN, which would pass every threshold."""
+    from clothreg.registration.residuals import FitThresholds, fit_problem, fit_residuals
+
+    vertices = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [100, 0, 0], [100, 0, 0],
+                         [100, 0, 0]])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    points = np.array([[100.0, 0, 10], [100, 10, 0], [2, 2, 0]])  # 10, 10 and 0 mm off
+    residuals = fit_residuals(points, vertices, faces)
+    assert residuals["p2p_rms_mm"] == pytest.approx(np.sqrt(200 / 3), rel=1e-5)
+    assert residuals["within_5mm"] == pytest.approx(1 / 3)
+    assert fit_problem({**residuals, "within_5mm": 1.0, "p2p_rms_mm": np.nan},
+                       FitThresholds(extent_ratio=(0, np.inf))) is not None

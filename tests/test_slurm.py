@@ -468,6 +468,24 @@ def test_compare_cli_on_two_smoke_runs(case, local_run, resumed_run, capsys):
     assert mismatch.empty, mismatch.to_string()
 
 
+def test_the_runs_failed_fits_are_flagged(case, local_run):
+    """Every frame of every row carries its fit check against the clean scan. The smoke
+    prior (40 training steps) does not fit its scans (docs/registration.md), so every one
+    of ours' frames is flagged, and each of its cells says so, with the rule below."""
+    if case.run != "smoke":
+        pytest.skip(f"ran {case.note}")
+    metrics = case.results(local_run) / "metrics"
+    frames = pd.read_parquet(metrics / "frames.parquet")
+    assert frames[["p2p_rms_mm", "within_5mm", "extent_ratio"]].notna().all().all()
+    assert (frames["failed"] == (frames["problem"] != "")).all()
+    assert frames.loc[frames["method"] == "ours", "failed"].all()
+    lines = (metrics / "summary.md").read_text().splitlines()
+    ours = next(line for line in lines if line.startswith("| ours |"))
+    cells = frames[frames["method"] == "ours"].groupby(["garment", "split"]).size()
+    assert [f"({n} failed)" in ours for n in cells] == [True] * len(cells) and len(cells) == 4
+    assert any("failed the fit rule" in line for line in lines)
+
+
 def test_report_opens_on_the_results_table(case, local_run, tmp_path):
     """The smoke run's report, rendered by a real browser, shows the summary table on its
     first page, outside the page's scripts (where it sits before rendering)."""

@@ -46,9 +46,12 @@ def fit_residuals(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     query = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
     closest = scene.compute_closest_points(query)
     offsets = np.asarray(points, dtype=np.float64) - closest["points"].numpy()
-    normals = closest["primitive_normals"].numpy().astype(np.float64)
-    along = np.einsum("ij,ij->i", offsets, normals)
+    normals = np.nan_to_num(closest["primitive_normals"].numpy().astype(np.float64))
     distance = np.linalg.norm(offsets, axis=1)
+    # A degenerate face (vertices snapped together, a collapsed fit) has no normal (NaN):
+    # count the whole offset there, else the RMS is NaN and a broken mesh passes the rule.
+    along = np.where(np.linalg.norm(normals, axis=1) > 0.5,
+                     np.einsum("ij,ij->i", offsets, normals), distance)
     extent = np.linalg.norm(np.ptp(points, axis=0)) / np.linalg.norm(np.ptp(vertices, axis=0))
     return {"p2p_rms_mm": float(np.sqrt(np.mean(along ** 2))),
             "within_5mm": float(np.mean(distance <= within_mm)),
@@ -62,10 +65,10 @@ def fit_problem(residuals: dict[str, float], thresholds: FitThresholds) -> str |
     if not low <= residuals["extent_ratio"] <= high:
         return (f"the scan is {residuals['extent_ratio']:.2f} times the mesh's size "
                 f"(expected {low:g}-{high:g}): wrong units or scale, or not this garment")
-    if within < thresholds.min_within:
+    if not within >= thresholds.min_within:  # not >=: NaN fails too
         return (f"only {within:.0%} of the scan points lie within {thresholds.within_mm:g} mm "
                 f"of the mesh (at least {thresholds.min_within:.0%} expected)")
-    if rms > thresholds.max_rms_mm:
+    if not rms <= thresholds.max_rms_mm:
         return (f"point-to-plane RMS {rms:.1f} mm (at most {thresholds.max_rms_mm:g} mm "
                 "expected)")
     return None

@@ -1,5 +1,6 @@
-# Data handling, normalisation, metrics, aggregation, figures. Every env lists what its
-# rules' `python -m clothreg` commands import (tests/test_envs.py reads the imports).
+# Data handling, normalisation, metrics (the fit check against the scans: open3d),
+# aggregation, figures. Every env lists what its rules' `python -m clothreg` commands
+# import (tests/test_envs.py reads the imports).
 # Versions = requirements/constraints.txt.
 channels: [conda-forge, nodefaults]
 dependencies:
@@ -14,6 +15,7 @@ dependencies:
       - jsonschema==4.26.0
       - tqdm==4.70.1
       - trimesh==5.2.5
+      - open3d==0.20.0
       - rtree==1.4.1
       - matplotlib==3.11.2
       - pillow==13.0.0

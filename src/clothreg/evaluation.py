@@ -21,7 +21,7 @@ from clothreg.config import Range, Settings
 from clothreg.errors import ConfigError, InputError
 from clothreg.io.read import load_npz, read_parquet, reading
 from clothreg.metrics import frame_metrics
-from clothreg.registration.residuals import FitThresholds, fit_problem, fit_residuals
+from clothreg.registration.residuals import FitThresholds, fit_check
 from clothreg.splits import TEST_SPLITS
 
 FIT_COLUMNS = ["p2p_rms_mm", "within_5mm", "extent_ratio", "failed", "problem"]
@@ -81,16 +81,9 @@ def evaluate(method: str, garment: str, results: Iterable[str | os.PathLike[str]
             rows.append({"method": method, "garment": garment,
                          "split": split_of.get(int(frame), "unknown"), "frame": int(frame),
                          **frame_metrics(verts, gt, faces), "seconds": float(sec),
-                         **fit_columns(scan_points[int(frame)], verts, faces, thresholds)})
+                         **fit_check(scan_points[int(frame)], verts, faces, thresholds)})
     table = pd.DataFrame(rows, columns=FRAME_COLUMNS)
     return table.sort_values("frame").reset_index(drop=True)
-
-
-def fit_columns(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                thresholds: FitThresholds) -> dict[str, float | bool | str]:
-    residuals = fit_residuals(points, vertices, faces, thresholds.within_mm)
-    problem = fit_problem(residuals, thresholds)
-    return {**residuals, "failed": problem is not None, "problem": problem or ""}
 
 
 def summarize(frames: pd.DataFrame) -> pd.DataFrame:
@@ -133,7 +126,7 @@ def table2_markdown(summary: pd.DataFrame, methods: list[str] | None = None,
 
 
 def failed_mark(cell: pd.Series) -> str:
-    """`` (k failed)`` after a cell's E_v when k of its fits failed (:func:`fit_columns`)."""
+    """`` (k failed)`` after a cell's E_v when k of its fits failed (``fit_check``)."""
     failed = int(cell.get("failed", 0))
     return f" ({failed} failed)" if failed else ""
 

@@ -108,7 +108,7 @@ def _sweep_panel(ax, rows: pd.DataFrame, setting: str, colours: dict) -> None:
 
 def error_plot_points(frames: pd.DataFrame) -> pd.DataFrame:
     """The error plot's points: per garment, method and split the mean E_v and E_pt/E_ps,
-    and a legend label that counts the failed fits (clothreg.evaluation.fit_columns)."""
+    and a legend label that counts the failed fits (clothreg.registration.residuals.fit_check)."""
     means = (frames.groupby(["garment", "method", "split"], sort=False)
              .agg(E_v=("E_v", "mean"), E_pt=("E_pt", "mean"), E_ps=("E_ps", "mean"),
                   failed=("failed", "sum")).reset_index())

@@ -72,3 +72,12 @@ def fit_problem(residuals: dict[str, float], thresholds: FitThresholds) -> str |
         return (f"point-to-plane RMS {rms:.1f} mm (at most {thresholds.max_rms_mm:g} mm "
                 "expected)")
     return None
+
+
+def fit_check(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+              thresholds: FitThresholds) -> dict[str, float | bool | str]:
+    """The columns of a fit's row: its residuals, ``failed`` and why (``problem``, "" when
+    it passes); one rule for a user's scans and for every benchmark row."""
+    residuals = fit_residuals(points, vertices, faces, thresholds.within_mm)
+    problem = fit_problem(residuals, thresholds)
+    return {**residuals, "failed": problem is not None, "problem": problem or ""}

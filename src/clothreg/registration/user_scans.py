@@ -42,7 +42,7 @@ from clothreg.io.read import read_parquet, reading
 from clothreg.registration.inputs import read_scan, read_targets
 from clothreg.registration.pipeline import register_frames
 from clothreg.registration.placement import AlignedScan, align_scan
-from clothreg.registration.residuals import FitThresholds, fit_problem, fit_residuals
+from clothreg.registration.residuals import FitThresholds, fit_check
 from clothreg.registration.settings import RegistrationSettings
 
 SCAN_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts")
@@ -267,24 +267,24 @@ def register_batch(batch: list[Prepared], bundle: Any, early: EarlyTargets,
     for item, verts, sampler_seconds in zip(batch, vertices, sampler, strict=True):
         begin = time.perf_counter()
         world = item.scan.to_world(verts)
-        residuals = fit_residuals(item.world_points, world, bundle.template.faces,
-                                  options.thresholds.within_mm)
+        check = fit_check(item.world_points, world, bundle.template.faces, options.thresholds)
         write_meshes(out, item.path.stem, world, bundle.template)
-        problem = fit_problem(residuals, options.thresholds)
         seconds = item.seconds + float(sampler_seconds) + time.perf_counter() - begin
-        rows.append(row(item.frame, item.path, residuals=residuals, seconds=seconds,
+        rows.append(row(item.frame, item.path, check=check, seconds=seconds,
                         coarse_seconds=item.coarse_seconds,
-                        sampler_seconds=float(sampler_seconds), problem=problem))
+                        sampler_seconds=float(sampler_seconds)))
     return rows
 
 
-def row(frame: int, path: Path, residuals: dict[str, float] | None = None,
-        problem: str | None = None, **seconds: float) -> dict[str, Any]:
-    values = residuals or {"p2p_rms_mm": np.nan, "within_5mm": np.nan, "extent_ratio": np.nan}
+def row(frame: int, path: Path, check: dict[str, Any] | None = None,
+        problem: str = "", **seconds: float) -> dict[str, Any]:
+    """A scan's row: its fit check (:func:`fit_check`), or, for a scan that failed before
+    the fit, why."""
+    values = check or {"p2p_rms_mm": np.nan, "within_5mm": np.nan, "extent_ratio": np.nan,
+                       "failed": True, "problem": problem}
     return {"frame": frame, "name": path.stem, "scan": str(path), **values,
             **{k: seconds.get(k, np.nan) for k in ("seconds", "coarse_seconds",
-                                                   "sampler_seconds")},
-            "failed": problem is not None, "problem": problem or ""}
+                                                   "sampler_seconds")}}
 
 
 def resume_key(bundle: Any, settings: RegistrationSettings, options: ScanOptions) -> str:

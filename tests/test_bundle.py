@@ -341,6 +341,19 @@ def test_shard_gives_the_frames_of_the_whole_sequence(bundle_dir, scan_dir, tmp_
     np.testing.assert_allclose(part, whole, atol=1e-3)
 
 
+@pytest.mark.parametrize("shard,words", [
+    (["--shard", "2", "--frames-per-job", "2"], ["--shard 2", "past the end", "0-1 of 2"]),
+    (["--shard", "1"], ["--shard 1", "needs --frames-per-job"]),
+])
+def test_a_shard_outside_the_sequence_is_refused(bundle_dir, scan_dir, tmp_path, capsys,
+                                                 shard, words):
+    # Three scans make shards 0 and 1 of two; shard 2 would write an empty folder, exit 0.
+    assert register_cli(bundle_dir, scan_dir, tmp_path / "out", *shard) == 1
+    errors = error_lines(capsys)
+    assert len(errors) == 1 and all(word in errors[0] for word in words), errors
+    assert not (tmp_path / "out").exists()
+
+
 def test_sphere_is_a_failed_fit(bundle_dir, scan_dir, tmp_path, capsys):
     scans = tmp_path / "scans"
     scans.mkdir()

@@ -316,6 +316,33 @@ def test_the_command_line_prints_one_line_and_exits_1(tmp_path):
     assert debug.returncode == 1 and "Traceback" in debug.stderr
 
 
+@pytest.mark.parametrize("command,words", [
+    (["register", "--model", "b", "--scan", "s.ply", "--out", "o", "--threads", "-3"],
+     ["argument --threads", "-3 must be >= 1"]),
+    (["register", "--model", "b", "--scan", "s.ply", "--out", "o", "--shard", "-1"],
+     ["argument --shard", "-1 must be >= 0"]),
+    (["register", "--model", "b", "--scan", "s.ply", "--out", "o", "--frames-per-job", "x"],
+     ["argument --frames-per-job", "'x' is not an integer"]),
+    (["sample", "--prior", "p", "--out", "o", "--steps", "0"], ["--steps", "0 must be >= 1"]),
+    (["sample", "--prior", "p", "--out", "o", "--eta", "nan"], ["--eta", "not a finite"]),
+    (["train-prior", "--layout", "l", "--maps", "m", "--out", "o", "--seed", "-1"],
+     ["--seed", "must be >= 0"]),
+    (["compare", "a", "b", "--rtol", "-0.1"], ["--rtol", "must be >= 0"]),
+    (["no-such-command"], ["invalid choice"]),
+])
+def test_a_bad_option_value_is_a_usage_error_with_exit_1(capsys, command, words):
+    """Refused while parsing, before any file is read (``--threads -3`` was a traceback
+    from torch.set_num_threads); exit 1 like every expected failure, not argparse's 2."""
+    with pytest.raises(SystemExit) as stopped:
+        main(command)
+    assert stopped.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("usage: clothreg") and "Traceback" not in "\n".join(err)
+    assert err[-1].startswith("clothreg") and ": error: " in err[-1]
+    for word in words:
+        assert word in err[-1], err[-1]
+
+
 STAGE_KILLED_MID_WRITE = """
 import sys, time
 import clothreg.commands.data as data

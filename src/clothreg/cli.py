@@ -2,7 +2,8 @@
 
 The error boundary: an expected failure (a :class:`ClothregError`, raised where bad
 input is found, or an ``OSError`` of the file system) ends in one line
-``clothreg <command>: error: <file>: <problem>`` and exit status 1. Anything else is a
+``clothreg <command>: error: <file>: <problem>`` and exit status 1, as does a usage
+error (an option out of its range: ``clothreg.commands.arguments.number``). Anything else is a
 bug and keeps its traceback; ``--debug`` (or ``CLOTHREG_DEBUG=1``) shows the traceback
 of an expected failure too. SIGTERM (what Snakemake, SLURM's ``scancel`` and its time
 limit send) ends the command like Ctrl-C, through its ``finally`` blocks, so no temporary
@@ -20,6 +21,7 @@ import sys
 import threading
 import warnings
 from collections.abc import Iterator
+from typing import NoReturn
 
 from clothreg import __version__
 from clothreg.errors import ClothregError, ClothregWarning
@@ -43,8 +45,17 @@ COMMAND_MODULES = (
 DEBUG_HELP = "show the traceback of an error (also CLOTHREG_DEBUG=1)"
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse's parser, whose usage errors exit 1 like every other expected failure
+    (argparse exits 2); its subcommands' parsers are of this class too."""
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(1, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="clothreg", description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="clothreg", description=__doc__.split("\n\n")[0])
     parser.add_argument("--version", action="version", version=f"clothreg {__version__}")
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

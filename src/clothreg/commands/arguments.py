@@ -5,15 +5,46 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import math
 from collections.abc import Callable
 from typing import Any
+
+from clothreg.config import Range
+
+
+def number(kind: type[int] | type[float], **bounds: float) -> Callable[[str], Any]:
+    """An argparse ``type``: the option's value as ``kind``, refused unless within the
+    :class:`~clothreg.config.Range` ``bounds`` (so ``--threads -3`` is a usage error, not
+    a traceback from deep inside torch)."""
+    allowed = Range(**bounds)
+    noun = "an integer" if kind is int else "a number"
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {noun}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        problem = allowed.problem(value)
+        if problem:
+            raise argparse.ArgumentTypeError(f"{text} {problem}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+POSITIVE_INT = number(int, minimum=1)
+NONNEGATIVE_INT = number(int, minimum=0)
+NONNEGATIVE = number(float, minimum=0)
 
 SHARED: dict[str, dict[str, Any]] = {
     "normalized": {"required": True, "help": "normalised garment folder (normalized/<garment>/)"},
     "splits": {"required": True, "help": "split table (splits/<garment>.parquet)"},
     "prior": {"required": True, "help": "prior folder written by train-prior"},
-    "seed": {"type": int, "default": 0, "help": "seed (default 0)"},
-    "threads": {"type": int, "help": "torch CPU threads (default: torch's)"},
+    "seed": {"type": NONNEGATIVE_INT, "default": 0, "help": "seed (default 0)"},
+    "threads": {"type": POSITIVE_INT, "help": "torch CPU threads (default: torch's)"},
     "garment": {"help": "garment name, for tracking"},
     "no-progress": {"action": "store_true", "help": "no progress bars"},
     "overwrite": {"action": "store_true",

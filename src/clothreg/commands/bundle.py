@@ -7,7 +7,7 @@ import argparse
 from typing import Any
 
 from clothreg import tracking
-from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.commands.arguments import NONNEGATIVE_INT, add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "scans of a scan set as PLY files (world)")
     scans.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
     add_shared(scans, "normalized")
-    scans.add_argument("--count", type=int, default=0, help="evenly spread scans (0: all)")
+    scans.add_argument("--count", type=NONNEGATIVE_INT, default=0,
+                       help="evenly spread scans (0: all)")
     scans.add_argument("--normalized-frame", action="store_true", help="write the scans in "
                        "the normalised frame (register them with --no-align)")
     scans.add_argument("--out", required=True, help="output folder")
@@ -112,6 +113,7 @@ def run_list_scans(args: argparse.Namespace) -> None:
 
 
 def run_register_model(args: argparse.Namespace) -> None:
+    import math
     """``register --model``: a sequence of scans; failed fits end with exit status 1."""
     from dataclasses import asdict
     from pathlib import Path
@@ -138,10 +140,7 @@ def run_register_model(args: argparse.Namespace) -> None:
     if args.coarse not in COARSE_CHOICES and not Path(args.coarse).is_file():
         raise InputError(f"{args.coarse}: --coarse is synorim, none or a mesh file")
     files = scan_files(args.scan)
-    first = 0
-    if args.frames_per_job:
-        first = args.shard * args.frames_per_job
-        files = files[first:first + args.frames_per_job]
+    first, files = shard_of(files, args.shard, args.frames_per_job)
     folders = [s for s in args.scan if Path(s).is_dir()]
     check_output_dir(args.out, (args.model, *folders, *files, args.keypoints),
                      overwrite=args.overwrite)
@@ -157,12 +156,30 @@ def run_register_model(args: argparse.Namespace) -> None:
                           overwrite=args.overwrite, progress=not args.no_progress)
     table = register_sequence(bundle, files, args.out, settings, options, first_frame=first)
     failed = table[table["failed"]]
+    rms = table["p2p_rms_mm"].median()  # NaN when no scan had points to measure
+    median = "none" if math.isnan(rms) else f"{rms:.2f} mm"
     print(f"registered {len(table)} scans into {args.out}: median point-to-plane RMS "
-          f"{table['p2p_rms_mm'].median():.2f} mm, {len(failed)} failed "
-          f"({Path(args.out) / 'frames.parquet'})")
+          f"{median}, {len(failed)} failed ({Path(args.out) / 'frames.parquet'})")
     if len(failed) and not args.keep_going:
         raise InputError(f"{failed['scan'].iloc[0]}: {len(failed)} of {len(table)} scans "
                          "failed the fit (flagged in frames.parquet; --keep-going exits 0)")
+
+
+def shard_of(files: list[Any], shard: int, frames_per_job: int) -> tuple[int, list[Any]]:
+    """(place of the first, the scans) of ``--shard`` of the sequence; a shard past its end
+    is refused, as it would write an empty output folder and exit 0."""
+    from clothreg.errors import InputError
+
+    if not frames_per_job:
+        if shard:
+            raise InputError(f"--shard {shard}: needs --frames-per-job (scans per shard)")
+        return 0, files
+    first = shard * frames_per_job
+    if first >= len(files):
+        shards = -(-len(files) // frames_per_job)
+        raise InputError(f"--shard {shard}: past the end (the {len(files)} scans make "
+                         f"shards 0-{shards - 1} of {frames_per_job})")
+    return first, files[first:first + frames_per_job]
 
 
 def run_register_table(args: argparse.Namespace) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from clothreg.commands.arguments import add_command
+from clothreg.commands.arguments import NONNEGATIVE, add_command
 from clothreg.errors import ClothregError
 
 DESCRIPTION = """\
@@ -35,9 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--csv", metavar="FILE", help="also write the table as CSV")
     parser.add_argument("--outputs", action="store_true",
                         help="compare two result folders file by file instead")
-    parser.add_argument("--rtol", type=float, default=0.0,
+    parser.add_argument("--rtol", type=NONNEGATIVE, default=0.0,
                         help="--outputs: relative float tolerance (default 0: bit for bit)")
-    parser.add_argument("--atol", type=float, default=0.0,
+    parser.add_argument("--atol", type=NONNEGATIVE, default=0.0,
                         help="--outputs: absolute float tolerance (default 0)")
 
 

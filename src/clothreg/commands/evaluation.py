@@ -7,7 +7,7 @@ import argparse
 import warnings
 
 from clothreg import tracking
-from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.commands.arguments import NONNEGATIVE_INT, add_command, add_settings, add_shared
 from clothreg.errors import ClothregWarning
 
 
@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     renders.add_argument("--scans", help="scans/<garment>/test.npz")
     renders.add_argument("--results", nargs="+", metavar="FILE",
                          help="result files, each at <...>/<method>/<garment>/<name>.npz")
-    renders.add_argument("--per-split", type=int, default=2, help="frames per split")
+    renders.add_argument("--per-split", type=NONNEGATIVE_INT, default=2, help="frames per split")
     register_floors(sub)
     register_study(sub)
 
@@ -53,7 +53,8 @@ def register_floors(sub: argparse._SubParsersAction) -> None:
     floors.add_argument("--maps", required=True, help="uv/<garment>/maps.npy (training maps)")
     floors.add_argument("--quality", required=True, help="the prior's quality/quality.parquet")
     add_settings(floors, "registration.variants.<name>", "ours")
-    floors.add_argument("--per-split", type=int, default=0, help="test frames per split (0: all)")
+    floors.add_argument("--per-split", type=NONNEGATIVE_INT, default=0,
+                        help="test frames per split (0: all)")
     floors.add_argument("--garment", required=True)
     floors.add_argument("--out", required=True, help="output parquet")
     add_shared(floors, "seed", "threads")

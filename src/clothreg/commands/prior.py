@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 
-from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.commands.arguments import (
+    NONNEGATIVE,
+    POSITIVE_INT,
+    add_command,
+    add_settings,
+    add_shared,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,10 +26,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     sample = add_command(sub, "sample", run_sample, "draw meshes from a trained prior")
     add_shared(sample, "prior")
-    sample.add_argument("-n", type=int, default=8, help="number of samples (default 8)")
+    sample.add_argument("-n", type=POSITIVE_INT, default=8, help="number of samples (default 8)")
     sample.add_argument("--out", required=True, help="output folder")
-    sample.add_argument("--steps", type=int, help="DDIM steps (default: the prior's, 50)")
-    sample.add_argument("--eta", type=float, help="DDIM eta (default: the prior's, 0)")
+    sample.add_argument("--steps", type=POSITIVE_INT, help="DDIM steps (default: the prior's, 50)")
+    sample.add_argument("--eta", type=NONNEGATIVE, help="DDIM eta (default: the prior's, 0)")
     sample.add_argument("--no-stitch", action="store_true", help="disable seam stitching")
     add_shared(sample, "seed", "device", "threads")
 
@@ -34,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     quality.add_argument("--template", required=True,
                          help="template OBJ (UV wedges; reference edge lengths)")
     quality.add_argument("--out", required=True, help="output folder")
-    quality.add_argument("-n", type=int, default=16, help="number of samples (default 16)")
+    quality.add_argument("-n", type=POSITIVE_INT, default=16, help="number of samples (default 16)")
     add_shared(quality, "seed", "garment", "device", "threads")
 
 

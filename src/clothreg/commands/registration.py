@@ -6,7 +6,13 @@ from __future__ import annotations
 import argparse
 
 from clothreg import tracking
-from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.commands.arguments import (
+    NONNEGATIVE_INT,
+    POSITIVE_INT,
+    add_command,
+    add_settings,
+    add_shared,
+)
 
 MESH_SUFFIXES = (".ply", ".obj")
 
@@ -34,16 +40,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="exit 0 even when fits failed (they stay flagged in the table)")
     one.add_argument("--no-align", action="store_true",
                      help="the scans are already in the prior's normalised frame")
-    one.add_argument("--align-iterations", type=int, default=10, metavar="N",
+    one.add_argument("--align-iterations", type=NONNEGATIVE_INT, default=10, metavar="N",
                      help="--model with SyNoRiM: after the ICP of the mean shape, place the "
                      "scan where SyNoRiM's result is Procrustes-aligned to the mean, up to N "
                      "times until it settles (default 10; 0: ICP only)")
     add_settings(one, "registration.variants.<name>", "over the bundle's: tau, rho, device, ...")
-    one.add_argument("--seed", type=int, help="seed (default: the bundle's, else 0)")
+    one.add_argument("--seed", type=NONNEGATIVE_INT, help="seed (default: the bundle's, else 0)")
     add_shared(one, "threads", "no-progress")
-    one.add_argument("--shard", type=int, default=0, help="with --frames-per-job: register "
-                     "only scans [shard * n, (shard + 1) * n) of the sequence")
-    one.add_argument("--frames-per-job", type=int, default=0, help="scans per shard")
+    one.add_argument("--shard", type=NONNEGATIVE_INT, default=0,
+                     help="with --frames-per-job n: register only scans "
+                     "[shard * n, (shard + 1) * n) of the sequence")
+    one.add_argument("--frames-per-job", type=NONNEGATIVE_INT, default=0,
+                     help="scans per shard (0: the whole sequence, one job)")
     one.add_argument("--overwrite", action="store_true", help="register every scan again "
                      "and replace existing outputs, also in a folder clothreg did not make")
 
@@ -53,8 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     shard.add_argument("--scans", required=True, help="scans/<garment>/test.npz")
     add_shared(shard, "splits", "normalized")
     shard.add_argument("--coarse", help="coarse/<method>/<garment>/test.npz (early targets)")
-    shard.add_argument("--shard", type=int, required=True)
-    shard.add_argument("--frames-per-job", type=int, required=True)
+    shard.add_argument("--shard", type=NONNEGATIVE_INT, required=True)
+    shard.add_argument("--frames-per-job", type=POSITIVE_INT, required=True)
     add_settings(shard, "registration.variants.<name>")
     shard.add_argument("--method", default="ours")
     shard.add_argument("--out", required=True, help="shard .npz (frames, vertices, seconds)")

@@ -6,7 +6,13 @@ import argparse
 import json
 
 from clothreg import tracking
-from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.commands.arguments import (
+    NONNEGATIVE,
+    NONNEGATIVE_INT,
+    add_command,
+    add_settings,
+    add_shared,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     fold = add_command(sub, "fold-splits", run_fold_splits,
                        "one cross-subject fold as a split table (its held-out frames the test set)")
     fold.add_argument("--folds", required=True, help="splits/<garment>_cross_subject.parquet")
-    fold.add_argument("--fold", required=True, type=int, help="fold number k (subject k held out)")
+    fold.add_argument("--fold", required=True, type=NONNEGATIVE_INT,
+                      help="fold number k (subject k held out)")
     fold.add_argument("--out", required=True, help="output split table (.parquet)")
 
     table = add_command(sub, "splits-table", run_splits_table,
@@ -44,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     noise.add_argument("--scans", required=True, help="clean scan set (.npz)")
     noise.add_argument("--out", required=True, help="output scan set (.npz)")
     noise.add_argument("--kind", required=True, choices=["gaussian", "laplace"])
-    noise.add_argument("--level", required=True, type=float, help="sigma or b, mm")
+    noise.add_argument("--level", required=True, type=NONNEGATIVE, help="sigma or b, mm")
     add_settings(noise, "scans", "its normal_neighbours and noise.reestimate_normals")
     noise.add_argument("--garment", default="", help="garment name (seed and tracking)")
     add_shared(noise, "seed")

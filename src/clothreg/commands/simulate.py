@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from clothreg import tracking
-from clothreg.commands.arguments import add_command, add_shared
+from clothreg.commands.arguments import NONNEGATIVE_INT, add_command, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     source = sim.add_mutually_exclusive_group()
     source.add_argument("--config", help="workflow config YAML; its `simulation` block is used")
     source.add_argument("--settings", metavar="JSON", help="the `simulation` block as JSON")
-    sim.add_argument("--seed", type=int, help="seed (default: the config's `seed`, else 0)")
+    sim.add_argument("--seed", type=NONNEGATIVE_INT,
+                     help="seed (default: the config's `seed`, else 0)")
     sim.add_argument("--out", required=True, help="output garment folder")
     add_shared(sim, "no-progress", "overwrite")
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 
 from clothreg import tracking
-from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.commands.arguments import NONNEGATIVE_INT, add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,7 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_settings(tune, "registration.variants.<name>", "the base settings: the ours variant")
     tune.add_argument("--sweep", required=True,
                       help='JSON {setting: [values]}, e.g. \'{"rho": [0.1, 0.3, 1.0]}\'')
-    tune.add_argument("--per-split", type=int, default=0, help="frames per split (0: all)")
+    tune.add_argument("--per-split", type=NONNEGATIVE_INT, default=0,
+                      help="frames per split (0: all)")
     tune.add_argument("--out", required=True, help="output parquet")
     add_shared(tune, "seed", "threads", "garment")
 

@@ -453,6 +453,9 @@ def _smoke_config() -> dict:
     (lambda c: c["prior"].update(device="tpu"), "device"),
     (lambda c: c["prior"].update(beta_end=1.5), "beta_end"),
     (lambda c: c.setdefault("normalize", {}).update(max_iter=0), "max_iter"),
+    # a swept value is checked as its tune candidate (the floor variant with that value)
+    (lambda c: c["tune"].update(registration={"rho": [0.1, -1]}), r"tune/registration\.rho"),
+    (lambda c: c["tune"].update(registration={"tau": [30]}), "tau=30 must lie in"),
 ])
 def test_a_bad_config_value_is_refused_before_any_job(change, words):
     config = _smoke_config()

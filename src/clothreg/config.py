@@ -107,6 +107,7 @@ def check_config_values(config: Mapping[str, Any]) -> None:
     if floor not in registration.variants:
         raise ConfigError(f"evaluation/floor_method: {floor!r} is not a registration variant "
                           f"(has {sorted(registration.variants)})")
+    check_tune_sweep(registration.variant(floor), blocks["tune"].registration)
     priors = {"prior": prior, **prior_variant_settings(config)}
     for name in registration.variants:
         settings = registration.variant(name)
@@ -118,6 +119,15 @@ def check_config_values(config: Mapping[str, Any]) -> None:
         if settings.sample_steps > steps:
             raise ConfigError(f"{where}: sample_steps={settings.sample_steps} exceeds "
                               f"the train_timesteps={steps} of {settings.prior}")
+
+
+def check_tune_sweep(base: Settings, sweep: Mapping[str, list[Any]]) -> None:
+    """Every candidate of the ``tune`` sweep (its base, the floor method's variant, with
+    one swept value) is a valid setting: a bad value is refused now, not when its tune
+    job starts, hours into the run."""
+    for key, values in sweep.items():
+        for value in values:
+            type(base).from_dict({**base.to_dict(), key: value}, where="tune/registration")
 
 
 def capture_garments(config: Mapping[str, Any]) -> dict[str, str]:

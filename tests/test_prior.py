@@ -503,6 +503,17 @@ def test_cli_train_sample_and_quality(tiny_garment, tmp_path, monkeypatch):
     mesh = trimesh.load(tmp_path / "s" / "sample_001.ply", process=False)
     assert len(mesh.vertices) == tiny_garment["template"].n_vertices
     assert (tmp_path / "s" / "grid.png").stat().st_size > 1000
+    # Its own folder is replaced on a rerun; the prior's folder and a user's are refused.
+    assert main(["sample", "--prior", str(out), "-n", "1", "--out", str(tmp_path / "s")]) == 0
+    assert sorted(p.name for p in (tmp_path / "s").glob("*.ply")) == ["sample_000.ply"]
+    before = sorted(p.name for p in out.iterdir())
+    assert main(["sample", "--prior", str(out), "-n", "1", "--out", str(out)]) == 1
+    assert sorted(p.name for p in out.iterdir()) == before
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "sample_000.ply").write_text("my mesh")
+    assert main(["sample", "--prior", str(out), "-n", "1", "--out", str(mine)]) == 1
+    assert (mine / "sample_000.ply").read_text() == "my mesh"
 
     assert main(["prior-quality", "--prior", str(out), "--maps", str(data / "maps.npy"),
                  "--template", str(data / "template.obj"), "--out", str(tmp_path / "q"),

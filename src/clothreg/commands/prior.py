@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sample.add_argument("--steps", type=POSITIVE_INT, help="DDIM steps (default: the prior's, 50)")
     sample.add_argument("--eta", type=NONNEGATIVE, help="DDIM eta (default: the prior's, 0)")
     sample.add_argument("--no-stitch", action="store_true", help="disable seam stitching")
-    add_shared(sample, "seed", "device", "threads")
+    add_shared(sample, "seed", "device", "threads", "overwrite")
 
     quality = add_command(sub, "prior-quality", run_quality,
                           "prior-quality report of a trained prior")
@@ -83,7 +83,7 @@ def run_sample(args: argparse.Namespace) -> None:
     _check_device(args)
     paths = sample_stage(args.prior, args.out, n=args.n, seed=args.seed, steps=args.steps,
                          eta=args.eta, stitch=not args.no_stitch, device=args.device,
-                         threads=args.threads)
+                         threads=args.threads, overwrite=args.overwrite)
     print(f"wrote {len(paths)} meshes and grid.png to {args.out}")
 
 

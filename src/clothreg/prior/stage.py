@@ -19,7 +19,7 @@ import pandas as pd
 import torch
 
 from clothreg import tracking
-from clothreg.atomic import atomic_path, save_json, save_parquet
+from clothreg.atomic import atomic_dir, check_output_dir, save_json, save_parquet
 from clothreg.device import resolve_device, set_threads
 from clothreg.errors import InputError
 from clothreg.io.model_folder import CHECKPOINT_FILE, CONFIG_FILE, WEIGHTS_FILE
@@ -119,8 +119,9 @@ def write_sample_grid(prior: Any, path: Path, n: int, seed: int, title: str = ""
 def sample_stage(prior_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str], n: int = 8,
                  seed: int = 0, steps: int | None = None, eta: float | None = None,
                  stitch: bool = True, device: str | None = None,
-                 threads: int | None = None) -> list[Path]:
-    """``clothreg sample``: write ``sample_<i>.ply`` meshes and ``grid.png``."""
+                 threads: int | None = None, overwrite: bool = False) -> list[Path]:
+    """``clothreg sample``: a folder of ``sample_<i>.ply`` meshes and ``grid.png``, which
+    appears whole (an earlier one replaced only if clothreg made it, or ``overwrite``)."""
     import trimesh
 
     from clothreg.prior.render import render_grid
@@ -128,22 +129,20 @@ def sample_stage(prior_dir: str | os.PathLike[str], out_dir: str | os.PathLike[s
     set_threads(threads)
     if n < 1:
         raise InputError(f"-n must be >= 1, got {n}")
+    out = check_output_dir(out_dir, (prior_dir,), overwrite=overwrite)  # before any work
     prior = load_prior(prior_dir, resolve_device(device or "auto"))
     _, vertices = sample_meshes(prior, n, seed, stitch=stitch, steps=steps, eta=eta)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for i, verts in enumerate(vertices):
-        path = out / f"sample_{i:03d}.ply"
-        mesh = trimesh.Trimesh(verts.astype(np.float64), prior.layout.faces, process=False)
-        with atomic_path(path) as tmp:
-            mesh.export(tmp, file_type="ply")
-        paths.append(path)
-    render_grid(out / "grid.png", vertices, prior.layout.faces,
-                titles=[f"sample {i}" for i in range(n)], reference=prior.layout.mean_shape,
-                suptitle=f"{n} samples, DDIM {steps or prior.settings.sample_steps} steps, "
-                f"{'stitched' if stitch else 'no stitching'}")
-    return paths
+    names = [f"sample_{i:03d}.ply" for i in range(n)]
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        for name, verts in zip(names, vertices, strict=True):
+            trimesh.Trimesh(verts.astype(np.float64), prior.layout.faces,
+                            process=False).export(tmp / name, file_type="ply")
+        render_grid(tmp / "grid.png", vertices, prior.layout.faces,
+                    titles=[f"sample {i}" for i in range(n)],
+                    reference=prior.layout.mean_shape,
+                    suptitle=f"{n} samples, DDIM {steps or prior.settings.sample_steps} steps, "
+                    f"{'stitched' if stitch else 'no stitching'}")
+    return [out / name for name in names]
 
 
 def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLike[str],

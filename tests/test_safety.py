@@ -99,10 +99,10 @@ def test_an_empty_folder_is_used(case):
 
 
 @pytest.mark.parametrize("out,words", [
-    ("frames", "would replace the input"),  # the issue's `--out caps`
+    ("frames", "the output --out is the input --frames"),  # the issue's `--out caps`
     ("frames/sub", "inside the input"),
     (".", "would replace the input"),  # the issue's `--out .`: the frames lie in it
-    ("template.obj", "not a folder"),
+    ("template.obj", "the output --out is the input --template"),
 ])
 def test_an_input_is_never_an_output(case, capsys, out, words):
     root, _ = case
@@ -128,7 +128,7 @@ def test_normalize_refuses_its_input_as_output(case, capsys):
     assert ingest_cli(root, "data") == 0
     before = snapshot(root / "data")
     assert main(["normalize", "--data", "data", "--out", "data"]) == 1
-    one_error_line(capsys, "would replace the input")
+    one_error_line(capsys, "the output --out is the input --data")
     assert snapshot(root / "data") == before
 
 
@@ -188,7 +188,7 @@ def test_register_refuses_to_overwrite_its_scan(tmp_path, capsys):
     (tmp_path / "s.ply").write_text("mine")
     assert main(["register", "--prior", "p", "--scan", str(tmp_path / "s.ply"), "--out",
                  str(tmp_path / "s.ply")]) == 1
-    one_error_line(capsys, "overwrite the input")
+    one_error_line(capsys, "the output --out is the input --scan")
     assert (tmp_path / "s.ply").read_text() == "mine"
 
 
@@ -341,6 +341,30 @@ def test_a_bad_option_value_is_a_usage_error_with_exit_1(capsys, command, words)
     assert err[-1].startswith("clothreg") and ": error: " in err[-1]
     for word in words:
         assert word in err[-1], err[-1]
+
+
+@pytest.mark.parametrize("command,source", [
+    (["infer-coarse", "--method", "mean", "--normalized", "n", "--scans", "{f}", "--out", "{f}"],
+     "--scans"),
+    (["noise", "--scans", "{f}", "--out", "{f}", "--kind", "gaussian", "--level", "2"],
+     "--scans"),
+    (["run-baseline", "--method", "lap_reg", "--normalized", "n", "--scans", "s.npz",
+      "--coarse", "{f}", "--out", "{f}"], "--coarse"),
+    (["evaluate", "--method", "ours", "--garment", "g", "--results", "{f}", "--normalized", "n",
+      "--splits", "s", "--scans", "s", "--out", "{f}"], "--results"),
+    (["sample", "--prior", "{d}", "--out", "{d}/"], "--prior"),
+])
+def test_an_output_naming_an_input_is_refused_before_any_work(tmp_path, capsys, monkeypatch,
+                                                               command, source):
+    """``infer-coarse --scans s.npz --out s.npz`` replaced the user's scans with its output."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.npz").write_text("my scans")
+    (tmp_path / "prior").mkdir()
+    argv = [a.format(f="mine.npz", d="prior") for a in command]
+    assert main(argv) == 1
+    one_error_line(capsys, "the output --out is the input", source)
+    assert (tmp_path / "mine.npz").read_text() == "my scans"
+    assert list((tmp_path / "prior").iterdir()) == []
 
 
 STAGE_KILLED_MID_WRITE = """

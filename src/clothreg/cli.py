@@ -24,6 +24,7 @@ from collections.abc import Iterator
 from typing import NoReturn
 
 from clothreg import __version__
+from clothreg.commands.arguments import check_outputs_apart
 from clothreg.errors import ClothregError, ClothregWarning
 
 # Each module defines register(subparsers); a new stage adds its module here.
@@ -119,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     debug = args.debug or os.environ.get("CLOTHREG_DEBUG", "") not in ("", "0")
     try:
         with _terminate_as_exception(), _warnings_as_lines(args.command):
+            check_outputs_apart(args)
             args.func(args)
     except (ClothregError, OSError) as exc:
         if debug:

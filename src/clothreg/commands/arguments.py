@@ -6,10 +6,20 @@ from __future__ import annotations
 import argparse
 import inspect
 import math
+import os
 from collections.abc import Callable
 from typing import Any
 
 from clothreg.config import Range
+from clothreg.errors import InputError
+
+# The arguments that name what a command writes, and those that name no file (names,
+# choices, JSON); every other string argument is a path the command may read.
+OUTPUT_ARGUMENTS = ("out", "out_dir", "out_md", "out_png", "renders", "meshes",
+                    "error_plot", "cross_out", "csv", "plot")
+NOT_PATHS = frozenset({"command", "garment", "garments", "method", "methods", "kind",
+                       "units", "variant", "stage", "device", "settings", "sweep", "synorim",
+                       "pattern", "tracking_uri", "tracking_uri_b"})
 
 
 def number(kind: type[int] | type[float], **bounds: float) -> Callable[[str], Any]:
@@ -76,3 +86,25 @@ def add_settings(parser: argparse.ArgumentParser, block: str, keys: str = "") ->
     parser.add_argument("--settings", metavar="JSON",
                         help=f"the `{block}` config block as JSON{listed}; keys left out "
                         "keep their defaults")
+
+
+def check_outputs_apart(args: argparse.Namespace) -> None:
+    """Refuse, before any work, an output argument that names one of the command's
+    existing inputs (``infer-coarse --scans s.npz --out s.npz`` overwrote the scans)."""
+    values = {k: v for k, v in vars(args).items() if k not in NOT_PATHS}
+    inputs: dict[str, str] = {}
+    for name, value in values.items():
+        if name in OUTPUT_ARGUMENTS:
+            continue
+        for item in value if isinstance(value, list) else [value]:
+            if isinstance(item, str) and os.path.exists(item):
+                inputs.setdefault(os.path.realpath(item), name)
+    for name in OUTPUT_ARGUMENTS:
+        output = values.get(name)
+        if isinstance(output, str) and os.path.realpath(output) in inputs:
+            source = inputs[os.path.realpath(output)]
+            positional = source in ("a", "b") or (args.command, source) == ("eval-coarse",
+                                                                             "results")
+            flag = source.upper() if positional else f"--{source.replace('_', '-')}"
+            raise InputError(f"{output}: the output --{name.replace('_', '-')} is the input "
+                             f"{flag}; give another path")

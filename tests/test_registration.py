@@ -230,6 +230,37 @@ def test_read_scan_keeps_a_seeded_subset_and_estimates_its_normals(tmp_path):
     np.testing.assert_allclose(normals, points / 300.0, atol=1e-5)  # the file's own normals
 
 
+@pytest.mark.parametrize("suffix", [".obj", ".stl"])
+def test_a_mesh_scan_is_its_surface_sampled_evenly_with_its_faces_normals(tmp_path, suffix):
+    """A scanner's mesh (OBJ, STL) is read as points spread over its surface, not refused
+    as empty (open3d reads no points from them); a PLY stays its vertices."""
+    from clothreg.registration.inputs import read_scan
+
+    # A sphere whose triangles crowd one cap: its vertices would oversample that cap.
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=300.0)
+    crowded = sphere.subdivide(np.flatnonzero(sphere.triangles_center[:, 2] > 250.0))
+    crowded.export(tmp_path / f"scan{suffix}")
+    points, normals = read_scan(tmp_path / f"scan{suffix}", max_points=3000, seed=4)
+    assert points.shape == normals.shape == (3000, 3)
+    again, _ = read_scan(tmp_path / f"scan{suffix}", max_points=3000, seed=4)
+    np.testing.assert_array_equal(points, again)
+    radius = np.linalg.norm(points, axis=1)
+    assert np.abs(radius - 300.0).max() < 15.0  # on the surface (its flat faces)
+    outward = (normals * points / radius[:, None]).sum(1)
+    assert np.median(outward) > 0.99  # the faces' normals, outward
+    cap = (points[:, 2] > 250.0).mean()  # the cap's share of the area, about 8 %
+    assert cap < 0.12 < (crowded.vertices[:, 2] > 250.0).mean()
+
+
+def test_a_corrupt_mesh_scan_is_named(tmp_path):
+    from clothreg.errors import InputError
+    from clothreg.registration.inputs import read_scan
+
+    (tmp_path / "scan.obj").write_text("v 1 2\nf 1 2 3 4 5\n")
+    with pytest.raises(InputError, match="scan.obj: cannot read the mesh"):
+        read_scan(tmp_path / "scan.obj")
+
+
 def test_samples_average_independent_guided_samples(tiny_prior, garment_case, monkeypatch):
     """``samples: 2`` is the vertex-wise mean of two single-sample runs, one from each
     seeded x_T (sample 0 is the single sample), so its E_v is at most their mean."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -14,6 +15,8 @@ from clothreg.io.read import load_npy
 MIN_SCAN_POINTS = 100
 MIN_EXTENT_MM = 5.0
 MAX_COORDINATE_MM = 1e7  # 10 km from the origin: beyond, the units or the file are wrong
+# Scanner meshes, whose surface is sampled; a PLY is read as points (its vertices).
+MESH_SCAN_SUFFIXES = (".obj", ".stl", ".off", ".glb")
 
 
 def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
@@ -25,7 +28,10 @@ def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: scan file does not exist")
-    cloud = o3d.io.read_point_cloud(str(path))
+    if path.suffix.lower() in MESH_SCAN_SUFFIXES:
+        cloud = mesh_surface_cloud(path, max_points, seed)
+    else:
+        cloud = o3d.io.read_point_cloud(str(path))
     points = np.asarray(cloud.points, dtype=np.float64)
     if len(points) == 0:
         raise InputError(f"{path}: the scan is empty (no points could be read)")
@@ -54,6 +60,29 @@ def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
                                                                     max_nn=30))
     return (np.asarray(cloud.points, dtype=np.float64),
             np.asarray(cloud.normals, dtype=np.float64))
+
+
+def mesh_surface_cloud(path: Path, count: int, seed: int = 0) -> Any:
+    """An open3d point cloud of ``count`` points spread evenly over a mesh file's surface
+    (seeded), with its faces' normals: a scanner mesh's vertices crowd where its
+    triangles are small. A file without faces gives its vertices, without normals."""
+    import open3d as o3d
+    import trimesh
+
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise InputError(f"{path}: cannot read the mesh ({exc})") from None
+    vertices = np.asarray(getattr(mesh, "vertices", np.empty((0, 3))), dtype=np.float64)
+    faces = np.asarray(getattr(mesh, "faces", np.empty((0, 3))))
+    cloud = o3d.geometry.PointCloud()
+    if len(faces) == 0 or not np.isfinite(vertices).all() or not mesh.area > 0:
+        cloud.points = o3d.utility.Vector3dVector(vertices.reshape(-1, 3))
+        return cloud  # read_scan's checks name what is wrong with these points
+    points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
+    cloud.normals = o3d.utility.Vector3dVector(mesh.face_normals[face_index])
+    return cloud
 
 
 def read_targets(path: str | os.PathLike[str], n_vertices: int) -> np.ndarray:

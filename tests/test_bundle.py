@@ -178,6 +178,8 @@ def test_output_inside_the_scans_or_the_bundle_is_refused(bundle_dir, scan_dir, 
     assert register_cli(bundle_dir, scan_dir, scan_dir / "registered") == 1
     assert "inside the input" in error_lines(capsys)[0]
     assert register_cli(bundle_dir, scan_dir, bundle_dir) == 1
+    assert "the output --out is the input --model" in error_lines(capsys)[0]
+    assert register_cli(bundle_dir, scan_dir, scan_dir.parent) == 1
     assert "replace the input" in error_lines(capsys)[0]
     assert not (scan_dir / "registered").exists()
 

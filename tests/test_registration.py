@@ -257,7 +257,7 @@ def test_a_corrupt_mesh_scan_is_named(tmp_path):
     from clothreg.registration.inputs import read_scan
 
     (tmp_path / "scan.obj").write_text("v 1 2\nf 1 2 3 4 5\n")
-    with pytest.raises(InputError, match="scan.obj: cannot read the mesh"):
+    with pytest.raises(InputError, match=r"scan\.obj: cannot read the mesh"):
         read_scan(tmp_path / "scan.obj")
 
 

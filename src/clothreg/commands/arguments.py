@@ -103,8 +103,6 @@ def check_outputs_apart(args: argparse.Namespace) -> None:
         output = values.get(name)
         if isinstance(output, str) and os.path.realpath(output) in inputs:
             source = inputs[os.path.realpath(output)]
-            positional = source in ("a", "b") or (args.command, source) == ("eval-coarse",
-                                                                             "results")
-            flag = source.upper() if positional else f"--{source.replace('_', '-')}"
+            flag = source.upper() if source in ("a", "b") else f"--{source.replace('_', '-')}"
             raise InputError(f"{output}: the output --{name.replace('_', '-')} is the input "
                              f"{flag}; give another path")

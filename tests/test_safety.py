@@ -480,6 +480,11 @@ def _smoke_config() -> dict:
     # a swept value is checked as its tune candidate (the floor variant with that value)
     (lambda c: c["tune"].update(registration={"rho": [0.1, -1]}), r"tune/registration\.rho"),
     (lambda c: c["tune"].update(registration={"tau": [30]}), "tau=30 must lie in"),
+    # the smoke T-shirt is simulated in arm_raise and torso_twist (and its two rare clips)
+    (lambda c: c["splits"].update(extrapolation_clips=["walk"]),
+     "'walk' is not simulated for tshirt1"),
+    (lambda c: c["splits"].update(validation_clips=["arms_diagonal_overhead"]),
+     "'arms_diagonal_overhead' is not simulated for skirt1"),
 ])
 def test_a_bad_config_value_is_refused_before_any_job(change, words):
     config = _smoke_config()

@@ -102,6 +102,7 @@ def check_config_values(config: Mapping[str, Any]) -> None:
         raise ConfigError(f"experiments/garments: {outside[0]!r} is not a garment of this "
                           f"config (garments: {garments})")
     check_subjects(config, blocks)
+    check_split_clips(config, blocks)
     registration, prior = blocks["registration"], blocks["prior"]
     floor = blocks["evaluation"].floor_method
     if floor not in registration.variants:
@@ -214,6 +215,25 @@ def check_subjects(config: Mapping[str, Any], blocks: Mapping[str, Settings]) ->
                               f"{len(simulated[garment])} subject "
                               f"({subject_key(garments, garment)}); the cross-subject study "
                               "needs at least 2")
+
+
+def check_split_clips(config: Mapping[str, Any], blocks: Mapping[str, Settings]) -> None:
+    """The clips that splits/extrapolation_clips and validation_clips move out of the
+    interpolation set are simulated for every simulated garment (the split job would stop
+    on them after the simulation; an ingested garment's clips are its frames table's)."""
+    from clothreg.sim.settings import DEFAULT_PATTERN, kind_of
+
+    garments, splits = config.get("garments", {}), blocks["splits"]
+    for garment in run_garments(config):
+        if garments[garment].get("source") != "simulate":
+            continue
+        kind = kind_of(garments[garment].get("pattern", DEFAULT_PATTERN))
+        simulated = blocks["simulation"].simulated_clips(kind)
+        for key in ("extrapolation_clips", "validation_clips"):
+            missing = sorted(set(getattr(splits, key)) - simulated)
+            if missing:
+                raise ConfigError(f"splits/{key}: {missing[0]!r} is not simulated for "
+                                  f"{garment} (a {kind}: {sorted(simulated)})")
 
 
 def subject_key(garments: Mapping[str, Any], garment: str) -> str:

@@ -2,7 +2,7 @@
 # and their quality report (strain, body penetration, jumps, wrinkles, renders).
 # A garment with a `template` is that mesh simulated as given (its `pattern`, default
 # tshirt1, names the cloth), the mannequin fitted into it.
-TEMPLATE_CLOTH = "tshirt1"
+from clothreg.sim.settings import DEFAULT_PATTERN as TEMPLATE_CLOTH
 
 
 # A missing template stops the run at its start, in one line naming the file.

@@ -8,11 +8,19 @@ from typing import Any, ClassVar
 
 from clothreg.config import Range, Settings
 from clothreg.errors import ConfigError
-from clothreg.sim.motions import RARE_CLIPS, VALIDATION_CLIPS
+from clothreg.sim.motions import ORDINARY_CLIPS, RARE_CLIPS, VALIDATION_CLIPS
 
 KINDS = ("tshirt", "skirt")
 PATTERNS = ("tshirt1", "tshirt2", "skirt1", "skirt2")
 # The cloth's parameters a config may override (clothreg.sim.mujoco_sim.Material).
+DEFAULT_PATTERN = "tshirt1"  # the cloth of a user template given without a pattern
+
+
+def kind_of(pattern: str) -> str:
+    """The garment kind of a sewing pattern: which clips and rare motions it gets."""
+    return "skirt" if pattern.startswith("skirt") else "tshirt"
+
+
 MATERIAL_KEYS = ("young", "poisson", "thickness", "density", "damping", "edge_damping",
                  "friction")
 
@@ -93,6 +101,17 @@ class SimulationSettings(Settings):
         _per_kind(self.validation_clip, f"{where}.validation_clip")
         for pattern, material in self.materials.items():
             _check_material(pattern, material, f"{where}.materials.{pattern}")
+
+    def ordinary_clips(self, kind: str) -> list[str]:
+        """The clips a garment of ``kind`` is trained and interpolated on, as configured."""
+        clips = self.clips.get(kind) if isinstance(self.clips, Mapping) else self.clips
+        return list(clips) if clips is not None else list(ORDINARY_CLIPS)
+
+    def simulated_clips(self, kind: str) -> set[str]:
+        """Every clip a garment of ``kind`` is simulated in (its frames table's clips)."""
+        rare, held = self.clip_of("extrapolation_clip", kind), self.clip_of("validation_clip",
+                                                                            kind)
+        return {*self.ordinary_clips(kind), *(c for c in (rare, held) if c)}
 
     def clip_of(self, key: str, kind: str) -> str | None:
         """The rare (``extrapolation_clip``) or held-out (``validation_clip``) clip of a

@@ -23,13 +23,12 @@ from clothreg.sim.mannequin import Subject, envelope_subject, get_subject, signe
 from clothreg.sim.motions import (
     BASE_POSE,
     DRESS_POSES,
-    ORDINARY_CLIPS,
     blend_poses,
     get_clip,
 )
 from clothreg.sim.mujoco_sim import ClothSim, Material, SimSettings
 from clothreg.sim.patterns import GarmentMesh, make_pattern, sew
-from clothreg.sim.settings import SimulationSettings
+from clothreg.sim.settings import SimulationSettings, kind_of
 from clothreg.sim.user_template import load_user_template, tshirt_openings
 from clothreg.template import Template
 
@@ -66,11 +65,8 @@ def resolve_settings(settings: SimulationSettings, pattern: str) -> dict:
     if pattern not in DEFAULT_MATERIALS:
         raise ConfigError(f"garment pattern {pattern!r} has no sewing pattern; known: "
                           f"{', '.join(DEFAULT_MATERIALS)}")
-    kind = "skirt" if pattern.startswith("skirt") else "tshirt"
-    clips = cfg["clips"]
-    if isinstance(clips, dict):
-        clips = clips.get(kind)
-    clips = list(clips) if clips is not None else list(ORDINARY_CLIPS)
+    kind = kind_of(pattern)
+    clips = settings.ordinary_clips(kind)
     rare = settings.clip_of("extrapolation_clip", kind)
     held = settings.clip_of("validation_clip", kind)
     if rare and held == rare:

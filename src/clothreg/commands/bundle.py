@@ -113,8 +113,8 @@ def run_list_scans(args: argparse.Namespace) -> None:
 
 
 def run_register_model(args: argparse.Namespace) -> None:
-    import math
     """``register --model``: a sequence of scans; failed fits end with exit status 1."""
+    import math
     from dataclasses import asdict
     from pathlib import Path
 

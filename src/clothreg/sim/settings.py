@@ -12,17 +12,15 @@ from clothreg.sim.motions import ORDINARY_CLIPS, RARE_CLIPS, VALIDATION_CLIPS
 
 KINDS = ("tshirt", "skirt")
 PATTERNS = ("tshirt1", "tshirt2", "skirt1", "skirt2")
-# The cloth's parameters a config may override (clothreg.sim.mujoco_sim.Material).
 DEFAULT_PATTERN = "tshirt1"  # the cloth of a user template given without a pattern
+# The cloth's parameters a config may override (clothreg.sim.mujoco_sim.Material).
+MATERIAL_KEYS = ("young", "poisson", "thickness", "density", "damping", "edge_damping",
+                 "friction")
 
 
 def kind_of(pattern: str) -> str:
     """The garment kind of a sewing pattern: which clips and rare motions it gets."""
     return "skirt" if pattern.startswith("skirt") else "tshirt"
-
-
-MATERIAL_KEYS = ("young", "poisson", "thickness", "density", "damping", "edge_damping",
-                 "friction")
 
 
 def _clips_problem(clips: Any) -> str | None:
@@ -109,9 +107,9 @@ class SimulationSettings(Settings):
 
     def simulated_clips(self, kind: str) -> set[str]:
         """Every clip a garment of ``kind`` is simulated in (its frames table's clips)."""
-        rare, held = self.clip_of("extrapolation_clip", kind), self.clip_of("validation_clip",
-                                                                            kind)
-        return {*self.ordinary_clips(kind), *(c for c in (rare, held) if c)}
+        rare_and_held = (self.clip_of(key, kind) for key in ("extrapolation_clip",
+                                                             "validation_clip"))
+        return {*self.ordinary_clips(kind), *(clip for clip in rare_and_held if clip)}
 
     def clip_of(self, key: str, kind: str) -> str | None:
         """The rare (``extrapolation_clip``) or held-out (``validation_clip``) clip of a

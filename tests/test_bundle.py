@@ -356,6 +356,24 @@ def test_a_shard_outside_the_sequence_is_refused(bundle_dir, scan_dir, tmp_path,
     assert not (tmp_path / "out").exists()
 
 
+def test_a_mesh_scan_is_registered_and_a_folder_lists_only_point_clouds(
+        bundle_dir, scan_dir, run_tree, tmp_path):
+    from clothreg.registration.user_scans import scan_files
+
+    _, template, truth = run_tree
+    capture = tmp_path / "capture"
+    shutil.copytree(scan_dir, capture)
+    trimesh.Trimesh(truth[4] + [400.0, -100.0, 900.0], template.faces,
+                    process=False).export(capture / "frame_4.obj")
+    assert [p.name for p in scan_files([capture])] == ["scan_0.ply", "scan_1.ply",
+                                                       "scan_2.ply"]
+    assert scan_files([str(capture / "*.obj")]) == [capture / "frame_4.obj"]
+    assert register_cli(bundle_dir, capture / "frame_4.obj", tmp_path / "out",
+                        "--keep-going") == 0
+    row = pd.read_parquet(tmp_path / "out/frames.parquet").iloc[0]
+    assert row["name"] == "frame_4" and np.isfinite(row["p2p_rms_mm"]), row["problem"]
+
+
 def test_sphere_is_a_failed_fit(bundle_dir, scan_dir, tmp_path, capsys):
     scans = tmp_path / "scans"
     scans.mkdir()

@@ -39,13 +39,15 @@ from clothreg.errors import ClothregWarning, ConfigError, InputError
 from clothreg.io.model_folder import fingerprint
 from clothreg.io.obj import write_obj
 from clothreg.io.read import read_parquet, reading
-from clothreg.registration.inputs import MESH_SCAN_SUFFIXES, read_scan, read_targets
+from clothreg.registration.inputs import read_scan, read_targets
 from clothreg.registration.pipeline import register_frames
 from clothreg.registration.placement import AlignedScan, align_scan
 from clothreg.registration.residuals import FitThresholds, fit_check
 from clothreg.registration.settings import RegistrationSettings
 
-SCAN_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts", *MESH_SCAN_SUFFIXES)
+# What a folder of scans lists; a mesh (MESH_SCAN_SUFFIXES) is read when named or globbed,
+# so that a capture folder's template.obj beside its PLY scans is not taken for one.
+SCAN_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".pts")
 TABLE_FILE = "frames.parquet"
 RESUME_FILE = ".clothreg-resume"  # the key (bundle, settings, options) of a folder's scans
 COLUMNS = ["frame", "name", "scan", "p2p_rms_mm", "within_5mm", "extent_ratio", "seconds",

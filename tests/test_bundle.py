@@ -358,6 +358,7 @@ def test_a_shard_outside_the_sequence_is_refused(bundle_dir, scan_dir, tmp_path,
 
 def test_a_mesh_scan_is_registered_and_a_folder_lists_only_point_clouds(
         bundle_dir, scan_dir, run_tree, tmp_path):
+    from clothreg.errors import InputError
     from clothreg.registration.user_scans import scan_files
 
     _, template, truth = run_tree
@@ -368,6 +369,11 @@ def test_a_mesh_scan_is_registered_and_a_folder_lists_only_point_clouds(
     assert [p.name for p in scan_files([capture])] == ["scan_0.ply", "scan_1.ply",
                                                        "scan_2.ply"]
     assert scan_files([str(capture / "*.obj")]) == [capture / "frame_4.obj"]
+    meshes_only = tmp_path / "meshes"
+    meshes_only.mkdir()
+    shutil.copy(capture / "frame_4.obj", meshes_only)
+    with pytest.raises(InputError, match=r"no scan files .* name or glob them: --scan '.*\*\.obj'"):
+        scan_files([meshes_only])
     assert register_cli(bundle_dir, capture / "frame_4.obj", tmp_path / "out",
                         "--keep-going") == 0
     row = pd.read_parquet(tmp_path / "out/frames.parquet").iloc[0]

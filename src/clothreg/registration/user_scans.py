@@ -39,7 +39,7 @@ from clothreg.errors import ClothregWarning, ConfigError, InputError
 from clothreg.io.model_folder import fingerprint
 from clothreg.io.obj import write_obj
 from clothreg.io.read import read_parquet, reading
-from clothreg.registration.inputs import read_scan, read_targets
+from clothreg.registration.inputs import MESH_SCAN_SUFFIXES, read_scan, read_targets
 from clothreg.registration.pipeline import register_frames
 from clothreg.registration.placement import AlignedScan, align_scan
 from clothreg.registration.residuals import FitThresholds, fit_check
@@ -74,6 +74,15 @@ def _natural(path: Path) -> list:
     return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", path.name)]
 
 
+def _mesh_hint(folder: Path) -> str:
+    """How to register the meshes of a folder that lists no scans, if it holds some."""
+    meshes = sorted({p.suffix.lower() for p in folder.iterdir()
+                     if p.is_file() and p.suffix.lower() in MESH_SCAN_SUFFIXES})
+    if not meshes:
+        return ""
+    return f"; to register its meshes, name or glob them: --scan '{folder / '*'}{meshes[0]}'"
+
+
 def scan_files(specs: Sequence[str | os.PathLike[str]]) -> list[Path]:
     """The scans of ``--scan`` values (files, folders, globs), each group in natural order."""
     files: list[Path] = []
@@ -83,7 +92,8 @@ def scan_files(specs: Sequence[str | os.PathLike[str]]) -> list[Path]:
             found = [p for p in path.iterdir() if p.is_file()
                      and p.suffix.lower() in SCAN_SUFFIXES]
             if not found:
-                raise InputError(f"{path}: no scan files ({', '.join(SCAN_SUFFIXES)}) in it")
+                raise InputError(f"{path}: no scan files ({', '.join(SCAN_SUFFIXES)}) in it"
+                                 f"{_mesh_hint(path)}")
         elif path.is_file():
             found = [path]
         elif glob.has_magic(spec):

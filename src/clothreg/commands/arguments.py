@@ -101,8 +101,8 @@ def check_outputs_apart(args: argparse.Namespace) -> None:
                 inputs.setdefault(os.path.realpath(item), name)
     for name in OUTPUT_ARGUMENTS:
         output = values.get(name)
-        if isinstance(output, str) and os.path.realpath(output) in inputs:
-            source = inputs[os.path.realpath(output)]
+        source = inputs.get(os.path.realpath(output)) if isinstance(output, str) else None
+        if source is not None:
             flag = source.upper() if source in ("a", "b") else f"--{source.replace('_', '-')}"
             raise InputError(f"{output}: the output --{name.replace('_', '-')} is the input "
                              f"{flag}; give another path")

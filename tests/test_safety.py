@@ -367,6 +367,89 @@ def test_an_output_naming_an_input_is_refused_before_any_work(tmp_path, capsys, 
     assert list((tmp_path / "prior").iterdir()) == []
 
 
+# A stage command filling a folder file by file, with the output files it writes there.
+FOLDER_FILLERS = [
+    (["bake-uv", "--data", "d", "--splits", "s", "--out", "{o}"], "stats.json"),
+    (["train-prior", "--layout", "l", "--maps", "m", "--out", "{o}"], "config.json"),
+    (["prior-quality", "--prior", "p", "--maps", "m", "--template", "t", "--out", "{o}"],
+     "quality.json"),
+    (["train-synorim", "--normalized", "n", "--splits", "s", "--scans", "x", "--out", "{o}"],
+     "config.json"),
+    (["train-baseline", "--method", "pca", "--normalized", "n", "--splits", "s", "--out", "{o}"],
+     "config.json"),
+    (["sim-quality", "--data", "d", "--out", "{o}"], "summary.json"),
+    (["scans", "--data", "d", "--splits", "s", "--out-dir", "{o}"], "quality.parquet"),
+]
+
+
+@pytest.mark.parametrize("command,written", FOLDER_FILLERS)
+def test_a_stage_never_writes_into_a_users_folder(tmp_path, capsys, monkeypatch, command,
+                                                  written):
+    """``bake-uv --out ~/notes`` replaced the user's stats.json and mask.png there."""
+    monkeypatch.chdir(tmp_path)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / written).write_text("the user's")
+    assert main([a.format(o="mine") for a in command]) == 1
+    one_error_line(capsys, "mine: folder exists, is not empty and was not made by clothreg",
+                   "--overwrite to write into it")
+    assert snapshot(mine) == {written: b"the user's"}
+
+
+def test_aggregate_never_overwrites_a_table_in_its_shared_folder(tmp_path, capsys):
+    (tmp_path / "summary.md").write_text("my summary")
+    assert main(["aggregate", "--tables", "t.parquet", "--out-dir", str(tmp_path)]) == 1
+    one_error_line(capsys, "summary.md: exists", "--overwrite")
+    assert (tmp_path / "summary.md").read_text() == "my summary"
+
+
+@pytest.mark.parametrize("command,written", FOLDER_FILLERS[:1] + FOLDER_FILLERS[-1:])
+def test_a_stage_that_fails_before_writing_leaves_no_folder(tmp_path, capsys, monkeypatch,
+                                                            command, written):
+    monkeypatch.chdir(tmp_path)
+    assert main([a.format(o="new/out") for a in command]) == 1
+    assert "not made by clothreg" not in capsys.readouterr().err
+    assert not (tmp_path / "new" / "out").exists()
+    (tmp_path / "ours").mkdir()
+    (tmp_path / "ours" / OUTPUT_MARKER).write_text("")
+    (tmp_path / "ours" / written).write_text("an earlier run's")
+    assert main([a.format(o="ours") for a in command]) == 1  # a rerun may write into it
+    assert "not made by clothreg" not in capsys.readouterr().err
+    assert (tmp_path / "ours" / written).is_file()
+
+
+def test_a_claimed_folder_may_lie_in_an_input_but_never_hold_one(tmp_path, capsys, monkeypatch):
+    """prior-quality writes into the prior's folder; bake-uv must not fill its data's."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "prior").mkdir()
+    assert main(["prior-quality", "--prior", "prior", "--maps", "m", "--template", "t",
+                 "--out", "prior/quality"]) == 1
+    assert "--out" not in one_error_line(capsys)  # it got as far as reading the prior
+    assert list((tmp_path / "prior").iterdir()) == []
+    (tmp_path / "ours" / "data").mkdir(parents=True)
+    (tmp_path / "ours" / OUTPUT_MARKER).write_text("")
+    assert main(["bake-uv", "--data", "ours/data", "--splits", "s", "--out", "ours"]) == 1
+    one_error_line(capsys, "ours: the output folder holds the input ours/data")
+
+
+def test_overwrite_writes_into_a_users_folder_without_claiming_it(tmp_path):
+    """A marked folder may later be replaced whole (``sample --out``): the user's files in
+    a folder written into with --overwrite must not make it one."""
+    import argparse
+
+    from clothreg.commands.arguments import claimed_output_folder
+
+    (tmp_path / "keep.txt").write_text("mine")
+    args = argparse.Namespace(fills_folder="out", out=str(tmp_path), overwrite=True)
+    with claimed_output_folder(args):
+        (tmp_path / "stats.json").write_text("{}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt", "stats.json"]
+    new = argparse.Namespace(fills_folder="out", out=str(tmp_path / "new"), overwrite=False)
+    with claimed_output_folder(new):
+        (tmp_path / "new" / "stats.json").write_text("{}")
+    assert (tmp_path / "new" / OUTPUT_MARKER).is_file()
+
+
 STAGE_KILLED_MID_WRITE = """
 import sys, time
 import clothreg.commands.data as data

@@ -65,13 +65,14 @@ def _contains(folder: Path, path: Path) -> bool:
 
 def check_output_dir(path: str | os.PathLike[str],
                      inputs: tuple[str | os.PathLike[str] | None, ...] = (),
-                     overwrite: bool = False) -> Path:
+                     overwrite: bool = False, replaced: bool = True) -> Path:
     """Refuse, before any work, an output folder whose replacement would lose what the
     tool did not make; returns its absolute path.
 
     Refused always: an existing file, a symbolic link, the working directory or a folder
     around it, an input or a folder inside or around one. Refused unless ``overwrite``:
-    an existing folder that holds anything and has no :data:`OUTPUT_MARKER`.
+    an existing folder that holds anything and has no :data:`OUTPUT_MARKER`. ``replaced``:
+    whether the command replaces the folder (or writes into it), for the message.
     """
     given = path
     path = Path(os.path.abspath(path))
@@ -83,7 +84,8 @@ def check_output_dir(path: str | os.PathLike[str],
     for source in (Path(p) for p in inputs if p is not None):
         source_real = source.resolve()
         if _contains(real, source_real):
-            raise InputError(f"{given}: the output folder would replace the input {source}")
+            fate = "would replace" if replaced else "holds"
+            raise InputError(f"{given}: the output folder {fate} the input {source}")
         if _contains(source_real, real):
             raise InputError(f"{given}: the output folder lies inside the input {source}")
     if _contains(real, Path.cwd().resolve()):
@@ -91,8 +93,9 @@ def check_output_dir(path: str | os.PathLike[str],
                          "give a new folder")
     if (not overwrite and path.is_dir() and not (path / OUTPUT_MARKER).is_file()
             and any(path.iterdir())):
+        action = "replace it" if replaced else "write into it"
         raise InputError(f"{given}: folder exists, is not empty and was not made by "
-                         "clothreg; give a new folder, or --overwrite to replace it")
+                         f"clothreg; give a new folder, or --overwrite to {action}")
     return path
 
 
@@ -145,11 +148,13 @@ def open_output_dir(path: str | os.PathLike[str],
                     inputs: tuple[str | os.PathLike[str] | None, ...] = (),
                     overwrite: bool = False) -> Path:
     """An output folder filled file by file (each written with :func:`atomic_path`), so
-    that a killed run keeps what it finished: checked by :func:`check_output_dir`, made
-    with the marker when new, never emptied."""
-    path = check_output_dir(path, inputs, overwrite=overwrite)
+    that a killed run keeps what it finished: checked by :func:`check_output_dir`, never
+    emptied. It gets the marker when new or empty, never when it holds the user's files
+    (``overwrite``): a marked folder is one a later command may replace whole."""
+    path = check_output_dir(path, inputs, overwrite=overwrite, replaced=False)
+    fresh = not path.exists() or not any(path.iterdir())
     path.mkdir(parents=True, exist_ok=True)
-    if not (path / OUTPUT_MARKER).is_file():
+    if fresh:
         (path / OUTPUT_MARKER).write_text(MARKER_TEXT)
     return path
 

@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from typing import NoReturn
 
 from clothreg import __version__
-from clothreg.commands.arguments import check_outputs_apart
+from clothreg.commands.arguments import check_outputs_apart, claimed_output_folder
 from clothreg.errors import ClothregError, ClothregWarning
 
 # Each module defines register(subparsers); a new stage adds its module here.
@@ -121,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with _terminate_as_exception(), _warnings_as_lines(args.command):
             check_outputs_apart(args)
-            args.func(args)
+            with claimed_output_folder(args):
+                args.func(args)
     except (ClothregError, OSError) as exc:
         if debug:
             raise

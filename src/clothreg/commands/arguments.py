@@ -4,10 +4,13 @@ has the same type, default and help everywhere."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import inspect
 import math
 import os
-from collections.abc import Callable
+import shutil
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from clothreg.config import Range
@@ -66,11 +69,21 @@ SHARED: dict[str, dict[str, Any]] = {
 
 def add_command(sub: argparse._SubParsersAction, name: str,
                 func: Callable[[argparse.Namespace], None], help: str,
-                description: str | None = None) -> argparse.ArgumentParser:
-    """A subcommand that runs ``func(args)``; its description is ``func``'s docstring."""
+                description: str | None = None,
+                fills_folder: str | None = None) -> argparse.ArgumentParser:
+    """A subcommand that runs ``func(args)``; its description is ``func``'s docstring.
+
+    ``fills_folder``: the output argument (``"out"``) naming a folder the command writes
+    file by file; the CLI claims it before any work (:func:`claimed_output_folder`), and
+    the command gets ``--overwrite``.
+    """
     doc = inspect.cleandoc(func.__doc__) if func.__doc__ else None
     parser = sub.add_parser(name, help=help, description=description or doc or help)
-    parser.set_defaults(func=func)
+    parser.set_defaults(func=func, fills_folder=fills_folder)
+    if fills_folder is not None:
+        parser.add_argument("--overwrite", action="store_true",
+                            help="write into an existing folder that clothreg did not make "
+                            "(its files of the same names are replaced)")
     return parser
 
 
@@ -88,21 +101,58 @@ def add_settings(parser: argparse.ArgumentParser, block: str, keys: str = "") ->
                         "keep their defaults")
 
 
-def check_outputs_apart(args: argparse.Namespace) -> None:
-    """Refuse, before any work, an output argument that names one of the command's
-    existing inputs (``infer-coarse --scans s.npz --out s.npz`` overwrote the scans)."""
-    values = {k: v for k, v in vars(args).items() if k not in NOT_PATHS}
-    inputs: dict[str, str] = {}
-    for name, value in values.items():
-        if name in OUTPUT_ARGUMENTS:
+def _input_paths(args: argparse.Namespace) -> dict[str, tuple[str, str]]:
+    """The existing paths among the command's arguments that are not outputs: real path
+    -> (argument name, the path as given)."""
+    inputs: dict[str, tuple[str, str]] = {}
+    for name, value in vars(args).items():
+        if name in OUTPUT_ARGUMENTS or name in NOT_PATHS:
             continue
         for item in value if isinstance(value, list) else [value]:
             if isinstance(item, str) and os.path.exists(item):
-                inputs.setdefault(os.path.realpath(item), name)
+                inputs.setdefault(os.path.realpath(item), (name, item))
+    return inputs
+
+
+def check_outputs_apart(args: argparse.Namespace) -> None:
+    """Refuse, before any work, an output argument that names one of the command's
+    existing inputs (``infer-coarse --scans s.npz --out s.npz`` overwrote the scans)."""
+    inputs = _input_paths(args)
     for name in OUTPUT_ARGUMENTS:
-        output = values.get(name)
-        source = inputs.get(os.path.realpath(output)) if isinstance(output, str) else None
-        if source is not None:
-            flag = source.upper() if source in ("a", "b") else f"--{source.replace('_', '-')}"
-            raise InputError(f"{output}: the output --{name.replace('_', '-')} is the input "
-                             f"{flag}; give another path")
+        output = vars(args).get(name)
+        if not isinstance(output, str) or os.path.realpath(output) not in inputs:
+            continue
+        source = inputs[os.path.realpath(output)][0]
+        flag = source.upper() if source in ("a", "b") else f"--{source.replace('_', '-')}"
+        raise InputError(f"{output}: the output --{name.replace('_', '-')} is the input "
+                         f"{flag}; give another path")
+
+
+@contextlib.contextmanager
+def claimed_output_folder(args: argparse.Namespace) -> Iterator[None]:
+    """The folder of a command that fills one file by file (``add_command``'s
+    ``fills_folder``), claimed for the length of the command.
+
+    Before any work: a non-empty folder clothreg did not make is refused (unless
+    ``--overwrite``), as is one that holds an input; a new one is made with the marker
+    (:func:`clothreg.atomic.open_output_dir`), so that a killed training resumes in it. It
+    may lie inside an input folder (``prior-quality`` writes into the prior's folder).
+    A folder this made is removed again if the command fails before writing into it.
+    """
+    from clothreg.atomic import OUTPUT_MARKER, open_output_dir
+
+    name = getattr(args, "fills_folder", None)
+    if name is None:
+        yield
+        return
+    given = getattr(args, name)
+    folder = Path(given).resolve()
+    held = tuple(path for real, (_, path) in _input_paths(args).items()
+                 if not folder.is_relative_to(real))
+    made = not folder.exists()
+    open_output_dir(given, held, overwrite=args.overwrite)
+    try:
+        yield
+    finally:
+        if made and folder.is_dir() and [e.name for e in folder.iterdir()] == [OUTPUT_MARKER]:
+            shutil.rmtree(folder)

@@ -18,7 +18,7 @@ def _settings(text: str | None):
 
 def register(sub: argparse._SubParsersAction) -> None:
     train = add_command(sub, "train-baseline", run_train,
-                        "train a learned baseline (pca, vae, 3dcoded)")
+                        "train a learned baseline (pca, vae, 3dcoded)", fills_folder="out")
     train.add_argument("--method", required=True, choices=BASELINE_MODELS)
     add_shared(train, "normalized", "splits")
     train.add_argument("--uv", help="uv/<garment>/ folder of bake_uv (vae)")

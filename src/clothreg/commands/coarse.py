@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from clothreg.methods import COARSE_METHODS
 
     train = add_command(sub, "train-synorim", run_train,
-                        "train SyNoRiM (mean template -> scans)")
+                        "train SyNoRiM (mean template -> scans)", fills_folder="out")
     add_shared(train, "normalized", "splits")
     train.add_argument("--scans", required=True, help="scans/<garment>/train.npz")
     train.add_argument("--out", required=True, help="output model folder")

@@ -27,7 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                       "frames.parquet, summary.parquet and summary.md")
     agg.add_argument("--tables", nargs="+", required=True)
     agg.add_argument("--methods", nargs="*", help="row order of the summary table")
-    agg.add_argument("--out-dir", required=True)
+    agg.add_argument("--out-dir", required=True,
+                     help="folder of the three tables (it may hold other files: metrics/)")
+    add_shared(agg, "overwrite")
 
     fig = add_command(sub, "figures", run_figures,
                       "error plot and error-coloured renders for the report")
@@ -107,15 +109,22 @@ def run_evaluate(args: argparse.Namespace) -> None:
                       stacklevel=1)
 
 
+AGGREGATE_FILES = ("summary.md", "frames.parquet", "summary.parquet")
+
+
 def run_aggregate(args: argparse.Namespace) -> None:
     from pathlib import Path
 
-    from clothreg.atomic import save_parquet, save_text
+    from clothreg.atomic import check_output_file, save_parquet, save_text
     from clothreg.evaluation import failed_note, read_tables, summarize, table2_markdown
 
+    out = Path(args.out_dir)
+    # a shared folder (the workflow's metrics/ holds every method's tables): its files,
+    # not the folder, are this command's
+    for name in AGGREGATE_FILES:
+        check_output_file(out / name, (Path(name).suffix,), tuple(args.tables), args.overwrite)
     frames = read_tables(args.tables)
     summary = summarize(frames)
-    out = Path(args.out_dir)
     # the tables the later stages ask for last (clothreg.atomic)
     save_text(out / "summary.md", "# Registration errors (mm)\n\n"
               + table2_markdown(summary, args.methods or None) + failed_note(summary))

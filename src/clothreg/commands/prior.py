@@ -16,7 +16,7 @@ from clothreg.commands.arguments import (
 
 def register(sub: argparse._SubParsersAction) -> None:
     train = add_command(sub, "train-prior", run_train,
-                        "train the diffusion shape prior of a garment")
+                        "train the diffusion shape prior of a garment", fills_folder="out")
     train.add_argument("--layout", required=True, help="UV layout (.safetensors/.npz) of bake_uv")
     train.add_argument("--maps", required=True, help="maps.npy [N, 3, R, R] of bake_uv")
     train.add_argument("--out", required=True, help="prior folder to write")
@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_shared(sample, "seed", "device", "threads", "overwrite")
 
     quality = add_command(sub, "prior-quality", run_quality,
-                          "prior-quality report of a trained prior")
+                          "prior-quality report of a trained prior", fills_folder="out")
     add_shared(quality, "prior")
     quality.add_argument("--maps", required=True, help="the training maps.npy")
     quality.add_argument("--template", required=True,

@@ -39,7 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     table.add_argument("--out", required=True, help="output markdown")
 
     scans = add_command(sub, "scans", run_scans,
-                        "render and fuse partial scans of test/train frames")
+                        "render and fuse partial scans of test/train frames",
+                        fills_folder="out_dir")
     scans.add_argument("--data", required=True, help="normalised garment folder")
     scans.add_argument("--splits", required=True, help="split table of the garment")
     scans.add_argument("--out-dir", required=True, help="output folder (scans/<garment>)")

@@ -25,7 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--out", required=True, help="output garment folder")
     add_shared(sim, "no-progress", "overwrite")
 
-    qual = add_command(sub, "sim-quality", run_quality, "quality report of a simulated garment")
+    qual = add_command(sub, "sim-quality", run_quality, "quality report of a simulated garment",
+                       fills_folder="out")
     qual.add_argument("--data", required=True, help="simulated garment folder")
     qual.add_argument("--out", required=True, help="output folder")
     add_shared(qual, "garment")

@@ -9,7 +9,8 @@ from clothreg.commands.arguments import add_command, add_settings, add_shared
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    bake = add_command(sub, "bake-uv", run_bake, "bake a garment's training frames into UV maps")
+    bake = add_command(sub, "bake-uv", run_bake, "bake a garment's training frames into UV maps",
+                       fills_folder="out")
     bake.add_argument("--data", required=True, help="normalised garment folder")
     bake.add_argument("--splits", required=True, help="split table (training frames)")
     bake.add_argument("--out", required=True, help="output folder")

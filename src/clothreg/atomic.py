@@ -103,11 +103,12 @@ def check_output_file(path: str | os.PathLike[str], suffixes: tuple[str, ...],
                       inputs: tuple[str | os.PathLike[str] | None, ...] = (),
                       overwrite: bool = False) -> Path:
     """Refuse, before any work, an output file of the wrong type or place: another
-    suffix than ``suffixes``, an existing folder, an input, an existing file (unless
-    ``overwrite``), or a folder that cannot be made or written. Returns its absolute path."""
+    suffix than ``suffixes`` (any, when empty), an existing folder, an input, an existing
+    file (unless ``overwrite``), or a folder that cannot be made or written. Returns its
+    absolute path."""
     given = path
     path = Path(os.path.abspath(path))
-    if path.suffix.lower() not in suffixes:
+    if suffixes and path.suffix.lower() not in suffixes:
         raise InputError(f"{given}: the output must be a {' or '.join(suffixes)} file")
     if path.is_dir():
         raise InputError(f"{given}: is a folder; give the output file's name")

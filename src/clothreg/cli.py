@@ -24,7 +24,11 @@ from collections.abc import Iterator
 from typing import NoReturn
 
 from clothreg import __version__
-from clothreg.commands.arguments import check_outputs_apart, claimed_output_folder
+from clothreg.commands.arguments import (
+    check_output_files,
+    check_outputs_apart,
+    claimed_output_folder,
+)
 from clothreg.errors import ClothregError, ClothregWarning
 
 # Each module defines register(subparsers); a new stage adds its module here.
@@ -65,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     for command in sub.choices.values():  # `clothreg CMD ... --debug` works as well
         command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                              help=DEBUG_HELP)
+        if command.get_default("output_files") and command.get_default("overwrite") is None:
+            command.add_argument("--overwrite", action="store_true",
+                                 help="replace an existing output file")
     return parser
 
 
@@ -121,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with _terminate_as_exception(), _warnings_as_lines(args.command):
             check_outputs_apart(args)
+            check_output_files(args)
             with claimed_output_folder(args):
                 args.func(args)
     except (ClothregError, OSError) as exc:

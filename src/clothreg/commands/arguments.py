@@ -87,6 +87,16 @@ def add_command(sub: argparse._SubParsersAction, name: str,
     return parser
 
 
+def add_output_file(parser: argparse._ActionsContainer, flag: str, suffixes: tuple[str, ...],
+                    help: str, required: bool = True) -> None:
+    """An argument naming an output file of one of ``suffixes`` (any, when empty). The CLI
+    checks it before any work (:func:`check_output_files`), and the command gets
+    ``--overwrite``."""
+    action = parser.add_argument(flag, required=required, help=help)
+    earlier = parser.get_default("output_files") or ()
+    parser.set_defaults(output_files=(*earlier, (action.dest, suffixes)))
+
+
 def add_shared(parser: argparse.ArgumentParser, *names: str) -> None:
     """The shared arguments ``--<name>`` of :data:`SHARED`."""
     for name in names:
@@ -156,3 +166,13 @@ def claimed_output_folder(args: argparse.Namespace) -> Iterator[None]:
     finally:
         if made and folder.is_dir() and [e.name for e in folder.iterdir()] == [OUTPUT_MARKER]:
             shutil.rmtree(folder)
+
+
+def check_output_files(args: argparse.Namespace) -> None:
+    """Refuse, before any work, an output file (:func:`add_output_file`) of another type,
+    or one that exists, unless ``--overwrite``: whether clothreg wrote it cannot be told."""
+    from clothreg.atomic import check_output_file
+
+    for name, suffixes in getattr(args, "output_files", None) or ():
+        if getattr(args, name) is not None:
+            check_output_file(getattr(args, name), suffixes, overwrite=args.overwrite)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.commands.arguments import add_command, add_output_file, add_settings, add_shared
 from clothreg.methods import BASELINE_MODELS
 
 
@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--scans", required=True, help="scans/<garment>/test.npz")
     run.add_argument("--coarse", help="coarse/synorim/<garment>/test.npz (SyNoRiM's targets)")
     run.add_argument("--model", help="models/<garment>/<model>/ folder of train-baseline")
-    run.add_argument("--out", required=True, help="baselines/<method>/<garment>/test.npz")
+    add_output_file(run, "--out", (".npz",), "baselines/<method>/<garment>/test.npz")
     add_settings(run, "baselines")
     add_shared(run, "seed", "threads", "garment", "no-progress")
 

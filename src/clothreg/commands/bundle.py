@@ -7,7 +7,13 @@ import argparse
 from typing import Any
 
 from clothreg import tracking
-from clothreg.commands.arguments import NONNEGATIVE_INT, add_command, add_settings, add_shared
+from clothreg.commands.arguments import (
+    NONNEGATIVE_INT,
+    add_command,
+    add_output_file,
+    add_settings,
+    add_shared,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -37,12 +43,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     listing = add_command(sub, "list-scans", run_list_scans,
                           "the scans register --model would read")
     listing.add_argument("--scan", required=True, nargs="+", help="files, folders or globs")
-    listing.add_argument("--out", required=True, help="output text file, one scan a line")
+    add_output_file(listing, "--out", (), "output text file, one scan a line")
 
     table = add_command(sub, "register-table", run_register_table,
                         "one frames table of register --model shards")
     table.add_argument("--shards", nargs="+", required=True, help="register --model folders")
-    table.add_argument("--out", required=True, help="output parquet")
+    add_output_file(table, "--out", (".parquet",), "output parquet")
 
 
 def bundle_settings(args: argparse.Namespace) -> tuple[Any, Any, int]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.commands.arguments import add_command, add_output_file, add_settings, add_shared
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
@@ -28,14 +28,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_shared(infer, "normalized")
     infer.add_argument("--scans", required=True, help="scans/<garment>/<set>.npz")
     infer.add_argument("--model", help="SyNoRiM model folder (method synorim)")
-    infer.add_argument("--out", required=True, help="output .npz")
+    add_output_file(infer, "--out", (".npz",), "output .npz")
     _add_common(infer)
 
     ev = add_command(sub, "eval-coarse", run_eval, "E_v of coarse results per split")
     add_shared(ev, "normalized")
     ev.add_argument("--splits", help="splits/<garment>.parquet")
     ev.add_argument("results", nargs="+", metavar="METHOD=NPZ", help="coarse result files")
-    ev.add_argument("--out", help="optional CSV of the summary")
+    add_output_file(ev, "--out", (".csv",), "optional CSV of the summary", required=False)
 
 
 def run_train(args: argparse.Namespace) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from clothreg.commands.arguments import NONNEGATIVE, add_command
+from clothreg.commands.arguments import NONNEGATIVE, add_command, add_output_file
 from clothreg.errors import ClothregError
 
 DESCRIPTION = """\
@@ -32,7 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="only this garment (repeatable)")
     parser.add_argument("--all-params", action="store_true",
                         help="list every parameter, not only those that differ")
-    parser.add_argument("--csv", metavar="FILE", help="also write the table as CSV")
+    add_output_file(parser, "--csv", (".csv",), "also write the table as CSV",
+                    required=False)
     parser.add_argument("--outputs", action="store_true",
                         help="compare two result folders file by file instead")
     parser.add_argument("--rtol", type=NONNEGATIVE, default=0.0,

@@ -7,7 +7,13 @@ import argparse
 import warnings
 
 from clothreg import tracking
-from clothreg.commands.arguments import NONNEGATIVE_INT, add_command, add_settings, add_shared
+from clothreg.commands.arguments import (
+    NONNEGATIVE_INT,
+    add_command,
+    add_output_file,
+    add_settings,
+    add_shared,
+)
 from clothreg.errors import ClothregWarning
 
 
@@ -21,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--scans", required=True,
                     help="the clean test scans (scans/<garment>/test.npz): every row's fit is "
                          "checked against the same points")
-    ev.add_argument("--out", required=True, help="per-frame metrics parquet")
+    add_output_file(ev, "--out", (".parquet",), "per-frame metrics parquet")
 
     agg = add_command(sub, "aggregate", run_aggregate,
                       "frames.parquet, summary.parquet and summary.md")
@@ -34,9 +40,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     fig = add_command(sub, "figures", run_figures,
                       "error plot and error-coloured renders for the report")
     fig.add_argument("--frames-table", required=True, help="metrics/frames.parquet")
-    fig.add_argument("--error-plot", help="output PNG: E_v vs E_pt/E_ps of every method")
+    add_output_file(fig, "--error-plot", (".png",),
+                    "output PNG: E_v vs E_pt/E_ps of every method", required=False)
     renders = fig.add_argument_group("error-coloured renders of one garment")
-    renders.add_argument("--renders", help="output PNG")
+    add_output_file(renders, "--renders", (".png",), "output PNG", required=False)
     renders.add_argument("--garment")
     renders.add_argument("--normalized")
     renders.add_argument("--scans", help="scans/<garment>/test.npz")
@@ -58,7 +65,7 @@ def register_floors(sub: argparse._SubParsersAction) -> None:
     floors.add_argument("--per-split", type=NONNEGATIVE_INT, default=0,
                         help="test frames per split (0: all)")
     floors.add_argument("--garment", required=True)
-    floors.add_argument("--out", required=True, help="output parquet")
+    add_output_file(floors, "--out", (".parquet",), "output parquet")
     add_shared(floors, "seed", "threads")
 
     table = add_command(sub, "floors-table", run_floors_table,
@@ -66,8 +73,8 @@ def register_floors(sub: argparse._SubParsersAction) -> None:
     table.add_argument("--floors", nargs="+", required=True, help="per-garment floor tables")
     table.add_argument("--summary", required=True, help="metrics/summary.parquet")
     table.add_argument("--method", default="ours")
-    table.add_argument("--out-md", required=True)
-    table.add_argument("--out-png", required=True)
+    add_output_file(table, "--out-md", (".md",), "output markdown")
+    add_output_file(table, "--out-png", (".png",), "output PNG")
 
 
 def register_study(sub: argparse._SubParsersAction) -> None:
@@ -84,9 +91,9 @@ def register_study(sub: argparse._SubParsersAction) -> None:
                        help="the folds' split tables, splits/<garment>-fold<k>.parquet "
                             "(cross_subject: their held-out subjects)")
     add_settings(study, "registration", "its variants: tau, stitch, prior")
-    study.add_argument("--out", required=True, help="output parquet")
-    study.add_argument("--out-md", required=True)
-    study.add_argument("--plot", required=True, help="output PNG: E_v against the setting")
+    add_output_file(study, "--out", (".parquet",), "output parquet")
+    add_output_file(study, "--out-md", (".md",), "output markdown")
+    add_output_file(study, "--plot", (".png",), "output PNG: E_v against the setting")
 
 
 def run_evaluate(args: argparse.Namespace) -> None:

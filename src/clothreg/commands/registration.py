@@ -10,6 +10,7 @@ from clothreg.commands.arguments import (
     NONNEGATIVE_INT,
     POSITIVE_INT,
     add_command,
+    add_output_file,
     add_settings,
     add_shared,
 )
@@ -66,7 +67,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     shard.add_argument("--frames-per-job", type=POSITIVE_INT, required=True)
     add_settings(shard, "registration.variants.<name>")
     shard.add_argument("--method", default="ours")
-    shard.add_argument("--out", required=True, help="shard .npz (frames, vertices, seconds)")
+    add_output_file(shard, "--out", (".npz",), "shard .npz (frames, vertices, seconds)")
     shard.add_argument("--meshes", required=True, help="folder for the PLY meshes")
     add_shared(shard, "seed", "threads", "garment", "overwrite")
 
@@ -108,13 +109,12 @@ def run_register_prior(args: argparse.Namespace) -> None:
 def run_register_shard(args: argparse.Namespace) -> None:
     import torch
 
-    from clothreg.atomic import check_output_dir, check_output_file
+    from clothreg.atomic import check_output_dir
     from clothreg.registration.settings import RegistrationSettings
     from clothreg.registration.stage import register_shard_stage
 
     settings = RegistrationSettings.from_json(args.settings)
     inputs = (args.prior, args.scans, args.splits, args.normalized, args.coarse)
-    check_output_file(args.out, (".npz",), inputs, overwrite=args.overwrite)
     check_output_dir(args.meshes, inputs, overwrite=args.overwrite)
     if args.threads:
         torch.set_num_threads(args.threads)

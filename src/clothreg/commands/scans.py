@@ -10,6 +10,7 @@ from clothreg.commands.arguments import (
     NONNEGATIVE,
     NONNEGATIVE_INT,
     add_command,
+    add_output_file,
     add_settings,
     add_shared,
 )
@@ -18,8 +19,9 @@ from clothreg.commands.arguments import (
 def register(sub: argparse._SubParsersAction) -> None:
     splits = add_command(sub, "splits", run_splits, "train / validation / test split tables")
     splits.add_argument("--frames", required=True, help="the garment's frames.parquet")
-    splits.add_argument("--out", required=True, help="output split table (.parquet)")
-    splits.add_argument("--cross-out", help="output cross-subject folds (.parquet)")
+    add_output_file(splits, "--out", (".parquet",), "output split table (.parquet)")
+    add_output_file(splits, "--cross-out", (".parquet",), "output cross-subject folds (.parquet)",
+                    required=False)
     add_settings(splits, "splits", "stride, offset, extrapolation_clips, extrapolation_stride, "
                  "validation_offset: -1 = half a stride after offset, null = none, "
                  "validation_clips")
@@ -30,13 +32,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     fold.add_argument("--folds", required=True, help="splits/<garment>_cross_subject.parquet")
     fold.add_argument("--fold", required=True, type=NONNEGATIVE_INT,
                       help="fold number k (subject k held out)")
-    fold.add_argument("--out", required=True, help="output split table (.parquet)")
+    add_output_file(fold, "--out", (".parquet",), "output split table (.parquet)")
 
     table = add_command(sub, "splits-table", run_splits_table,
                         "which frames are in which set (markdown)")
     table.add_argument("--splits", nargs="+", required=True, help="splits/<garment>.parquet")
     table.add_argument("--garments", nargs="+", required=True, help="in the order of the files")
-    table.add_argument("--out", required=True, help="output markdown")
+    add_output_file(table, "--out", (".md",), "output markdown")
 
     scans = add_command(sub, "scans", run_scans,
                         "render and fuse partial scans of test/train frames",
@@ -50,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     noise = add_command(sub, "noise", run_noise, "a noisy variant of a scan set")
     noise.add_argument("--scans", required=True, help="clean scan set (.npz)")
-    noise.add_argument("--out", required=True, help="output scan set (.npz)")
+    add_output_file(noise, "--out", (".npz",), "output scan set (.npz)")
     noise.add_argument("--kind", required=True, choices=["gaussian", "laplace"])
     noise.add_argument("--level", required=True, type=NONNEGATIVE, help="sigma or b, mm")
     add_settings(noise, "scans", "its normal_neighbours and noise.reestimate_normals")

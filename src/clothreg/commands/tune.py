@@ -6,7 +6,13 @@ from __future__ import annotations
 import argparse
 
 from clothreg import tracking
-from clothreg.commands.arguments import NONNEGATIVE_INT, add_command, add_settings, add_shared
+from clothreg.commands.arguments import (
+    NONNEGATIVE_INT,
+    add_command,
+    add_output_file,
+    add_settings,
+    add_shared,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                       help='JSON {setting: [values]}, e.g. \'{"rho": [0.1, 0.3, 1.0]}\'')
     tune.add_argument("--per-split", type=NONNEGATIVE_INT, default=0,
                       help="frames per split (0: all)")
-    tune.add_argument("--out", required=True, help="output parquet")
+    add_output_file(tune, "--out", (".parquet",), "output parquet")
     add_shared(tune, "seed", "threads", "garment")
 
     summary = add_command(sub, "tune-summary", run_tune_summary,
@@ -31,8 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     summary.add_argument("--coarse", nargs="*", default=[],
                          help="eval-coarse CSVs of SyNoRiM iteration counts, one per garment")
     summary.add_argument("--garments", nargs="+", required=True, help="in the order of the files")
-    summary.add_argument("--out-md", required=True)
-    summary.add_argument("--out-png", required=True)
+    add_output_file(summary, "--out-md", (".md",), "output markdown")
+    add_output_file(summary, "--out-png", (".png",), "output PNG")
 
 
 def run_tune(args: argparse.Namespace) -> None:

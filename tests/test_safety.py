@@ -450,6 +450,65 @@ def test_overwrite_writes_into_a_users_folder_without_claiming_it(tmp_path):
     assert (tmp_path / "new" / OUTPUT_MARKER).is_file()
 
 
+@pytest.mark.parametrize("command,name", [
+    (["evaluate", "--method", "ours", "--garment", "g", "--results", "r.npz", "--normalized",
+      "n", "--splits", "s", "--scans", "s", "--out", "{f}"], "m.parquet"),
+    (["noise", "--scans", "s.npz", "--out", "{f}", "--kind", "gaussian", "--level", "2"],
+     "noisy.npz"),
+    (["splits-table", "--splits", "s.parquet", "--garments", "g", "--out", "{f}"], "sets.md"),
+    (["compare", "a", "b", "--csv", "{f}"], "table.csv"),
+    (["register-shard", "--prior", "p", "--scans", "s", "--splits", "s", "--normalized", "n",
+      "--shard", "0", "--frames-per-job", "1", "--meshes", "m", "--out", "{f}"], "shard.npz"),
+])
+def test_an_existing_output_file_is_kept_without_overwrite(tmp_path, capsys, monkeypatch,
+                                                           command, name):
+    """Whether clothreg wrote a file cannot be told: an existing one is the user's."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / name).write_text("the user's")
+    assert main([a.format(f=name) for a in command]) == 1
+    one_error_line(capsys, f"{name}: exists; give a new file name, or --overwrite")
+    assert (tmp_path / name).read_text() == "the user's"
+
+
+def test_overwrite_replaces_an_output_file_and_a_wrong_type_is_refused(tmp_path, capsys,
+                                                                       monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "scans").mkdir()
+    (tmp_path / "scans" / "a.ply").write_text("")
+    (tmp_path / "list.txt").write_text("the user's")
+    assert main(["list-scans", "--scan", "scans", "--out", "list.txt", "--overwrite"]) == 0
+    assert (tmp_path / "list.txt").read_text() == "scans/a.ply\n"
+    assert main(["infer-coarse", "--method", "mean", "--normalized", "n", "--scans", "s",
+                 "--out", "coarse.txt"]) == 1
+    one_error_line(capsys, "coarse.txt: the output must be a .npz file")
+
+
+# Output folders a command checks itself (written whole, or polymorphic: register --out).
+SELF_CHECKED_FOLDERS = {("ingest", "out"), ("normalize", "out"), ("simulate", "out"),
+                        ("sample", "out"), ("export-model", "out"), ("export-scans", "out"),
+                        ("register", "out"), ("register-shard", "meshes"),
+                        ("aggregate", "out_dir")}
+
+
+def test_every_output_argument_is_checked_and_can_be_overwritten():
+    """A new command's output gets the checks by being declared (add_output_file or
+    fills_folder); an undeclared one fails here."""
+    import argparse
+
+    from clothreg.cli import build_parser
+    from clothreg.commands.arguments import OUTPUT_ARGUMENTS
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, command in sub.choices.items():
+        declared = {dest for dest, _ in command.get_default("output_files") or ()}
+        declared.add(command.get_default("fills_folder"))
+        outputs = {a.dest for a in command._actions if a.dest in OUTPUT_ARGUMENTS}
+        for dest in outputs:
+            assert dest in declared or (name, dest) in SELF_CHECKED_FOLDERS, (name, dest)
+        if outputs:
+            assert command.get_default("overwrite") is False, name
+
+
 STAGE_KILLED_MID_WRITE = """
 import sys, time
 import clothreg.commands.data as data

@@ -397,6 +397,12 @@ def test_sphere_is_a_failed_fit(bundle_dir, scan_dir, tmp_path, capsys):
     assert table.loc["sphere", "failed"]
     assert table.loc["sphere", "within_5mm"] < table.loc["scan_0", "within_5mm"]
     assert register_cli(bundle_dir, scans, tmp_path / "out", "--keep-going") == 0
+    # another rule judges the stored fits again and registers nothing again
+    registered = (tmp_path / "out/sphere.obj").stat().st_mtime_ns
+    assert register_cli(bundle_dir, scans, tmp_path / "out", "--fit-rule",
+                        '{"min_within": 0, "max_rms_mm": 1000}') == 0
+    assert not pd.read_parquet(tmp_path / "out/frames.parquet")["failed"].any()
+    assert (tmp_path / "out/sphere.obj").stat().st_mtime_ns == registered
 
 
 def test_a_line_of_points_fails_alone(bundle_dir, scan_dir, tmp_path):

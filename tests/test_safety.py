@@ -172,6 +172,36 @@ def test_register_settings_are_one_line_errors(tmp_path, capsys, settings, words
     one_error_line(capsys, "--settings", words)
 
 
+@pytest.mark.parametrize("rule,words", [
+    ('{"min_within": 2}', "--fit-rule: fit_rule.min_within: 2 must be <= 1"),
+    ('{"extent_ratio": [1.5, 2]}', "fit_rule.extent_ratio: [1.5, 2]; expected [low, high]"),
+    ('{"within_mm": 10}', "fit_rule: unknown keys ['within_mm']"),
+])
+def test_a_bad_fit_rule_is_one_line_before_any_work(tmp_path, capsys, rule, words):
+    assert main(["register", "--model", str(tmp_path / "none"), "--scan", "s.ply", "--out",
+                 str(tmp_path / "out"), "--fit-rule", rule]) == 1
+    one_error_line(capsys, words)
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_fit_rule_of_a_noisy_scanner_still_fails_the_wrong_scans():
+    """docs/registration.md: min_within 0.5 passes good fits to 5-mm-noisy scans (0.60-0.68
+    within 5 mm, RMS 5.1-6.8 mm); the wrong scans measured there still fail."""
+    from clothreg.registration.residuals import FitThresholds, fit_problem
+
+    noisy = FitThresholds.from_dict({"min_within": 0.5})
+    wrong = {"sphere": (0.66, 9.1, 0.98), "plane": (0.64, 40.6, 0.95),
+             "thin cylinder": (0.82, 22.2, 0.74), "x2": (0.15, 86.0, 1.26),
+             "x0.5": (0.76, 4.1, 0.57), "cm": (1.0, 0.7, 0.11)}
+    for name, (within, rms, extent) in wrong.items():
+        residuals = {"within_5mm": within, "p2p_rms_mm": rms, "extent_ratio": extent}
+        assert fit_problem(residuals, noisy) is not None, name
+    for within, rms in ((0.68, 5.11), (0.60, 6.76)):
+        residuals = {"within_5mm": within, "p2p_rms_mm": rms, "extent_ratio": 1.0}
+        assert fit_problem(residuals, noisy) is None
+        assert fit_problem(residuals, FitThresholds()) is not None
+
+
 def test_register_checks_its_output_type_before_any_work(tmp_path, capsys):
     # Neither the prior nor the scan exists: the output is checked first.
     rc = main(["register", "--prior", str(tmp_path / "prior"), "--scan", str(tmp_path / "s.ply"),

@@ -22,7 +22,7 @@ OUTPUT_ARGUMENTS = ("out", "out_dir", "out_md", "out_png", "renders", "meshes",
                     "error_plot", "cross_out", "csv", "plot")
 NOT_PATHS = frozenset({"command", "garment", "garments", "method", "methods", "kind",
                        "units", "variant", "stage", "device", "settings", "sweep", "synorim",
-                       "pattern", "tracking_uri", "tracking_uri_b"})
+                       "pattern", "tracking_uri", "tracking_uri_b", "fit_rule"})
 
 
 def number(kind: type[int] | type[float], **bounds: float) -> Callable[[str], Any]:

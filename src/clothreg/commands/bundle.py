@@ -130,6 +130,7 @@ def run_register_model(args: argparse.Namespace) -> None:
     from clothreg.bundle import load_bundle
     from clothreg.config import parse_json_object
     from clothreg.errors import InputError
+    from clothreg.registration.residuals import FitThresholds
     from clothreg.registration.settings import RegistrationSettings
     from clothreg.registration.user_scans import (
         COARSE_CHOICES,
@@ -145,6 +146,7 @@ def run_register_model(args: argparse.Namespace) -> None:
         raise InputError(f"--align-iterations {args.align_iterations}: must be 0 or more")
     if args.coarse not in COARSE_CHOICES and not Path(args.coarse).is_file():
         raise InputError(f"{args.coarse}: --coarse is synorim, none or a mesh file")
+    thresholds = FitThresholds.from_json(args.fit_rule, "--fit-rule")
     files = scan_files(args.scan)
     first, files = shard_of(files, args.shard, args.frames_per_job)
     folders = [s for s in args.scan if Path(s).is_dir()]
@@ -159,7 +161,8 @@ def run_register_model(args: argparse.Namespace) -> None:
     options = ScanOptions(coarse=args.coarse, keypoints=args.keypoints,
                           align=not args.no_align, align_iterations=args.align_iterations,
                           seed=bundle.seed if args.seed is None else args.seed,
-                          overwrite=args.overwrite, progress=not args.no_progress)
+                          overwrite=args.overwrite, progress=not args.no_progress,
+                          thresholds=thresholds)
     table = register_sequence(bundle, files, args.out, settings, options, first_frame=first)
     failed = table[table["failed"]]
     rms = table["p2p_rms_mm"].median()  # NaN when no scan had points to measure

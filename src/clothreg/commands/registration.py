@@ -40,6 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                      "topology or a [V,3] .npy (default: the rigidly aligned mean shape)")
     one.add_argument("--keep-going", action="store_true",
                      help="exit 0 even when fits failed (they stay flagged in the table)")
+    one.add_argument("--fit-rule", metavar="JSON",
+                     help="--model: the failed-fit rule as JSON, keys left out keep their "
+                     "defaults: min_within (0.7 of the scan points within 5 mm), max_rms_mm "
+                     "(8), extent_ratio ([0.75, 1.33]); a noisy scanner lowers min_within "
+                     "(docs/registration.md, \"Noisy scans\")")
     one.add_argument("--no-align", action="store_true",
                      help="the scans are already in the prior's normalised frame")
     one.add_argument("--align-iterations", type=NONNEGATIVE_INT, default=10, metavar="N",
@@ -94,9 +99,9 @@ def run_register_prior(args: argparse.Namespace) -> None:
     from clothreg.registration.settings import RegistrationSettings
     from clothreg.registration.stage import register_scan_stage
 
-    if len(args.scan) != 1 or args.keypoints or args.coarse != "synorim":
+    if len(args.scan) != 1 or args.keypoints or args.coarse != "synorim" or args.fit_rule:
         raise ConfigError("--prior registers one --scan, with --targets; sequences, "
-                          "--coarse and --keypoints need --model BUNDLE")
+                          "--coarse, --keypoints and --fit-rule need --model BUNDLE")
     settings = RegistrationSettings.from_json(args.settings)
     check_output_file(args.out, MESH_SUFFIXES, inputs=(args.prior, args.scan[0], args.targets),
                       overwrite=args.overwrite)

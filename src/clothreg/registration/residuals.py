@@ -9,32 +9,55 @@ leaves most of them far off, whatever the prior makes of it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
+from clothreg.config import Range, Settings
+from clothreg.errors import ConfigError
+
+# The residuals' share of scan points near the mesh is within this distance (the
+# ``within_5mm`` column of every frames table).
+WITHIN_MM = 5.0
+
 
 @dataclass(frozen=True)
-class FitThresholds:
+class FitThresholds(Settings):
     """A fit fails when fewer than ``min_within`` of the scan points lie within
-    ``within_mm`` of the mesh, when their point-to-plane RMS exceeds ``max_rms_mm``, or
-    when the scan's extent (bounding-box diagonal) is not ``extent_ratio`` times the
+    :data:`WITHIN_MM` of the mesh, when their point-to-plane RMS exceeds ``max_rms_mm``,
+    or when the scan's extent (bounding-box diagonal) is not ``extent_ratio`` times the
     mesh's: a garment scanned in cm or inches lies on a patch of a full-size mesh.
 
     Chosen on the demo model's tshirt1 test scans (docs/registration.md, "Failed fits"):
     real scans keep >= 0.77 of their points within 5 mm, an RMS <= 5.8 mm and an extent
     ratio of 0.94-1.02; a sphere the garment's size keeps 0.66 and 9.1 mm, a plane 0.64
     and 41 mm, the garment scaled x2 0.15 and 86 mm, scaled x0.5, in cm or in inches an
-    extent ratio of 0.57, 0.11 and 0.04.
+    extent ratio of 0.57, 0.11 and 0.04. A noisy scanner's user lowers ``min_within``
+    (``register --fit-rule``; "Noisy scans" there): the wrong scans above still fail by
+    their RMS or extent.
     """
 
-    within_mm: float = 5.0
+    BLOCK: ClassVar[str] = "fit_rule"
+    RANGES: ClassVar = {"min_within": Range(minimum=0, maximum=1),
+                        "max_rms_mm": Range(exclusive_minimum=0)}
+
     min_within: float = 0.7
     max_rms_mm: float = 8.0
     extent_ratio: tuple[float, float] = (0.75, 1.33)
 
+    @property
+    def within_mm(self) -> float:
+        return WITHIN_MM
+
+    def check_values(self, where: str) -> None:
+        ratio = self.extent_ratio
+        if len(ratio) != 2 or not 0 < ratio[0] <= 1 <= ratio[1]:
+            raise ConfigError(f"{where}.extent_ratio: {list(ratio)}; expected [low, high] "
+                              "with 0 < low <= 1 <= high")
+
 
 def fit_residuals(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                  within_mm: float = 5.0) -> dict[str, float]:
+                  within_mm: float = WITHIN_MM) -> dict[str, float]:
     """Point-to-plane RMS (mm) of the scan points against the mesh's nearest surface
     point, the share of points within ``within_mm`` of the surface, and the ratio of the
     scan's bounding-box diagonal to the mesh's."""

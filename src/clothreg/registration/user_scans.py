@@ -42,7 +42,7 @@ from clothreg.io.read import read_parquet, reading
 from clothreg.registration.inputs import MESH_SCAN_SUFFIXES, read_scan, read_targets
 from clothreg.registration.pipeline import register_frames
 from clothreg.registration.placement import AlignedScan, align_scan
-from clothreg.registration.residuals import FitThresholds, fit_check
+from clothreg.registration.residuals import FitThresholds, fit_check, fit_problem
 from clothreg.registration.settings import RegistrationSettings
 
 # What a folder of scans lists; a mesh (MESH_SCAN_SUFFIXES) is read when named or globbed,
@@ -160,6 +160,16 @@ def previous_rows(out: Path, expected: dict[str, tuple[int, Path]],
 
     done = [finished(item) for item in table.itertuples()]
     return table[np.array(done, dtype=bool)].reset_index(drop=True)
+
+
+def rejudged(table: pd.DataFrame, thresholds: FitThresholds) -> pd.DataFrame:
+    """Reused rows judged by this run's fit rule from their stored residuals: the rule is
+    no part of the resume key, so a changed ``--fit-rule`` registers nothing again."""
+    problems = [fit_problem({"p2p_rms_mm": item.p2p_rms_mm, "within_5mm": item.within_5mm,
+                             "extent_ratio": item.extent_ratio}, thresholds)
+                for item in table.itertuples()]
+    return table.assign(failed=[p is not None for p in problems],
+                        problem=[p or "" for p in problems])
 
 
 class EarlyTargets:
@@ -302,7 +312,8 @@ def row(frame: int, path: Path, check: dict[str, Any] | None = None,
 def resume_key(bundle: Any, settings: RegistrationSettings, options: ScanOptions) -> str:
     """What every scan's result depends on besides its file and place in the sequence
     (``previous_rows`` checks those): a folder's scans are reused only under it."""
-    kept = {k: v for k, v in asdict(options).items() if k not in ("overwrite", "progress")}
+    kept = {k: v for k, v in asdict(options).items()
+            if k not in ("overwrite", "progress", "thresholds")}
     # bundle.json holds the SHA-256 of every model file: a bundle exported again in place
     # under the same path is another bundle.
     return fingerprint(bundle=str(Path(bundle.path).resolve()), bundle_meta=bundle.meta,
@@ -368,7 +379,7 @@ def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike
     if not early.guided:  # no coarse stage: point-to-plane at every step (the τ = S row)
         settings = replace(settings, tau=settings.sample_steps)
     places = {p.stem: (first_frame + i, p) for i, p in enumerate(files)}
-    table = previous_rows(out, places, options.overwrite)
+    table = rejudged(previous_rows(out, places, options.overwrite), options.thresholds)
     done = set(table["name"])
     pending = [place for name, place in places.items() if name not in done]
     rows = table.to_dict("records")

@@ -230,10 +230,11 @@ def test_read_scan_keeps_a_seeded_subset_and_estimates_its_normals(tmp_path):
     np.testing.assert_allclose(normals, points / 300.0, atol=1e-5)  # the file's own normals
 
 
-@pytest.mark.parametrize("suffix", [".obj", ".stl"])
+@pytest.mark.parametrize("suffix", [".obj", ".stl", ".ply"])
 def test_a_mesh_scan_is_its_surface_sampled_evenly_with_its_faces_normals(tmp_path, suffix):
-    """A scanner's mesh (OBJ, STL) is read as points spread over its surface, not refused
-    as empty (open3d reads no points from them); a PLY stays its vertices."""
+    """A scanner's mesh (OBJ, STL, a PLY with faces) is read as points spread over its
+    surface, not refused as empty (open3d reads no points from OBJ and STL) nor read as its
+    crowded vertices; a PLY point cloud stays its points (above)."""
     from clothreg.registration.inputs import read_scan
 
     # A sphere whose triangles crowd one cap: its vertices would oversample that cap.

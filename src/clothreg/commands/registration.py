@@ -24,9 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     source.add_argument("--model", help="garment bundle folder (clothreg export-model)")
     source.add_argument("--prior", help="trained prior folder (train-prior; one scan only)")
     one.add_argument("--scan", required=True, nargs="+", help="scan file(s), folder(s) of "
-                     "scans or quoted globs: .ply/.pcd/.xyz points, or .obj/.stl/.off/.glb "
-                     "meshes named or globbed (their surface sampled; a folder lists points "
-                     "only), mm; normals are estimated when missing")
+                     "scans or quoted globs: .ply/.pcd/.xyz points, or .obj/.stl/.off/.glb/.ply "
+                     "meshes (their surface sampled; a folder lists .ply/.pcd/.xyz only, name "
+                     "or glob the others), mm; normals are estimated when missing")
     one.add_argument("--out", required=True, help="with --model: output folder; with "
                      "--prior: output mesh (.ply or .obj)")
     one.add_argument("--coarse", default="synorim", metavar="synorim|none|MESH",

@@ -15,7 +15,7 @@ from clothreg.io.read import load_npy
 MIN_SCAN_POINTS = 100
 MIN_EXTENT_MM = 5.0
 MAX_COORDINATE_MM = 1e7  # 10 km from the origin: beyond, the units or the file are wrong
-# Scanner meshes, whose surface is sampled; a PLY is read as points (its vertices).
+# Scanner meshes, whose surface is sampled; a PLY is one when it has faces.
 MESH_SCAN_SUFFIXES = (".obj", ".stl", ".off", ".glb")
 
 
@@ -28,7 +28,7 @@ def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: scan file does not exist")
-    if path.suffix.lower() in MESH_SCAN_SUFFIXES:
+    if path.suffix.lower() in MESH_SCAN_SUFFIXES or ply_faces(path):
         cloud = mesh_surface_cloud(path, max_points, seed)
     else:
         cloud = o3d.io.read_point_cloud(str(path))
@@ -60,6 +60,19 @@ def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
                                                                     max_nn=30))
     return (np.asarray(cloud.points, dtype=np.float64),
             np.asarray(cloud.normals, dtype=np.float64))
+
+
+def ply_faces(path: Path) -> int:
+    """The face count a PLY file's header declares (0 for a point cloud, or not a PLY)."""
+    if path.suffix.lower() != ".ply":
+        return 0
+    with open(path, "rb") as fh:
+        header = fh.read(65536).split(b"end_header", 1)[0]
+    for line in header.decode("ascii", errors="replace").splitlines():
+        words = line.split()
+        if words[:2] == ["element", "face"] and len(words) == 3 and words[2].isdigit():
+            return int(words[2])
+    return 0
 
 
 def mesh_surface_cloud(path: Path, count: int, seed: int = 0) -> Any:

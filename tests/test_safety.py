@@ -439,7 +439,7 @@ def test_a_stage_that_fails_before_writing_leaves_no_folder(tmp_path, capsys, mo
     monkeypatch.chdir(tmp_path)
     assert main([a.format(o="new/out") for a in command]) == 1
     assert "not made by clothreg" not in capsys.readouterr().err
-    assert not (tmp_path / "new" / "out").exists()
+    assert not (tmp_path / "new").exists()
     (tmp_path / "ours").mkdir()
     (tmp_path / "ours" / OUTPUT_MARKER).write_text("")
     (tmp_path / "ours" / written).write_text("an earlier run's")

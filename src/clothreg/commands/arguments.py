@@ -147,7 +147,8 @@ def claimed_output_folder(args: argparse.Namespace) -> Iterator[None]:
     ``--overwrite``), as is one that holds an input; a new one is made with the marker
     (:func:`clothreg.atomic.open_output_dir`), so that a killed training resumes in it. It
     may lie inside an input folder (``prior-quality`` writes into the prior's folder).
-    A folder this made is removed again if the command fails before writing into it.
+    A folder this made (and its parents it made) is removed again if the command fails
+    before writing into it.
     """
     from clothreg.atomic import OUTPUT_MARKER, open_output_dir
 
@@ -159,13 +160,16 @@ def claimed_output_folder(args: argparse.Namespace) -> Iterator[None]:
     folder = Path(given).resolve()
     held = tuple(path for real, (_, path) in _input_paths(args).items()
                  if not folder.is_relative_to(real))
-    made = not folder.exists()
+    outermost = folder  # of the folders this makes
+    while not outermost.parent.exists():
+        outermost = outermost.parent
+    made = None if folder.exists() else outermost
     open_output_dir(given, held, overwrite=args.overwrite)
     try:
         yield
     finally:
         if made and folder.is_dir() and [e.name for e in folder.iterdir()] == [OUTPUT_MARKER]:
-            shutil.rmtree(folder)
+            shutil.rmtree(made)
 
 
 def check_output_files(args: argparse.Namespace) -> None:

@@ -71,6 +71,7 @@ BLOCK_SETTINGS = {
     "synorim": "clothreg.coarse.settings:SynorimSettings",
     "baselines": "clothreg.baselines.settings:BaselinesSettings",
     "experiments": "clothreg.experiments:ExperimentSettings",
+    "fit_rule": "clothreg.registration.residuals:FitThresholds",
 }
 
 

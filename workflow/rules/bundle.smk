@@ -84,6 +84,7 @@ rule register_scans:
         directory(f"{RESULTS}/user_scans/{{garment}}/shard_{{shard}}"),
     params:
         frames_per_job=config["registration"]["frames_per_job"],
+        fit_rule=settings_json(config["fit_rule"]),
     wildcard_constraints:
         garment=wildcard_choice(sorted(USER_SCANS)),
         shard=r"\d+",
@@ -99,7 +100,8 @@ rule register_scans:
     shell:
         "python -m clothreg register --model {input.bundle} --scan {input.scans:q} "
         "--shard {wildcards.shard} --frames-per-job {params.frames_per_job} "
-        "--threads {threads} --keep-going --no-progress --out {output} > {log} 2>&1"
+        "--fit-rule {params.fit_rule:q} --threads {threads} --keep-going --no-progress "
+        "--out {output} > {log} 2>&1"
 
 
 rule user_scans_table:

@@ -609,6 +609,26 @@ properties:
           pattern: "^[A-Za-z0-9_]+$"
         additionalProperties:
           $ref: "#/$defs/registration_variant"
+  fit_rule:
+    type: object
+    description: >-
+      the failed-fit rule of register_scans (your `user_scans`; `clothreg register
+      --fit-rule`): a fit fails with fewer than min_within of the scan points within 5 mm
+      of the mesh, a point-to-plane RMS over max_rms_mm, or a scan not extent_ratio times
+      the mesh's size. A noisy scanner lowers min_within (docs/registration.md, "Noisy
+      scans"). The benchmark's rows are judged by the default rule against their clean
+      scans, whatever this says.
+    default: {}
+    additionalProperties: false
+    properties:
+      min_within: {type: number, minimum: 0, maximum: 1, default: 0.7}
+      max_rms_mm: {type: number, exclusiveMinimum: 0, default: 8.0}
+      extent_ratio:
+        type: array
+        minItems: 2
+        maxItems: 2
+        items: {type: number, exclusiveMinimum: 0}
+        default: [0.75, 1.33]
   user_scans:
     type: object
     description: >-

@@ -33,13 +33,14 @@ class FitThresholds(Settings):
     ratio of 0.94-1.02; a sphere the garment's size keeps 0.66 and 9.1 mm, a plane 0.64
     and 41 mm, the garment scaled x2 0.15 and 86 mm, scaled x0.5, in cm or in inches an
     extent ratio of 0.57, 0.11 and 0.04. A noisy scanner's user lowers ``min_within``
-    (``register --fit-rule``; "Noisy scans" there): the wrong scans above still fail by
-    their RMS or extent.
+    (``register --fit-rule``, the config's ``fit_rule`` for ``user_scans``; "Noisy scans"
+    there): the wrong scans above still fail by their RMS or extent.
     """
 
     BLOCK: ClassVar[str] = "fit_rule"
     RANGES: ClassVar = {"min_within": Range(minimum=0, maximum=1),
-                        "max_rms_mm": Range(exclusive_minimum=0)}
+                        "max_rms_mm": Range(exclusive_minimum=0),
+                        "extent_ratio": Range(exclusive_minimum=0)}
 
     min_within: float = 0.7
     max_rms_mm: float = 8.0
@@ -51,9 +52,9 @@ class FitThresholds(Settings):
 
     def check_values(self, where: str) -> None:
         ratio = self.extent_ratio
-        if len(ratio) != 2 or not 0 < ratio[0] <= 1 <= ratio[1]:
+        if len(ratio) != 2 or not ratio[0] <= 1 <= ratio[1]:
             raise ConfigError(f"{where}.extent_ratio: {list(ratio)}; expected [low, high] "
-                              "with 0 < low <= 1 <= high")
+                              "with low <= 1 <= high")
 
 
 def fit_residuals(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,

@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     agg.add_argument("--methods", nargs="*", help="row order of the summary table")
     agg.add_argument("--out-dir", required=True,
                      help="folder of the three tables (it may hold other files: metrics/)")
-    add_shared(agg, "overwrite")
+    agg.add_argument("--overwrite", action="store_true",
+                     help="replace the three tables where they exist in --out-dir")
 
     fig = add_command(sub, "figures", run_figures,
                       "error plot and error-coloured renders for the report")

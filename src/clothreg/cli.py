@@ -25,6 +25,7 @@ from typing import NoReturn
 
 from clothreg import __version__
 from clothreg.commands.arguments import (
+    add_overwrite,
     check_output_files,
     check_outputs_apart,
     claimed_output_folder,
@@ -69,9 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     for command in sub.choices.values():  # `clothreg CMD ... --debug` works as well
         command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                              help=DEBUG_HELP)
-        if command.get_default("output_files") and command.get_default("overwrite") is None:
-            command.add_argument("--overwrite", action="store_true",
-                                 help="replace an existing output file")
+        add_overwrite(command)
     return parser
 
 

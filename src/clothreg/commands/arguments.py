@@ -75,23 +75,33 @@ def add_command(sub: argparse._SubParsersAction, name: str,
 
     ``fills_folder``: the output argument (``"out"``) naming a folder the command writes
     file by file; the CLI claims it before any work (:func:`claimed_output_folder`), and
-    the command gets ``--overwrite``.
+    the command gets ``--overwrite`` (:func:`add_overwrite`).
     """
     doc = inspect.cleandoc(func.__doc__) if func.__doc__ else None
     parser = sub.add_parser(name, help=help, description=description or doc or help)
     parser.set_defaults(func=func, fills_folder=fills_folder)
-    if fills_folder is not None:
+    return parser
+
+
+def add_overwrite(parser: argparse.ArgumentParser) -> None:
+    """``--overwrite`` for a command that declares its outputs (``fills_folder``,
+    :func:`add_output_file`) and has none of its own; last, after its other options."""
+    if parser.get_default("overwrite") is not None:
+        return
+    if parser.get_default("fills_folder"):
         parser.add_argument("--overwrite", action="store_true",
                             help="write into an existing folder that clothreg did not make "
                             "(its files of the same names are replaced)")
-    return parser
+    elif parser.get_default("output_files"):
+        parser.add_argument("--overwrite", action="store_true",
+                            help="replace an existing output file")
 
 
 def add_output_file(parser: argparse._ActionsContainer, flag: str, suffixes: tuple[str, ...],
                     help: str, required: bool = True) -> None:
     """An argument naming an output file of one of ``suffixes`` (any, when empty). The CLI
     checks it before any work (:func:`check_output_files`), and the command gets
-    ``--overwrite``."""
+    ``--overwrite`` (:func:`add_overwrite`)."""
     action = parser.add_argument(flag, required=required, help=help)
     earlier = parser.get_default("output_files") or ()
     parser.set_defaults(output_files=(*earlier, (action.dest, suffixes)))

@@ -285,6 +285,12 @@ def test_a_finished_folder_of_other_settings_is_refused_not_mixed(bundle_dir, sc
     shutil.copytree(bundle_dir, bundle)
     again = tmp_path / "again"
     assert register_cli(bundle, scan_dir, again, "--keep-going") == 0
+    # ... and the same bundle copied elsewhere is the same one: the folder resumes.
+    moved = tmp_path / "elsewhere" / "garment.clothreg"
+    shutil.copytree(bundle, moved)
+    registered = {p.name: p.stat().st_mtime_ns for p in again.glob("scan_*")}
+    assert register_cli(moved, scan_dir, again, "--keep-going") == 0
+    assert {p.name: p.stat().st_mtime_ns for p in again.glob("scan_*")} == registered
     meta = json.loads((bundle / "bundle.json").read_text())
     (bundle / "bundle.json").write_text(json.dumps({**meta, "fingerprint": "retrained"}))
     capsys.readouterr()

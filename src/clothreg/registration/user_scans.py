@@ -315,9 +315,8 @@ def resume_key(bundle: Any, settings: RegistrationSettings, options: ScanOptions
     kept = {k: v for k, v in asdict(options).items()
             if k not in ("overwrite", "progress", "thresholds")}
     # bundle.json holds the SHA-256 of every model file: a bundle exported again in place
-    # under the same path is another bundle.
-    return fingerprint(bundle=str(Path(bundle.path).resolve()), bundle_meta=bundle.meta,
-                       settings=settings.to_dict(), options=kept)
+    # is another bundle, and a copy of it elsewhere (moved, on another disk) the same one.
+    return fingerprint(bundle_meta=bundle.meta, settings=settings.to_dict(), options=kept)
 
 
 def partial_folder(final: Path, key: str) -> Path:

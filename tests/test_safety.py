@@ -511,6 +511,9 @@ def test_overwrite_replaces_an_output_file_and_a_wrong_type_is_refused(tmp_path,
     assert main(["infer-coarse", "--method", "mean", "--normalized", "n", "--scans", "s",
                  "--out", "coarse.txt"]) == 1
     one_error_line(capsys, "coarse.txt: the output must be a .npz file")
+    os.mkfifo(tmp_path / "pipe.txt")  # renamed onto, a device or pipe would be replaced
+    assert main(["list-scans", "--scan", "scans", "--out", "pipe.txt", "--overwrite"]) == 1
+    one_error_line(capsys, "pipe.txt: is not a regular file")
 
 
 # Output folders a command checks itself (written whole, or polymorphic: register --out).

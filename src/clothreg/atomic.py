@@ -112,6 +112,8 @@ def check_output_file(path: str | os.PathLike[str], suffixes: tuple[str, ...],
         raise InputError(f"{given}: the output must be a {' or '.join(suffixes)} file")
     if path.is_dir():
         raise InputError(f"{given}: is a folder; give the output file's name")
+    if path.exists() and not path.is_file():  # a device or pipe: renaming onto it replaces it
+        raise InputError(f"{given}: is not a regular file; give the output file's name")
     for source in (Path(p) for p in inputs if p is not None):
         if _contains(source.resolve(), path.resolve()):
             raise InputError(f"{given}: the output would overwrite the input {source}")

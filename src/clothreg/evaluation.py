@@ -21,7 +21,7 @@ from clothreg.config import Range, Settings
 from clothreg.errors import ConfigError, InputError
 from clothreg.io.read import load_npz, read_parquet, reading
 from clothreg.metrics import frame_metrics
-from clothreg.registration.residuals import FitThresholds, fit_check
+from clothreg.registration.residuals import WITHIN_MM, FitThresholds, fit_check
 from clothreg.splits import TEST_SPLITS
 
 FIT_COLUMNS = ["p2p_rms_mm", "within_5mm", "extent_ratio", "failed", "problem"]
@@ -143,7 +143,7 @@ def failed_note(summary: pd.DataFrame, thresholds: FitThresholds = FIT_RULE) -> 
     if "failed" not in summary or not summary["failed"].any():
         return ""
     low, high = thresholds.extent_ratio
-    return "\n" + FAILED_NOTE.format(share=thresholds.min_within, within=thresholds.within_mm,
+    return "\n" + FAILED_NOTE.format(share=thresholds.min_within, within=WITHIN_MM,
                                      rms=thresholds.max_rms_mm, low=low, high=high) + "\n"
 
 

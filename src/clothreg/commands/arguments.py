@@ -140,9 +140,10 @@ def check_outputs_apart(args: argparse.Namespace) -> None:
     inputs = _input_paths(args)
     for name in OUTPUT_ARGUMENTS:
         output = vars(args).get(name)
-        if not isinstance(output, str) or os.path.realpath(output) not in inputs:
+        real = os.path.realpath(output) if isinstance(output, str) else None
+        if real not in inputs:
             continue
-        source = inputs[os.path.realpath(output)][0]
+        source = inputs[real][0]
         flag = source.upper() if source in ("a", "b") else f"--{source.replace('_', '-')}"
         raise InputError(f"{output}: the output --{name.replace('_', '-')} is the input "
                          f"{flag}; give another path")
@@ -188,5 +189,6 @@ def check_output_files(args: argparse.Namespace) -> None:
     from clothreg.atomic import check_output_file
 
     for name, suffixes in getattr(args, "output_files", None) or ():
-        if getattr(args, name) is not None:
-            check_output_file(getattr(args, name), suffixes, overwrite=args.overwrite)
+        path = getattr(args, name)
+        if path is not None:
+            check_output_file(path, suffixes, overwrite=args.overwrite)

@@ -46,10 +46,6 @@ class FitThresholds(Settings):
     max_rms_mm: float = 8.0
     extent_ratio: tuple[float, float] = (0.75, 1.33)
 
-    @property
-    def within_mm(self) -> float:
-        return WITHIN_MM
-
     def check_values(self, where: str) -> None:
         ratio = self.extent_ratio
         if len(ratio) != 2 or not ratio[0] <= 1 <= ratio[1]:
@@ -90,7 +86,7 @@ def fit_problem(residuals: dict[str, float], thresholds: FitThresholds) -> str |
         return (f"the scan is {residuals['extent_ratio']:.2f} times the mesh's size "
                 f"(expected {low:g}-{high:g}): wrong units or scale, or not this garment")
     if not within >= thresholds.min_within:  # not >=: NaN fails too
-        return (f"only {within:.0%} of the scan points lie within {thresholds.within_mm:g} mm "
+        return (f"only {within:.0%} of the scan points lie within {WITHIN_MM:g} mm "
                 f"of the mesh (at least {thresholds.min_within:.0%} expected)")
     if not rms <= thresholds.max_rms_mm:
         return (f"point-to-plane RMS {rms:.1f} mm (at most {thresholds.max_rms_mm:g} mm "
@@ -102,6 +98,6 @@ def fit_check(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
               thresholds: FitThresholds) -> dict[str, float | bool | str]:
     """The columns of a fit's row: its residuals, ``failed`` and why (``problem``, "" when
     it passes); one rule for a user's scans and for every benchmark row."""
-    residuals = fit_residuals(points, vertices, faces, thresholds.within_mm)
+    residuals = fit_residuals(points, vertices, faces)
     problem = fit_problem(residuals, thresholds)
     return {**residuals, "failed": problem is not None, "problem": problem or ""}

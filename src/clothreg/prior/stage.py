@@ -31,6 +31,14 @@ from clothreg.prior.model import (
     load_prior,
     save_prior,
 )
+from clothreg.prior.quality import (
+    decoded_chunks,
+    edge_length_distortion,
+    nearest_frame_distance,
+    seam_gaps,
+    seam_vertex_wedges,
+    unique_edges,
+)
 from clothreg.prior.settings import PriorSettings
 from clothreg.uv.layout import UVLayout
 
@@ -155,86 +163,25 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
     reference of the distortion. Seam gaps use the layout's wedge reads. Distances are to the
     training maps decoded with Ψ (the training set as the prior sees it).
     """
-    from clothreg.prior.quality import (
-        decoded_chunks,
-        edge_length_distortion,
-        nearest_frame_distance,
-        seam_gaps,
-        unique_edges,
-    )
-    from clothreg.prior.render import render_grid
     from clothreg.template import Template
 
     set_threads(threads)
     prior = load_prior(prior_dir, resolve_device(device or "auto"))
-    layout = prior.layout
     template = Template.from_obj(template_path)
-    if template.n_vertices != layout.n_vertices:
+    if template.n_vertices != prior.layout.n_vertices:
         raise InputError(f"{template_path}: {template.n_vertices} vertices, the prior's "
-                         f"layout has {layout.n_vertices}")
-    maps = load_maps(maps_path, layout.resolution)
-    edges = unique_edges(np.asarray(layout.faces))
-
-    rows = []
-    timings = {}
-    decoded: dict[bool, np.ndarray] = {}
-    for stitch in (True, False):
-        start = time.perf_counter()
-        sample_maps, vertices = sample_meshes(prior, n, seed, stitch=stitch)
-        timings[stitch] = (time.perf_counter() - start) / n
-        decoded[stitch] = vertices
-        distortion = edge_length_distortion(vertices, template.vertices, edges)
-        gaps = seam_gaps(sample_maps, layout)
-        nearest, index = nearest_frame_distance(vertices, decoded_chunks(layout, maps))
-        for i in range(n):
-            rows.append({"sample": i, "stitched": stitch,
-                         "nearest_train_mm": nearest[i], "nearest_train_index": int(index[i]),
-                         "edge_distortion_median": float(np.median(distortion[i])),
-                         "edge_distortion_mean": float(distortion[i].mean()),
-                         "edge_distortion_p95": float(np.percentile(distortion[i], 95)),
-                         "seam_gap_mean_mm": float(gaps[i].mean()),
-                         "seam_gap_max_mm": float(gaps[i].max())})
-    table = pd.DataFrame(rows)
-
-    # The training frames through the same measures: the floor a perfect prior reaches.
-    reference_index = np.linspace(0, len(maps) - 1, min(len(maps), 32)).round().astype(int)
-    reference_maps = np.asarray(maps[np.unique(reference_index)], dtype=np.float32)
-    train_vertices = next(decoded_chunks(layout, reference_maps, chunk=len(reference_maps)))
-    train_distortion = edge_length_distortion(train_vertices, template.vertices, edges)
-    train_gaps = seam_gaps(reference_maps, layout)
-
-    def median_of(stitched: bool, column: str) -> float:
-        return float(table.loc[table.stitched == stitched, column].median())
-
-    summary = {
-        "garment": garment, "samples": n, "seed": seed,
-        "sample_steps": prior.settings.sample_steps, "eta": prior.settings.eta,
-        "nearest_train_mm_median": median_of(True, "nearest_train_mm"),
-        "edge_distortion_median": median_of(True, "edge_distortion_median"),
-        "edge_distortion_median_unstitched": median_of(False, "edge_distortion_median"),
-        "seam_gap_mean_mm": median_of(True, "seam_gap_mean_mm"),
-        "seam_gap_mean_mm_unstitched": median_of(False, "seam_gap_mean_mm"),
-        "seam_gap_max_mm": median_of(True, "seam_gap_max_mm"),
-        "seam_gap_max_mm_unstitched": median_of(False, "seam_gap_max_mm"),
-        "train_edge_distortion_median": float(np.median(np.median(train_distortion, axis=1))),
-        "train_seam_gap_mean_mm": float(train_gaps.mean()),
-        "seconds_per_sample": timings[True],
-        "seam_vertices": int(gaps.shape[1]),
-    }
+                         f"layout has {prior.layout.n_vertices}")
+    maps = load_maps(maps_path, prior.layout.resolution)
+    table, decoded, seconds = _sample_quality(prior, template.vertices, maps, n, seed)
+    summary = {"garment": garment, "samples": n, "seed": seed,
+               "sample_steps": prior.settings.sample_steps, "eta": prior.settings.eta,
+               **_quality_summary(table),
+               **_training_floor(prior.layout, maps, template.vertices),
+               "seconds_per_sample": seconds,
+               "seam_vertices": len(seam_vertex_wedges(prior.layout.wedge_vertex))}
     out = Path(out_dir)
     save_json(out / "quality.json", summary)
-    stitched = table[table.stitched]
-    shown = min(n, 8)
-    both = np.concatenate([decoded[True][:shown], decoded[False][:shown]])
-    titles = ([f"stitched {i}: gap {g:.2f} mm" for i, g in
-               enumerate(stitched.seam_gap_mean_mm[:shown])] +
-              [f"unstitched {i}: gap {g:.2f} mm" for i, g in
-               enumerate(table[~table.stitched].seam_gap_mean_mm[:shown])])
-    render_grid(out / "quality.png", both, layout.faces, titles=titles, cols=min(shown, 8),
-                reference=layout.mean_shape,
-                suptitle=f"{garment or ''}: median edge distortion "
-                f"{summary['edge_distortion_median']:.1%}, nearest training frame "
-                f"{summary['nearest_train_mm_median']:.1f} mm")
+    _render_quality(out / "quality.png", table, decoded, prior.layout, summary, garment)
     save_parquet(out / "quality.parquet", table)  # last: what the floors table asks for
     with tracking.start_run("prior_quality", garment, params={"samples": n, "seed": seed,
                                                               "prior": str(prior_dir)}) as mlflow:
@@ -243,3 +190,74 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
         mlflow.log_artifact(str(out / "quality.png"))
         mlflow.log_artifact(str(out / "quality.parquet"))
     return summary
+
+
+def _sample_quality(prior: DiffusionPrior, rest_vertices: np.ndarray, maps: np.ndarray,
+                    n: int, seed: int) -> tuple[pd.DataFrame, dict[bool, np.ndarray], float]:
+    """``n`` samples with and without stitching, measured one row each; returns the table,
+    the decoded vertices per stitching, and the stitched sampling seconds per sample."""
+    layout = prior.layout
+    edges = unique_edges(np.asarray(layout.faces))
+    rows, decoded, seconds = [], {}, {}
+    for stitch in (True, False):
+        start = time.perf_counter()
+        sample_maps, vertices = sample_meshes(prior, n, seed, stitch=stitch)
+        seconds[stitch] = (time.perf_counter() - start) / n
+        decoded[stitch] = vertices
+        distortion = edge_length_distortion(vertices, rest_vertices, edges)
+        gaps = seam_gaps(sample_maps, layout)
+        nearest, index = nearest_frame_distance(vertices, decoded_chunks(layout, maps))
+        rows += [{"sample": i, "stitched": stitch,
+                  "nearest_train_mm": nearest[i], "nearest_train_index": int(index[i]),
+                  "edge_distortion_median": float(np.median(distortion[i])),
+                  "edge_distortion_mean": float(distortion[i].mean()),
+                  "edge_distortion_p95": float(np.percentile(distortion[i], 95)),
+                  "seam_gap_mean_mm": float(gaps[i].mean()),
+                  "seam_gap_max_mm": float(gaps[i].max())} for i in range(n)]
+    return pd.DataFrame(rows), decoded, seconds[True]
+
+
+def _quality_summary(table: pd.DataFrame) -> dict[str, float]:
+    """The samples' medians, stitched (and the distortion and gaps unstitched)."""
+    def median_of(stitched: bool, column: str) -> float:
+        return float(table.loc[table.stitched == stitched, column].median())
+
+    return {
+        "nearest_train_mm_median": median_of(True, "nearest_train_mm"),
+        "edge_distortion_median": median_of(True, "edge_distortion_median"),
+        "edge_distortion_median_unstitched": median_of(False, "edge_distortion_median"),
+        "seam_gap_mean_mm": median_of(True, "seam_gap_mean_mm"),
+        "seam_gap_mean_mm_unstitched": median_of(False, "seam_gap_mean_mm"),
+        "seam_gap_max_mm": median_of(True, "seam_gap_max_mm"),
+        "seam_gap_max_mm_unstitched": median_of(False, "seam_gap_max_mm"),
+    }
+
+
+def _training_floor(layout: UVLayout, maps: np.ndarray,
+                    rest_vertices: np.ndarray) -> dict[str, float]:
+    """Up to 32 training frames through the same measures: the floor a perfect prior
+    reaches."""
+    index = np.linspace(0, len(maps) - 1, min(len(maps), 32)).round().astype(int)
+    reference_maps = np.asarray(maps[np.unique(index)], dtype=np.float32)
+    vertices = next(decoded_chunks(layout, reference_maps, chunk=len(reference_maps)))
+    distortion = edge_length_distortion(vertices, rest_vertices,
+                                        unique_edges(np.asarray(layout.faces)))
+    return {"train_edge_distortion_median": float(np.median(np.median(distortion, axis=1))),
+            "train_seam_gap_mean_mm": float(seam_gaps(reference_maps, layout).mean())}
+
+
+def _render_quality(path: Path, table: pd.DataFrame, decoded: dict[bool, np.ndarray],
+                    layout: UVLayout, summary: dict[str, Any], garment: str | None) -> None:
+    """Up to 8 samples stitched above the same samples unstitched, titled by seam gap."""
+    from clothreg.prior.render import render_grid
+
+    shown = min(summary["samples"], 8)
+    both = np.concatenate([decoded[True][:shown], decoded[False][:shown]])
+    titles = [f"{'stitched' if stitch else 'unstitched'} {i}: gap {gap:.2f} mm"
+              for stitch in (True, False)
+              for i, gap in enumerate(table[table.stitched == stitch].seam_gap_mean_mm[:shown])]
+    render_grid(path, both, layout.faces, titles=titles, cols=min(shown, 8),
+                reference=layout.mean_shape,
+                suptitle=f"{garment or ''}: median edge distortion "
+                f"{summary['edge_distortion_median']:.1%}, nearest training frame "
+                f"{summary['nearest_train_mm_median']:.1f} mm")

@@ -108,8 +108,6 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
     losses of the steps since the last call: the host reads the device's losses only
     then, so a GPU step loop never waits on them.
     """
-    from diffusers.training_utils import EMAModel
-
     device = torch.device(device)
     maps = np.asarray(maps)
     if maps.ndim != 4 or maps.shape[1] != 3 or maps.shape[2:] != tuple(mask.shape):
@@ -121,31 +119,15 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
     resolution = maps.shape[-1]
 
     torch.manual_seed(seed)
-    unet = build_unet(settings, resolution).to(device)
-    optimizer = torch.optim.AdamW(unet.parameters(), lr=settings.lr,
-                                  weight_decay=settings.weight_decay)
-    ema = EMAModel(unet.parameters(), decay=settings.ema_decay)
-    amp_dtype = _amp_dtype(settings, device)
-    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
-    # Drawn where the data lives (no host-to-device copy per step); on the CPU the same
-    # draws as before. Its state is checkpointed, so a resumed run draws what the
-    # uninterrupted one would.
-    generator = torch.Generator(device=device).manual_seed(seed)
+    state = _TrainingState.start(settings, resolution, seed, device)
     losses: list[float] = []
     start = 0
     resumed_from = None
-
-    state = resume(checkpoint, fingerprint, "prior training", device)
-    if state is not None:
-        unet.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        ema.load_state_dict(state["ema"])
-        ema.to(device)
-        scaler.load_state_dict(state["scaler"])
-        generator.set_state(state["generator"].cpu())  # a CPU ByteTensor on any device
-        torch.set_rng_state(state["torch_rng"].cpu())
-        losses = state["losses"].tolist()
-        start = resumed_from = int(state["step"])
+    saved = resume(checkpoint, fingerprint, "prior training", device)
+    if saved is not None:
+        losses = state.restore(saved, device)
+        start = resumed_from = int(saved["step"])
+    unet, optimizer, ema = state.unet, state.optimizer, state.ema
 
     data = torch.from_numpy(np.array(maps, dtype=np.float32)).to(device)
     mask_t = mask.to(device=device, dtype=torch.float32)
@@ -173,8 +155,8 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
     for step in bar:
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(step, settings)
-        pending.append(_train_step(unet, optimizer, scaler, scheduler, data, mask_t,
-                                   settings, generator, amp_dtype))
+        pending.append(_train_step(unet, optimizer, state.scaler, scheduler, data, mask_t,
+                                   settings, state.generator, state.amp_dtype))
         ema.step(unet.parameters())
         done = step + 1
         if done % settings.log_every == 0 or done == settings.steps:
@@ -182,14 +164,60 @@ def train(maps: np.ndarray, mask: torch.Tensor, settings: PriorSettings, seed: i
         if checkpoint is not None and (done % settings.checkpoint_every == 0
                                        or done == settings.steps):
             read_losses()
-            save_checkpoint(checkpoint, fingerprint, done, model=unet.state_dict(),
-                            ema=ema.state_dict(), optimizer=optimizer.state_dict(),
-                            scaler=scaler.state_dict(), generator=generator.get_state(),
-                            torch_rng=torch.get_rng_state(),
-                            losses=torch.tensor(losses, dtype=torch.float64))
+            state.save(checkpoint, fingerprint, done, losses)
     bar.close()
     return TrainResult(unet=unet, ema=ema, step=max(start, settings.steps),
                        fingerprint=fingerprint, losses=losses, resumed_from=resumed_from)
+
+
+@dataclass
+class _TrainingState:
+    """What a checkpoint holds besides the step and losses: the network, its optimiser and
+    EMA, the fp16 loss scaler and the data-drawing generator."""
+
+    unet: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    ema: object
+    scaler: object
+    generator: torch.Generator
+    amp_dtype: torch.dtype | None
+
+    @classmethod
+    def start(cls, settings: PriorSettings, resolution: int, seed: int,
+              device: torch.device) -> _TrainingState:
+        from diffusers.training_utils import EMAModel
+
+        unet = build_unet(settings, resolution).to(device)
+        amp_dtype = _amp_dtype(settings, device)
+        # Drawn where the data lives (no host-to-device copy per step); on the CPU the same
+        # draws as before. Its state is checkpointed, so a resumed run draws what the
+        # uninterrupted one would.
+        return cls(unet=unet,
+                   optimizer=torch.optim.AdamW(unet.parameters(), lr=settings.lr,
+                                               weight_decay=settings.weight_decay),
+                   ema=EMAModel(unet.parameters(), decay=settings.ema_decay),
+                   scaler=torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16),
+                   generator=torch.Generator(device=device).manual_seed(seed),
+                   amp_dtype=amp_dtype)
+
+    def restore(self, saved: dict, device: torch.device) -> list[float]:
+        """Load a checkpoint's state; returns its losses."""
+        self.unet.load_state_dict(saved["model"])
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.ema.load_state_dict(saved["ema"])
+        self.ema.to(device)
+        self.scaler.load_state_dict(saved["scaler"])
+        self.generator.set_state(saved["generator"].cpu())  # a CPU ByteTensor on any device
+        torch.set_rng_state(saved["torch_rng"].cpu())
+        return saved["losses"].tolist()
+
+    def save(self, path: str | os.PathLike[str], fingerprint: str, step: int,
+             losses: list[float]) -> None:
+        save_checkpoint(path, fingerprint, step, model=self.unet.state_dict(),
+                        ema=self.ema.state_dict(), optimizer=self.optimizer.state_dict(),
+                        scaler=self.scaler.state_dict(), generator=self.generator.get_state(),
+                        torch_rng=torch.get_rng_state(),
+                        losses=torch.tensor(losses, dtype=torch.float64))
 
 
 def _train_step(unet: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: object,

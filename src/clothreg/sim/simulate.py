@@ -128,35 +128,28 @@ def simulate(garment_name: str, pattern_name: str, settings: SimulationSettings,
     frames, rows, bodies, sizes = [], [], [], []
     template_vertices = rest = None
     for dressing in dressings:
-        subject, start, subject_name = dressing.subject, dressing.vertices, dressing.subject.name
-        sim = ClothSim(garment, start, subject, dressing.pose, material, physics)
-        dress, hold = dressing.pose, 0.4 * physics.settle_s
-        for _ in sim.play(lambda t, d=dress, h=hold: blend_poses(
-                d, BASE_POSE, float(np.clip((t - h) / h, 0.0, 1.0))), physics.settle_s):
-            pass
+        subject_name = dressing.subject.name
+        sim = ClothSim(garment, dressing.vertices, dressing.subject, dressing.pose, material,
+                       physics)
+        _settle(sim, dressing.pose, physics)
         bar.update(round(physics.settle_s / physics.dt))
         _check_finite(sim.cloth_vertices(), garment_name, subject_name, "settle")
         if template_vertices is None:
-            template_vertices, rest = sim.cloth_vertices() * 1000.0, start * 1000.0
+            template_vertices, rest = sim.cloth_vertices() * 1000.0, dressing.vertices * 1000.0
         for clip_name in clips:
-            clip = get_clip(clip_name)
             factor = 1.0 + cfg["amplitude_jitter"] * rng.uniform(-1.0, 1.0)
-            before = len(frames)
-            for k, (cloth, body) in enumerate(sim.play(
-                    lambda t, c=clip, f=factor: _scaled(c(t / duration), f), duration,
-                    record_fps=physics.fps)):
-                frames.append(cloth * 1000.0)
-                body_mm = body.copy()
-                body_mm[:, :3] *= 1000.0
-                bodies.append(body_mm)
-                rows.append({"clip": clip_name, "subject": subject_name,
-                             "source": f"sim:{clip_name}:{subject_name}",
-                             "extrapolation": clip_name == cfg["rare_clip"],
-                             "validation": clip_name == cfg["validation_clip"],
-                             "clip_frame": k, "time_s": (k + 1) / physics.fps})
+            clip_frames, clip_bodies = _record_clip(sim, clip_name, factor, duration, physics)
+            frames += clip_frames
+            bodies += clip_bodies
+            rows += [{"clip": clip_name, "subject": subject_name,
+                      "source": f"sim:{clip_name}:{subject_name}",
+                      "extrapolation": clip_name == cfg["rare_clip"],
+                      "validation": clip_name == cfg["validation_clip"],
+                      "clip_frame": k, "time_s": (k + 1) / physics.fps}
+                     for k in range(len(clip_frames))]
             bar.update(round(duration / physics.dt))
-            _check_finite(np.asarray(frames[before:]), garment_name, subject_name, clip_name)
-        sizes.append(np.stack([g[5] for g in subject.geom_table]) * 1000.0)
+            _check_finite(np.asarray(clip_frames), garment_name, subject_name, clip_name)
+        sizes.append(np.stack([g[5] for g in dressing.subject.geom_table]) * 1000.0)
     bar.close()
 
     table = pd.DataFrame(rows)
@@ -173,6 +166,30 @@ def simulate(garment_name: str, pattern_name: str, settings: SimulationSettings,
     data = GarmentData(template_out, np.asarray(frames, dtype=np.float32), table, meta)
     return Simulation(data, garment, rest, np.asarray(bodies), np.asarray(sizes),
                       np.array([g[1] for g in envelope.geom_table]))
+
+
+def _settle(sim: ClothSim, dress_pose: dict, physics: SimSettings) -> None:
+    """Hold the dressing pose, then blend it into the base pose, over ``settle_s``."""
+    hold = 0.4 * physics.settle_s
+    for _ in sim.play(lambda t: blend_poses(
+            dress_pose, BASE_POSE, float(np.clip((t - hold) / hold, 0.0, 1.0))),
+            physics.settle_s):
+        pass
+
+
+def _record_clip(sim: ClothSim, clip_name: str, factor: float, duration: float,
+                 physics: SimSettings) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Play one clip at ``factor`` times its amplitude; returns the cloth and body frames
+    (mm) at the recording rate."""
+    clip = get_clip(clip_name)
+    frames, bodies = [], []
+    for cloth, body in sim.play(lambda t: _scaled(clip(t / duration), factor), duration,
+                                record_fps=physics.fps):
+        frames.append(cloth * 1000.0)
+        body_mm = body.copy()
+        body_mm[:, :3] *= 1000.0
+        bodies.append(body_mm)
+    return frames, bodies
 
 
 def _pattern_dressings(garment: GarmentMesh, subjects: list[str], envelope: Subject,

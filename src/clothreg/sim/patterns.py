@@ -267,25 +267,51 @@ def sew(pattern: Pattern, target_vertices: int) -> GarmentMesh:
     return _sew_at(pattern, h)
 
 
-def _sew_at(pattern: Pattern, h: float) -> GarmentMesh:
-    layers: dict[int, dict] = {}
+def _mesh_panels(pattern: Pattern, h: float) -> tuple[list[tuple], dict[int, list[int]]]:
+    """Each panel triangulated at spacing ``h``, with its boundary points flagged as on a
+    silhouette seam; and the panels' indices by layer."""
+    layers: dict[int, list[int]] = {}
     panel_meshes = []
     for index, panel in enumerate(pattern.panels):
         points, faces, sewn = _triangulate_panel(panel, h)
         silhouette = np.zeros(len(points), dtype=bool)
-        attach = np.zeros(len(points), dtype=bool)
+        segments = [max(1, int(np.ceil(_edge_length(e.points) / h))) for e in panel.edges]
         offset = 0
-        for edge in panel.edges:
-            n = max(1, int(np.ceil(_edge_length(edge.points) / h)))
-            ids = (offset + np.arange(n + 1)) % sum(
-                max(1, int(np.ceil(_edge_length(e.points) / h))) for e in panel.edges)
+        for edge, n in zip(panel.edges, segments, strict=True):
             if edge.seam in pattern.silhouette_seams:
-                silhouette[ids] = True
-            if edge.seam in pattern.attach_edges:
-                attach[ids] = True
+                silhouette[(offset + np.arange(n + 1)) % sum(segments)] = True
             offset += n
-        panel_meshes.append((index, panel, points, faces, sewn, silhouette, attach))
+        panel_meshes.append((index, panel, points, faces, sewn, silhouette))
         layers.setdefault(panel.layer, []).append(len(panel_meshes) - 1)
+    return panel_meshes, layers
+
+
+def _merge_layer(members: list[int], panel_meshes: list[tuple]
+                 ) -> tuple[np.ndarray, list[bool], list[np.ndarray]]:
+    """One layer's panels with their sewn points merged: the layer's points, whether each
+    is fixed (on a silhouette seam), and each panel's point ids in the layer."""
+    local: dict[tuple[int, int], int] = {}
+    layer_points, layer_fixed, panel_maps = [], [], []
+    for m in members:
+        _, _, points, _, sewn, silhouette = panel_meshes[m]
+        ids = np.empty(len(points), dtype=np.int64)
+        for i, point in enumerate(points):
+            key = _key(point)
+            if sewn[i] and key in local:
+                ids[i] = local[key]
+                layer_fixed[ids[i]] |= silhouette[i]
+                continue
+            ids[i] = len(layer_points)
+            if sewn[i]:
+                local[key] = ids[i]
+            layer_points.append(point)
+            layer_fixed.append(bool(silhouette[i]))
+        panel_maps.append(ids)
+    return np.asarray(layer_points), layer_fixed, panel_maps
+
+
+def _sew_at(pattern: Pattern, h: float) -> GarmentMesh:
+    panel_meshes, layers = _mesh_panels(pattern, h)
 
     # Merge points inside each layer (layer seams), inflate the layer, then merge layers
     # along the silhouette seams, where both sides have y = 0.
@@ -294,24 +320,7 @@ def _sew_at(pattern: Pattern, h: float) -> GarmentMesh:
     n_vertices = 0
     uv_offset = 0
     for layer, members in sorted(layers.items(), reverse=True):
-        local: dict[tuple[int, int], int] = {}
-        layer_points, layer_fixed, panel_maps = [], [], []
-        for m in members:
-            _, panel, points, faces, sewn, silhouette, _ = panel_meshes[m]
-            ids = np.empty(len(points), dtype=np.int64)
-            for i, point in enumerate(points):
-                key = _key(point)
-                if sewn[i] and key in local:
-                    ids[i] = local[key]
-                    layer_fixed[ids[i]] |= silhouette[i]
-                    continue
-                ids[i] = len(layer_points)
-                if sewn[i]:
-                    local[key] = ids[i]
-                layer_points.append(point)
-                layer_fixed.append(bool(silhouette[i]))
-            panel_maps.append(ids)
-        layer_points = np.asarray(layer_points)
+        layer_points, layer_fixed, panel_maps = _merge_layer(members, panel_meshes)
         layer_faces = np.concatenate([panel_maps[k][panel_meshes[m][3]]
                                       for k, m in enumerate(members)])
         lift = _inflate(layer_points, layer_faces, np.asarray(layer_fixed))
@@ -326,7 +335,7 @@ def _sew_at(pattern: Pattern, h: float) -> GarmentMesh:
                 n_vertices += 1
             global_id[i] = vertex_of[key]
         for k, m in enumerate(members):
-            index, panel, points, faces, *_ = panel_meshes[m]
+            index, _, points, faces, *_ = panel_meshes[m]
             f = global_id[panel_maps[k][faces]]
             if layer > 0:  # outward normals: +y for the front layer
                 f = f[:, ::-1]

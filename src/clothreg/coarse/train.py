@@ -232,36 +232,18 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
     for stage_index, (stage, steps) in enumerate(plan):
         if stage_index < start_stage or steps == 0:
             continue
-        params = (model.descriptor.parameters() if stage == "descriptor" else
-                  [*model.basis.parameters(), *model.refine.parameters(),
-                   model.log_temperature])
-        optimizer = torch.optim.Adam(params, lr=settings.lr)
+        optimizer = torch.optim.Adam(_stage_parameters(model, stage), lr=settings.lr)
         first = start_step if stage_index == start_stage else 0
         if saved is not None and stage_index == start_stage and first > 0:
             optimizer.load_state_dict(saved["optimizer"])
         bar = tqdm(range(first, steps), desc=f"synorim {stage}", disable=not progress,
                    mininterval=2.0)
         for step in bar:
-            # One random stream per step: a resumed run draws exactly the same pairs.
-            rng = np.random.default_rng([settings.seed, stage_index, step])
-            pair = sample_pair(data, int(rng.integers(len(data.points))), config, rng,
-                               settings, model.device)
             # Cosine decay as a closed form of the step, so a resumed run matches exactly.
             for group in optimizer.param_groups:
                 group["lr"] = settings.lr * 0.5 * (1.0 + math.cos(math.pi * step / steps))
-            if stage == "descriptor":
-                loss = descriptor_loss(model, pair, settings.nce_temperature)
-                record = {}
-            else:
-                use_gt = bool(rng.random() < settings.gt_align_prob)
-                if rng.random() < settings.bootstrap_prob:
-                    pair = bootstrapped(model, pair, data)
-                loss, record = flow_loss(model, pair, use_gt, settings.basis_flow_weight)
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            optimizer.step()
-            record = {"stage": float(stage_index), "loss": float(loss.detach()), **record}
+            record = _training_step(model, optimizer, data, config, settings, stage_index,
+                                    step)
             history.append(record)
             global_step += 1
             if callback is not None:
@@ -276,6 +258,36 @@ def train(data: TrainingData, config: SynorimConfig, settings: TrainSettings,
             save_checkpoint(checkpoint, key, next_step, model=model.state_dict(),
                             optimizer=optimizer.state_dict(), stage=next_stage)
     return model, history
+
+
+def _stage_parameters(model: Synorim, stage: str) -> list[torch.nn.Parameter]:
+    """What a stage trains: the descriptor net, then the basis and refinement nets."""
+    if stage == "descriptor":
+        return list(model.descriptor.parameters())
+    return [*model.basis.parameters(), *model.refine.parameters(), model.log_temperature]
+
+
+def _training_step(model: Synorim, optimizer: torch.optim.Optimizer, data: TrainingData,
+                   config: SynorimConfig, settings: TrainSettings, stage_index: int,
+                   step: int) -> dict[str, float]:
+    """One optimiser step of stage ``stage_index`` (0: descriptors, 1: basis); returns
+    its record (stage, loss and the flow stage's errors)."""
+    # One random stream per step: a resumed run draws exactly the same pairs.
+    rng = np.random.default_rng([settings.seed, stage_index, step])
+    pair = sample_pair(data, int(rng.integers(len(data.points))), config, rng, settings,
+                       model.device)
+    if stage_index == 0:
+        loss, record = descriptor_loss(model, pair, settings.nce_temperature), {}
+    else:
+        use_gt = bool(rng.random() < settings.gt_align_prob)
+        if rng.random() < settings.bootstrap_prob:
+            pair = bootstrapped(model, pair, data)
+        loss, record = flow_loss(model, pair, use_gt, settings.basis_flow_weight)
+    optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    optimizer.step()
+    return {"stage": float(stage_index), "loss": float(loss.detach()), **record}
 
 
 def save_model(model: Synorim, folder: str | os.PathLike[str], fingerprint: str,

@@ -185,18 +185,20 @@ class _TrainingState:
     @classmethod
     def start(cls, settings: PriorSettings, resolution: int, seed: int,
               device: torch.device) -> _TrainingState:
+        """A fresh network (from the torch seed set before), its optimiser, EMA and scaler,
+        and the generator the batches are drawn from."""
         from diffusers.training_utils import EMAModel
 
         unet = build_unet(settings, resolution).to(device)
         amp_dtype = _amp_dtype(settings, device)
-        # Drawn where the data lives (no host-to-device copy per step); on the CPU the same
-        # draws as before. Its state is checkpointed, so a resumed run draws what the
-        # uninterrupted one would.
         return cls(unet=unet,
                    optimizer=torch.optim.AdamW(unet.parameters(), lr=settings.lr,
                                                weight_decay=settings.weight_decay),
                    ema=EMAModel(unet.parameters(), decay=settings.ema_decay),
                    scaler=torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16),
+                   # Drawn where the data lives (no host-to-device copy per step); its
+                   # state is checkpointed, so a resumed run draws what an uninterrupted
+                   # one would.
                    generator=torch.Generator(device=device).manual_seed(seed),
                    amp_dtype=amp_dtype)
 

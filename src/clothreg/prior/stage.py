@@ -172,11 +172,12 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
         raise InputError(f"{template_path}: {template.n_vertices} vertices, the prior's "
                          f"layout has {prior.layout.n_vertices}")
     maps = load_maps(maps_path, prior.layout.resolution)
-    table, decoded, seconds = _sample_quality(prior, template.vertices, maps, n, seed)
+    edges = unique_edges(np.asarray(prior.layout.faces))
+    table, decoded, seconds = _sample_quality(prior, template.vertices, edges, maps, n, seed)
     summary = {"garment": garment, "samples": n, "seed": seed,
                "sample_steps": prior.settings.sample_steps, "eta": prior.settings.eta,
                **_quality_summary(table),
-               **_training_floor(prior.layout, maps, template.vertices),
+               **_training_floor(prior.layout, maps, template.vertices, edges),
                "seconds_per_sample": seconds,
                "seam_vertices": len(seam_vertex_wedges(prior.layout.wedge_vertex))}
     out = Path(out_dir)
@@ -192,12 +193,12 @@ def quality_stage(prior_dir: str | os.PathLike[str], maps_path: str | os.PathLik
     return summary
 
 
-def _sample_quality(prior: DiffusionPrior, rest_vertices: np.ndarray, maps: np.ndarray,
-                    n: int, seed: int) -> tuple[pd.DataFrame, dict[bool, np.ndarray], float]:
+def _sample_quality(prior: DiffusionPrior, rest_vertices: np.ndarray, edges: np.ndarray,
+                    maps: np.ndarray, n: int, seed: int
+                    ) -> tuple[pd.DataFrame, dict[bool, np.ndarray], float]:
     """``n`` samples with and without stitching, measured one row each; returns the table,
     the decoded vertices per stitching, and the stitched sampling seconds per sample."""
     layout = prior.layout
-    edges = unique_edges(np.asarray(layout.faces))
     rows, decoded, seconds = [], {}, {}
     for stitch in (True, False):
         start = time.perf_counter()
@@ -233,15 +234,14 @@ def _quality_summary(table: pd.DataFrame) -> dict[str, float]:
     }
 
 
-def _training_floor(layout: UVLayout, maps: np.ndarray,
-                    rest_vertices: np.ndarray) -> dict[str, float]:
+def _training_floor(layout: UVLayout, maps: np.ndarray, rest_vertices: np.ndarray,
+                    edges: np.ndarray) -> dict[str, float]:
     """Up to 32 training frames through the same measures: the floor a perfect prior
     reaches."""
     index = np.linspace(0, len(maps) - 1, min(len(maps), 32)).round().astype(int)
     reference_maps = np.asarray(maps[np.unique(index)], dtype=np.float32)
     vertices = next(decoded_chunks(layout, reference_maps, chunk=len(reference_maps)))
-    distortion = edge_length_distortion(vertices, rest_vertices,
-                                        unique_edges(np.asarray(layout.faces)))
+    distortion = edge_length_distortion(vertices, rest_vertices, edges)
     return {"train_edge_distortion_median": float(np.median(np.median(distortion, axis=1))),
             "train_seam_gap_mean_mm": float(seam_gaps(reference_maps, layout).mean())}
 

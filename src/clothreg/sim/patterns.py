@@ -268,8 +268,8 @@ def sew(pattern: Pattern, target_vertices: int) -> GarmentMesh:
 
 
 def _mesh_panels(pattern: Pattern, h: float) -> tuple[list[tuple], dict[int, list[int]]]:
-    """Each panel triangulated at spacing ``h``, with its boundary points flagged as on a
-    silhouette seam; and the panels' indices by layer."""
+    """Each panel (in the pattern's order) triangulated at spacing ``h``: its points,
+    faces, sewn flags and silhouette-seam flags; and the panels' indices by layer."""
     layers: dict[int, list[int]] = {}
     panel_meshes = []
     for index, panel in enumerate(pattern.panels):
@@ -281,8 +281,8 @@ def _mesh_panels(pattern: Pattern, h: float) -> tuple[list[tuple], dict[int, lis
             if edge.seam in pattern.silhouette_seams:
                 silhouette[(offset + np.arange(n + 1)) % sum(segments)] = True
             offset += n
-        panel_meshes.append((index, panel, points, faces, sewn, silhouette))
-        layers.setdefault(panel.layer, []).append(len(panel_meshes) - 1)
+        panel_meshes.append((points, faces, sewn, silhouette))
+        layers.setdefault(panel.layer, []).append(index)
     return panel_meshes, layers
 
 
@@ -293,7 +293,7 @@ def _merge_layer(members: list[int], panel_meshes: list[tuple]
     local: dict[tuple[int, int], int] = {}
     layer_points, layer_fixed, panel_maps = [], [], []
     for m in members:
-        _, _, points, _, sewn, silhouette = panel_meshes[m]
+        points, _, sewn, silhouette = panel_meshes[m]
         ids = np.empty(len(points), dtype=np.int64)
         for i, point in enumerate(points):
             key = _key(point)
@@ -321,7 +321,7 @@ def _sew_at(pattern: Pattern, h: float) -> GarmentMesh:
     uv_offset = 0
     for layer, members in sorted(layers.items(), reverse=True):
         layer_points, layer_fixed, panel_maps = _merge_layer(members, panel_meshes)
-        layer_faces = np.concatenate([panel_maps[k][panel_meshes[m][3]]
+        layer_faces = np.concatenate([panel_maps[k][panel_meshes[m][1]]
                                       for k, m in enumerate(members)])
         lift = _inflate(layer_points, layer_faces, np.asarray(layer_fixed))
         depth = pattern.depth_ratio * lift * layer
@@ -335,7 +335,7 @@ def _sew_at(pattern: Pattern, h: float) -> GarmentMesh:
                 n_vertices += 1
             global_id[i] = vertex_of[key]
         for k, m in enumerate(members):
-            index, _, points, faces, *_ = panel_meshes[m]
+            points, faces, *_ = panel_meshes[m]
             f = global_id[panel_maps[k][faces]]
             if layer > 0:  # outward normals: +y for the front layer
                 f = f[:, ::-1]
@@ -345,7 +345,7 @@ def _sew_at(pattern: Pattern, h: float) -> GarmentMesh:
             faces_all.append(f)
             face_uv_all.append(uv_faces)
             uv_points.append(points * np.array([-1.0 if layer > 0 else 1.0, 1.0]))
-            face_panel.append(np.full(len(f), index))
+            face_panel.append(np.full(len(f), m))
             uv_offset += len(points)
     vertices = np.asarray(positions)
     attached = np.flatnonzero(_points_on_attach(vertices, pattern)) if pattern.attach_edges \

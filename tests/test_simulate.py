@@ -134,6 +134,53 @@ def test_subjects_differ_in_height_and_girth():
     assert len(SUBJECTS) >= 4 and len(heights) >= 4 and len(chests) >= 4
 
 
+def _axis_rotation(axis: int, degrees: float) -> np.ndarray:
+    c, s = np.cos(np.deg2rad(degrees)), np.sin(np.deg2rad(degrees))
+    i, j = (axis + 1) % 3, (axis + 2) % 3  # cyclic: y turns z towards x
+    rotation = np.eye(3)
+    rotation[i, i], rotation[i, j], rotation[j, i], rotation[j, j] = c, -s, s, c
+    return rotation
+
+
+def _quat_matrix(wxyz: np.ndarray) -> np.ndarray:
+    w, x, y, z = wxyz / np.linalg.norm(wxyz)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def test_geom_poses_follow_the_documented_joint_convention():
+    """Rz @ Rx @ Ry per joint in its parent's frame, y and z mirrored on "_r" joints, each
+    geom's world pose its joint's frame times its local pose: checked against plain
+    matrices, one joint and one geom at a time."""
+    from clothreg.sim.mannequin import JOINTS
+
+    rng = np.random.default_rng(3)
+    subject = SUBJECTS["subject_02"]
+    pose = {name: tuple(rng.uniform(-90, 90, 3)) for name in JOINTS}
+    pose["root_pos"] = (0.1, -0.05, 0.02)
+    world = {}
+    for name, (parent, _) in JOINTS.items():
+        rx, ry, rz = pose[name]
+        if name.endswith("_r"):
+            ry, rz = -ry, -rz
+        local = np.eye(4)
+        local[:3, :3] = _axis_rotation(2, rz) @ _axis_rotation(0, rx) @ _axis_rotation(1, ry)
+        local[:3, 3] = subject.forward({})[name][:3, 3] - (
+            subject.forward({})[parent][:3, 3] if parent else np.zeros(3))
+        if parent is None:
+            local[:3, 3] += pose["root_pos"]
+        world[name] = local if parent is None else world[parent] @ local
+    for name, frame in subject.forward(pose).items():
+        np.testing.assert_allclose(frame, world[name], atol=1e-12)
+    pos, quat = subject.geom_poses(pose)
+    for g, (_, _, joint, local_pos, local_quat, _) in enumerate(subject.geom_table):
+        np.testing.assert_allclose(pos[g], world[joint][:3, :3] @ local_pos + world[joint][:3, 3],
+                                   atol=1e-12)
+        np.testing.assert_allclose(_quat_matrix(quat[g]),
+                                   world[joint][:3, :3] @ _quat_matrix(local_quat), atol=1e-12)
+
+
 def _pose_vector(pose: dict) -> np.ndarray:
     joints = sorted(set(pose) - {"root_pos"})
     return np.concatenate([np.asarray(pose.get(j, (0, 0, 0)), float) for j in joints])

@@ -39,12 +39,25 @@ def dilated_knn_graphs(points: torch.Tensor, k: int, layers: int,
     return torch.stack(graphs)
 
 
+def gathered_neighbours(values: torch.Tensor, knn: torch.Tensor,
+                        neighbours_first: bool = False) -> torch.Tensor:
+    """``values[knn]`` [N, k, C], or [k, N, C] with ``neighbours_first``.
+
+    By ``index_select`` and a view: on CPU that is several times cheaper than advanced
+    indexing, and the two layouts suit different reductions (below).
+    """
+    rows = (knn.T if neighbours_first else knn).reshape(-1)
+    shape = (knn.shape[1], knn.shape[0]) if neighbours_first else knn.shape
+    return values.index_select(0, rows).view(*shape, values.shape[1])
+
+
 def neighbour_max(values: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
     """``max_j values[knn[i, j]]`` per channel: [N, C] from [N, C] values and [N, k] knn."""
     if torch.is_grad_enabled() and values.requires_grad:
         return NeighbourMax.apply(values, knn)
-    # No gradient to route, so no argmax: torch's max with indices costs 40x its amax on CPU.
-    return values[knn.T].amax(dim=0)
+    # No gradient to route, so no argmax: torch's max with indices costs ~10x its amax on
+    # CPU, and amax is fastest over the leading dimension.
+    return gathered_neighbours(values, knn, neighbours_first=True).amax(dim=0)
 
 
 class NeighbourMax(torch.autograd.Function):
@@ -57,7 +70,8 @@ class NeighbourMax(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, values: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
-        best, which = values[knn.T].max(dim=0)  # over the k neighbours of [k, N, C]
+        # max with indices is fastest over the middle dimension of [N, k, C] on CPU
+        best, which = gathered_neighbours(values, knn).max(dim=1)
         ctx.save_for_backward(torch.gather(knn, 1, which))  # the argmax rows of values
         ctx.rows = len(values)
         return best

@@ -77,9 +77,10 @@ class Subject:
     def forward(self, pose: dict) -> dict[str, np.ndarray]:
         """World 4x4 transform of every joint for a pose (see the module docstring)."""
         frames: dict[str, np.ndarray] = {}
-        for name, (parent, _) in JOINTS.items():
+        rotations = joint_rotations(pose)
+        for name, (parent, _), rotation in zip(JOINTS, JOINTS.values(), rotations, strict=True):
             local = np.eye(4)
-            local[:3, :3] = joint_rotation(name, pose.get(name, (0.0, 0.0, 0.0)))
+            local[:3, :3] = rotation
             local[:3, 3] = self._offset(name)
             if parent is None:
                 local[:3, 3] += np.asarray(pose.get("root_pos", (0.0, 0.0, 0.0)))
@@ -116,13 +117,16 @@ class Subject:
     def geom_poses(self, pose: dict) -> tuple[np.ndarray, np.ndarray]:
         """World positions [G, 3] and quaternions (wxyz) [G, 4] of the geoms."""
         frames = self.forward(pose)
-        pos, quat = [], []
-        for _, _, joint, local_pos, local_quat, _ in self.geom_table:
+        pos, world = [], []
+        for _, _, joint, local_pos, _, _ in self.geom_table:
             frame = frames[joint]
             pos.append(frame[:3, :3] @ local_pos + frame[:3, 3])
-            rot = Rotation.from_matrix(frame[:3, :3]) * Rotation.from_quat(np.roll(local_quat, -1))
-            quat.append(np.roll(rot.as_quat(), 1))
-        return np.asarray(pos), np.asarray(quat)
+            world.append(frame[:3, :3])
+        # One stacked Rotation for all geoms: scipy's per-object overhead, not the
+        # arithmetic, made this a fifth of every simulation step.
+        local = np.roll([g[4] for g in self.geom_table], -1, axis=1)
+        rot = Rotation.from_matrix(np.stack(world)) * Rotation.from_quat(local)
+        return np.asarray(pos), np.roll(rot.as_quat(), 1, axis=1)
 
     # Measurements the sewing patterns are cut to (rest pose).
     def chest_radii(self) -> np.ndarray:
@@ -145,12 +149,18 @@ class Subject:
         return np.asarray(GEOMS["pelvis"][3][:2]) * self.girth
 
 
-def joint_rotation(joint: str, angles_deg) -> np.ndarray:
-    rx, ry, rz = np.deg2rad(np.asarray(angles_deg, dtype=np.float64))
-    if joint.endswith("_r"):
-        ry, rz = -ry, -rz
-    return (Rotation.from_euler("z", rz) * Rotation.from_euler("x", rx)
-            * Rotation.from_euler("y", ry)).as_matrix()
+# The "_r" joints' y and z angles are mirrored (module docstring).
+_MIRRORED = np.array([name.endswith("_r") for name in JOINTS])
+
+
+def joint_rotations(pose: dict) -> np.ndarray:
+    """Rz @ Rx @ Ry of every joint of :data:`JOINTS`, in its order: [J, 3, 3]."""
+    angles = np.deg2rad(np.array([pose.get(name, (0.0, 0.0, 0.0)) for name in JOINTS],
+                                 dtype=np.float64))
+    rx, ry, rz = angles.T
+    ry, rz = np.where(_MIRRORED, -ry, ry), np.where(_MIRRORED, -rz, rz)
+    return (Rotation.from_euler("z", rz[:, None]) * Rotation.from_euler("x", rx[:, None])
+            * Rotation.from_euler("y", ry[:, None])).as_matrix()
 
 
 # Subjects for the cross-subject experiment: height and girth differ.

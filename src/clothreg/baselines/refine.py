@@ -130,7 +130,7 @@ class _SymmetricSolve(torch.autograd.Function):
 def point_to_plane_energy(vertices: torch.Tensor, points: torch.Tensor, normals: torch.Tensor,
                           nearest: torch.Tensor, delta: float) -> torch.Tensor:
     """Σ_p ϱ((y_p − v_{N(p)})ᵀ n_p) with fixed nearest vertices N(p) (as ICP)."""
-    offsets = ((points - vertices[nearest]) * normals).sum(-1)
+    offsets = ((points - vertices.index_select(0, nearest)) * normals).sum(-1)
     return huber(offsets, delta).sum()
 
 
@@ -163,10 +163,18 @@ def best_rotations(vertices: torch.Tensor, rest: torch.Tensor, i: torch.Tensor, 
     return rotation
 
 
-def arap_energy(vertices: torch.Tensor, rest: torch.Tensor, rotations: torch.Tensor,
-                i: torch.Tensor, j: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    e_rest = torch.einsum("eab,eb->ea", rotations[i], rest[i] - rest[j])
-    residual = (vertices[i] - vertices[j]) - e_rest
+def rotated_rest_edges(rest: torch.Tensor, rotations: torch.Tensor, i: torch.Tensor,
+                       j: torch.Tensor) -> torch.Tensor:
+    """R_i (p_i − p_j) of every edge: fixed between two rotation updates, so computed once
+    for all the iterations between them."""
+    return torch.einsum("eab,eb->ea", rotations[i], rest[i] - rest[j])
+
+
+def arap_energy(vertices: torch.Tensor, rotated_rest: torch.Tensor, i: torch.Tensor,
+                j: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Σ_ij w_ij ‖(v_i − v_j) − R_i (p_i − p_j)‖², the rotated rest edges given."""
+    # index_select: the same values and gradients as vertices[i], a third cheaper on CPU
+    residual = (vertices.index_select(0, i) - vertices.index_select(0, j)) - rotated_rest
     return (w * (residual * residual).sum(-1)).sum()
 
 
@@ -252,7 +260,9 @@ class Refiner:
         """The discrete parts held fixed between updates: nearest vertices, ARAP rotations."""
         state["nearest"] = nearest_index(points, v)
         if self.method == "arap":
-            state["rotations"] = best_rotations(v, self._rest, *self._edges)
+            i, j, w = self._edges
+            state["rotated_rest"] = rotated_rest_edges(
+                self._rest, best_rotations(v, self._rest, i, j, w), i, j)
 
     def energy(self, v: torch.Tensor, v0: torch.Tensor, points: torch.Tensor,
                normals: torch.Tensor, state: dict[str, torch.Tensor],
@@ -264,5 +274,5 @@ class Refiner:
             return data + self.settings.lambda_lap * (diff * diff).sum(-1).mean()
         if self.method == "arap":
             return data + self.settings.lambda_arap * arap_energy(
-                v, self._rest, state["rotations"], *self._edges)
+                v, state["rotated_rest"], *self._edges)
         return data

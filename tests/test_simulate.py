@@ -159,15 +159,14 @@ def test_geom_poses_follow_the_documented_joint_convention():
     subject = SUBJECTS["subject_02"]
     pose = {name: tuple(rng.uniform(-90, 90, 3)) for name in JOINTS}
     pose["root_pos"] = (0.1, -0.05, 0.02)
-    world = {}
+    rest, world = subject.forward({}), {}
     for name, (parent, _) in JOINTS.items():
         rx, ry, rz = pose[name]
         if name.endswith("_r"):
             ry, rz = -ry, -rz
         local = np.eye(4)
         local[:3, :3] = _axis_rotation(2, rz) @ _axis_rotation(0, rx) @ _axis_rotation(1, ry)
-        local[:3, 3] = subject.forward({})[name][:3, 3] - (
-            subject.forward({})[parent][:3, 3] if parent else np.zeros(3))
+        local[:3, 3] = rest[name][:3, 3] - (rest[parent][:3, 3] if parent else 0.0)
         if parent is None:
             local[:3, 3] += pose["root_pos"]
         world[name] = local if parent is None else world[parent] @ local

@@ -78,7 +78,7 @@ class Subject:
         """World 4x4 transform of every joint for a pose (see the module docstring)."""
         frames: dict[str, np.ndarray] = {}
         rotations = joint_rotations(pose)
-        for name, (parent, _), rotation in zip(JOINTS, JOINTS.values(), rotations, strict=True):
+        for (name, (parent, _)), rotation in zip(JOINTS.items(), rotations, strict=True):
             local = np.eye(4)
             local[:3, :3] = rotation
             local[:3, 3] = self._offset(name)

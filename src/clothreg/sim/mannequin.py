@@ -124,9 +124,13 @@ class Subject:
             world.append(frame[:3, :3])
         # One stacked Rotation for all geoms: scipy's per-object overhead, not the
         # arithmetic, made this a fifth of every simulation step.
-        local = np.roll([g[4] for g in self.geom_table], -1, axis=1)
-        rot = Rotation.from_matrix(np.stack(world)) * Rotation.from_quat(local)
+        rot = Rotation.from_matrix(np.stack(world)) * self._geom_local_rotations
         return np.asarray(pos), np.roll(rot.as_quat(), 1, axis=1)
+
+    @cached_property
+    def _geom_local_rotations(self) -> Rotation:
+        """The geoms' local orientations (:attr:`geom_table`), fixed for the subject."""
+        return Rotation.from_quat(np.roll([g[4] for g in self.geom_table], -1, axis=1))
 
     # Measurements the sewing patterns are cut to (rest pose).
     def chest_radii(self) -> np.ndarray:

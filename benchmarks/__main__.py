@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import os
@@ -18,6 +19,25 @@ HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 
 
+def cpu_kind() -> str:
+    """The CPU's model and whether it computes bf16 natively: machines of one model name
+    differ by that (AVX512-BF16 or AMX against AVX2 only), and the demo's prior and sampler
+    take bf16 where it is native, so the same entry is ~2x apart between the two."""
+    model = platform.processor() or "unknown CPU"
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    try:
+        import torch
+
+        from clothreg.prior.model import native_bf16
+    except ImportError:
+        return model
+    return f"{model}, {'native' if native_bf16(torch.device('cpu')) else 'no native'} bf16"
+
+
 def machine() -> dict:
     gpu = None
     try:
@@ -27,8 +47,9 @@ def machine() -> dict:
             gpu = torch.cuda.get_device_name(0)
     except ImportError:
         pass
-    return {"cores": os.cpu_count(), "gpu": gpu, "python": platform.python_version(),
-            "platform": platform.platform(), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    return {"cores": os.cpu_count(), "cpu": cpu_kind(), "gpu": gpu,
+            "python": platform.python_version(), "platform": platform.platform(),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def run_one(name: str, out: str) -> None:
@@ -44,8 +65,9 @@ def run_one(name: str, out: str) -> None:
 
 def markdown(entries: list[dict], info: dict) -> str:
     lines = [f"# clothreg benchmarks (last run {info['date']})", "",
-             f"{info['cores']} cores, GPU: {info['gpu'] or 'none'}, Python {info['python']}; "
-             "each entry says when it was measured.", "",
+             f"{info['cores']} cores ({info.get('cpu', 'CPU not recorded')}), GPU: "
+             f"{info['gpu'] or 'none'}, Python {info['python']}; each entry says when and on "
+             "which CPU it was measured (entries from before 2026-12-24 did not record it).", "",
              "| stage | benchmark | wall (s) | throughput | peak mem (MB) | notes |",
              "|---|---|---:|---:|---:|---|"]
     for e in entries:
@@ -84,6 +106,7 @@ def main() -> int:
     for entry in entries:
         entry.setdefault("gpu", bool(info["gpu"]))
         entry.setdefault("measured", info["date"])
+        entry.setdefault("cpu", info["cpu"])
     RESULTS.mkdir(exist_ok=True)
     from clothreg.atomic import save_json, save_text
 
@@ -100,7 +123,9 @@ def kept_entries(path: Path, rerun: set[str]) -> list[dict]:
         return []
     previous = json.loads(path.read_text())
     date = previous.get("machine", {}).get("date", "")
-    return [{"measured": date, **e} for e in previous.get("entries", [])
+    # An entry of an earlier run names its own CPU; one from before entries did is not
+    # given the last run's, which may be another machine's.
+    return [{"measured": date, "cpu": "not recorded", **e} for e in previous.get("entries", [])
             if e.get("module") not in rerun]
 
 

@@ -1,4 +1,8 @@
-"""SyNoRiM inference seconds per frame at the demo scale (issue budget: <= 2 s on 2 cores).
+"""SyNoRiM inference seconds per frame at the demo scale.
+
+The first budget, <= 2 s a frame, was set before the demo took 16 test passes (the mean of
+16 random subsets' targets, chosen on validation frames, docs/coarse.md); each entry
+records its ``test_passes``; on one AVX2 core 16 passes cost 1.9-2.3 s a frame (2026-12-24).
 
 Inference cost does not depend on the trained weights, so an untrained model with the demo
 config's architecture is timed on a demo-sized template (~3k vertices) and on one the

@@ -67,7 +67,7 @@ def markdown(entries: list[dict], info: dict) -> str:
     lines = [f"# clothreg benchmarks (last run {info['date']})", "",
              f"{info['cores']} cores ({info.get('cpu', 'CPU not recorded')}), GPU: "
              f"{info['gpu'] or 'none'}, Python {info['python']}; each entry says when and on "
-             "which CPU it was measured (entries from before 2026-12-24 did not record it).", "",
+             "which CPU it was measured ('not recorded': measured before entries named it).", "",
              "| stage | benchmark | wall (s) | throughput | peak mem (MB) | notes |",
              "|---|---|---:|---:|---:|---|"]
     for e in entries:

@@ -123,8 +123,8 @@ def kept_entries(path: Path, rerun: set[str]) -> list[dict]:
         return []
     previous = json.loads(path.read_text())
     date = previous.get("machine", {}).get("date", "")
-    # An entry of an earlier run names its own CPU; one from before entries did is not
-    # given the last run's, which may be another machine's.
+    # Entries name their own CPU; an older one that does not is marked so, never given the
+    # last run's CPU (which may be another machine's).
     return [{"measured": date, "cpu": "not recorded", **e} for e in previous.get("entries", [])
             if e.get("module") not in rerun]
 

@@ -29,7 +29,7 @@ def test_kept_entries_keep_their_own_cpu_and_never_take_the_last_runs(tmp_path: 
 
 def test_cpu_kind_says_whether_bf16_is_native_and_the_table_shows_it() -> None:
     kind = cpu_kind()
-    assert kind.endswith(("native bf16", "no native bf16"))
+    assert kind.endswith(" native bf16")  # "..., native bf16" or "..., no native bf16"
     info = {"date": "d", "cores": 2, "cpu": kind, "gpu": None, "python": "3.11"}
     text = markdown([{"stage": "s", "name": "n", "wall_s": 1.0, "cpu": kind}], info)
     assert text.count(kind) == 2  # the header and the entry's notes

@@ -4,7 +4,7 @@ import sys
 from pathlib import Path
 
 from snakemake.exceptions import WorkflowError
-from snakemake.utils import min_version, validate
+from snakemake.utils import min_version
 
 min_version("9.0")
 
@@ -16,18 +16,19 @@ if not workflow.overwrite_configfiles:
     configfile: "config/config.yaml"
 
 
-validate(config, "workflow/schemas/config.schema.yaml")
-# Checks across keys that a schema cannot express (tau <= sample_steps, offset < stride),
-# by the package's own code from this checkout, as every job imports it.
+# The schema (one line naming the key, not Snakemake's dump of the schema), its defaults,
+# and the checks across keys that a schema cannot express (tau <= sample_steps, offset <
+# stride), by the package's own code from this checkout, as every job imports it.
 sys.path.insert(0, str(Path(workflow.basedir) / "src"))
-from clothreg.config import check_config_values
+from clothreg.config import validate_config
 from clothreg.errors import ConfigError
 from clothreg.gpus import gpus_here
 
+CONFIG_FILES = ", ".join(str(f) for f in workflow.overwrite_configfiles) or "config/config.yaml"
 try:
-    check_config_values(config)
+    validate_config(config, Path(workflow.basedir) / "workflow/schemas/config.schema.yaml")
 except ConfigError as exc:
-    raise WorkflowError(f"invalid config: {exc}") from None
+    raise WorkflowError(f"{CONFIG_FILES}: {exc}") from None
 try:
     gpus_here()  # the GPUs the rules' `gpu` resources count on (CLOTHREG_GPUS or nvidia-smi)
 except ConfigError as exc:

@@ -117,8 +117,13 @@ def test_invalid_config_stops_with_the_key(tmp_path):
     config["normalize"]["max_itre"] = 3
     (tmp_path / "bad.yaml").write_text(yaml.safe_dump(config))
     result = snakemake("-n", "--configfile", str(tmp_path / "bad.yaml"))
+    out = result.stdout + result.stderr
     assert result.returncode != 0
-    assert "max_itre" in result.stdout + result.stderr
+    # one line names the file and the key, not Snakemake's dump of the schema
+    named = [line for line in out.splitlines() if "max_itre" in line]
+    assert len(named) == 1 and str(tmp_path / "bad.yaml") in named[0], out
+    assert "invalid config at normalize" in named[0]
+    assert len(out.splitlines()) < 10, out
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ CONFIG_FILES = ", ".join(str(f) for f in workflow.overwrite_configfiles) or "con
 try:
     validate_config(config, Path(workflow.basedir) / "workflow/schemas/config.schema.yaml")
 except ConfigError as exc:
-    raise WorkflowError(f"{CONFIG_FILES}: {exc}") from None
+    raise WorkflowError(f"{CONFIG_FILES}: invalid config: {exc}") from None
 try:
     gpus_here()  # the GPUs the rules' `gpu` resources count on (CLOTHREG_GPUS or nvidia-smi)
 except ConfigError as exc:

@@ -250,7 +250,7 @@ def test_a_patched_prior_maps_full_maps_and_loads_from_its_folder(tiny_garment, 
     x = x_t.clone().requires_grad_(True)
     prior.eps(x, 500)[0, :, row, col].sum().backward()
     assert x.grad[0, :, row - 1:row + 2, col - 1:col + 2].abs().sum() > 0
-    with pytest.raises(InputError, match="patch size 3"):
+    with pytest.raises(ConfigError, match="patch size 3"):
         unet_kwargs(PriorSettings.from_dict({**TINY, "patch_size": 3}), 16)
 
 

@@ -660,6 +660,28 @@ def _smoke_config() -> dict:
      "'walk' is not simulated for tshirt1"),
     (lambda c: c["splits"].update(validation_clips=["arms_diagonal_overhead"]),
      "'arms_diagonal_overhead' is not simulated for skirt1"),
+    (lambda c: c["splits"].update(extrapolation_clips=["torso_twist"],
+                                  validation_clips=["torso_twist"]),
+     "'torso_twist' is also an extrapolation clip"),
+    (lambda c: c["simulation"].update(extrapolation_clip={"tshirt": "arms_diagonal_overhead"}),
+     "validation clip must differ"),
+    (lambda c: c["simulation"].update(fps=1000.0), "fps × dt must be <= 1"),
+    (lambda c: c["simulation"].update(subjects=["subject_00", "subject_00"]), "non-unique"),
+    # the tune job samples the garment's prior: its steps bound the candidates'
+    (lambda c: c["tune"].update(registration={"sample_steps": [5000]}), "train_timesteps"),
+    (lambda c: c["tune"].update(registration={"prior": ["prior"]}), "selects an input"),
+    # the smoke prior halves the 32-pixel maps twice (3 U-Net levels), the VAE 4 times
+    (lambda c: c["uv"].update(resolution=30), "prior: UV resolution 30 is not divisible by 4"),
+    (lambda c: c["prior"].update(patch_size=3), "not divisible by 12"),
+    (lambda c: c.setdefault("baselines", {}).setdefault("vae", {}).update(
+        channels=[8, 8, 8, 8, 8, 8]), "baselines/vae: UV resolution 32 is not divisible"),
+    (lambda c: c.setdefault("baselines", {}).setdefault("vae", {}).update(groups=3),
+     "groups=3"),
+    (lambda c: c["scans"]["rig"].update(side_cameras=0, top_cameras=0), "at least 1"),
+    (lambda c: c["scans"].update(points=10_000_000), "twice the rig"),
+    (lambda c: c["scans"]["noise"].update(gaussian=[2.0, 2.0000001]), "two levels"),
+    (lambda c: c["scans"]["noise"].update(gaussian=[]),
+     "experiments/noise: names methods, but scans/noise"),
 ])
 def test_a_bad_config_value_is_refused_before_any_job(change, words):
     config = _smoke_config()

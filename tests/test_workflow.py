@@ -122,7 +122,7 @@ def test_invalid_config_stops_with_the_key(tmp_path):
     # one line names the file and the key, not Snakemake's dump of the schema
     named = [line for line in out.splitlines() if "max_itre" in line]
     assert len(named) == 1 and str(tmp_path / "bad.yaml") in named[0], out
-    assert "invalid config at normalize" in named[0]
+    assert "invalid config: normalize: Additional properties" in named[0]
     assert len(out.splitlines()) < 10, out
 
 
@@ -296,6 +296,30 @@ def test_a_missing_frames_folder_stops_the_dry_run_in_one_line(tmp_path):
     lines = [line for line in out.splitlines() if "absent" in line]
     assert lines and "garments/grid/frames" in lines[0] and "does not exist" in lines[0]
     assert "Traceback" not in out
+
+
+@pytest.mark.parametrize("key", ["user_scans", "table"])
+def test_a_missing_scans_folder_or_frames_table_stops_the_dry_run(tmp_path, key):
+    """A user's scans or an ingest table that is not there stops `snakemake -n` naming the
+    config key, not as a missing input file later."""
+    from conftest import write_ingest_inputs
+
+    write_ingest_inputs(tmp_path)
+    garment = {"source": "ingest", "frames": str(tmp_path / "frames"),
+               "template": str(tmp_path / "template.obj")}
+    config = {"run": "gone", "garments": {"grid": garment}}
+    if key == "table":
+        garment["table"] = str(tmp_path / "absent.csv")
+    else:
+        config["user_scans"] = {"grid": str(tmp_path / "absent")}
+    (tmp_path / "gone.yaml").write_text(yaml.safe_dump(config))
+    result = snakemake("-n", "-q", "--configfile", str(tmp_path / "gone.yaml"), "-d", str(tmp_path))
+    out = result.stdout + result.stderr
+    assert result.returncode != 0
+    named = "user_scans/grid" if key == "user_scans" else "garments/grid/table"
+    lines = [line for line in out.splitlines() if "absent" in line]
+    assert lines and named in lines[0] and "no such" in lines[0], out
+    assert "Traceback" not in out and "MissingInput" not in out
 
 
 def test_synorim_training_does_not_read_its_test_time_settings():

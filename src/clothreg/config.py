@@ -39,7 +39,7 @@ def _schema_error(spec: dict, value: Any, prefix: str) -> None:
     if error is not None:
         key = "/".join(str(p) for p in (prefix, *error.absolute_path) if p != "") \
             or "<top level>"
-        raise ConfigError(f"invalid config at {key}: {error.message}")
+        raise ConfigError(f"{key}: {error.message}")
 
 
 def validate_config(config: dict[str, Any], schema: str | os.PathLike[str] = SCHEMA) -> dict:
@@ -102,15 +102,31 @@ def check_config_values(config: Mapping[str, Any]) -> None:
     if outside:
         raise ConfigError(f"experiments/garments: {outside[0]!r} is not a garment of this "
                           f"config (garments: {garments})")
+    noise = blocks["scans"].noise
+    if blocks["experiments"].noise and not (noise.gaussian or noise.laplace):
+        raise ConfigError("experiments/noise: names methods, but scans/noise has no "
+                          "gaussian or laplace level to run them on")
     check_subjects(config, blocks)
     check_split_clips(config, blocks)
+    check_priors(config, blocks)
+
+
+def check_priors(config: Mapping[str, Any], blocks: Mapping[str, Settings]) -> None:
+    """Every prior fits the UV maps, and every variant (and tune candidate) samples a prior
+    that exists, in no more steps than it was trained with."""
     registration, prior = blocks["registration"], blocks["prior"]
     floor = blocks["evaluation"].floor_method
     if floor not in registration.variants:
         raise ConfigError(f"evaluation/floor_method: {floor!r} is not a registration variant "
                           f"(has {sorted(registration.variants)})")
-    check_tune_sweep(registration.variant(floor), blocks["tune"].registration)
+    check_tune_sweep(registration.variant(floor), blocks["tune"].registration,
+                     prior.train_timesteps)
     priors = {"prior": prior, **prior_variant_settings(config)}
+    resolution = blocks["uv"].resolution
+    for name, settings in priors.items():
+        settings.check_resolution(resolution, name if name == "prior" else
+                                  f"prior_variants/{name}")
+    blocks["baselines"].vae.check_resolution(resolution, "baselines/vae")
     for name in registration.variants:
         settings = registration.variant(name)
         where = f"registration/variants/{name}"
@@ -123,13 +139,19 @@ def check_config_values(config: Mapping[str, Any]) -> None:
                               f"the train_timesteps={steps} of {settings.prior}")
 
 
-def check_tune_sweep(base: Settings, sweep: Mapping[str, list[Any]]) -> None:
+def check_tune_sweep(base: Settings, sweep: Mapping[str, list[Any]],
+                     train_timesteps: int) -> None:
     """Every candidate of the ``tune`` sweep (its base, the floor method's variant, with
-    one swept value) is a valid setting: a bad value is refused now, not when its tune
-    job starts, hours into the run."""
+    one swept value) is a valid setting for the garment's prior, which the sweep samples:
+    a bad value is refused now, not when its tune job starts, hours into the run."""
     for key, values in sweep.items():
         for value in values:
-            type(base).from_dict({**base.to_dict(), key: value}, where="tune/registration")
+            candidate = type(base).from_dict({**base.to_dict(), key: value},
+                                             where="tune/registration")
+            if candidate.sample_steps > train_timesteps:
+                raise ConfigError(f"tune/registration/{key}: sample_steps="
+                                  f"{candidate.sample_steps} exceeds the prior's "
+                                  f"train_timesteps={train_timesteps}")
 
 
 def capture_garments(config: Mapping[str, Any]) -> dict[str, str]:
@@ -440,4 +462,4 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         return validate_config(config)
     except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
+        raise ConfigError(f"{path}: invalid config: {exc}") from exc

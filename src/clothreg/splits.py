@@ -85,6 +85,10 @@ class SplitSettings(Settings):
             raise ConfigError(f"{where}/validation_offset: {held} must be less than "
                               f"{where}/stride and differ from {where}/offset (else "
                               "validation frames are test frames)")
+        both = sorted(set(self.extrapolation_clips) & set(self.validation_clips))
+        if both:
+            raise ConfigError(f"{where}/validation_clips: {both[0]!r} is also an "
+                              "extrapolation clip (a frame is in one set only)")
 
 
 def flagged_mask(frames: pd.DataFrame, column: str, clips: Sequence[str] = ()) -> np.ndarray:

@@ -139,11 +139,31 @@ def require_template(garment: str) -> None:
                             f"no such file (relative to {Path.cwd()})")
 
 
+def require_table(garment: str) -> None:
+    """An ingested garment's frames table, if it names one, exists (one line, at the start)."""
+    table = config["garments"][garment].get("table")
+    if table and not Path(table).is_file():
+        raise WorkflowError(f"invalid config: garments/{garment}/table: {table}: "
+                            f"no such file (relative to {Path.cwd()})")
+
+
+def require_user_scans(garment: str) -> str:
+    """A garment's folder (or file) of scans to register, which must exist at the start
+    unless a rule makes it (a path in the results folder, as the smoke run's)."""
+    scans = config["user_scans"][garment]
+    made_here = Path(scans).resolve().is_relative_to(Path(RESULTS).resolve())
+    if not made_here and not Path(scans).exists():
+        raise WorkflowError(f"invalid config: user_scans/{garment}: {scans}: no such scan "
+                            f"folder or file (relative to {Path.cwd()})")
+    return scans
+
+
 def listed_frames(garment: str) -> list[str]:
     """An ingested garment's frame files; a missing or empty folder or template stops the
     run at its start, in one line naming it."""
     settings = config["garments"][garment]
     require_template(garment)
+    require_table(garment)
     try:
         files = list_frame_files(settings["frames"], settings.get("files"), settings["template"])
     except InputError as error:
@@ -454,7 +474,7 @@ def coarse_model(wildcards):
 
 
 # --- garment bundles and a user's scans (bundle.smk) -------------------------------
-USER_SCANS = config["user_scans"]
+USER_SCANS = {garment: require_user_scans(garment) for garment in config["user_scans"]}
 BUNDLE = f"{RESULTS}/bundles/{{garment}}.clothreg"
 
 

@@ -55,6 +55,7 @@ properties:
         description: target number of garment vertices (the sewn mesh gets about this many)
       subjects:
         type: array
+        uniqueItems: true
         minItems: 1
         items: {enum: [subject_00, subject_01, subject_02, subject_03, subject_04]}
         default: [subject_00]
@@ -66,12 +67,12 @@ properties:
         default: null
         oneOf:
           - type: "null"
-          - {type: array, minItems: 1, items: {$ref: "#/$defs/clip"}}
+          - {type: array, minItems: 1, uniqueItems: true, items: {$ref: "#/$defs/clip"}}
           - type: object
             additionalProperties: false
             properties:
-              tshirt: {type: array, minItems: 1, items: {$ref: "#/$defs/clip"}}
-              skirt: {type: array, minItems: 1, items: {$ref: "#/$defs/clip"}}
+              tshirt: {type: array, minItems: 1, uniqueItems: true, items: {$ref: "#/$defs/clip"}}
+              skirt: {type: array, minItems: 1, uniqueItems: true, items: {$ref: "#/$defs/clip"}}
       extrapolation_clip:
         type: object
         additionalProperties: false
@@ -185,6 +186,7 @@ properties:
         description: position of the first interpolation frame among the ordinary frames (< stride)
       extrapolation_clips:
         type: array
+        uniqueItems: true
         items: {type: string}
         default: []
         description: clips of the extrapolation set, besides frames flagged 'extrapolation' in frames.parquet
@@ -204,11 +206,13 @@ properties:
           frames are held out of every training and are where settings are chosen
       validation_clips:
         type: array
+        uniqueItems: true
         items: {type: string}
         default: []
         description: clips of the extrapolation validation set, besides frames flagged 'validation' in frames.parquet
       subjects:
         type: array
+        uniqueItems: true
         items: {type: string}
         description: >-
           subjects whose frames make the sets above (the paper's Table 2: one); the other
@@ -333,11 +337,13 @@ properties:
         properties:
           gaussian:
             type: array
+            uniqueItems: true
             items: {type: number, exclusiveMinimum: 0}
             default: []
             description: standard deviations sigma (mm) of Gaussian noise on point positions
           laplace:
             type: array
+            uniqueItems: true
             items: {type: number, exclusiveMinimum: 0}
             default: []
             description: scales b (mm) of Laplace noise on point positions
@@ -415,6 +421,7 @@ properties:
         description: ResNet layers per U-Net block
       attention_levels:
         type: array
+        uniqueItems: true
         items: {type: integer, minimum: 0}
         default: []
         description: indices of the levels whose blocks have self-attention (0 = full resolution)
@@ -625,6 +632,7 @@ properties:
       max_rms_mm: {type: number, exclusiveMinimum: 0, default: 8.0}
       extent_ratio:
         type: array
+        uniqueItems: true
         minItems: 2
         maxItems: 2
         items: {type: number, exclusiveMinimum: 0}
@@ -700,9 +708,10 @@ properties:
         description: >-
           registration setting -> values, each varied alone around the variant
           `evaluation.floor_method` (ours)
-        additionalProperties: {type: array, minItems: 1}
+        additionalProperties: {type: array, minItems: 1, uniqueItems: true}
       coarse_iterations:
         type: array
+        uniqueItems: true
         items: {type: integer, minimum: 1}
         default: [1, 2, 3, 4]
         description: SyNoRiM test_iterations evaluated on the validation frames
@@ -983,11 +992,13 @@ properties:
     properties:
       garments:
         type: array
+        uniqueItems: true
         items: {type: string}
         default: []
         description: garments of every study (the paper's is tshirt1); empty = every garment
       noise:
         type: array
+        uniqueItems: true
         items: {type: string}
         default: []
         description: >-
@@ -995,16 +1006,19 @@ properties:
           each run as <method>@<kind>_<level> on every noisy scan set of scans.noise
       table3:
         type: array
+        uniqueItems: true
         items: {type: string}
         default: []
         description: registration variants that differ in tau (the paper's 40, 30, 20, 10, 0)
       seams:
         type: array
+        uniqueItems: true
         items: {type: string}
         default: []
         description: registration variants with and without seam stitching (their `stitch`)
       prediction:
         type: array
+        uniqueItems: true
         items: {type: string}
         default: []
         description: >-
@@ -1012,6 +1026,7 @@ properties:
           prior against a prior_variants entry such as x0-prediction)
       cross_subject:
         type: array
+        uniqueItems: true
         items: {type: string}
         default: []
         description: >-

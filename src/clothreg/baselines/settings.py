@@ -83,6 +83,17 @@ class VAESettings(Settings):
             raise ConfigError(f"{where}.channels: must not be empty")
         if not 1 <= len(self.latent_channels) <= len(self.channels):
             raise ConfigError(f"{where}: 1 <= len(latent_channels) <= len(channels)")
+        # each level's GroupNorm takes min(groups, channels) groups
+        uneven = [c for c in self.channels if c % min(self.groups, c)]
+        if uneven:
+            raise ConfigError(f"{where}.channels {uneven} are not divisible by "
+                              f"groups={self.groups}")
+
+    def check_resolution(self, resolution: int, where: str = "baselines.vae") -> None:
+        """The UV maps must halve evenly at every encoder level."""
+        if resolution % (2 ** len(self.channels)):
+            raise ConfigError(f"{where}: UV resolution {resolution} is not divisible by "
+                              f"2^{len(self.channels)} (one halving per level of channels)")
 
     def model_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()

@@ -24,7 +24,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from clothreg.baselines.settings import VAESettings
-from clothreg.errors import ConfigError
 from clothreg.neighbours import nearest_index
 
 
@@ -38,9 +37,6 @@ class CompositionalVAE(nn.Module):
                  latent_channels: tuple[int, ...] = (8, 4), groups: int = 8) -> None:
         super().__init__()
         channels, latent_channels = tuple(channels), tuple(latent_channels)
-        if resolution % (2 ** len(channels)):
-            raise ConfigError(f"baselines.vae: resolution {resolution} is not divisible by "
-                              f"2^{len(channels)} (one halving per level of channels)")
         self.resolution = resolution
         self.latent_channels = latent_channels
         self.stem = _block(3, channels[0], groups)
@@ -94,6 +90,7 @@ class CompositionalVAE(nn.Module):
 
 
 def build_vae(settings: VAESettings, resolution: int) -> CompositionalVAE:
+    settings.check_resolution(resolution)
     return CompositionalVAE(resolution, settings.channels, settings.latent_channels,
                             settings.groups)
 

@@ -37,12 +37,9 @@ LAYOUT_FILE = "layout.safetensors"
 def unet_kwargs(settings: PriorSettings, resolution: int) -> dict[str, Any]:
     """Keyword arguments of ``UNet2DModel`` for the settings (also stored in config.json):
     at ``resolution / patch_size`` with ``3 patch_size²`` channels."""
+    settings.check_resolution(resolution)
     levels = len(settings.block_out_channels)
     patch = settings.patch_size
-    factor = patch * 2 ** (levels - 1)
-    if resolution % factor:
-        raise InputError(f"UV resolution {resolution} is not divisible by {factor} "
-                         f"({levels} U-Net levels, patch size {patch})")
     attn = set(settings.attention_levels)
     down = [("AttnDownBlock2D" if i in attn else "DownBlock2D") for i in range(levels)]
     up = [("AttnUpBlock2D" if i in attn else "UpBlock2D") for i in reversed(range(levels))]

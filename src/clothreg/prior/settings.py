@@ -83,6 +83,14 @@ class PriorSettings(Settings):
     grid_samples: int = 8
     quality_samples: int = 16
 
+    def check_resolution(self, resolution: int, where: str = "prior") -> None:
+        """The UV maps, patched, must halve evenly at every U-Net level."""
+        levels = len(self.block_out_channels)
+        factor = self.patch_size * 2 ** (levels - 1)
+        if resolution % factor:
+            raise ConfigError(f"{where}: UV resolution {resolution} is not divisible by "
+                              f"{factor} ({levels} U-Net levels, patch size {self.patch_size})")
+
     def check_values(self, where: str) -> None:
         check_device(self.device, f"{where}.device")
         if self.beta_start >= self.beta_end:

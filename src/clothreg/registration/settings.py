@@ -31,6 +31,11 @@ RANGES = {
 }
 
 
+# Variant keys that choose an input (which prior, which early targets) rather than a
+# setting of the sampler: the tune sweep reads the garment's prior and SyNoRiM's targets.
+INPUT_KEYS = ("coarse", "prior", "keypoints")
+
+
 @dataclass(frozen=True)
 class RegistrationSettings(Settings):
     """One variant of the method (the ``registration.variants.<name>`` config block)."""
@@ -139,5 +144,9 @@ class TuneSettings(Settings):
             if key not in known:
                 raise ConfigError(f"{where}/registration: {key!r} is not a registration "
                                   "setting")
+            if key in INPUT_KEYS:
+                raise ConfigError(f"{where}/registration/{key}: selects an input, which the "
+                                  "sweep does not vary (it reads the garment's prior and "
+                                  "SyNoRiM's validation targets)")
             if not isinstance(values, list) or not values:
                 raise ConfigError(f"{where}/registration/{key}: must be a non-empty list")

@@ -95,6 +95,9 @@ def scan_files(specs: Sequence[str | os.PathLike[str]]) -> list[Path]:
                 raise InputError(f"{path}: no scan files ({', '.join(SCAN_SUFFIXES)}) in it"
                                  f"{_mesh_hint(path)}")
         elif path.is_file():
+            if path.suffix.lower() not in (*SCAN_SUFFIXES, *MESH_SCAN_SUFFIXES):
+                raise InputError(f"{path}: not a scan file (expected "
+                                 f"{', '.join((*SCAN_SUFFIXES, *MESH_SCAN_SUFFIXES))})")
             found = [path]
         elif glob.has_magic(spec):
             found = [Path(p) for p in glob.glob(spec) if Path(p).is_file()]

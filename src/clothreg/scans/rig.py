@@ -128,12 +128,7 @@ def horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def build_rig(mean_vertices: np.ndarray, settings: RigSettings,
               up_axis: str | None = None) -> CameraRig:
     """The rig around the (normalised) mean shape, aimed at its bounding-box centre."""
-    s = settings
-    if s.side_cameras < 0 or s.top_cameras not in (0, 1) or s.side_cameras + s.top_cameras < 1:
-        raise ConfigError("scans.rig: need side_cameras >= 0, top_cameras in {0, 1} and at "
-                          "least one camera")
-    if min(s.width, s.height) < 1 or min(s.fx, s.fy) <= 0 or s.distance_mm <= 0:
-        raise ConfigError("scans.rig: width, height, fx, fy and distance_mm must be positive")
+    s = settings  # its ranges checked when it was made (RigSettings.check)
     vertices = np.asarray(mean_vertices, dtype=np.float64)
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     center = (lo + hi) / 2.0

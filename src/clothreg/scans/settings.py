@@ -48,6 +48,12 @@ class RigSettings(Settings):
 
     def check_values(self, where: str) -> None:
         check_axis(self.up_axis, f"{where}.up_axis")
+        if self.side_cameras + self.top_cameras < 1:
+            raise ConfigError(f"{where}: side_cameras + top_cameras must be at least 1")
+
+    def pixels(self) -> int:
+        """Every camera's pixels: an upper bound of the points a scan can have."""
+        return (self.side_cameras + self.top_cameras) * self.width * self.height
 
 
 @dataclass(frozen=True)
@@ -61,6 +67,15 @@ class NoiseSettings(Settings):
     gaussian: tuple[float, ...] = ()
     laplace: tuple[float, ...] = ()
     reestimate_normals: bool = True
+
+    def check_values(self, where: str) -> None:
+        from clothreg.scans.noise import noise_name
+
+        for kind in ("gaussian", "laplace"):
+            names = [noise_name(kind, level) for level in getattr(self, kind)]
+            twice = sorted({name for name in names if names.count(name) > 1})
+            if twice:  # both levels would write the same scan set
+                raise ConfigError(f"{where}.{kind}: two levels are both {twice[0]!r}")
 
 
 @dataclass(frozen=True)
@@ -92,6 +107,10 @@ class ScanSettings(Settings):
             raise ConfigError(f"{where}.up_axis_by_garment: must be a mapping")
         for garment, axis in self.up_axis_by_garment.items():
             check_axis(axis, f"{where}.up_axis_by_garment.{garment}")
+        if self.points > 2 * self.rig.pixels():  # fusion needs half of them seen
+            raise ConfigError(f"{where}.points: {self.points} is more than twice the rig's "
+                              f"{self.rig.pixels()} pixels (scans.rig: cameras × width × "
+                              "height)")
 
     def up_axis(self, garment: str | None) -> str:
         """The garment's own up axis where the block names one, else the rig's."""

@@ -97,6 +97,14 @@ class SimulationSettings(Settings):
                 raise ConfigError(f"{where}.{key}: must be a mapping, got {value!r}")
         _per_kind(self.extrapolation_clip, f"{where}.extrapolation_clip")
         _per_kind(self.validation_clip, f"{where}.validation_clip")
+        for kind in RARE_CLIPS:
+            rare = self.clip_of("extrapolation_clip", kind)
+            if rare and self.clip_of("validation_clip", kind) == rare:
+                raise ConfigError(f"{where}.validation_clip: the {kind} validation clip must "
+                                  f"differ from its extrapolation clip {rare!r}")
+        if self.fps * self.dt > 1:  # one frame at most per physics step
+            raise ConfigError(f"{where}.fps: {self.fps:g} frames a second is more than one "
+                              f"per physics step (dt={self.dt:g} s): fps × dt must be <= 1")
         for pattern, material in self.materials.items():
             _check_material(pattern, material, f"{where}.materials.{pattern}")
 

@@ -69,9 +69,6 @@ def resolve_settings(settings: SimulationSettings, pattern: str) -> dict:
     clips = settings.ordinary_clips(kind)
     rare = settings.clip_of("extrapolation_clip", kind)
     held = settings.clip_of("validation_clip", kind)
-    if rare and held == rare:
-        raise ConfigError(f"simulation: the {kind} validation clip must differ from its "
-                          f"extrapolation clip {rare!r}")
     for name in [*clips, *([rare] if rare else []), *([held] if held else [])]:
         get_clip(name)
     for name in cfg["subjects"]:

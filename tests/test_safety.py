@@ -766,6 +766,61 @@ def test_ingest_names_a_stray_mesh_and_suggests_pattern(case, capsys):
     one_error_line(capsys, "scan_raw.ply", "--pattern")
 
 
+def test_ingest_refuses_units_that_make_a_garment_larger_than_any(case, capsys):
+    root, _ = case
+    assert ingest_cli(root, "out", "--units", "m") == 1  # the frames are in mm
+    one_error_line(capsys, "template.obj", "more than any garment", "--units")
+    assert not (root / "out").exists()
+
+
+def test_ingest_refuses_a_pattern_outside_its_folder_and_a_garment_name_with_a_slash(
+        case, capsys):
+    root, template = case
+    trimesh.Trimesh(template.vertices, template.faces, process=False).export(root / "stray.ply")
+    assert ingest_cli(root, "out", "--pattern", "../*") == 1
+    one_error_line(capsys, "stray.ply", "reaches outside the frames directory")
+    assert ingest_cli(root, "out", "--garment", "a/b") == 1
+    one_error_line(capsys, "--garment 'a/b'")
+    assert not (root / "out").exists()
+
+
+def test_ingest_names_the_first_face_that_differs(case, capsys):
+    root, template = case
+    faces = template.faces.copy()
+    faces[2] = faces[2][::-1]
+    trimesh.Trimesh(deforming_sequence(template, n_frames=1)[0], faces,
+                    process=False).export(root / "frames" / "f001.ply")
+    assert ingest_cli(root, "out") == 1
+    one_error_line(capsys, "f001.ply", f"face 2 is {faces[2].tolist()}")
+
+
+def test_normalize_refuses_one_folder_as_frames_and_capture_and_names_a_bad_dataset(
+        case, capsys):
+    root, _ = case
+    assert ingest_cli(root, "data") == 0
+    assert main(["normalize", "--data", "data", "--capture", "data", "--out", "norm"]) == 1
+    one_error_line(capsys, "given as both --data and --capture")
+    vertices = np.load(root / "data" / "vertices.npy")
+    vertices[0, 0, 0] = np.nan
+    np.save(root / "data" / "vertices.npy", vertices)
+    assert main(["normalize", "--data", "data", "--out", "norm"]) == 1
+    one_error_line(capsys, f"{Path('data')}: dataset: vertices contain NaN")
+    assert not (root / "norm").exists()
+
+
+def test_a_config_that_is_not_yaml_and_a_missing_split_table_are_one_line(tmp_path, capsys):
+    from clothreg.config import load_config
+    from clothreg.splits import load_splits
+
+    (tmp_path / "bad.yaml").write_text("prior: [1, 2\nsteps: 3\n")
+    with pytest.raises(ConfigError) as error:
+        load_config(tmp_path / "bad.yaml")
+    assert "\n" not in str(error.value) and "not valid YAML (line 2" in str(error.value)
+    with pytest.raises(InputError, match="absent.parquet: cannot read split table "
+                                         r"\(no such file\)"):
+        load_splits(tmp_path / "absent.parquet")
+
+
 @pytest.mark.parametrize("flags,words", [
     (["--settings", '{"max_iter": 0}'], "normalize.max_iter: 0 must be >= 1"),
     (["--settings", '{"max_iter": 2.5}'], "expected an integer"),

@@ -60,12 +60,13 @@ def load_garment(folder: str | os.PathLike[str]) -> GarmentData:
     meta = read_json(folder / "meta.json", "dataset meta")
     if not isinstance(meta, dict):
         raise InputError(f"{folder / 'meta.json'}: must hold a JSON object")
-    return GarmentData(
-        template=Template.from_obj(folder / "template.obj"),
-        vertices=load_npy(folder / "vertices.npy", "vertices", mmap_mode="r"),
-        frames=read_parquet(folder / "frames.parquet", "frames table"),
-        meta=meta,
-    )
+    template = Template.from_obj(folder / "template.obj")
+    vertices = load_npy(folder / "vertices.npy", "vertices", mmap_mode="r")
+    frames = read_parquet(folder / "frames.parquet", "frames table")
+    try:
+        return GarmentData(template=template, vertices=vertices, frames=frames, meta=meta)
+    except InputError as exc:  # the checks of the format name "dataset": say which
+        raise InputError(f"{folder}: {exc}") from None
 
 
 def write_garment(folder: str | os.PathLike[str], data: GarmentData,

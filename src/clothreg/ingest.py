@@ -24,8 +24,12 @@ from clothreg.template import Template
 
 UNIT_SCALE_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 MESH_SUFFIXES = (".obj", ".ply")
-# A garment in millimetres is hundreds of units across; under this it is surely metres.
+# A garment in millimetres is hundreds of units across; under this it is surely metres,
+# and over MAX_EXTENT_MM (10 m) the --units are wrong (millimetres read as metres).
 MIN_EXTENT_MM = 5.0
+MAX_EXTENT_MM = 1e4
+# A garment name becomes file and folder names: no separators, spaces or leading dot.
+GARMENT_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 # No capture lies farther than 10 km from its origin: beyond, the units or the file are wrong.
 MAX_COORDINATE_MM = 1e7
 PATTERN_HINT = "select the frame files with --pattern (e.g. --pattern 'frame_*.ply')"
@@ -47,6 +51,10 @@ def list_frame_files(frames_dir: str | os.PathLike[str], pattern: str | None = N
     else:
         candidates = (p for p in frames_dir.glob(pattern) if p.suffix.lower() in MESH_SUFFIXES)
     files = sorted((p for p in candidates if p.is_file()), key=_natural_key)
+    outside = [p for p in files if not p.resolve().is_relative_to(frames_dir.resolve())]
+    if outside:
+        raise InputError(f"{outside[0]}: the pattern {pattern!r} reaches outside the frames "
+                         f"directory {frames_dir}")
     if not files:
         which = f"matching {pattern!r}" if pattern else ".obj or .ply frame meshes"
         raise InputError(f"{frames_dir}: no {which} in this directory")
@@ -82,10 +90,17 @@ def check_frame(path: Path, vertices: np.ndarray, faces: np.ndarray | None,
                          f"if this file is not a frame, {PATTERN_HINT})")
     if faces is not None and not np.array_equal(faces, template.faces):
         raise InputError(f"{path}: face list does not match the template's "
-                         f"({len(faces)} faces vs {len(template.faces)})")
+                         f"({_face_difference(faces, template.faces)})")
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices)).any(axis=1).sum())
         raise InputError(f"{path}: {bad} vertices have NaN or inf coordinates")
+
+
+def _face_difference(faces: np.ndarray, expected: np.ndarray) -> str:
+    if faces.shape != expected.shape:
+        return f"{len(faces)} faces vs {len(expected)}"
+    first = int(np.flatnonzero((faces != expected).any(axis=1))[0])
+    return f"face {first} is {faces[first].tolist()}, the template's {expected[first].tolist()}"
 
 
 def check_coordinates(vertices_mm: np.ndarray, where: str) -> None:
@@ -96,9 +111,13 @@ def check_coordinates(vertices_mm: np.ndarray, where: str) -> None:
 
 
 def check_units(extent: float, units: str, where: str) -> None:
-    if extent * UNIT_SCALE_TO_MM[units] < MIN_EXTENT_MM:
+    extent_mm = extent * UNIT_SCALE_TO_MM[units]
+    if extent_mm < MIN_EXTENT_MM:
         raise InputError(f"{where}: garment extent is {extent:.3g} {units}, too small for "
                          "millimetres; the data look like metres: pass --units m")
+    if extent_mm > MAX_EXTENT_MM:
+        raise InputError(f"{where}: garment extent is {extent:.3g} {units} "
+                         f"({extent_mm / 1000:.3g} m), more than any garment; check --units")
 
 
 def read_frame_table(table: str | os.PathLike[str] | None, files: list[Path]) -> pd.DataFrame:
@@ -156,11 +175,14 @@ def ingest(frames_dir: str | os.PathLike[str], template_path: str | os.PathLike[
     """
     if units not in UNIT_SCALE_TO_MM:
         raise InputError(f"unknown units {units!r}; use one of {sorted(UNIT_SCALE_TO_MM)}")
+    if garment is not None and not GARMENT_NAME.fullmatch(garment):
+        raise InputError(f"--garment {garment!r}: use letters, digits, '_', '-' and '.' only "
+                         "(it names files and folders)")
     check_output_dir(out_dir, inputs=(frames_dir, template_path, table), overwrite=overwrite)
     scale = UNIT_SCALE_TO_MM[units]
     template = Template.from_obj(template_path)
-    check_units(float(np.ptp(template.vertices, axis=0).max()), units, str(template_path))
     check_coordinates(template.vertices * scale, str(template_path))
+    check_units(float(np.ptp(template.vertices, axis=0).max()), units, str(template_path))
     files = list_frame_files(frames_dir, pattern, template_path)
     frame_table = read_frame_table(table, files)
     vertices = np.empty((len(files), template.n_vertices, 3), dtype=np.float32)
@@ -168,8 +190,8 @@ def ingest(frames_dir: str | os.PathLike[str], template_path: str | os.PathLike[
     for i, path in enumerate(tqdm(files, desc="ingest", unit="frame")):
         frame_vertices, faces = read_frame(path)
         check_frame(path, frame_vertices, faces, template)
-        check_units(float(np.ptp(frame_vertices, axis=0).max()), units, str(path))
         check_coordinates(frame_vertices * scale, str(path))
+        check_units(float(np.ptp(frame_vertices, axis=0).max()), units, str(path))
         check_duplicate(path, frame_vertices, seen, strict)
         vertices[i] = frame_vertices * scale
     data = GarmentData(

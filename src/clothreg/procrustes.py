@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
@@ -138,6 +139,20 @@ class NormalizeSettings(Settings):
     max_iter: int = 100
 
 
+def check_distinct_inputs(**folders: str | os.PathLike[str] | None) -> None:
+    """The garment's frames, its capture and its registered training frames are three
+    different folders: one given twice would put the same frames in training and test."""
+    seen: dict[Path, str] = {}
+    for option, folder in folders.items():
+        if folder is None:
+            continue
+        key = Path(folder).resolve()
+        if key in seen:
+            raise InputError(f"{folder}: given as both --{seen[key]} and "
+                             f"--{option.replace('_', '-')}")
+        seen[key] = option.replace("_", "-")
+
+
 def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                       settings: NormalizeSettings = NormalizeSettings(),
                       overwrite: bool = False,
@@ -154,6 +169,7 @@ def normalize_garment(data_dir: str | os.PathLike[str], out_dir: str | os.PathLi
     the garment's frames, flagged ``capture`` (the test set, :mod:`clothreg.splits`).
     """
     check_output_dir(out_dir, inputs=(data_dir, capture_dir, training_dir), overwrite=overwrite)
+    check_distinct_inputs(data=data_dir, capture=capture_dir, train_frames=training_dir)
     data = load_garment(data_dir)
     if training_dir is not None:
         data = with_training_capture(data, training_dir)

@@ -48,6 +48,7 @@ import pandas as pd
 from clothreg.atomic import save_parquet
 from clothreg.config import Range, Settings
 from clothreg.errors import ConfigError, InputError
+from clothreg.io.read import read_parquet
 
 CAPTURE = "capture"  # the frames-table column and the split of a garment's real test frames
 TRAINING_CAPTURE = "training_capture"  # the frames-table column of its real training frames
@@ -295,10 +296,7 @@ def evenly_spread(frames: np.ndarray, count: int | None) -> np.ndarray:
 
 
 def load_splits(path: str | os.PathLike[str]) -> pd.DataFrame:
-    try:
-        table = pd.read_parquet(path)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot read split table ({exc})") from exc
+    table = read_parquet(path, "split table")
     for column in ("frame", "split"):
         if column not in table.columns:
             raise InputError(f"{path}: split table lacks column '{column}'")

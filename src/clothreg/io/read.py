@@ -36,6 +36,8 @@ def _read_errors() -> tuple[type[BaseException], ...]:
 
 def describe(exc: BaseException) -> str:
     """A short, one-line description of a read error."""
+    if isinstance(exc, FileNotFoundError):  # pandas' carries only the path
+        return "no such file"
     if isinstance(exc, OSError) and exc.strerror:
         return exc.strerror
     if isinstance(exc, KeyError):

@@ -682,6 +682,8 @@ def _smoke_config() -> dict:
     (lambda c: c["scans"]["noise"].update(gaussian=[2.0, 2.0000001]), "two levels"),
     (lambda c: c["scans"]["noise"].update(gaussian=[]),
      "experiments/noise: names methods, but scans/noise"),
+    (lambda c: c["garments"]["skirt1"].update(template="t.obj"),
+     "garments/skirt1/pattern: only T-shirt templates"),
 ])
 def test_a_bad_config_value_is_refused_before_any_job(change, words):
     config = _smoke_config()

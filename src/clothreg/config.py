@@ -243,14 +243,18 @@ def check_subjects(config: Mapping[str, Any], blocks: Mapping[str, Settings]) ->
 def check_split_clips(config: Mapping[str, Any], blocks: Mapping[str, Settings]) -> None:
     """The clips that splits/extrapolation_clips and validation_clips move out of the
     interpolation set are simulated for every simulated garment (the split job would stop
-    on them after the simulation; an ingested garment's clips are its frames table's)."""
-    from clothreg.sim.settings import DEFAULT_PATTERN, kind_of
+    on them after the simulation; an ingested garment's clips are its frames table's), and
+    a simulated user template is of a kind that can be simulated."""
+    from clothreg.sim.settings import DEFAULT_PATTERN, TEMPLATE_KINDS, kind_of
 
     garments, splits = config.get("garments", {}), blocks["splits"]
     for garment in run_garments(config):
         if garments[garment].get("source") != "simulate":
             continue
         kind = kind_of(garments[garment].get("pattern", DEFAULT_PATTERN))
+        if garments[garment].get("template") and kind not in TEMPLATE_KINDS:
+            raise ConfigError(f"garments/{garment}/pattern: only T-shirt templates can be "
+                              "simulated (the pattern names the cloth: a T-shirt's)")
         simulated = blocks["simulation"].simulated_clips(kind)
         for key in ("extrapolation_clips", "validation_clips"):
             missing = sorted(set(getattr(splits, key)) - simulated)

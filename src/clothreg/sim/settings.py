@@ -18,6 +18,10 @@ MATERIAL_KEYS = ("young", "poisson", "thickness", "density", "damping", "edge_da
                  "friction")
 
 
+# The garment kinds whose user template can be simulated (openings fitted to a mannequin).
+TEMPLATE_KINDS = ("tshirt",)
+
+
 def kind_of(pattern: str) -> str:
     """The garment kind of a sewing pattern: which clips and rare motions it gets."""
     return "skirt" if pattern.startswith("skirt") else "tshirt"

@@ -28,7 +28,7 @@ from clothreg.sim.motions import (
 )
 from clothreg.sim.mujoco_sim import ClothSim, Material, SimSettings
 from clothreg.sim.patterns import GarmentMesh, make_pattern, sew
-from clothreg.sim.settings import SimulationSettings, kind_of
+from clothreg.sim.settings import TEMPLATE_KINDS, SimulationSettings, kind_of
 from clothreg.sim.user_template import load_user_template, tshirt_openings
 from clothreg.template import Template
 
@@ -211,7 +211,7 @@ def _template_dressings(path: str, kind: str, subjects: list[str]
                         ) -> tuple[GarmentMesh, list[Dressing], dict]:
     """A user's template as the garment, every subject fitted into it, and the fit (meta:
     the body scale and the 4x4 map of template millimetres to simulation millimetres)."""
-    if kind != "tshirt":
+    if kind not in TEMPLATE_KINDS:
         raise ConfigError(f"{path}: only T-shirt templates can be simulated (pattern must be a "
                           "T-shirt's, it names the cloth)")
     template = load_user_template(path)

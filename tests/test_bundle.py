@@ -459,7 +459,7 @@ def test_obj_keeps_the_real_tshirt_uv_wedges(real_tshirt, tmp_path):
 
 
 @pytest.mark.parametrize("entry,words", [
-    ({"hat1": "scans/"}, "user_scans/hat1"), ({"tshirt1": 3}, "user_scans")])
+    ({"hat1": "scans/"}, "user_scans: 'hat1' is not a garment"), ({"tshirt1": 3}, "user_scans")])
 def test_config_user_scans_are_checked(entry, words):
     import yaml
     from conftest import REPO

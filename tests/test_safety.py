@@ -684,6 +684,10 @@ def _smoke_config() -> dict:
      "experiments/noise: names methods, but scans/noise"),
     (lambda c: c["garments"]["skirt1"].update(template="t.obj"),
      "garments/skirt1/pattern: only T-shirt templates"),
+    (lambda c: c["garments"]["skirt1"].update(units="cm"), "garments/skirt1/units: only for"),
+    (lambda c: c["garments"]["skirt1"].update(frames=""), "garments/skirt1/frames"),
+    (lambda c: c["scans"].update(up_axis_by_garment={"tshirt_1": "z"}),
+     "scans/up_axis_by_garment: 'tshirt_1' is not a garment"),
 ])
 def test_a_bad_config_value_is_refused_before_any_job(change, words):
     config = _smoke_config()

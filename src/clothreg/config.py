@@ -93,22 +93,43 @@ def check_config_values(config: Mapping[str, Any]) -> None:
     the Snakefile runs them right after the schema, so ``snakemake -n`` refuses a bad
     config before any job starts."""
     blocks = config_settings(config)
-    garments = run_garments(config)
-    unknown = sorted(set(config.get("user_scans", {})) - set(garments))
-    if unknown:
-        raise ConfigError(f"user_scans/{unknown[0]}: not a garment of this config (garments: "
-                          f"{garments})")
-    outside = sorted(set(blocks["experiments"].garments) - set(garments))
-    if outside:
-        raise ConfigError(f"experiments/garments: {outside[0]!r} is not a garment of this "
-                          f"config (garments: {garments})")
+    check_garment_names(config, blocks)
     noise = blocks["scans"].noise
     if blocks["experiments"].noise and not (noise.gaussian or noise.laplace):
         raise ConfigError("experiments/noise: names methods, but scans/noise has no "
                           "gaussian or laplace level to run them on")
+    check_ingest_keys(config)
     check_subjects(config, blocks)
     check_split_clips(config, blocks)
     check_priors(config, blocks)
+
+
+def check_garment_names(config: Mapping[str, Any], blocks: Mapping[str, Settings]) -> None:
+    """The blocks keyed by garment name only name garments of this config."""
+    garments = run_garments(config)
+    named = {"user_scans": sorted(config.get("user_scans", {})),
+             "experiments/garments": sorted(blocks["experiments"].garments),
+             "scans/up_axis_by_garment": sorted(blocks["scans"].up_axis_by_garment)}
+    for key, names in named.items():
+        outside = [name for name in names if name not in garments]
+        if outside:
+            raise ConfigError(f"{key}: {outside[0]!r} is not a garment of this config "
+                              f"(garments: {garments})")
+
+
+# The keys of an ingested garment, with their defaults: a simulated garment's would be
+# ignored, so one set there is a mistake (the wrong garment, or the wrong source).
+INGEST_KEYS = {"frames": None, "table": None, "units": "mm", "files": None}
+
+
+def check_ingest_keys(config: Mapping[str, Any]) -> None:
+    for garment, settings in config.get("garments", {}).items():
+        if settings.get("source") != "simulate":
+            continue
+        for key, default in INGEST_KEYS.items():
+            if settings.get(key, default) != default:
+                raise ConfigError(f"garments/{garment}/{key}: only for source ingest "
+                                  f"({garment} is simulated)")
 
 
 def check_priors(config: Mapping[str, Any], blocks: Mapping[str, Settings]) -> None:

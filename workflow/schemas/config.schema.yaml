@@ -1154,6 +1154,8 @@ $defs:
           tshirt1)
       frames:
         type: string
+        minLength: 1
+        pattern: "\\S"
         description: ingest only; directory of per-frame OBJ/PLY meshes in the template's vertex order
       template:
         type: string

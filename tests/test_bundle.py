@@ -174,6 +174,19 @@ def test_damaged_bundle_is_refused(bundle_dir, scan_dir, tmp_path, capsys, damag
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("settings,words", [
+    ('{"device": 3}', "--settings: variant.device: expected a string"),
+    ('{"device": ["cpu"]}', "--settings: variant.device: expected a string"),
+    ('{"device": "gpu"}', "--settings: variant.device: device 'gpu'"),
+])
+def test_register_model_checks_its_settings_before_loading(bundle_dir, scan_dir, tmp_path,
+                                                           capsys, settings, words):
+    assert register_cli(bundle_dir, scan_dir, tmp_path / "out", "--settings", settings) == 1
+    (line,) = error_lines(capsys)
+    assert words in line
+    assert not (tmp_path / "out").exists()
+
+
 def test_output_inside_the_scans_or_the_bundle_is_refused(bundle_dir, scan_dir, capsys):
     assert register_cli(bundle_dir, scan_dir, scan_dir / "registered") == 1
     assert "inside the input" in error_lines(capsys)[0]

@@ -20,6 +20,7 @@ import hashlib
 import json
 import os
 import shutil
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -151,8 +152,10 @@ def read_bundle_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
     return meta
 
 
-def load_bundle(path: str | os.PathLike[str], device: str | None = None) -> Bundle:
-    """Load a bundle folder; ``device`` overrides that of its registration settings."""
+def load_bundle(path: str | os.PathLike[str], overrides: Mapping[str, Any] | None = None,
+                where: str = "--settings: variant") -> Bundle:
+    """Load a bundle folder; ``overrides`` (named ``where`` in messages) replace keys of its
+    registration settings, checked before the models are loaded onto their device."""
     from clothreg.coarse.train import load_model
     from clothreg.device import resolve_device
     from clothreg.prior.model import load_prior
@@ -166,7 +169,9 @@ def load_bundle(path: str | os.PathLike[str], device: str | None = None) -> Bund
         synorim_params = InferSettings.from_dict(meta["synorim"],
                                                  where=f"{path / BUNDLE_FILE}: synorim")
         seed = int(meta["seed"])
-    prior = load_prior(path / "prior", device=resolve_device(device or settings.device))
+    if overrides:
+        settings = RegistrationSettings.from_dict({**settings.to_dict(), **overrides}, where)
+    prior = load_prior(path / "prior", device=resolve_device(settings.device))
     template = load_template(path / TEMPLATE_FILE)
     if template.n_vertices != prior.layout.n_vertices:
         raise InputError(f"{path / TEMPLATE_FILE}: {template.n_vertices} vertices, the "

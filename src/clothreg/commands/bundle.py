@@ -121,7 +121,6 @@ def run_list_scans(args: argparse.Namespace) -> None:
 def run_register_model(args: argparse.Namespace) -> None:
     """``register --model``: a sequence of scans; failed fits end with exit status 1."""
     import math
-    from dataclasses import asdict
     from pathlib import Path
 
     import torch
@@ -131,7 +130,6 @@ def run_register_model(args: argparse.Namespace) -> None:
     from clothreg.config import parse_json_object
     from clothreg.errors import InputError
     from clothreg.registration.residuals import FitThresholds
-    from clothreg.registration.settings import RegistrationSettings
     from clothreg.registration.user_scans import (
         COARSE_CHOICES,
         ScanOptions,
@@ -155,15 +153,13 @@ def run_register_model(args: argparse.Namespace) -> None:
     overrides = parse_json_object(args.settings, "--settings") if args.settings else {}
     if args.threads:
         torch.set_num_threads(args.threads)
-    bundle = load_bundle(args.model, device=overrides.get("device"))
-    settings = RegistrationSettings.from_dict({**asdict(bundle.settings), **overrides},
-                                              where="--settings")
+    bundle = load_bundle(args.model, overrides)  # the overrides checked before any work
     options = ScanOptions(coarse=args.coarse, keypoints=args.keypoints,
                           align=not args.no_align, align_iterations=args.align_iterations,
                           seed=bundle.seed if args.seed is None else args.seed,
                           overwrite=args.overwrite, progress=not args.no_progress,
                           thresholds=thresholds)
-    table = register_sequence(bundle, files, args.out, settings, options, first_frame=first)
+    table = register_sequence(bundle, files, args.out, bundle.settings, options, first_frame=first)
     failed = table[table["failed"]]
     rms = table["p2p_rms_mm"].median()  # NaN when no scan had points to measure
     median = "none" if math.isnan(rms) else f"{rms:.2f} mm"

@@ -187,6 +187,21 @@ def test_register_model_checks_its_settings_before_loading(bundle_dir, scan_dir,
     assert not (tmp_path / "out").exists()
 
 
+def test_sample_steps_beyond_the_priors_training_are_refused_before_any_work(
+        bundle_dir, scan_dir, run_tree, tiny_prior, tmp_path, capsys):
+    words = "sample_steps=5000 exceeds the prior's train_timesteps=1000"
+    too_many = json.dumps({**SETTINGS, "sample_steps": 5000})
+    assert register_cli(bundle_dir, scan_dir, tmp_path / "r", "--settings", too_many) == 1
+    assert words in error_lines(capsys)[0]
+    assert main(["export-model", "--run", str(run_tree[0]), "--garment", "grid", "--out",
+                 str(tmp_path / "b"), "--settings", too_many]) == 1
+    assert words in error_lines(capsys)[0]
+    assert main(["sample", "--prior", str(tiny_prior[0]), "-n", "1", "--steps", "5000",
+                 "--out", str(tmp_path / "s"), "--device", "cpu"]) == 1
+    assert "--steps: sample_steps=5000" in error_lines(capsys)[0]
+    assert not any((tmp_path / name).exists() for name in "rbs")
+
+
 def test_output_inside_the_scans_or_the_bundle_is_refused(bundle_dir, scan_dir, capsys):
     assert register_cli(bundle_dir, scan_dir, scan_dir / "registered") == 1
     assert "inside the input" in error_lines(capsys)[0]

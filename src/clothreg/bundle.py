@@ -103,8 +103,10 @@ def load_template(path: str | os.PathLike[str]) -> Template:
 
 def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.PathLike[str],
                   settings: RegistrationSettings, synorim_params: InferSettings, seed: int,
-                  overwrite: bool = False) -> dict[str, Any]:
-    """Write the bundle of one garment of a finished run; returns its ``bundle.json``."""
+                  overwrite: bool = False,
+                  settings_where: str = "registration settings") -> dict[str, Any]:
+    """Write the bundle of one garment of a finished run; returns its ``bundle.json``
+    (``settings_where`` names where ``settings`` came from, in messages)."""
     from clothreg.coarse.train import load_model
     from clothreg.prior.model import load_prior
 
@@ -112,6 +114,7 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
     models = run / "models" / garment
     template = Template.from_obj(run / "normalized" / garment / "template.obj")
     prior = load_prior(models / "prior")  # refuse a broken run before writing anything
+    prior.check_sample_steps(settings.sample_steps, settings_where)  # a bundle that could run
     load_model(models / "synorim")
     if prior.layout.n_vertices != template.n_vertices:
         raise InputError(f"{models / 'prior'}: {prior.layout.n_vertices} vertices, the "
@@ -172,6 +175,8 @@ def load_bundle(path: str | os.PathLike[str], overrides: Mapping[str, Any] | Non
     if overrides:
         settings = RegistrationSettings.from_dict({**settings.to_dict(), **overrides}, where)
     prior = load_prior(path / "prior", device=resolve_device(settings.device))
+    prior.check_sample_steps(settings.sample_steps, where if overrides else
+                             f"{path / BUNDLE_FILE}: registration")
     template = load_template(path / TEMPLATE_FILE)
     if template.n_vertices != prior.layout.n_vertices:
         raise InputError(f"{path / TEMPLATE_FILE}: {template.n_vertices} vertices, the "

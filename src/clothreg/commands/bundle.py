@@ -90,8 +90,10 @@ def run_export(args: argparse.Namespace) -> None:
     run = Path(args.run)
     inputs = tuple(run / part / args.garment for part in ("models", "normalized", "uv"))
     check_output_dir(args.out, (*inputs, args.config), overwrite=args.overwrite)
+    where = (f"{args.config}: registration/variants/{args.variant}" if args.config
+             else "--settings: variant")
     meta = export_bundle(args.run, args.garment, args.out, settings, synorim, seed,
-                         overwrite=args.overwrite)
+                         overwrite=args.overwrite, settings_where=where)
     with tracking.start_run("export_model", args.garment,
                             params={"fingerprint": meta["fingerprint"], "seed": seed,
                                     **meta["registration"]}) as mlflow:

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from clothreg.config import PRECISIONS
-from clothreg.errors import InputError
+from clothreg.errors import ConfigError, InputError
 from clothreg.io.model_folder import load_model_folder, save_model_folder
 from clothreg.io.read import reading
 from clothreg.prior.schedule import (
@@ -127,6 +127,13 @@ class DiffusionPrior:
     def mask(self) -> torch.Tensor:
         """[R, R] float 0/1 mask of the pixels that carry a value."""
         return self._mask
+
+    def check_sample_steps(self, steps: int, where: str) -> None:
+        """DDIM visits a subset of the training timesteps, so it cannot take more steps than
+        the prior was trained with: refused when the prior is loaded, before any work."""
+        if steps > self.settings.train_timesteps:
+            raise ConfigError(f"{where}: sample_steps={steps} exceeds the prior's "
+                              f"train_timesteps={self.settings.train_timesteps}")
 
     def timesteps(self, sample_steps: int | None = None) -> list[int]:
         return ddim_timesteps(self.settings.train_timesteps,

@@ -139,6 +139,8 @@ def sample_stage(prior_dir: str | os.PathLike[str], out_dir: str | os.PathLike[s
         raise InputError(f"-n must be >= 1, got {n}")
     out = check_output_dir(out_dir, (prior_dir,), overwrite=overwrite)  # before any work
     prior = load_prior(prior_dir, resolve_device(device or "auto"))
+    if steps:
+        prior.check_sample_steps(steps, "--steps")
     _, vertices = sample_meshes(prior, n, seed, stitch=stitch, steps=steps, eta=eta)
     names = [f"sample_{i:03d}.ply" for i in range(n)]
     with atomic_dir(out, overwrite=overwrite) as tmp:

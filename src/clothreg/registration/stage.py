@@ -81,6 +81,7 @@ def register_shard_stage(prior_dir: str | os.PathLike[str], scans_path: str | os
             raise ConfigError("registration: a coarse method's targets are needed")
         early = load_coarse(coarse_path, frames)
     prior = load_prior(prior_dir, device=resolve_device(settings.device)).requires_grad_(False)
+    prior.check_sample_steps(settings.sample_steps, "--settings: variant")
     gaps: list[np.ndarray] = []  # [B, S] per batch: the seams' opening (the seams study)
     vertices, seconds = register_frames(
         prior, frames, scans.points[rows], scans.normals[rows], early, settings, seed, indices,
@@ -120,6 +121,7 @@ def register_scan_stage(prior_dir: str | os.PathLike[str], scan_path: str | os.P
     from clothreg.prior.model import load_prior
 
     prior = load_prior(prior_dir, device=resolve_device(settings.device)).requires_grad_(False)
+    prior.check_sample_steps(settings.sample_steps, "--settings: variant")
     mean = prior.layout.mean.cpu().numpy().astype(np.float64)
     scan = align_scan(mean, *read_scan(scan_path, seed=seed), align=align)
     if targets_path is not None:

@@ -155,6 +155,12 @@ def test_bundle_is_the_runs_mlflow_artifact(bundle_dir):
     assert {"bundle/bundle.json", "bundle/prior", "bundle/synorim"} <= names
 
 
+def edit_meta(bundle: Path, **changes) -> None:
+    """bundle.json edited by hand."""
+    meta = json.loads((bundle / "bundle.json").read_text())
+    (bundle / "bundle.json").write_text(json.dumps({**meta, **changes}))
+
+
 @pytest.mark.parametrize("damage,words", [
     (lambda b: b.joinpath("prior/model.safetensors").write_bytes(
         b.joinpath("prior/model.safetensors").read_bytes()[:-7] + b"garbage"), "corrupt"),
@@ -163,6 +169,10 @@ def test_bundle_is_the_runs_mlflow_artifact(bundle_dir):
      "version 9"),
     (lambda b: b.joinpath("synorim/config.json").unlink(), "missing"),
     (lambda b: b.joinpath("bundle.json").write_text("{"), "bundle.json"),
+    (lambda b: edit_meta(b, sha256="x"), "bundle.json: 'sha256' must be an object"),
+    (lambda b: edit_meta(b, sha256={}), "bundle.json: 'sha256' must map"),
+    (lambda b: edit_meta(b, seed="1"), "bundle.json: 'seed' must be an integer"),
+    (lambda b: edit_meta(b, registration=None), "'registration' must be an object"),
 ])
 def test_damaged_bundle_is_refused(bundle_dir, scan_dir, tmp_path, capsys, damage, words):
     broken = tmp_path / "broken.clothreg"

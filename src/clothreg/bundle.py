@@ -128,10 +128,33 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
             for name in names:
                 shutil.copyfile(models / part / name, tmp / part / name)
         save_template(tmp / TEMPLATE_FILE, template)
-        files = [f"prior/{n}" for n in PRIOR_FILES] + [f"synorim/{n}" for n in SYNORIM_FILES]
-        meta["sha256"] = {name: sha256(tmp / name) for name in [*files, TEMPLATE_FILE]}
+        meta["sha256"] = {name: sha256(tmp / name) for name in bundle_files()}
         save_json(tmp / BUNDLE_FILE, meta)
     return meta
+
+
+# bundle.json's entries and their JSON types: a hand-edited file is refused in one line.
+META_TYPES = {"garment": str, "fingerprint": str, "registration": dict, "synorim": dict,
+              "seed": int, "sha256": dict}
+JSON_TYPES = {str: "a string", int: "an integer", dict: "an object"}
+
+
+def bundle_files() -> list[str]:
+    """The files of a bundle that ``bundle.json`` holds the SHA-256 of."""
+    return [*(f"prior/{n}" for n in PRIOR_FILES), *(f"synorim/{n}" for n in SYNORIM_FILES),
+            TEMPLATE_FILE]
+
+
+def check_meta_structure(meta: dict[str, Any], path: Path) -> None:
+    for key, kind in META_TYPES.items():
+        value = meta.get(key)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise InputError(f"{path}: {key!r} must be {JSON_TYPES[kind]}, got {value!r}")
+    digests = meta["sha256"]
+    # Every file is hashed, so that removing an entry cannot skip the check of its file.
+    if sorted(digests) != sorted(bundle_files()) or not all(
+            isinstance(d, str) for d in digests.values()):
+        raise InputError(f"{path}: 'sha256' must map {bundle_files()} to hex digests")
 
 
 def read_bundle_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -146,7 +169,8 @@ def read_bundle_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
     if meta.get("version") != BUNDLE_VERSION:
         raise InputError(f"{path / BUNDLE_FILE}: bundle version {meta.get('version')!r}; this "
                          f"clothreg reads version {BUNDLE_VERSION} (export the model again)")
-    for name, digest in dict(meta.get("sha256", {})).items():
+    check_meta_structure(meta, path / BUNDLE_FILE)
+    for name, digest in meta["sha256"].items():
         if not (path / name).is_file():
             raise InputError(f"{path / name}: missing from the bundle")
         if sha256(path / name) != digest:
@@ -165,13 +189,10 @@ def load_bundle(path: str | os.PathLike[str], overrides: Mapping[str, Any] | Non
 
     path = Path(path)
     meta = read_bundle_meta(path)
-    with reading(path / BUNDLE_FILE, "bundle description"):
-        settings = RegistrationSettings.from_dict(meta["registration"],
-                                                  where=f"{path / BUNDLE_FILE}: registration")
-        garment, fingerprint = str(meta["garment"]), str(meta["fingerprint"])
-        synorim_params = InferSettings.from_dict(meta["synorim"],
-                                                 where=f"{path / BUNDLE_FILE}: synorim")
-        seed = int(meta["seed"])
+    settings = RegistrationSettings.from_dict(meta["registration"],
+                                              where=f"{path / BUNDLE_FILE}: registration")
+    synorim_params = InferSettings.from_dict(meta["synorim"],
+                                             where=f"{path / BUNDLE_FILE}: synorim")
     if overrides:
         settings = RegistrationSettings.from_dict({**settings.to_dict(), **overrides}, where)
     prior = load_prior(path / "prior", device=resolve_device(settings.device))
@@ -181,8 +202,8 @@ def load_bundle(path: str | os.PathLike[str], overrides: Mapping[str, Any] | Non
     if template.n_vertices != prior.layout.n_vertices:
         raise InputError(f"{path / TEMPLATE_FILE}: {template.n_vertices} vertices, the "
                          f"prior's layout has {prior.layout.n_vertices}")
-    return Bundle(path=path, garment=garment, fingerprint=fingerprint,
+    return Bundle(path=path, garment=meta["garment"], fingerprint=meta["fingerprint"],
                   prior=prior.requires_grad_(False),
                   synorim=load_model(path / "synorim").to(prior.device),  # the prior's device
                   template=template, settings=settings, synorim_params=synorim_params,
-                  seed=seed, meta=meta)
+                  seed=meta["seed"], meta=meta)

@@ -259,6 +259,7 @@ def test_a_duplicated_row_of_the_ingest_table(case, capsys):
     ("meta.json", b"{not json", "meta.json"),
     ("meta.json", b"[1, 2]", "JSON object"),
     ("vertices.npy", b"\x93NUMPY garbage", "vertices.npy"),
+    ("vertices.npy", b"1 2 3\n", "vertices.npy: cannot read vertices (not a NumPy .npy/.npz"),
     ("frames.parquet", b"PAR1 truncated", "frames.parquet"),
 ])
 def test_a_corrupt_dataset_file_is_named(case, capsys, name, content, words):
@@ -268,6 +269,14 @@ def test_a_corrupt_dataset_file_is_named(case, capsys, name, content, words):
     assert main(["normalize", "--data", "data", "--out", "norm"]) == 1
     one_error_line(capsys, words)
     assert not (root / "norm").exists()
+
+
+def test_a_text_file_named_npz_is_not_a_numpy_file(tmp_path, capsys):
+    (tmp_path / "scans.npz").write_text("frame,x,y,z\n0,1,2,3\n")
+    assert main(["export-scans", "--scans", str(tmp_path / "scans.npz"), "--normalized",
+                 str(tmp_path / "normalized"), "--out", str(tmp_path / "out")]) == 1
+    line = one_error_line(capsys, "scans.npz", "not a NumPy .npy/.npz file")
+    assert "pickle" not in line
 
 
 def _tiny_layout(path: Path) -> None:

@@ -62,13 +62,27 @@ def read_json(path: str | os.PathLike[str], what: str = "JSON file") -> Any:
         return json.loads(Path(path).read_text())
 
 
+# The first bytes of an .npy file and of an .npz (zip) archive. numpy takes any other file
+# for a pickle, and without allow_pickle says so: misleading for a text file.
+NUMPY_MAGIC = (b"\x93NUMPY", b"PK")
+
+
+def check_numpy_magic(path: str | os.PathLike[str], what: str) -> None:
+    with reading(path, what), open(path, "rb") as fh:
+        head = fh.read(6)
+    if not head.startswith(NUMPY_MAGIC):
+        raise InputError(f"{path}: cannot read {what} (not a NumPy .npy/.npz file)")
+
+
 def load_npy(path: str | os.PathLike[str], what: str = "array", **kwargs: Any) -> np.ndarray:
+    check_numpy_magic(path, what)
     with reading(path, what):
         return np.load(path, allow_pickle=False, **kwargs)
 
 
 def load_npz(path: str | os.PathLike[str], what: str = "archive") -> dict[str, np.ndarray]:
     """Every array of an ``.npz`` file, read at once (a truncated member fails here)."""
+    check_numpy_magic(path, what)
     with reading(path, what), np.load(path, allow_pickle=False) as data:
         return {name: data[name] for name in data.files}
 
@@ -85,6 +99,7 @@ def load_maps(path: str | os.PathLike[str], resolution: int) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such maps file")
+    check_numpy_magic(path, "maps")
     try:
         maps = np.load(path, mmap_mode="r", allow_pickle=False)
     except (OSError, ValueError) as exc:

@@ -279,6 +279,28 @@ def test_a_text_file_named_npz_is_not_a_numpy_file(tmp_path, capsys):
     assert "pickle" not in line
 
 
+@pytest.mark.parametrize("frames,nan,words", [
+    ([0, 5], False, "frame 5 is not a frame of the normalised dataset (0-2)"),
+    ([-1, 1], False, "frame -1 is not a frame"),  # was the last frame's transform
+    ([0, 1], True, "the scan of frame 1 has NaN or inf points"),
+])
+def test_export_scans_refuses_frames_outside_the_dataset_and_nan_points(
+        tmp_path, capsys, frames, nan, words):
+    from clothreg.scans import ScanSet, save_scans
+
+    normalized = tmp_path / "normalized"
+    normalized.mkdir()
+    np.save(normalized / "rotations.npy", np.tile(np.eye(3), (3, 1, 1)))
+    np.save(normalized / "translations.npy", np.zeros((3, 3)))
+    points = np.ones((2, 50, 3), dtype=np.float32)
+    points[1, 7] = np.nan if nan else 1.0
+    save_scans(tmp_path / "scans.npz", ScanSet(np.array(frames), points, points))
+    assert main(["export-scans", "--scans", str(tmp_path / "scans.npz"), "--normalized",
+                 str(normalized), "--out", str(tmp_path / "out")]) == 1
+    one_error_line(capsys, "scans.npz", words)
+    assert not (tmp_path / "out").exists()
+
+
 def _tiny_layout(path: Path) -> None:
     from clothreg.uv.layout import UVLayout
 

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from clothreg.atomic import atomic_dir
+from clothreg.errors import InputError
+from clothreg.scans.storage import ScanSet
 
 
 def spread(frames: np.ndarray, count: int) -> np.ndarray:
@@ -16,6 +18,20 @@ def spread(frames: np.ndarray, count: int) -> np.ndarray:
     if count <= 0 or count >= len(frames):
         return np.asarray(frames)
     return np.asarray(frames)[np.linspace(0, len(frames) - 1, count).round().astype(int)]
+
+
+def check_exportable(scans: ScanSet, n_frames: int, path: str | os.PathLike[str]) -> None:
+    """Each scan's frame indexes the normalised dataset's transforms (a negative one would
+    silently take another frame's), and its points are finite (a user's capture is)."""
+    outside = scans.frames[(scans.frames < 0) | (scans.frames >= n_frames)]
+    if len(outside):
+        raise InputError(f"{path}: frame {outside[0]} is not a frame of the normalised "
+                         f"dataset (0-{n_frames - 1})")
+    finite = np.isfinite(scans.points).all(axis=(1, 2)) & np.isfinite(scans.normals).all(
+        axis=(1, 2))
+    if not finite.all():
+        raise InputError(f"{path}: the scan of frame {scans.frames[~finite][0]} has NaN or "
+                         "inf points or normals")
 
 
 def export_scans_ply(scans_path: str | os.PathLike[str],
@@ -30,6 +46,7 @@ def export_scans_ply(scans_path: str | os.PathLike[str],
 
     scans = load_scans(scans_path)
     rotations, translations = load_transforms(normalized_dir)
+    check_exportable(scans, len(rotations), scans_path)
     if not world:
         rotations = np.tile(np.eye(3), (len(rotations), 1, 1))
         translations = np.zeros_like(translations)

@@ -212,6 +212,18 @@ def test_sample_steps_beyond_the_priors_training_are_refused_before_any_work(
     assert not any((tmp_path / name).exists() for name in "rbs")
 
 
+def test_a_nan_coarse_mesh_is_refused_before_any_work(bundle_dir, scan_dir, run_tree,
+                                                     tmp_path, capsys):
+    _, template, truth = run_tree
+    vertices = truth[4].copy()
+    vertices[0] = np.nan
+    trimesh.Trimesh(vertices, template.faces, process=False).export(tmp_path / "nan.ply")
+    assert register_cli(bundle_dir, scan_dir, tmp_path / "out", "--coarse",
+                        str(tmp_path / "nan.ply")) == 1
+    assert "nan.ply: the coarse targets have NaN or inf" in error_lines(capsys)[0]
+    assert not (tmp_path / "out").exists()
+
+
 def test_output_inside_the_scans_or_the_bundle_is_refused(bundle_dir, scan_dir, capsys):
     assert register_cli(bundle_dir, scan_dir, scan_dir / "registered") == 1
     assert "inside the input" in error_lines(capsys)[0]

@@ -301,6 +301,24 @@ def test_export_scans_refuses_frames_outside_the_dataset_and_nan_points(
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("suffix", [".npy", ".ply"])
+def test_nan_coarse_targets_are_refused_when_read(tiny_prior, tmp_path, capsys, suffix):
+    prior, template = tiny_prior
+    targets = template.vertices.copy()
+    targets[3] = np.nan
+    path = tmp_path / f"targets{suffix}"
+    if suffix == ".npy":
+        np.save(path, targets)
+    else:
+        trimesh.Trimesh(targets, template.faces, process=False).export(path)
+    (tmp_path / "scan.ply").write_text("not read: the targets are checked first")
+    assert main(["register", "--prior", str(prior), "--scan", str(tmp_path / "scan.ply"),
+                 "--out", str(tmp_path / "out.ply"), "--targets", str(path),
+                 "--settings", '{"device": "cpu"}']) == 1
+    one_error_line(capsys, path.name, "coarse targets have NaN or inf")
+    assert not (tmp_path / "out.ply").exists()
+
+
 def _tiny_layout(path: Path) -> None:
     from clothreg.uv.layout import UVLayout
 

@@ -110,4 +110,6 @@ def read_targets(path: str | os.PathLike[str], n_vertices: int) -> np.ndarray:
     if targets.shape != (n_vertices, 3):
         raise InputError(f"{path}: targets have shape {targets.shape}, the template has "
                          f"{n_vertices} vertices")
+    if not np.isfinite(targets).all():
+        raise InputError(f"{path}: the coarse targets have NaN or inf coordinates")
     return targets

@@ -123,11 +123,10 @@ def register_scan_stage(prior_dir: str | os.PathLike[str], scan_path: str | os.P
     prior = load_prior(prior_dir, device=resolve_device(settings.device)).requires_grad_(False)
     prior.check_sample_steps(settings.sample_steps, "--settings: variant")
     mean = prior.layout.mean.cpu().numpy().astype(np.float64)
+    # The targets are read (and checked) before the scan's alignment, the slow part.
+    world_targets = None if targets_path is None else read_targets(targets_path, len(mean))
     scan = align_scan(mean, *read_scan(scan_path, seed=seed), align=align)
-    if targets_path is not None:
-        targets = scan.to_normalized(read_targets(targets_path, len(mean)))
-    else:
-        targets = mean
+    targets = mean if world_targets is None else scan.to_normalized(world_targets)
     vertices, _ = register_frames(prior, np.zeros(1, dtype=np.int64), scan.points[None],
                                   scan.normals[None], targets[None], settings, seed,
                                   progress=False)

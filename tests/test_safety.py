@@ -319,6 +319,24 @@ def test_nan_coarse_targets_are_refused_when_read(tiny_prior, tmp_path, capsys, 
     assert not (tmp_path / "out.ply").exists()
 
 
+def test_a_truncated_binary_ply_scan_is_refused_before_any_work(tiny_prior, tmp_path, capsys):
+    import open3d as o3d
+
+    from clothreg.registration.inputs import check_ply_complete
+
+    prior, template = tiny_prior
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        deforming_sequence(template, n_frames=1)[0]))
+    o3d.io.write_point_cloud(str(tmp_path / "whole.ply"), cloud)
+    check_ply_complete(tmp_path / "whole.ply")
+    data = (tmp_path / "whole.ply").read_bytes()
+    (tmp_path / "cut.ply").write_bytes(data[: int(len(data) * 0.9)])  # Open3D fills zeros
+    assert main(["register", "--prior", str(prior), "--scan", str(tmp_path / "cut.ply"),
+                 "--out", str(tmp_path / "out.ply"), "--settings", '{"device": "cpu"}']) == 1
+    one_error_line(capsys, "cut.ply", "truncated or corrupt PLY file")
+    assert not (tmp_path / "out.ply").exists()
+
+
 def _tiny_layout(path: Path) -> None:
     from clothreg.uv.layout import UVLayout
 

@@ -31,6 +31,8 @@ def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
     if path.suffix.lower() in MESH_SCAN_SUFFIXES or ply_faces(path):
         cloud = mesh_surface_cloud(path, max_points, seed)
     else:
+        if path.suffix.lower() == ".ply":
+            check_ply_complete(path)
         cloud = o3d.io.read_point_cloud(str(path))
     points = np.asarray(cloud.points, dtype=np.float64)
     if len(points) == 0:
@@ -62,17 +64,63 @@ def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
             np.asarray(cloud.normals, dtype=np.float64))
 
 
+def ply_header(path: Path) -> tuple[list[list[str]], int]:
+    """The words of each line of a PLY file's header, and the header's length in bytes
+    (no lines for a file that is not a PLY)."""
+    with open(path, "rb") as fh:
+        head = fh.read(65536)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        return [], 0
+    newline = head.find(b"\n", end)
+    lines = head[:end].decode("ascii", errors="replace").splitlines()
+    return [line.split() for line in lines], newline + 1 if newline >= 0 else len(head)
+
+
 def ply_faces(path: Path) -> int:
     """The face count a PLY file's header declares (0 for a point cloud, or not a PLY)."""
     if path.suffix.lower() != ".ply":
         return 0
-    with open(path, "rb") as fh:
-        header = fh.read(65536).split(b"end_header", 1)[0]
-    for line in header.decode("ascii", errors="replace").splitlines():
-        words = line.split()
+    for words in ply_header(path)[0]:
         if words[:2] == ["element", "face"] and len(words) == 3 and words[2].isdigit():
             return int(words[2])
     return 0
+
+
+# Bytes of each PLY property type.
+PLY_TYPE_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
+                  "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
+                  "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def ply_data_bytes(lines: list[list[str]]) -> int | None:
+    """The least number of bytes the elements of a binary PLY header take (a list
+    property counts its length field only); None for a header it cannot tell."""
+    total = row = count = 0
+    for words in lines:
+        if words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
+            total, row, count = total + row * count, 0, int(words[2])
+        elif words[:2] == ["property", "list"] and len(words) == 5:
+            row += PLY_TYPE_BYTES.get(words[2], 0)
+        elif words[:1] == ["property"] and len(words) == 3:
+            if words[1] not in PLY_TYPE_BYTES:
+                return None
+            row += PLY_TYPE_BYTES[words[1]]
+    return total + row * count
+
+
+def check_ply_complete(path: Path) -> None:
+    """Refuse a binary PLY shorter than its header says: Open3D reads one with zeros for
+    the missing points (a cloud at the origin, failing hours later as a wrong scale)."""
+    lines, start = ply_header(path)
+    if not any(words[:2] == ["format", "binary_little_endian"] or
+               words[:2] == ["format", "binary_big_endian"] for words in lines):
+        return
+    needed = ply_data_bytes(lines)
+    size = path.stat().st_size - start
+    if needed is not None and size < needed:
+        raise InputError(f"{path}: truncated or corrupt PLY file ({size} bytes of data, its "
+                         f"header declares at least {needed})")
 
 
 def mesh_surface_cloud(path: Path, count: int, seed: int = 0) -> Any:

@@ -123,7 +123,8 @@ def test_register_a_users_scan(tiny_prior, tmp_path):
     world = apply_rigid(shape, rotation, np.array([500.0, -200.0, 1000.0]))
     write_scan(tmp_path / "scan.ply", world)  # no normals: they are estimated
     rc = main(["register", "--prior", str(prior_dir), "--scan", str(tmp_path / "scan.ply"),
-               "--out", str(tmp_path / "mesh.ply"), "--settings", json.dumps(SETTINGS)])
+               "--out", str(tmp_path / "mesh.ply"), "--settings", json.dumps(SETTINGS),
+               "--keep-going"])  # the random prior's fit fails the fit rule
     assert rc == 0
     mesh = trimesh.load(tmp_path / "mesh.ply", process=False)
     assert mesh.vertices.shape == (template.n_vertices, 3)

@@ -337,6 +337,25 @@ def test_a_truncated_binary_ply_scan_is_refused_before_any_work(tiny_prior, tmp_
     assert not (tmp_path / "out.ply").exists()
 
 
+def test_register_prior_flags_a_failed_fit_as_register_model_does(tiny_prior, tmp_path,
+                                                                  capsys):
+    import open3d as o3d
+
+    prior, template = tiny_prior
+    mesh = trimesh.Trimesh(deforming_sequence(template, n_frames=1)[0], template.faces)
+    points, _ = trimesh.sample.sample_surface(mesh, 400, seed=0)
+    o3d.io.write_point_cloud(str(tmp_path / "scan.ply"), o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(points * 0.5)))  # half the garment's size
+    command = ["register", "--prior", str(prior), "--scan", str(tmp_path / "scan.ply"),
+               "--out", str(tmp_path / "out.ply"), "--no-progress", "--settings",
+               '{"device": "cpu", "sample_steps": 2, "tau": 0, "final_repeats": 0}']
+    assert main(command) == 1
+    one_error_line(capsys, "scan.ply: failed fit", "--keep-going exits 0")
+    assert (tmp_path / "out.ply").is_file()  # kept, as register --model keeps its meshes
+    assert main([*command, "--overwrite", "--keep-going"]) == 0
+    assert "scan.ply: failed fit" in capsys.readouterr().err
+
+
 def _tiny_layout(path: Path) -> None:
     from clothreg.uv.layout import UVLayout
 

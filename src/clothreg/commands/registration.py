@@ -4,6 +4,7 @@ test frames)."""
 from __future__ import annotations
 
 import argparse
+import warnings
 
 from clothreg import tracking
 from clothreg.commands.arguments import (
@@ -41,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     one.add_argument("--keep-going", action="store_true",
                      help="exit 0 even when fits failed (they stay flagged in the table)")
     one.add_argument("--fit-rule", metavar="JSON",
-                     help="--model: the failed-fit rule as JSON, keys left out keep their "
+                     help="the failed-fit rule as JSON, keys left out keep their "
                      "defaults: min_within (0.7 of the scan points within 5 mm), max_rms_mm "
                      "(8), extent_ratio ([0.75, 1.33]); a noisy scanner lowers min_within "
                      "(docs/registration.md, \"Noisy scans\")")
@@ -94,21 +95,32 @@ def run_register(args: argparse.Namespace) -> None:
 
 
 def run_register_prior(args: argparse.Namespace) -> None:
+    """``register --prior``: one scan; a failed fit ends with exit status 1, as with --model."""
     from clothreg.atomic import check_output_file
-    from clothreg.errors import ConfigError
+    from clothreg.errors import ClothregWarning, ConfigError, InputError
+    from clothreg.registration.residuals import FitThresholds
     from clothreg.registration.settings import RegistrationSettings
     from clothreg.registration.stage import register_scan_stage
 
-    if len(args.scan) != 1 or args.keypoints or args.coarse != "synorim" or args.fit_rule:
+    if len(args.scan) != 1 or args.keypoints or args.coarse != "synorim":
         raise ConfigError("--prior registers one --scan, with --targets; sequences, "
-                          "--coarse, --keypoints and --fit-rule need --model BUNDLE")
+                          "--coarse and --keypoints need --model BUNDLE")
     settings = RegistrationSettings.from_json(args.settings)
+    thresholds = FitThresholds.from_json(args.fit_rule, "--fit-rule")
     check_output_file(args.out, MESH_SUFFIXES, inputs=(args.prior, args.scan[0], args.targets),
                       overwrite=args.overwrite)
-    register_scan_stage(args.prior, args.scan[0], args.out, settings,
-                        targets_path=args.targets, align=not args.no_align,
-                        seed=args.seed or 0)
-    print(f"wrote {args.out}")
+    check = register_scan_stage(args.prior, args.scan[0], args.out, settings,
+                                targets_path=args.targets, align=not args.no_align,
+                                seed=args.seed or 0, thresholds=thresholds)
+    print(f"wrote {args.out}: point-to-plane RMS {check['p2p_rms_mm']:.2f} mm, "
+          f"{check['within_5mm']:.0%} of the scan points within 5 mm")
+    if not check["failed"]:
+        return
+    if not args.keep_going:
+        raise InputError(f"{args.scan[0]}: failed fit: {check['problem']} (the mesh is "
+                         f"written to {args.out}; --keep-going exits 0)")
+    warnings.warn(f"{args.scan[0]}: failed fit: {check['problem']}", ClothregWarning,
+                  stacklevel=1)
 
 
 def run_register_shard(args: argparse.Namespace) -> None:

@@ -23,6 +23,7 @@ from clothreg.prior.quality import seam_gaps
 from clothreg.registration.inputs import read_scan, read_targets
 from clothreg.registration.pipeline import register_frames
 from clothreg.registration.placement import align_scan
+from clothreg.registration.residuals import FitThresholds, fit_check
 from clothreg.registration.settings import RegistrationSettings
 from clothreg.splits import TEST_SPLITS
 from clothreg.template import keypoint_indices
@@ -108,8 +109,11 @@ def seam_gap_columns(gaps: list[np.ndarray]) -> dict[str, np.ndarray]:
 def register_scan_stage(prior_dir: str | os.PathLike[str], scan_path: str | os.PathLike[str],
                         out_path: str | os.PathLike[str], settings: RegistrationSettings,
                         targets_path: str | os.PathLike[str] | None = None, align: bool = True,
-                        seed: int = 0) -> np.ndarray:
-    """Register the template to one scan (world coordinates, mm); writes a PLY mesh.
+                        seed: int = 0,
+                        thresholds: FitThresholds | None = None) -> dict[str, Any]:
+    """Register the template to one scan (world coordinates, mm); writes a PLY mesh and
+    returns its fit check (:func:`fit_check` under ``thresholds``, as ``register --model``'s
+    rows).
 
     With ``align`` the scan is first brought into the prior's normalised frame by rigid
     ICP of the mean shape; the result is mapped back to the scan's coordinates. Without
@@ -125,7 +129,8 @@ def register_scan_stage(prior_dir: str | os.PathLike[str], scan_path: str | os.P
     mean = prior.layout.mean.cpu().numpy().astype(np.float64)
     # The targets are read (and checked) before the scan's alignment, the slow part.
     world_targets = None if targets_path is None else read_targets(targets_path, len(mean))
-    scan = align_scan(mean, *read_scan(scan_path, seed=seed), align=align)
+    points, normals = read_scan(scan_path, seed=seed)
+    scan = align_scan(mean, points, normals, align=align)
     targets = mean if world_targets is None else scan.to_normalized(world_targets)
     vertices, _ = register_frames(prior, np.zeros(1, dtype=np.int64), scan.points[None],
                                   scan.normals[None], targets[None], settings, seed,
@@ -133,4 +138,4 @@ def register_scan_stage(prior_dir: str | os.PathLike[str], scan_path: str | os.P
     world = scan.to_world(vertices[0])
     with atomic_path(out_path) as tmp:
         trimesh.Trimesh(world, prior.layout.faces, process=False).export(tmp)
-    return world
+    return fit_check(points, world, prior.layout.faces, thresholds or FitThresholds())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -193,3 +194,30 @@ def test_cli_outputs_exit_status(tmp_path, capsys):
     write_tree(tmp_path / "c", verts + 1, 0.5)
     assert main(["compare", "--outputs", str(tmp_path / "a"), str(tmp_path / "c")]) == 1
     assert "vertices.npy" in capsys.readouterr().out
+
+
+def test_a_plain_path_to_a_store_is_read_as_sqlite(two_stores, tmp_path, capsys, monkeypatch):
+    uri_a, _, _ = two_stores
+    path = uri_a.removeprefix("sqlite:///")
+    monkeypatch.chdir(Path(path).parent)
+    assert main(["compare", "tiny", "tiny", "--tracking-uri", Path(path).name]) == 0
+    assert "train_prior" in capsys.readouterr().out
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", path)
+    assert main(["compare", "tiny", "tiny"]) == 0
+
+
+@pytest.mark.parametrize("uri,words", [
+    ("bogus://x", "--tracking-uri bogus://x: not an MLflow store URI"),
+    (".", "a folder, not an MLflow store"),
+    ("absent.db", "--tracking-uri absent.db: no such MLflow store"),
+])
+def test_a_tracking_uri_that_is_no_store_is_one_line(tmp_path, capsys, monkeypatch, uri,
+                                                     words):
+    monkeypatch.chdir(tmp_path)
+    assert main(["compare", "tiny", "tiny", "--tracking-uri", uri]) == 1
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    assert main(["compare", "tiny", "tiny"]) == 1
+    assert f"MLFLOW_TRACKING_URI {uri}" in capsys.readouterr().err
+    assert not (tmp_path / "absent.db").exists()

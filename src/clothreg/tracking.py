@@ -14,6 +14,7 @@ import contextlib
 import fcntl
 import functools
 import os
+import re
 import subprocess
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -86,6 +87,32 @@ def check_sqlite_store(uri: str, must_exist: bool = False) -> None:
         raise InputError(f"{db}: cannot read the MLflow store ({exc.strerror})") from exc
     if header != SQLITE_HEADER:
         raise InputError(f"{db}: not an SQLite database, so not an MLflow store")
+
+
+# Schemes of the stores MLflow reads (its tracking and model-registry stores); another one
+# is an UnsupportedModelRegistryStoreURIException traceback deep inside MLflow.
+STORE_SCHEMES = ("sqlite", "file", "http", "https", "postgresql", "mysql", "mssql",
+                 "databricks")
+
+
+def store_uri(uri: str, where: str) -> str:
+    """A tracking URI to read runs from, checked (``where`` names the option). A plain path
+    to an existing file is what a user means by ``sqlite:///<its absolute path>``: MLflow
+    would read it as a file store's folder and fail in some 45 lines."""
+    scheme = re.match(r"([A-Za-z][A-Za-z0-9+.-]*):", uri)
+    if scheme and len(scheme.group(1)) > 1:  # one letter: a Windows drive, a path
+        if scheme.group(1).split("+")[0].lower() not in STORE_SCHEMES:
+            raise InputError(f"{where} {uri}: not an MLflow store URI (give sqlite:///PATH.db, "
+                             f"http(s)://HOST or another of {', '.join(STORE_SCHEMES)})")
+        return uri
+    path = Path(uri)
+    if path.is_dir():
+        raise InputError(f"{where} {uri}: a folder, not an MLflow store (give its database, "
+                         "e.g. results/<run>/mlflow.db)")
+    if not path.is_file():
+        raise InputError(f"{where} {uri}: no such MLflow store (a path names an SQLite "
+                         "file, e.g. results/<run>/mlflow.db)")
+    return f"sqlite:///{path.resolve()}"
 
 
 @contextlib.contextmanager

@@ -62,9 +62,15 @@ def default_uri(ref: str, cwd: str | os.PathLike[str] = ".") -> str:
     (where ``snakemake`` ran); for a run id, the one ``results/*/mlflow.db`` of the
     working directory that holds it is found by :func:`resolve_runs`.
     """
-    if os.environ.get("MLFLOW_TRACKING_URI"):
-        return os.environ["MLFLOW_TRACKING_URI"]
-    return f"sqlite:///{Path(cwd).resolve() / 'results' / ref / 'mlflow.db'}"
+    return environment_uri() or f"sqlite:///{Path(cwd).resolve() / 'results' / ref / 'mlflow.db'}"
+
+
+def environment_uri() -> str | None:
+    """``$MLFLOW_TRACKING_URI``, checked, if set."""
+    from clothreg.tracking import store_uri
+
+    uri = os.environ.get("MLFLOW_TRACKING_URI")
+    return store_uri(uri, "MLFLOW_TRACKING_URI") if uri else None
 
 
 def _client(uri: str) -> Any:
@@ -102,8 +108,8 @@ def _run_by_id(run_id: str, uri: str | None, cwd: str | os.PathLike[str]) -> Run
 
     if uri:
         candidates = [uri]
-    elif os.environ.get("MLFLOW_TRACKING_URI"):
-        candidates = [os.environ["MLFLOW_TRACKING_URI"]]
+    elif environment_uri():
+        candidates = [environment_uri()]
     else:
         candidates = [f"sqlite:///{db.resolve()}"
                       for db in sorted(Path(cwd).glob("results/*/mlflow.db"))]
@@ -215,6 +221,11 @@ def compare_runs(ref_a: str, ref_b: str, uri_a: str | None = None, uri_b: str | 
     """Resolve both sides (``uri_b`` defaults to ``uri_a``), filter, and pair them."""
     def keep(run: RunInfo) -> bool:
         return (not stages or run.stage in stages) and (not garments or run.garment in garments)
+
+    from clothreg.tracking import store_uri
+
+    uri_a = uri_a and store_uri(uri_a, "--tracking-uri")
+    uri_b = uri_b and store_uri(uri_b, "--tracking-uri-b")
 
     runs_a = [r for r in resolve_runs(ref_a, uri_a, cwd) if keep(r)]
     runs_b = [r for r in resolve_runs(ref_b, uri_b or uri_a, cwd) if keep(r)]

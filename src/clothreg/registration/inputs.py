@@ -111,7 +111,9 @@ def ply_data_bytes(lines: list[list[str]]) -> int | None:
 
 def check_ply_complete(path: Path) -> None:
     """Refuse a binary PLY shorter than its header says: Open3D reads one with zeros for
-    the missing points (a cloud at the origin, failing hours later as a wrong scale)."""
+    the missing points (a cloud at the origin, failing hours later as a wrong scale).
+    Written here because no reader at hand checks it cheaply: trimesh would, by reading
+    the whole file a second time (46 MB for a 2M-point scan)."""
     lines, start = ply_header(path)
     if not any(words[:2] == ["format", "binary_little_endian"] or
                words[:2] == ["format", "binary_big_endian"] for words in lines):

@@ -441,6 +441,7 @@ def test_the_command_line_prints_one_line_and_exits_1(tmp_path):
      ["argument --frames-per-job", "'x' is not an integer"]),
     (["sample", "--prior", "p", "--out", "o", "--steps", "0"], ["--steps", "0 must be >= 1"]),
     (["sample", "--prior", "p", "--out", "o", "--eta", "nan"], ["--eta", "not a finite"]),
+    (["sample", "--prior", "p", "--out", "o", "--eta", "5"], ["--eta", "5 must be <= 1"]),
     (["train-prior", "--layout", "l", "--maps", "m", "--out", "o", "--seed", "-1"],
      ["--seed", "must be >= 0"]),
     (["compare", "a", "b", "--rtol", "-0.1"], ["--rtol", "must be >= 0"]),
@@ -937,6 +938,15 @@ def test_compare_refuses_a_file_that_is_not_a_store(tmp_path, capsys, content, w
     assert main(["compare", "demo", "smoke", "--tracking-uri", f"sqlite:///{db}"]) == 1
     one_error_line(capsys, str(db), words)
     assert db.read_bytes() == content  # not turned into a store
+
+
+def test_compare_refuses_a_table_it_cannot_write(tmp_path, capsys):
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+    assert main(["compare", "--outputs", str(tmp_path / "a"), str(tmp_path / "b"),
+                 "--csv", str(tmp_path / "t.csv")]) == 1
+    one_error_line(capsys, "--csv", "--outputs")
+    assert not (tmp_path / "t.csv").exists()
 
 
 # --- 5. MLflow for ad-hoc commands -----------------------------------------------------------

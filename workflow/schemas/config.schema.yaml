@@ -568,8 +568,9 @@ properties:
       eta:
         type: number
         minimum: 0
+        maximum: 1
         default: 0.0
-        description: DDIM eta (0 = deterministic)
+        description: DDIM eta (0 = deterministic, 1 = DDPM's variance)
       stitch:
         type: boolean
         default: true

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from clothreg.commands.arguments import NONNEGATIVE, add_command, add_output_file
-from clothreg.errors import ClothregError
+from clothreg.errors import ClothregError, ConfigError
 
 DESCRIPTION = """\
 Compare two runs. A and B are MLflow run ids, or config names (smoke, demo, full, paper,
@@ -47,6 +47,9 @@ def run_compare(args: argparse.Namespace) -> None:
     from clothreg.compare.runs import compare_runs, comparison_table, format_comparison
 
     if args.outputs:
+        if args.csv:
+            raise ConfigError("--csv: writes the table of two MLflow runs; --outputs "
+                              "compares files and has no table")
         tol = Tolerance(rtol=args.rtol, atol=args.atol,
                         pixel=0 if args.rtol == args.atol == 0 else 1)
         diffs = diff_outputs(args.a, args.b, tol)

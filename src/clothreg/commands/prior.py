@@ -6,11 +6,11 @@ import argparse
 import json
 
 from clothreg.commands.arguments import (
-    NONNEGATIVE,
     POSITIVE_INT,
     add_command,
     add_settings,
     add_shared,
+    number,
 )
 
 
@@ -29,7 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     sample.add_argument("-n", type=POSITIVE_INT, default=8, help="number of samples (default 8)")
     sample.add_argument("--out", required=True, help="output folder")
     sample.add_argument("--steps", type=POSITIVE_INT, help="DDIM steps (default: the prior's, 50)")
-    sample.add_argument("--eta", type=NONNEGATIVE, help="DDIM eta (default: the prior's, 0)")
+    sample.add_argument("--eta", type=number(float, minimum=0, maximum=1),
+                        help="DDIM eta in [0, 1] (default: the prior's, 0)")
     sample.add_argument("--no-stitch", action="store_true", help="disable seam stitching")
     add_shared(sample, "seed", "device", "threads", "overwrite")
 

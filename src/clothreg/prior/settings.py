@@ -27,7 +27,7 @@ RANGES = {
     "weight_decay": Range(minimum=0), "grad_clip": Range(minimum=0),
     "ema_decay": Range(minimum=0, exclusive_maximum=1), "checkpoint_every": Range(minimum=1),
     "log_every": Range(minimum=1), "threads": Range(minimum=1),
-    "sample_steps": Range(minimum=1), "eta": Range(minimum=0),
+    "sample_steps": Range(minimum=1), "eta": Range(minimum=0, maximum=1),
     "grid_samples": Range(minimum=1), "quality_samples": Range(minimum=1),
     "snr_gamma": Range(exclusive_minimum=0), "patch_size": Range(minimum=1),
 }

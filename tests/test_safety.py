@@ -123,6 +123,22 @@ def test_the_working_directory_is_never_replaced(case, capsys, monkeypatch):
     assert (work / "keep.txt").read_text() == "1"
 
 
+@pytest.mark.parametrize("out", ["scans/g", "splits", "uv/g", "models/g/synorim/x"])
+def test_export_model_never_replaces_what_it_reads(tmp_path, capsys, out):
+    """``export-model --out R/scans/skirt1`` deleted the training scans it fingerprints."""
+    from clothreg.bundle import run_inputs
+
+    for path in run_inputs(tmp_path, "g").values():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.mkdir() if not path.suffix else path.write_text("the run's")
+        (path.parent / OUTPUT_MARKER).write_text("")
+    before = snapshot(tmp_path)
+    assert main(["export-model", "--run", str(tmp_path), "--garment", "g", "--settings", "{}",
+                 "--out", str(tmp_path / out)]) == 1
+    one_error_line(capsys, "the output folder")
+    assert snapshot(tmp_path) == before
+
+
 def test_normalize_refuses_its_input_as_output(case, capsys):
     root, _ = case
     assert ingest_cli(root, "data") == 0

@@ -67,6 +67,21 @@ def sha256(path: str | os.PathLike[str]) -> str:
     return digest.hexdigest()
 
 
+def run_inputs(run_dir: str | os.PathLike[str], garment: str,
+               prior: str = "prior") -> dict[str, Path]:
+    """Every file and folder of a run that :func:`export_bundle` reads (and so no output may
+    be, hold or lie in): the garment's prior ``models/<garment>/<prior>/``, SyNoRiM, the
+    normalised data, the UV layout and maps, the split table and the training scans."""
+    run = Path(run_dir)
+    return {"prior": run / "models" / garment / prior,
+            "synorim": run / "models" / garment / "synorim",
+            "normalized": run / "normalized" / garment,
+            "layout": run / "uv" / garment / "layout.safetensors",
+            "maps": run / "uv" / garment / "maps.npy",
+            "splits": run / "splits" / f"{garment}.parquet",
+            "scans": run / "scans" / garment / "train.npz"}
+
+
 def training_fingerprint(run_dir: str | os.PathLike[str], garment: str) -> str:
     """A hash of the data the prior (maps) and SyNoRiM (scans, frames) were trained on."""
     from clothreg.coarse.data import load_training_data
@@ -75,11 +90,10 @@ def training_fingerprint(run_dir: str | os.PathLike[str], garment: str) -> str:
     from clothreg.prior.train import data_fingerprint as prior_data
     from clothreg.uv.layout import UVLayout
 
-    run = Path(run_dir)
-    layout = UVLayout.load(run / "uv" / garment / "layout.safetensors")
-    maps = load_maps(run / "uv" / garment / "maps.npy", layout.resolution)
-    data = load_training_data(run / "normalized" / garment, run / "splits" / f"{garment}.parquet",
-                              run / "scans" / garment / "train.npz")
+    read = run_inputs(run_dir, garment)
+    layout = UVLayout.load(read["layout"])
+    maps = load_maps(read["maps"], layout.resolution)
+    data = load_training_data(read["normalized"], read["splits"], read["scans"])
     text = json.dumps({"prior": prior_data(maps), "synorim": synorim_data(data)},
                       sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -111,13 +125,13 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
     from clothreg.prior.model import load_prior
 
     run = Path(run_dir)
-    models = run / "models" / garment
-    template = Template.from_obj(run / "normalized" / garment / "template.obj")
-    prior = load_prior(models / "prior")  # refuse a broken run before writing anything
+    read = run_inputs(run, garment)
+    template = Template.from_obj(read["normalized"] / "template.obj")
+    prior = load_prior(read["prior"])  # refuse a broken run before writing anything
     prior.check_sample_steps(settings.sample_steps, settings_where)  # a bundle that could run
-    load_model(models / "synorim")
+    load_model(read["synorim"])
     if prior.layout.n_vertices != template.n_vertices:
-        raise InputError(f"{models / 'prior'}: {prior.layout.n_vertices} vertices, the "
+        raise InputError(f"{read['prior']}: {prior.layout.n_vertices} vertices, the "
                          f"template has {template.n_vertices}")
     meta = {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "garment": garment,
             "run": run.name, "fingerprint": training_fingerprint(run, garment),
@@ -126,7 +140,7 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
         for part, names in (("prior", PRIOR_FILES), ("synorim", SYNORIM_FILES)):
             (tmp / part).mkdir()
             for name in names:
-                shutil.copyfile(models / part / name, tmp / part / name)
+                shutil.copyfile(read[part] / name, tmp / part / name)
         save_template(tmp / TEMPLATE_FILE, template)
         meta["sha256"] = {name: sha256(tmp / name) for name in bundle_files()}
         save_json(tmp / BUNDLE_FILE, meta)

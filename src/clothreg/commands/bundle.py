@@ -81,14 +81,11 @@ def run_export(args: argparse.Namespace) -> None:
     (mean shape, UV wedges) and the registration settings of the run's variant, as
     safetensors and JSON with a version and a fingerprint of the training data; clothreg
     register --model reads it without the results tree."""
-    from pathlib import Path
-
     from clothreg.atomic import check_output_dir
-    from clothreg.bundle import export_bundle
+    from clothreg.bundle import export_bundle, run_inputs
 
     settings, synorim, seed = bundle_settings(args)
-    run = Path(args.run)
-    inputs = tuple(run / part / args.garment for part in ("models", "normalized", "uv"))
+    inputs = run_inputs(args.run, args.garment).values()
     check_output_dir(args.out, (*inputs, args.config), overwrite=args.overwrite)
     where = (f"{args.config}: registration/variants/{args.variant}" if args.config
              else "--settings: variant")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -143,6 +144,32 @@ def test_bundle_round_trip(bundle_dir, run_tree):
     files = {p.relative_to(bundle_dir).as_posix() for p in bundle_dir.rglob("*") if p.is_file()}
     assert {p.rsplit(".", 1)[-1] for p in files - {".clothreg-output"}} == {"json",
                                                                            "safetensors"}
+
+
+def test_a_variant_of_another_prior_is_bundled_with_that_prior(run_tree, tmp_path,
+                                                               monkeypatch):
+    """``--variant ours_x0`` (``prior: prior_x0``) bundled models/<g>/prior."""
+    from clothreg.bundle import BUNDLE_FILE, sha256
+    from clothreg.prior.model import build_unet, load_prior, save_prior
+
+    run, _, _ = run_tree
+    copy = tmp_path / "tiny"
+    shutil.copytree(run, copy, copy_function=os.link)  # hard links: the fixture stays as it is
+    x0 = copy / "models/grid/prior_x0"
+    shutil.copytree(copy / "models/grid/prior", x0)
+    prior = load_prior(x0)
+    torch.manual_seed(1)  # other weights than the prior's
+    save_prior(x0, build_unet(prior.settings, prior.layout.resolution), prior.settings,
+               prior.layout.resolution, fingerprint="untrained")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    out = tmp_path / "grid.clothreg"
+    assert main(["export-model", "--run", str(copy), "--garment", "grid", "--out", str(out),
+                 "--settings", json.dumps({**SETTINGS, "prior": "prior_x0"}),
+                 "--synorim", json.dumps(SYNORIM)]) == 0
+    meta = json.loads((out / BUNDLE_FILE).read_text())
+    assert meta["registration"]["prior"] == "prior_x0"
+    assert meta["sha256"]["prior/model.safetensors"] == sha256(x0 / "model.safetensors")
+    assert sha256(x0 / "model.safetensors") != sha256(run / "models/grid/prior/model.safetensors")
 
 
 def test_bundle_is_the_runs_mlflow_artifact(bundle_dir):

@@ -139,6 +139,22 @@ def test_export_model_never_replaces_what_it_reads(tmp_path, capsys, out):
     assert snapshot(tmp_path) == before
 
 
+@pytest.mark.parametrize("flags,words", [
+    (["--settings", '{"prior": "nonexist"}'], ["models/g/nonexist: no such prior folder"]),
+    (["--settings", '{"coarse": "bogus"}'], ["variant.coarse: 'bogus'", "synorim"]),
+    (["--config", str(REPO / "config/full.yaml"), "--variant", "ours_x0"],
+     ["models/g/prior_x0: no such prior folder", "'prior_x0'"]),
+])
+def test_export_model_refuses_a_prior_or_coarse_method_it_cannot_package(tmp_path, capsys,
+                                                                         flags, words):
+    """``--variant ours_x0`` wrote a bundle saying prior_x0 that held models/<g>/prior."""
+    (tmp_path / "run/models/g/prior").mkdir(parents=True)
+    assert main(["export-model", "--run", str(tmp_path / "run"), "--garment", "g", *flags,
+                 "--out", str(tmp_path / "g.clothreg")]) == 1
+    one_error_line(capsys, *words)
+    assert not (tmp_path / "g.clothreg").exists()
+
+
 def test_normalize_refuses_its_input_as_output(case, capsys):
     root, _ = case
     assert ingest_cli(root, "data") == 0

@@ -5,8 +5,9 @@ A folder ``<garment>.clothreg/`` (safetensors and JSON only, nothing pickled)::
     bundle.json           format, version, garment, fingerprint of the training data,
                           registration settings (the run's ``ours`` variant), SyNoRiM
                           inference settings, seed, and the SHA-256 of every file below
-    prior/                the prior folder (model.safetensors, config.json,
-                          layout.safetensors: the UV layout Φ/Ψ and the mean shape)
+    prior/                the variant's prior folder, ``models/<garment>/<prior>/``
+                          (model.safetensors, config.json, layout.safetensors: the UV
+                          layout Φ/Ψ and the mean shape)
     synorim/              the SyNoRiM model folder (model.safetensors, config.json)
     template.safetensors  the normalised template: mean shape, faces and UV wedges
 
@@ -125,7 +126,10 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
     from clothreg.prior.model import load_prior
 
     run = Path(run_dir)
-    read = run_inputs(run, garment)
+    read = run_inputs(run, garment, settings.prior)  # the variant's own prior
+    if not read["prior"].is_dir():
+        raise InputError(f"{read['prior']}: no such prior folder (the variant's prior "
+                         f"{settings.prior!r}); train it, or give a variant of another prior")
     template = Template.from_obj(read["normalized"] / "template.obj")
     prior = load_prior(read["prior"])  # refuse a broken run before writing anything
     prior.check_sample_steps(settings.sample_steps, settings_where)  # a bundle that could run

@@ -1050,6 +1050,7 @@ $defs:
     properties:
       coarse:
         type: string
+        enum: [synorim, mean, icp]
         description: coarse method whose targets guide the steps k > tau (default synorim)
       prior:
         type: string

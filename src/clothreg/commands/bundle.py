@@ -85,7 +85,7 @@ def run_export(args: argparse.Namespace) -> None:
     from clothreg.bundle import export_bundle, run_inputs
 
     settings, synorim, seed = bundle_settings(args)
-    inputs = run_inputs(args.run, args.garment).values()
+    inputs = run_inputs(args.run, args.garment, settings.prior).values()
     check_output_dir(args.out, (*inputs, args.config), overwrite=args.overwrite)
     where = (f"{args.config}: registration/variants/{args.variant}" if args.config
              else "--settings: variant")

@@ -11,6 +11,7 @@ from typing import Any, ClassVar
 
 from clothreg.config import PRECISIONS, Range, Settings, check_device, check_ranges, typed_values
 from clothreg.errors import ConfigError
+from clothreg.methods import COARSE_METHODS
 
 # The schema's `$defs/registration_variant` carries the same bounds (a test compares them).
 RANGES = {
@@ -42,7 +43,7 @@ class RegistrationSettings(Settings):
 
     BLOCK: ClassVar[str] = "variant"
     RANGES: ClassVar = RANGES
-    CHOICES: ClassVar = {"precision": PRECISIONS}
+    CHOICES: ClassVar = {"precision": PRECISIONS, "coarse": COARSE_METHODS}
 
     coarse: str = "synorim"  # source of the early-stage targets: a coarse method
     prior: str = "prior"  # the prior: models/<garment>/<prior>/ (a prior_variants entry)

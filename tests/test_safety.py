@@ -635,6 +635,37 @@ def test_overwrite_replaces_an_output_file_and_a_wrong_type_is_refused(tmp_path,
     one_error_line(capsys, "pipe.txt: is not a regular file")
 
 
+@pytest.mark.parametrize("scan,out,words", [
+    ("scans", "scans/frame_000000.ply", "would overwrite the input scans/frame_000000.ply"),
+    ("scans/*.ply", "scans/frame_000000.ply", "would overwrite the input"),
+    ("scans", "scans/list.txt", "lies inside the input scans"),
+])
+def test_list_scans_never_writes_over_a_scan_it_found(tmp_path, capsys, monkeypatch, scan,
+                                                      out, words):
+    """The guard compared the paths given: a scan found in a folder or glob was written
+    over, even though an input is never an output (--overwrite or not)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "scans").mkdir()
+    (tmp_path / "scans" / "frame_000000.ply").write_text("a scan")
+    before = snapshot(tmp_path)
+    assert main(["list-scans", "--scan", scan, "--out", out, "--overwrite"]) == 1
+    one_error_line(capsys, out, words)
+    assert snapshot(tmp_path) == before
+
+
+def test_a_register_shard_never_writes_into_a_folder_of_another_shards_scans(
+        tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / f"{folder}0.ply").write_text("a scan")
+    before = snapshot(tmp_path)
+    assert main(["register", "--model", "bundle", "--scan", "a/*.ply", "b/*.ply", "--shard", "0",
+                 "--frames-per-job", "1", "--out", "b", "--overwrite"]) == 1
+    one_error_line(capsys, "b: the output folder would replace the input b")
+    assert snapshot(tmp_path) == before
+
+
 # Output folders a command checks itself (written whole, or polymorphic: register --out).
 SELF_CHECKED_FOLDERS = {("ingest", "out"), ("normalize", "out"), ("simulate", "out"),
                         ("sample", "out"), ("export-model", "out"), ("export-scans", "out"),

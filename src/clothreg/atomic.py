@@ -115,8 +115,10 @@ def check_output_file(path: str | os.PathLike[str], suffixes: tuple[str, ...],
     if path.exists() and not path.is_file():  # a device or pipe: renaming onto it replaces it
         raise InputError(f"{given}: is not a regular file; give the output file's name")
     for source in (Path(p) for p in inputs if p is not None):
-        if _contains(source.resolve(), path.resolve()):
+        if source.resolve() == path.resolve():
             raise InputError(f"{given}: the output would overwrite the input {source}")
+        if _contains(source.resolve(), path.resolve()):
+            raise InputError(f"{given}: the output lies inside the input {source}")
     if path.exists() and not overwrite:
         raise InputError(f"{given}: exists; give a new file name, or --overwrite to replace it")
     parent = next(p for p in path.parents if p.exists())

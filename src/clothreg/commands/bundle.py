@@ -111,10 +111,14 @@ def run_export_scans(args: argparse.Namespace) -> None:
 
 
 def run_list_scans(args: argparse.Namespace) -> None:
-    from clothreg.atomic import save_text
-    from clothreg.registration.user_scans import scan_files
+    from clothreg.atomic import check_output_file, save_text
+    from clothreg.registration.user_scans import scan_files, scan_inputs
 
-    save_text(args.out, "".join(f"{p}\n" for p in scan_files(args.scan)))
+    files = scan_files(args.scan)
+    # The CLI checked --out against the paths given; a scan found in a folder or glob
+    # is an input as well, even with --overwrite.
+    check_output_file(args.out, (), scan_inputs(args.scan, files), overwrite=args.overwrite)
+    save_text(args.out, "".join(f"{p}\n" for p in files))
 
 
 def run_register_model(args: argparse.Namespace) -> None:
@@ -134,6 +138,7 @@ def run_register_model(args: argparse.Namespace) -> None:
         ScanOptions,
         register_sequence,
         scan_files,
+        scan_inputs,
     )
 
     if args.targets:
@@ -144,10 +149,10 @@ def run_register_model(args: argparse.Namespace) -> None:
     if args.coarse not in COARSE_CHOICES and not Path(args.coarse).is_file():
         raise InputError(f"{args.coarse}: --coarse is synorim, none or a mesh file")
     thresholds = FitThresholds.from_json(args.fit_rule, "--fit-rule")
-    files = scan_files(args.scan)
-    first, files = shard_of(files, args.shard, args.frames_per_job)
-    folders = [s for s in args.scan if Path(s).is_dir()]
-    check_output_dir(args.out, (args.model, *folders, *files, args.keypoints),
+    every = scan_files(args.scan)
+    first, files = shard_of(every, args.shard, args.frames_per_job)
+    # every scan of the sequence, not only the shard's: another shard reads the others
+    check_output_dir(args.out, (args.model, *scan_inputs(args.scan, every), args.keypoints),
                      overwrite=args.overwrite)
     overrides = parse_json_object(args.settings, "--settings") if args.settings else {}
     if args.threads:

@@ -113,6 +113,12 @@ def scan_files(specs: Sequence[str | os.PathLike[str]]) -> list[Path]:
     return files
 
 
+def scan_inputs(specs: Sequence[str | os.PathLike[str]], files: list[Path]) -> tuple[Path, ...]:
+    """What an output must keep clear of: every scan ``scan_files`` found for ``specs``
+    (a glob's and a folder's too, not only the paths given) and every folder named."""
+    return (*files, *(Path(spec) for spec in specs if Path(spec).is_dir()))
+
+
 def read_keypoints(path: str | os.PathLike[str], names: list[str],
                    n_vertices: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Vertex ids [K] and positions [K, 3] per scan name of a keypoint CSV (vertex, x, y, z,

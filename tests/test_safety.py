@@ -177,6 +177,27 @@ def test_atomic_dir_marks_its_folders_and_refuses_unmarked_ones(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["made", "user"]  # no temporaries
 
 
+@pytest.mark.parametrize("command,out", [
+    (["ingest", "--frames", "frames", "--template", "template.obj"], "locked/out"),
+    (["bake-uv", "--data", "d", "--splits", "s"], "locked/uv"),  # made file by file
+    (["bake-uv", "--data", "d", "--splits", "s"], "locked"),  # written into
+    (["list-scans", "--scan", "frames"], "locked/list.txt"),
+])
+def test_an_unwritable_output_is_refused_before_any_work(case, capsys, monkeypatch, command,
+                                                         out):
+    """It failed after the work, naming a hidden temporary (``.ig.sh9pr_n4.tmp``). The
+    folder is locked by os.access: a chmod would not stop root, as CI may be."""
+    root, _ = case
+    locked = root / "locked"
+    locked.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: (
+        Path(path).resolve() != locked and real_access(path, mode)))
+    assert main([*command, "--out", out]) == 1
+    one_error_line(capsys, f"{out}: cannot write in {locked} (permission denied)")
+    assert list(locked.iterdir()) == []
+
+
 def test_check_output_dir_refuses_a_symlink(tmp_path):
     (tmp_path / "real").mkdir()
     (tmp_path / "link").symlink_to(tmp_path / "real")

@@ -70,7 +70,8 @@ def check_output_dir(path: str | os.PathLike[str],
     tool did not make; returns its absolute path.
 
     Refused always: an existing file, a symbolic link, the working directory or a folder
-    around it, an input or a folder inside or around one. Refused unless ``overwrite``:
+    around it, an input or a folder inside or around one, a place that cannot be written
+    (the folder written into, or where it is made). Refused unless ``overwrite``:
     an existing folder that holds anything and has no :data:`OUTPUT_MARKER`. ``replaced``:
     whether the command replaces the folder (or writes into it), for the message.
     """
@@ -96,7 +97,23 @@ def check_output_dir(path: str | os.PathLike[str],
         action = "replace it" if replaced else "write into it"
         raise InputError(f"{given}: folder exists, is not empty and was not made by "
                          f"clothreg; give a new folder, or --overwrite to {action}")
+    # written into: the folder itself; replaced or made: a temporary sibling is renamed
+    _check_writable(given, path if path.is_dir() and not replaced else _nearest_existing(path))
     return path
+
+
+def _nearest_existing(path: Path) -> Path:
+    """The closest existing folder above ``path``: where its missing parents are made."""
+    return next(p for p in path.parents if p.exists())
+
+
+def _check_writable(given: str | os.PathLike[str], folder: Path) -> None:
+    """Refuse before the work an output that cannot be written (else it fails at the
+    end, naming a hidden temporary instead of ``given``)."""
+    if not folder.is_dir():
+        raise InputError(f"{given}: {folder} is a file, not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"{given}: cannot write in {folder} (permission denied)")
 
 
 def check_output_file(path: str | os.PathLike[str], suffixes: tuple[str, ...],
@@ -121,11 +138,7 @@ def check_output_file(path: str | os.PathLike[str], suffixes: tuple[str, ...],
             raise InputError(f"{given}: the output lies inside the input {source}")
     if path.exists() and not overwrite:
         raise InputError(f"{given}: exists; give a new file name, or --overwrite to replace it")
-    parent = next(p for p in path.parents if p.exists())
-    if not parent.is_dir():
-        raise InputError(f"{given}: {parent} is a file, not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{given}: cannot write in {parent} (permission denied)")
+    _check_writable(given, _nearest_existing(path))
     return path
 
 

@@ -303,6 +303,19 @@ def test_sequence_resumes(bundle_dir, scan_dir, tmp_path):
     pd.testing.assert_frame_equal(after.iloc[:1], before.iloc[:1])
 
 
+def test_a_run_failing_before_any_scan_leaves_no_partial_folder(bundle_dir, scan_dir,
+                                                                 tmp_path, capsys):
+    """A bad --coarse or --keypoints left ``.out.partial`` (the marker and resume key)."""
+    trimesh.creation.box().export(tmp_path / "box.obj")  # not the template's topology
+    (tmp_path / "keys.csv").write_text("vertex,x,y,z\n0,0,0,0\n")
+    out = tmp_path / "out"
+    assert register_cli(bundle_dir, scan_dir, out, "--coarse", str(tmp_path / "box.obj")) == 1
+    assert register_cli(bundle_dir, scan_dir, out, "--keypoints",
+                        str(tmp_path / "keys.csv")) == 1  # needs --coarse none
+    assert len(error_lines(capsys)) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.obj", "keys.csv"]
+
+
 def test_a_new_output_appears_whole_and_a_killed_run_resumes(bundle_dir, scan_dir, tmp_path,
                                                              monkeypatch):
     from clothreg.registration import user_scans
@@ -394,7 +407,10 @@ def test_a_partial_folder_of_other_settings_is_not_resumed(bundle_dir, scan_dir,
                                                            monkeypatch):
     from clothreg.registration import user_scans
 
-    def killed(*args, **kwargs):
+    real_write = user_scans.write_meshes
+
+    def killed(*args, **kwargs):  # after its first scan: the partial folder is kept
+        real_write(*args, **kwargs)
         raise KeyboardInterrupt
 
     monkeypatch.setattr(user_scans, "write_meshes", killed)

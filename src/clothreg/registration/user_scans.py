@@ -12,13 +12,14 @@ either only under the bundle, settings and options its scans were registered wit
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import os
 import re
 import shutil
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -383,6 +384,33 @@ def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike
         out = partial_folder(final, key)
     else:  # a folder of an earlier run: resumed in place
         out = reopen_finished(final, key, inputs, options.overwrite)
+    with removed_if_unused(out if staged else None):
+        table = _register_into(out, bundle, files, settings, options, first_frame)
+    if staged:
+        os.replace(out, final)
+    for item in table[table["failed"]].itertuples():
+        warnings.warn(f"{item.scan}: failed fit: {item.problem}", ClothregWarning,
+                      stacklevel=2)
+    return table
+
+
+@contextlib.contextmanager
+def removed_if_unused(partial: Path | None) -> Iterator[None]:
+    """The ``.<name>.partial`` folder (made, or reused, by :func:`partial_folder`: ours) is
+    removed when the run fails before a scan was registered into it (a bad --coarse or
+    --keypoints): it then holds the marker and the resume key only."""
+    try:
+        yield
+    except BaseException:
+        if partial is not None and {e.name for e in partial.iterdir()} <= {OUTPUT_MARKER,
+                                                                           RESUME_FILE}:
+            shutil.rmtree(partial)
+        raise
+
+
+def _register_into(out: Path, bundle: Any, files: list[Path], settings: RegistrationSettings,
+                   options: ScanOptions, first_frame: int) -> pd.DataFrame:
+    """Register the scans not yet done into ``out``; returns the frame table of all."""
     early = EarlyTargets(bundle, options, [p.stem for p in files])
     if not early.guided:  # no coarse stage: point-to-plane at every step (the τ = S row)
         settings = replace(settings, tau=settings.sample_steps)
@@ -408,9 +436,4 @@ def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike
     bar.close()
     table = pd.DataFrame(rows, columns=COLUMNS).sort_values("frame").reset_index(drop=True)
     save_parquet(out / TABLE_FILE, table)
-    if staged:
-        os.replace(out, final)
-    for item in table[table["failed"]].itertuples():
-        warnings.warn(f"{item.scan}: failed fit: {item.problem}", ClothregWarning,
-                      stacklevel=2)
     return table

@@ -82,14 +82,62 @@ def test_a_folder_the_tool_made_is_replaced_on_a_rerun(case):
     root, _ = case
     assert ingest_cli(root, "out") == 0
     assert (root / "out" / OUTPUT_MARKER).is_file()
+    assert ingest_cli(root, "out") == 0  # all of it the command's own
     # As Snakemake before a rerun: the declared outputs go, the marker (undeclared) stays.
-    for name in DATASET_FILES:
+    for name in DATASET_FILES[:2]:
         (root / "out" / name).unlink()
-    (root / "out" / "leftover.npy").write_bytes(b"x")
     assert ingest_cli(root, "out") == 0
     assert sorted(p.name for p in (root / "out").iterdir()) == sorted(
         [OUTPUT_MARKER, *DATASET_FILES])
     assert load_garment(root / "out").vertices.shape[0] == 3
+
+
+def test_a_marked_folder_holding_a_users_file_is_kept(case, capsys):
+    """``export-scans --out victim`` run again deleted the mynotes.txt added inside."""
+    root, _ = case
+    assert ingest_cli(root, "out") == 0
+    (root / "out" / "mynotes.txt").write_text("mine")
+    assert ingest_cli(root, "out") == 1
+    one_error_line(capsys, "out: folder holds mynotes.txt, which clothreg ingest did not "
+                   "write", "--overwrite to replace it")
+    assert (root / "out" / "mynotes.txt").read_text() == "mine"
+    assert ingest_cli(root, "out", "--overwrite") == 0
+    assert not (root / "out" / "mynotes.txt").exists()
+
+
+def test_a_folder_another_command_made_is_kept(tmp_path, capsys, monkeypatch):
+    """``sample --out R/models/skirt1/synorim`` deleted the trained SyNoRiM model."""
+    from clothreg.atomic import made_by, open_output_dir
+
+    monkeypatch.chdir(tmp_path)
+    with made_by("train-synorim"):
+        open_output_dir("synorim")
+    (tmp_path / "synorim" / "model.safetensors").write_text("weights")
+    (tmp_path / "prior").mkdir()
+    assert main(["sample", "--prior", "prior", "-n", "1", "--out", "synorim"]) == 1
+    one_error_line(capsys, "synorim: folder was made by clothreg train-synorim, not "
+                   "clothreg sample", "--overwrite to replace it")
+    assert main(["bake-uv", "--data", "d", "--splits", "s", "--out", "synorim"]) == 1
+    one_error_line(capsys, "made by clothreg train-synorim", "--overwrite to write into it")
+    assert (tmp_path / "synorim" / "model.safetensors").read_text() == "weights"
+
+
+@pytest.mark.parametrize("marker", ["", "Made by clothreg; a rerun replaces this folder "
+                                        "and everything in it.\n"])
+def test_an_old_marker_is_written_into_but_never_replaced(case, capsys, marker):
+    """A marker of an earlier clothreg (or ``touch``) records neither command nor files:
+    replacing the folder is refused while it holds anything but the marker."""
+    from clothreg.atomic import check_output_dir
+
+    root, _ = case
+    (root / "old").mkdir()
+    (root / "old" / OUTPUT_MARKER).write_text(marker)
+    assert ingest_cli(root, "old") == 0  # only the marker: nothing is lost
+    (root / "old" / OUTPUT_MARKER).write_text(marker)
+    assert ingest_cli(root, "old") == 1
+    one_error_line(capsys, "old: folder was made by an earlier clothreg", "--overwrite")
+    assert snapshot(root / "old")["meta.json"]
+    assert check_output_dir(root / "old", replaced=False) == root / "old"
 
 
 def test_an_empty_folder_is_used(case):

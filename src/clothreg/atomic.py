@@ -5,29 +5,101 @@ complete to Snakemake or to a later stage. A stage with several outputs writes t
 later stages read last: past a checkpoint Snakemake reruns a killed job only when one of
 them is missing (docs/slurm.md).
 
-Output folders carry a marker file (:data:`OUTPUT_MARKER`): a folder the tool made is
-replaced on a rerun, but a folder of the user's that holds anything is never deleted
-unless ``overwrite`` is asked for, and an output is never an input or a folder around one.
+Output folders carry a marker file (:data:`OUTPUT_MARKER`) that records the command that
+made the folder and, for one written whole, the files it wrote there. A rerun of that
+command replaces the folder while it holds nothing else; a folder another command made,
+or one holding anything the tool did not write (or a folder of the user's that holds
+anything), is never deleted unless ``overwrite`` is asked for, and an output is never an
+input or a folder around one.
 """
 
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import json
 import os
 import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
-
-import numpy as np
-import pandas as pd
+from typing import TYPE_CHECKING, Any
 
 from clothreg.errors import InputError
 
+if TYPE_CHECKING:  # imported where used: the CLI imports this module at every start
+    import numpy as np
+    import pandas as pd
+
 OUTPUT_MARKER = ".clothreg-output"
-MARKER_TEXT = "Made by clothreg; a rerun replaces this folder and everything in it.\n"
+MARKER_NOTE = ("Made by clothreg: a rerun of the command replaces this folder while it holds "
+               "only the files listed here (none listed: it fills the folder file by file).")
+# The command whose outputs are being written (the CLI sets it): what a marker records.
+COMMAND: contextvars.ContextVar[str | None] = contextvars.ContextVar("clothreg_command",
+                                                                    default=None)
+
+
+@contextlib.contextmanager
+def made_by(command: str) -> Iterator[None]:
+    """The folders marked within are recorded as made by ``command``."""
+    token = COMMAND.set(command)
+    try:
+        yield
+    finally:
+        COMMAND.reset(token)
+
+
+def write_marker(folder: Path, files: list[str] | None) -> None:
+    """Mark ``folder`` as made by the current command; ``files``: what it wrote there
+    (None for a folder filled file by file, whose files are not recorded)."""
+    record = {"note": MARKER_NOTE, "command": COMMAND.get(), "files": files}
+    (folder / OUTPUT_MARKER).write_text(json.dumps(record, indent=1) + "\n")
+
+
+def read_marker(folder: Path) -> dict[str, Any] | None:
+    """A folder's marker record; None when it has no marker. An older clothreg's marker
+    (plain text) or one the user made (``touch``, README) records nothing: ``{}``."""
+    try:
+        record = json.loads((folder / OUTPUT_MARKER).read_text())
+    except FileNotFoundError:
+        return None
+    except (ValueError, UnicodeDecodeError):
+        return {}
+    return record if isinstance(record, dict) and "command" in record else {}
+
+
+def _written_files(folder: Path) -> list[str]:
+    """Every file and folder under ``folder`` but the marker, relative, in POSIX form."""
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                  if p.name != OUTPUT_MARKER or p.parent != folder)
+
+
+def _described(command: str | None) -> str:
+    return f"clothreg {command}" if command else "clothreg (from Python)"
+
+
+def _marked_problem(path: Path, replaced: bool) -> str | None:
+    """Why the marked folder ``path`` may not be replaced (or written into) without
+    ``overwrite``, or None. Nothing but the marker in it: nothing is lost, any command may.
+    An old marker (no record): written into as before (that deletes nothing, and a killed
+    training of an older results tree resumes), replaced never: what it holds cannot be
+    told from what the tool wrote, so refused safely."""
+    present = _written_files(path)
+    if not present:
+        return None
+    record = read_marker(path)
+    if not record:
+        return None if not replaced else "was made by an earlier clothreg, which did not " \
+            "record what it wrote"
+    if record["command"] != COMMAND.get():
+        return f"was made by {_described(record['command'])}, not {_described(COMMAND.get())}"
+    if not replaced or record.get("files") is None:  # filled file by file: written into
+        return None
+    foreign = sorted(set(present) - set(record["files"]))
+    if foreign:
+        more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+        return f"holds {foreign[0]}{more}, which {_described(record['command'])} did not write"
+    return None
 
 
 def _umask_mode(base: int) -> int:
@@ -92,9 +164,13 @@ def check_output_dir(path: str | os.PathLike[str],
     if _contains(real, Path.cwd().resolve()):
         raise InputError(f"{given}: the output folder is (or holds) the working directory; "
                          "give a new folder")
-    if (not overwrite and path.is_dir() and not (path / OUTPUT_MARKER).is_file()
-            and any(path.iterdir())):
-        action = "replace it" if replaced else "write into it"
+    action = "replace it" if replaced else "write into it"
+    if not overwrite and path.is_dir() and (path / OUTPUT_MARKER).is_file():
+        problem = _marked_problem(path, replaced)
+        if problem:
+            raise InputError(f"{given}: folder {problem}; give a new folder, or --overwrite "
+                             f"to {action}")
+    elif not overwrite and path.is_dir() and any(path.iterdir()):
         raise InputError(f"{given}: folder exists, is not empty and was not made by "
                          f"clothreg; give a new folder, or --overwrite to {action}")
     # written into: the folder itself; replaced or made: a temporary sibling is renamed
@@ -154,7 +230,7 @@ def atomic_dir(path: str | os.PathLike[str], overwrite: bool = False) -> Iterato
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
-        (tmp / OUTPUT_MARKER).write_text(MARKER_TEXT)
+        write_marker(tmp, _written_files(tmp))
         os.chmod(tmp, _umask_mode(0o777))
         _replace_dir(tmp, path)
     finally:
@@ -173,7 +249,7 @@ def open_output_dir(path: str | os.PathLike[str],
     fresh = not path.exists() or not any(path.iterdir())
     path.mkdir(parents=True, exist_ok=True)
     if fresh:
-        (path / OUTPUT_MARKER).write_text(MARKER_TEXT)
+        write_marker(path, None)
     return path
 
 
@@ -194,11 +270,15 @@ def _replace_dir(new: Path, path: Path) -> None:
 
 
 def save_npy(path: str | os.PathLike[str], array: np.ndarray) -> None:
+    import numpy as np
+
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.save(fh, array)
 
 
 def save_npz(path: str | os.PathLike[str], **arrays: np.ndarray) -> None:
+    import numpy as np
+
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez_compressed(fh, **arrays)
 

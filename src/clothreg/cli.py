@@ -24,6 +24,7 @@ from collections.abc import Iterator
 from typing import NoReturn
 
 from clothreg import __version__
+from clothreg.atomic import made_by
 from clothreg.commands.arguments import (
     add_overwrite,
     check_output_files,
@@ -125,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     debug = args.debug or os.environ.get("CLOTHREG_DEBUG", "") not in ("", "0")
     try:
-        with _terminate_as_exception(), _warnings_as_lines(args.command):
+        with _terminate_as_exception(), _warnings_as_lines(args.command), \
+                made_by(args.command):
             check_outputs_apart(args)
             check_output_files(args)
             with claimed_output_folder(args):

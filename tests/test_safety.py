@@ -141,9 +141,17 @@ def test_an_old_marker_is_written_into_but_never_replaced(case, capsys, marker):
 
 
 def test_an_empty_folder_is_used(case):
+    """An empty --out is filled, not replaced: its permissions stay the user's."""
     root, _ = case
     (root / "empty").mkdir()
+    os.chmod(root / "empty", 0o750)
+    inode = (root / "empty").stat().st_ino
     assert ingest_cli(root, "empty") == 0
+    assert (root / "empty").stat().st_ino == inode
+    assert (root / "empty").stat().st_mode & 0o7777 == 0o750
+    assert sorted(p.name for p in (root / "empty").iterdir()) == sorted(
+        [OUTPUT_MARKER, *DATASET_FILES])
+    assert [p.name for p in root.iterdir() if p.name.startswith(".")] == []
 
 
 @pytest.mark.parametrize("out,words", [

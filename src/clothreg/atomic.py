@@ -255,9 +255,13 @@ def open_output_dir(path: str | os.PathLike[str],
 
 def _replace_dir(new: Path, path: Path) -> None:
     """Rename ``new`` onto ``path``; an old folder there is moved aside first and deleted
-    only once the new one is in place."""
+    only once the new one is in place. An empty one (the user's, maybe with its own
+    permissions or group) is kept and filled instead."""
     if not path.exists():
         os.replace(new, path)
+        return
+    if not any(path.iterdir()):
+        _move_entries(new, path)
         return
     old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
     os.replace(path, old)
@@ -267,6 +271,17 @@ def _replace_dir(new: Path, path: Path) -> None:
         os.replace(old, path)
         raise
     shutil.rmtree(old, ignore_errors=True)
+
+
+def _move_entries(new: Path, path: Path) -> None:
+    """Move what ``new`` holds into ``path``: the marker first (a run killed halfway leaves a
+    folder its rerun may replace), then the rest in the order it was written (the files
+    later stages read, written last, arrive last)."""
+    entries = sorted((e for e in new.iterdir() if e.name != OUTPUT_MARKER),
+                     key=lambda e: e.stat().st_mtime_ns)
+    for entry in [new / OUTPUT_MARKER, *entries]:
+        os.replace(entry, path / entry.name)
+    new.rmdir()
 
 
 def save_npy(path: str | os.PathLike[str], array: np.ndarray) -> None:

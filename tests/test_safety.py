@@ -123,7 +123,8 @@ def test_a_folder_another_command_made_is_kept(tmp_path, capsys, monkeypatch):
 
 
 @pytest.mark.parametrize("marker", ["", "Made by clothreg; a rerun replaces this folder "
-                                        "and everything in it.\n"])
+                                        "and everything in it.\n",
+                                    '{"command": "ingest", "files": 3}'])  # not a record
 def test_an_old_marker_is_written_into_but_never_replaced(case, capsys, marker):
     """A marker of an earlier clothreg (or ``touch``) records neither command nor files:
     replacing the folder is refused while it holds anything but the marker."""

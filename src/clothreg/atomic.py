@@ -65,7 +65,11 @@ def read_marker(folder: Path) -> dict[str, Any] | None:
         return None
     except (ValueError, UnicodeDecodeError):
         return {}
-    return record if isinstance(record, dict) and "command" in record else {}
+    if not isinstance(record, dict) or "command" not in record:
+        return {}
+    files = record.get("files")
+    listed = files is None or (isinstance(files, list) and all(isinstance(f, str) for f in files))
+    return {"command": record["command"], "files": files} if listed else {}
 
 
 def _written_files(folder: Path) -> list[str]:
@@ -89,11 +93,11 @@ def _marked_problem(path: Path, replaced: bool) -> str | None:
         return None
     record = read_marker(path)
     if not record:
-        return None if not replaced else "was made by an earlier clothreg, which did not " \
-            "record what it wrote"
+        return "was made by an earlier clothreg, which did not record what it wrote" \
+            if replaced else None
     if record["command"] != COMMAND.get():
         return f"was made by {_described(record['command'])}, not {_described(COMMAND.get())}"
-    if not replaced or record.get("files") is None:  # filled file by file: written into
+    if not replaced or record["files"] is None:  # a folder its command fills: written into
         return None
     foreign = sorted(set(present) - set(record["files"]))
     if foreign:

@@ -491,7 +491,7 @@ def test_sphere_is_a_failed_fit(bundle_dir, scan_dir, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "sphere.ply: failed fit" in err
     (line,) = [line for line in err.splitlines() if ": error: " in line]
-    assert "failed the fit" in line and "--keep-going" in line
+    assert "of 2 scans failed" in line and "--keep-going" in line
     table = pd.read_parquet(tmp_path / "out/frames.parquet").set_index("name")
     assert table.loc["sphere", "failed"]
     assert table.loc["sphere", "within_5mm"] < table.loc["scan_0", "within_5mm"]

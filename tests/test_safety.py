@@ -447,6 +447,20 @@ def test_a_truncated_binary_ply_scan_is_refused_before_any_work(tiny_prior, tmp_
     assert not (tmp_path / "out.ply").exists()
 
 
+@pytest.mark.parametrize("name,words", [("text.ply", "not a PLY file"),
+                                        ("text.pcd", "not a valid PCD file")])
+def test_a_scan_that_is_no_point_cloud_is_one_line(tiny_prior, tmp_path, capfd, name, words):
+    """Not Open3D's own (coloured) warning, nor its PLY reader's, before clothreg's line."""
+    prior, _ = tiny_prior
+    (tmp_path / name).write_text("x y z\n")
+    assert main(["register", "--prior", str(prior), "--scan", str(tmp_path / name),
+                 "--out", str(tmp_path / "out.ply"), "--settings", '{"device": "cpu"}']) == 1
+    out, err = capfd.readouterr()
+    assert "Open3D" not in out + err and "RPly" not in out + err
+    (line,) = [line for line in err.splitlines() if ": error: " in line]
+    assert name in line and words in line
+
+
 def test_register_prior_flags_a_failed_fit_as_register_model_does(tiny_prior, tmp_path,
                                                                   capsys):
     import open3d as o3d

@@ -171,7 +171,8 @@ def run_register_model(args: argparse.Namespace) -> None:
           f"{median}, {len(failed)} failed ({Path(args.out) / 'frames.parquet'})")
     if len(failed) and not args.keep_going:
         raise InputError(f"{failed['scan'].iloc[0]}: {len(failed)} of {len(table)} scans "
-                         "failed the fit (flagged in frames.parquet; --keep-going exits 0)")
+                         "failed (flagged in frames.parquet, each warned above; --keep-going "
+                         "exits 0)")
 
 
 def shard_of(files: list[Any], shard: int, frames_per_job: int) -> tuple[int, list[Any]]:

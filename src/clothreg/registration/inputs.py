@@ -33,10 +33,13 @@ def read_scan(path: str | os.PathLike[str], max_points: int = 8192,
     else:
         if path.suffix.lower() == ".ply":
             check_ply_complete(path)
-        cloud = o3d.io.read_point_cloud(str(path))
+        # Open3D's own warning (coloured, on stdout) would precede the line below
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            cloud = o3d.io.read_point_cloud(str(path))
     points = np.asarray(cloud.points, dtype=np.float64)
     if len(points) == 0:
-        raise InputError(f"{path}: the scan is empty (no points could be read)")
+        raise InputError(f"{path}: no points could be read (an empty scan, or not a valid "
+                         f"{path.suffix.lstrip('.').upper() or 'scan'} file)")
     if not np.isfinite(points).all():
         raise InputError(f"{path}: the scan has NaN or inf coordinates")
     largest = float(np.abs(points).max())
@@ -110,11 +113,14 @@ def ply_data_bytes(lines: list[list[str]]) -> int | None:
 
 
 def check_ply_complete(path: Path) -> None:
-    """Refuse a binary PLY shorter than its header says: Open3D reads one with zeros for
-    the missing points (a cloud at the origin, failing hours later as a wrong scale).
+    """Refuse a file without a PLY header, and a binary PLY shorter than its header says:
+    Open3D reads that one with zeros for the missing points (a cloud at the origin,
+    failing hours later as a wrong scale).
     Written here because no reader at hand checks it cheaply: trimesh would, by reading
     the whole file a second time (46 MB for a 2M-point scan)."""
     lines, start = ply_header(path)
+    if not lines:  # else Open3D's PLY reader prints its own complaint first
+        raise InputError(f"{path}: not a PLY file (no header from 'ply' to 'end_header')")
     if not any(words[:2] == ["format", "binary_little_endian"] or
                words[:2] == ["format", "binary_big_endian"] for words in lines):
         return

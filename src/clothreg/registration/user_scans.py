@@ -389,8 +389,9 @@ def register_sequence(bundle: Any, files: list[Path], out_dir: str | os.PathLike
     if staged:
         os.replace(out, final)
     for item in table[table["failed"]].itertuples():
-        warnings.warn(f"{item.scan}: failed fit: {item.problem}", ClothregWarning,
-                      stacklevel=2)
+        # a scan that failed before the fit (unreadable, no points) has no residual
+        what = "not registered" if np.isnan(item.p2p_rms_mm) else "failed fit"
+        warnings.warn(f"{item.scan}: {what}: {item.problem}", ClothregWarning, stacklevel=2)
     return table
 
 

@@ -144,6 +144,18 @@ def test_diff_outputs_exact_tolerant_and_volatile_keys(tmp_path):
     assert any("meta.json: loss" in d for d in diffs)
 
 
+def test_where_a_killed_training_resumed_is_not_a_result(tmp_path):
+    """A prior resumed from its step-20 checkpoint is the uninterrupted one bit for bit;
+    only its record of the resumption differs (the kill-and-resume test hits it when the
+    kill lands in a training)."""
+    for name, resumed, steps in (("a", None, 40), ("b", 20, 40), ("c", 20, 30)):
+        (tmp_path / name / "prior").mkdir(parents=True)
+        (tmp_path / name / "prior/config.json").write_text(json.dumps(
+            {"training": {"steps": steps, "resumed_from": resumed}}))
+    assert diff_outputs(tmp_path / "a", tmp_path / "b") == []
+    assert diff_outputs(tmp_path / "a", tmp_path / "c") != []
+
+
 def test_checksums_of_files_compared_themselves_are_not_results(tmp_path):
     """A bundle's sha256 of its models' config.json changes with the timings inside it;
     the config.json files themselves are compared (timings skipped)."""

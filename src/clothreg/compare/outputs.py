@@ -31,6 +31,9 @@ VOLATILE_KEY = re.compile(
     r"(wall|elapsed|duration|timestamp|seconds|per_second|per_sec|throughput|peak_mem|"
     r"hostname|run_id|runtime|(^|[._])(time|date|host|pid|created|started|finished)$|"
     r"_s$|_sec$|_ms$|"
+    # Where a killed training took up again: how the run went, not what it gave (a
+    # resumed prior is the uninterrupted one bit for bit: tests/test_slurm.py).
+    r"resumed_from|"
     # Checksums of files that are compared themselves: they change with the timings
     # written inside those files (a bundle's sha256 of its models' config.json).
     r"^sha256$)", re.IGNORECASE)

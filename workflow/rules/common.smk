@@ -130,20 +130,12 @@ def garment_config(wildcards):
     return config["garments"][wildcards.garment]
 
 
-def require_template(garment: str) -> None:
-    """A garment's template, if it names one, exists: else the run stops at its start, in
-    one line naming the file."""
-    template = config["garments"][garment].get("template")
-    if template and not Path(template).is_file():
-        raise WorkflowError(f"invalid config: garments/{garment}/template: {template}: "
-                            f"no such file (relative to {Path.cwd()})")
-
-
-def require_table(garment: str) -> None:
-    """An ingested garment's frames table, if it names one, exists (one line, at the start)."""
-    table = config["garments"][garment].get("table")
-    if table and not Path(table).is_file():
-        raise WorkflowError(f"invalid config: garments/{garment}/table: {table}: "
+def require_file(garment: str, key: str = "template") -> None:
+    """A garment's ``template`` (or an ingested one's frames ``table``), if it names one,
+    exists: else the run stops at its start, in one line naming the file."""
+    path = config["garments"][garment].get(key)
+    if path and not Path(path).is_file():
+        raise WorkflowError(f"invalid config: garments/{garment}/{key}: {path}: "
                             f"no such file (relative to {Path.cwd()})")
 
 
@@ -162,8 +154,8 @@ def listed_frames(garment: str) -> list[str]:
     """An ingested garment's frame files; a missing or empty folder or template stops the
     run at its start, in one line naming it."""
     settings = config["garments"][garment]
-    require_template(garment)
-    require_table(garment)
+    require_file(garment, "template")
+    require_file(garment, "table")
     try:
         files = list_frame_files(settings["frames"], settings.get("files"), settings["template"])
     except InputError as error:

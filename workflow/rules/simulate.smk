@@ -7,7 +7,7 @@ from clothreg.sim.settings import DEFAULT_PATTERN as TEMPLATE_CLOTH
 
 # A missing template stops the run at its start, in one line naming the file.
 for _garment in garments_with_source("simulate"):
-    require_template(_garment)
+    require_file(_garment, "template")
 
 
 rule simulate:

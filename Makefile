@@ -18,7 +18,7 @@ SYSTEM_PACKAGES := libosmesa6 libusb-1.0-0
 export PYOPENGL_PLATFORM ?= osmesa
 export PATH := $(BIN):$(PATH)
 
-.PHONY: run test test-slurm bench bench-gpu lint dryrun report venv sysdeps clean
+.PHONY: run test test-slurm bench bench-gpu lint dryrun report venv sysdeps
 
 run: venv
 	$(BIN)/snakemake --cores $(CORES) --resources gpu=$(GPUS) --configfile $(CONFIG)
@@ -77,6 +77,3 @@ sysdeps:
 	    echo "clothreg needs Debian packages: run  sudo apt-get install -y $$missing"; exit 1; \
 	  fi; \
 	fi
-
-clean:
-	rm -rf .snakemake results

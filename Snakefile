@@ -62,6 +62,11 @@ rule all:
     default_target: True
 
 
+# Before any job: a folder output holding a file of yours stops the run (keep_users_files).
+onstart:
+    keep_users_files()
+
+
 # With mlflow.live: false the jobs spool their MLflow runs; the workflow's end writes them.
 onsuccess:
     flush_tracking()

@@ -16,10 +16,15 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import yaml
+
+if TYPE_CHECKING:
+    from clothreg.coarse.synorim import Synorim
+    from clothreg.coarse.train import TrainingData
 
 REPO = Path(__file__).resolve().parents[1]
 FRAMES = 5
@@ -47,7 +52,7 @@ def _problem(n_side: int, n_points: int):
     return template, frames, scans
 
 
-def _step_seconds(model, data, bootstrap: bool) -> float:
+def _step_seconds(model: Synorim, data: TrainingData, bootstrap: bool) -> float:
     """Seconds of one stage-2 step, plain or restarted from the model's own result."""
     from clothreg.coarse.train import bootstrapped, flow_loss, sample_pair
 

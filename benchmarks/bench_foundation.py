@@ -5,6 +5,7 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -14,10 +15,13 @@ from clothreg.ingest import ingest
 from clothreg.io.obj import write_obj
 from clothreg.procrustes import normalize_garment
 
+if TYPE_CHECKING:
+    from clothreg.template import Template
+
 N_FRAMES = 100
 
 
-def synthetic_tshirt_sized(n_side: int = 101):
+def synthetic_tshirt_sized(n_side: int = 101) -> Template:
     """A ~10k-vertex sheet with a seam, like the real T-shirt template."""
     import sys
 

@@ -11,10 +11,16 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import yaml
+
+if TYPE_CHECKING:
+    from clothreg.prior.settings import PriorSettings
+    from clothreg.template import Template
+    from clothreg.uv.layout import UVLayout
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_TEMPLATE = REPO.parent / "shared" / "data" / "patterned_tshirt" / "template.obj"
@@ -52,7 +58,7 @@ def _peak_mb(device: torch.device) -> float | None:
         return None
 
 
-def time_training(settings, resolution: int, device: torch.device, steps: int,
+def time_training(settings: PriorSettings, resolution: int, device: torch.device, steps: int,
                   warmup: int = 2) -> tuple[float, int]:
     """Seconds per training step (after ``warmup`` steps) and the parameter count."""
     from clothreg.prior.model import count_parameters
@@ -76,7 +82,7 @@ def time_training(settings, resolution: int, device: torch.device, steps: int,
     return per_step, count_parameters(result.unet)
 
 
-def time_sampling(settings, layout, device: torch.device, n: int) -> float:
+def time_sampling(settings: PriorSettings, layout: UVLayout, device: torch.device, n: int) -> float:
     """Seconds per unconditional sample (DDIM S steps with stitching, batch n)."""
     from clothreg.prior.model import DiffusionPrior, build_unet
     from clothreg.prior.sample import ddim_sample
@@ -93,8 +99,8 @@ def time_sampling(settings, layout, device: torch.device, n: int) -> float:
     return (time.perf_counter() - start) / n
 
 
-def time_guided_step(settings, layout, device: torch.device, batch: int = 1,
-                     repeats: int = 5) -> float:
+def time_guided_step(settings: PriorSettings, layout: UVLayout, device: torch.device,
+                     batch: int = 1, repeats: int = 5) -> float:
     """Seconds of one ε evaluation with the gradient of a loss on Ψ(x̂0) w.r.t. x_t."""
     from clothreg.prior.model import DiffusionPrior, build_unet
     from clothreg.prior.schedule import predict_x0
@@ -123,7 +129,7 @@ def time_guided_step(settings, layout, device: torch.device, batch: int = 1,
     return (time.perf_counter() - start) / repeats
 
 
-def full_config_rows(device: torch.device, template, common: dict) -> list[dict]:
+def full_config_rows(device: torch.device, template: Template, common: dict) -> list[dict]:
     """What the full config's prior costs here: a training step, and a guided step (what
     registration pays per DDIM step and frame), with the implied totals of the config."""
     from clothreg.prior.settings import PriorSettings

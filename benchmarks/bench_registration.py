@@ -12,10 +12,15 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import yaml
+
+if TYPE_CHECKING:
+    from clothreg.prior.model import DiffusionPrior
+    from clothreg.template import Template
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS_TIMED = 3
@@ -41,7 +46,7 @@ def _prior(settings_block: dict, resolution: int, device: torch.device):
                           device).eval().requires_grad_(False), template
 
 
-def seconds_per_frame(prior, template, batch: int, points: int) -> float:
+def seconds_per_frame(prior: DiffusionPrior, template: Template, batch: int, points: int) -> float:
     """Time a few guided steps of a batch and scale to S = 50 steps + 5 final repeats."""
     from clothreg.registration.guidance import MultiStageSchedule, PointToPlane, coarse_targets
     from clothreg.registration.sampler import guided_step

@@ -23,11 +23,16 @@ import copy
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 import yaml
+
+if TYPE_CHECKING:
+    from clothreg.prior.model import DiffusionPrior
+    from clothreg.registration.settings import RegistrationSettings
+    from clothreg.template import Template
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -37,7 +42,7 @@ BATCHES = (1, 4, 8, 16, 32)
 FRAMES_PER_BATCH_SIZE = 1  # batches timed per batch size (after one warm-up batch)
 
 
-def paper_template():
+def paper_template() -> tuple[Template, str]:
     """The 10k-vertex template and its name."""
     from clothreg.template import Template
 
@@ -90,7 +95,7 @@ def prior_training(device: torch.device, quick: bool) -> dict[str, Any]:
             "peak_gpu_mb": peak_memory_mb(device)}
 
 
-def paper_prior(template, device: torch.device):
+def paper_prior(template: Template, device: torch.device) -> DiffusionPrior:
     from clothreg.prior.model import DiffusionPrior, build_unet
     from clothreg.prior.settings import PriorSettings
     from clothreg.uv.layout import UVLayout
@@ -103,7 +108,8 @@ def paper_prior(template, device: torch.device):
     return DiffusionPrior(unet, layout, settings, device).eval().requires_grad_(False)
 
 
-def synthetic_scans(template, frames: int, points: int, seed: int = 0):
+def synthetic_scans(template: Template, frames: int, points: int,
+                    seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Scans of the template itself (a step costs the same whatever the scan shows)."""
     import trimesh
 
@@ -116,8 +122,9 @@ def synthetic_scans(template, frames: int, points: int, seed: int = 0):
     return np.stack(clouds).astype(np.float32), np.stack(normals).astype(np.float32)
 
 
-def time_registration(prior, template, settings, paper, batch: int, precision: str,
-                      warmup: bool) -> dict[str, Any]:
+def time_registration(prior: DiffusionPrior, template: Template,
+                      settings: RegistrationSettings, paper: RegistrationSettings, batch: int,
+                      precision: str, warmup: bool) -> dict[str, Any]:
     """One row: `register_frames` seconds per frame at this batch size and precision,
     scaled from ``settings``' steps to the paper's S + final repeats."""
     from clothreg.registration.pipeline import register_frames
@@ -145,7 +152,8 @@ def time_registration(prior, template, settings, paper, batch: int, precision: s
             "peak_gpu_mb": peak_memory_mb(device)}
 
 
-def registration(prior, template, device: torch.device, quick: bool) -> list[dict[str, Any]]:
+def registration(prior: DiffusionPrior, template: Template, device: torch.device,
+                 quick: bool) -> list[dict[str, Any]]:
     """A sweep of batch sizes and precisions, then the best of them with the U-Net
     under torch.compile (kept only where it measures faster)."""
     from clothreg.registration.settings import RegistrationBlock
@@ -168,7 +176,7 @@ def registration(prior, template, device: torch.device, quick: bool) -> list[dic
     return [*rows, {**row, "name": "registration, torch.compile U-Net"}]
 
 
-def synorim(template, device: torch.device) -> dict[str, Any]:
+def synorim(template: Template, device: torch.device) -> dict[str, Any]:
     """SyNoRiM's seconds per frame with the paper's network on the 10k template."""
     from clothreg.coarse.infer import SynorimRegistrar
     from clothreg.coarse.settings import SynorimSettings

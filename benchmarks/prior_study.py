@@ -29,11 +29,16 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 import torch
 import yaml
+
+if TYPE_CHECKING:
+    from clothreg.prior.model import DiffusionPrior
+    from clothreg.registration.settings import RegistrationSettings
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "benchmarks" / "results" / "prior_study"
@@ -83,14 +88,15 @@ def run_paths(config: dict, garment: str) -> dict[str, Path]:
             "coarse": results / "coarse" / "synorim" / garment / "validation.npz"}
 
 
-def registration_settings(config: dict):
+def registration_settings(config: dict) -> RegistrationSettings:
     from clothreg.registration.settings import RegistrationSettings
 
     block = config["registration"]
     return RegistrationSettings.from_dict({**block["defaults"], **block["variants"]["ours"]})
 
 
-def train_recipe(config: dict, paths: dict[str, Path], overrides: dict, folder: Path):
+def train_recipe(config: dict, paths: dict[str, Path], overrides: dict,
+                 folder: Path) -> tuple[DiffusionPrior, float, float]:
     """Train one recipe (or load it from ``folder``, a prior folder of an earlier run)."""
     from clothreg.atomic import save_json
     from clothreg.io.read import load_maps
@@ -117,7 +123,8 @@ def train_recipe(config: dict, paths: dict[str, Path], overrides: dict, folder: 
     return prior, trained["train_cpu_s"], trained["final_loss"]
 
 
-def score(prior, config: dict, paths: dict[str, Path], per_split: int) -> list[dict]:
+def score(prior: DiffusionPrior, config: dict, paths: dict[str, Path],
+          per_split: int) -> list[dict]:
     from clothreg.dataset import load_garment
     from clothreg.evaluation import load_result
     from clothreg.metrics import frame_metrics

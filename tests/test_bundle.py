@@ -172,6 +172,32 @@ def test_a_variant_of_another_prior_is_bundled_with_that_prior(run_tree, tmp_pat
     assert sha256(x0 / "model.safetensors") != sha256(run / "models/grid/prior/model.safetensors")
 
 
+@pytest.mark.parametrize("key, value, named, flag", [
+    ("coarse", "mean", "coarse method 'mean'", "--coarse"),
+    ("coarse", "icp", "coarse method 'icp'", "--coarse"),
+    ("keypoints", 8, "keypoints 8", "--keypoints FILE")])
+def test_a_variant_of_other_early_targets_is_not_bundled(run_tree, bundle_dir, scan_dir,
+                                                         tmp_path, capsys, key, value, named,
+                                                         flag):
+    """The bundle carries SyNoRiM: a variant of another coarse method (or of ground-truth
+    keypoints) registered with SyNoRiM's targets; register --model takes them from --coarse
+    or --keypoints."""
+    config = tmp_path / "run.yaml"
+    config.write_text(json.dumps({
+        "run": "tiny", "garments": {"grid": {"source": "simulate", "pattern": "skirt1"}},
+        "registration": {"variants": {"ours": {}, "ours_other": {key: value}}}}))
+    assert main(["export-model", "--run", str(run_tree[0]), "--garment", "grid", "--out",
+                 str(tmp_path / "b"), "--config", str(config), "--variant",
+                 "ours_other"]) == 1
+    (line,) = error_lines(capsys)
+    assert f"registration/variants/ours_other: {named}" in line and flag in line
+    settings = json.dumps({key: value})
+    assert register_cli(bundle_dir, scan_dir, tmp_path / "r", "--settings", settings) == 1
+    (line,) = error_lines(capsys)
+    assert f"--settings: variant: {named}" in line and flag in line
+    assert not (tmp_path / "b").exists() and not (tmp_path / "r").exists()
+
+
 def test_bundle_is_the_runs_mlflow_artifact(bundle_dir):
     import mlflow
 
@@ -580,3 +606,30 @@ def test_scan_files_are_a_sequence_in_natural_order(tmp_path, capsys):
         scan_files([tmp_path, tmp_path / "other"])
     with pytest.raises(InputError, match="no scan file matches"):
         scan_files([str(tmp_path / "g*.ply")])
+
+
+def test_register_table_writes_the_reports_markdown(tmp_path):
+    """The report shows frames.md (it cannot show the parquet table, a binary file), each
+    failed fit flagged with its problem; the workflow builds it."""
+    from test_workflow import snakemake
+
+    from clothreg.registration.user_scans import TABLE_FILE
+
+    shard = tmp_path / "shard_0"
+    shard.mkdir()
+    pd.DataFrame({"frame": [0, 1], "name": ["a", "b"], "scan": ["a.ply", "b.ply"],
+                  "p2p_rms_mm": [0.5, 12.0], "within_5mm": [0.99, 0.4],
+                  "extent_ratio": [1.0, 0.4], "failed": [False, True],
+                  "problem": ["", "the scan is 0.40 times the mesh's size"],
+                  "seconds": [1.0, 2.0], "coarse_seconds": [0.5, 0.5],
+                  "sampler_seconds": [0.2, 0.2]}).to_parquet(shard / TABLE_FILE)
+    assert main(["register-table", "--shards", str(shard), "--out", str(tmp_path / "t.parquet"),
+                 "--out-md", str(tmp_path / "t.md")]) == 0
+    text = (tmp_path / "t.md").read_text()
+    assert "| a | 0.50 | 99% | 1.00 | ok |" in text
+    assert "| b | 12.00 | 40% | 0.40 | **failed**: the scan is 0.40 times" in text
+    assert "second" not in text  # a rerun gives the same file (frames.parquet times it)
+    assert "2 scans, 1 failed fits." in text
+    planned = snakemake("-n", "-p", "--nolock", "--forcerun", "user_scans_table",
+                        "--configfile", "config/smoke.yaml")
+    assert "--out-md results/smoke/user_scans/tshirt1/frames.md" in planned.stdout

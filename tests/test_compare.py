@@ -104,7 +104,7 @@ def test_unknown_config_and_missing_store_are_input_errors(two_stores, tmp_path,
     uri_a, _, _ = two_stores
     with pytest.raises(InputError, match="clothreg-nosuch"):
         resolve_runs("nosuch", uri_a)
-    with pytest.raises(InputError, match="no MLflow store"):
+    with pytest.raises(InputError, match="no such MLflow store"):
         resolve_runs("tiny", f"sqlite:///{tmp_path / 'absent.db'}")
     assert not (tmp_path / "absent.db").exists()
     assert main(["compare", "tiny", "nosuch", "--tracking-uri", uri_a]) == 1

@@ -259,3 +259,14 @@ def test_every_registered_name_has_a_rule_and_unknown_ones_stop_the_run(tmp_path
     bad = dry_run(tmp_path / "bad.yaml")
     assert bad.returncode != 0
     assert "invalid config: evaluation/methods: unknown method 'pca_kp'" in bad.stdout + bad.stderr
+
+
+def test_every_baseline_reads_a_block_of_the_baselines_settings():
+    """BASELINE_BLOCKS names, for each baseline of the registry, a sub-block that the
+    baselines settings have: the workflow passes a baseline's jobs that one alone."""
+    from dataclasses import fields
+
+    from clothreg.baselines.settings import BaselinesSettings
+    bases = {entry.base for entry in ENTRIES if entry.kind == "baseline"}
+    assert set(methods.BASELINE_BLOCKS) == bases and set(methods.BASELINE_MODELS) <= bases
+    assert set(methods.BASELINE_BLOCKS.values()) <= {f.name for f in fields(BaselinesSettings)}

@@ -234,6 +234,25 @@ def test_atomic_dir_marks_its_folders_and_refuses_unmarked_ones(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["made", "user"]  # no temporaries
 
 
+def test_unrecorded_files_are_what_clothreg_did_not_write(tmp_path):
+    """What the workflow checks before Snakemake deletes a folder output whole: files its
+    marker does not list (Snakemake's own timestamp aside); a folder without a marker is all
+    the user's; one filled file by file cannot be told, so nothing."""
+    from clothreg.atomic import SNAKEMAKE_STAMP, open_output_dir, unrecorded_files
+
+    with atomic_dir(tmp_path / "made") as tmp:
+        (tmp / "a").write_text("1")
+    (tmp_path / "made" / SNAKEMAKE_STAMP).touch()
+    assert unrecorded_files(tmp_path / "made") == []
+    (tmp_path / "made" / "notes.txt").write_text("mine")
+    assert unrecorded_files(tmp_path / "made") == ["notes.txt"]
+    (tmp_path / "user").mkdir()
+    (tmp_path / "user" / "b").write_text("2")
+    assert unrecorded_files(tmp_path / "user") == ["b"]
+    (open_output_dir(tmp_path / "filled") / "notes.txt").write_text("mine")
+    assert unrecorded_files(tmp_path / "filled") == []
+
+
 @pytest.mark.parametrize("command,out", [
     (["ingest", "--frames", "frames", "--template", "template.obj"], "locked/out"),
     (["bake-uv", "--data", "d", "--splits", "s"], "locked/uv"),  # made file by file
@@ -573,15 +592,29 @@ def test_the_command_line_prints_one_line_and_exits_1(tmp_path):
 ])
 def test_a_bad_option_value_is_a_usage_error_with_exit_1(capsys, command, words):
     """Refused while parsing, before any file is read (``--threads -3`` was a traceback
-    from torch.set_num_threads); exit 1 like every expected failure, not argparse's 2."""
+    from torch.set_num_threads); exit 1 like every expected failure, not argparse's 2;
+    one line, without argparse's usage block above it."""
     with pytest.raises(SystemExit) as stopped:
         main(command)
     assert stopped.value.code == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[0].startswith("usage: clothreg") and "Traceback" not in "\n".join(err)
-    assert err[-1].startswith("clothreg") and ": error: " in err[-1]
+    assert len(err) == 1, err
+    prog = "clothreg" if command[0] == "no-such-command" else f"clothreg {command[0]}"
+    assert err[0].startswith(f"{prog}: error: ") and err[0].endswith(f"(see {prog} --help)")
     for word in words:
-        assert word in err[-1], err[-1]
+        assert word in err[0], err[0]
+
+
+def test_a_missing_argument_is_one_line_through_a_real_process(tmp_path):
+    """The usage block argparse prints above its error made a refusal several lines."""
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    done = subprocess.run([sys.executable, "-m", "clothreg", "register", "--model", "b", "--scan",
+                           "s.ply"],
+                          capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert done.returncode == 1
+    assert done.stderr.splitlines() == [
+        "clothreg register: error: the following arguments are required: --out "
+        "(see clothreg register --help)"]
 
 
 @pytest.mark.parametrize("command,source", [
@@ -801,22 +834,74 @@ sys.exit(main(["normalize", "--data", "d", "--out", sys.argv[1]]))
 """
 
 
-def test_sigterm_ends_a_command_through_its_cleanup(tmp_path):
-    """Snakemake, scancel and SLURM's time limit send SIGTERM: the command stops like
-    Ctrl-C, with one line and exit 143, and leaves no temporary file."""
-    out = tmp_path / "out"
+def start_killed_mid_write(out: Path) -> subprocess.Popen:
+    """A command writing ``out/vertices.npy``, stopped half-way (its temporary there)."""
     out.mkdir()
     env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
     proc = subprocess.Popen([sys.executable, "-c", STAGE_KILLED_MID_WRITE, str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env, cwd=tmp_path)
+                            env=env, cwd=out.parent)
     assert proc.stdout.readline().strip() == "writing"
+    return proc
+
+
+def test_sigterm_ends_a_command_through_its_cleanup(tmp_path):
+    """Snakemake, scancel and SLURM's time limit send SIGTERM: the command stops like
+    Ctrl-C, with one line and exit 143, and leaves no temporary file."""
+    out = tmp_path / "out"
+    proc = start_killed_mid_write(out)
     assert [p.name for p in out.iterdir()]  # the temporary file is there
     proc.send_signal(signal.SIGTERM)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 143
     assert stderr.splitlines() == ["clothreg normalize: terminated"]
     assert list(out.iterdir()) == []
+
+
+def test_the_temporaries_a_sigkill_left_go_with_the_next_write_and_nothing_else(tmp_path):
+    """SIGKILL (the OOM killer, SLURM past its grace time) skips every ``finally``: its
+    hidden temporaries stayed for ever. The next write of the same output removes those
+    of its writers that are gone on this host; a live writer's, another output's, another
+    host's, an older clothreg's, a link and what it points to are left alone."""
+    from clothreg.atomic import HOST, save_text
+
+    out = tmp_path / "out"
+    proc = start_killed_mid_write(out)
+    proc.kill()
+    proc.communicate(timeout=60)
+    (left,) = out.glob(".vertices.*")
+    assert left.name.startswith(f".vertices.{proc.pid}-{HOST}.") and left.suffix == ".npy"
+    gone, live = proc.pid, os.getpid()
+    users = tmp_path / "users"
+    users.mkdir()
+    (users / "notes.txt").write_text("mine")
+    kept = [f".vertices.{live}-{HOST}.abcd1234.tmp.npy", ".vertices.abcd1234.tmp.npy",
+            f".vertices.{gone}-otherhost.abcd1234.tmp.npy", f".other.{gone}-{HOST}.ab12.tmp.npy",
+            f".vertices.{gone}-{HOST}.abcd1234.tmp.npy.bak",
+            f".vertices.5.{gone}-{HOST}.abcd1234.tmp.npy"]  # of vertices.5.npy
+    for name in kept:
+        (out / name).write_text("x")
+    folder_entry, link = (f".vertices.{gone}-{HOST}.{r}.tmp.npy" for r in ("folder12", "link1"))
+    (out / folder_entry).mkdir()  # not the kind written
+    (out / link).symlink_to(users / "notes.txt")
+    kept += [folder_entry, link]
+    save_text(out / "vertices.npy", "done")
+    assert not left.exists() and (out / "vertices.npy").read_text() == "done"
+    assert sorted(kept) == sorted(p.name for p in out.glob(".*") if p.name != OUTPUT_MARKER)
+
+    folder = tmp_path / "folder"
+    stale = [f".folder.{gone}-{HOST}.abcd1234.tmp", f".folder.{gone}-{HOST}.abcd1234.old"]
+    others = [f".folder.{live}-{HOST}.abcd1234.tmp", f".folder.{gone}-{HOST}.abcd1234.tmp2"]
+    for name in stale + others:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "a.npy").write_text("x")
+    (tmp_path / f".folder.{gone}-{HOST}.link1234.tmp").symlink_to(users)
+    with atomic_dir(folder) as new:
+        (new / "a.txt").write_text("a")
+    assert (folder / "a.txt").read_text() == "a"
+    assert not any((tmp_path / name).exists() for name in stale)
+    assert all((tmp_path / name / "a.npy").is_file() for name in others)
+    assert (users / "notes.txt").read_text() == "mine"
 
 
 # --- 4. values are checked, not only types ---------------------------------------------------
@@ -1116,6 +1201,47 @@ def test_adhoc_store_is_under_the_working_directory(tmp_path, monkeypatch):
     assert not uri.removeprefix("sqlite:///").startswith(str(tracking.REPO_ROOT))
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "file:///elsewhere")
     assert tracking.tracking_uri() == "file:///elsewhere"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "mine.db")  # a plain path: an SQLite file
+    assert tracking.tracking_uri() == f"sqlite:///{tmp_path.resolve() / 'mine.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "databricks")  # MLflow's name, not a path
+    assert tracking.tracking_uri() == "databricks"
+    assert not (tmp_path / "mine.db").exists()
+
+
+@pytest.mark.parametrize("uri,words", [
+    ("bogus://x", "not an MLflow store URI"),
+    ("{root}", "a folder, not an MLflow store"),
+    ("sqlite:///{root}/notes.txt", "not an SQLite database"),
+    ("sqlite:///{root}/notes.txt/mlflow.db", "notes.txt is a file, so the store cannot be made"),
+])
+def test_a_bad_tracking_uri_is_refused_before_any_work(case, capsys, monkeypatch, uri, words):
+    """Only ``compare`` checked it: a stage did its work (register-shard its whole shard; a
+    spooled run the whole workflow) and then failed in MLflow or logged nowhere useful."""
+    from clothreg.tracking_spool import SPOOL_ENV
+
+    root, _ = case
+    (root / "notes.txt").write_text("my notes")
+    uri = uri.format(root=root)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv(SPOOL_ENV, str(root / "spool"))
+    assert ingest_cli(root, "out") == 1
+    one_error_line(capsys, f"MLFLOW_TRACKING_URI {uri}: ", words)
+    assert not (root / "out").exists() and not (root / "spool").exists()
+    assert (root / "notes.txt").read_text() == "my notes"
+
+
+def test_the_configs_tracking_uri_gets_the_same_check(tmp_path):
+    """The workflow exports it as every job's MLFLOW_TRACKING_URI: refused at the config
+    check (``snakemake -n``), naming the key, not by every job."""
+    (tmp_path / "notes.txt").write_text("my notes")
+    config = {"run": "x", "garments": {"g": {"source": "simulate", "pattern": "skirt1"}}}
+    for uri, words in [("bogus://x", "not an MLflow store URI"),
+                       (f"sqlite:///{tmp_path / 'notes.txt'}", "not an SQLite database")]:
+        with pytest.raises(ConfigError, match=f"^mlflow.tracking_uri {uri}: {words}"):
+            validate_config({**config, "mlflow": {"tracking_uri": uri}})
+    new = f"sqlite:///{tmp_path / 'new' / 'mlflow.db'}"  # its folder is made when it logs
+    assert validate_config({**config, "mlflow": {"tracking_uri": new}})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 
 
 def test_compare_looks_for_stores_under_the_working_directory_only(tmp_path, monkeypatch):

@@ -486,6 +486,25 @@ def test_the_runs_failed_fits_are_flagged(case, local_run):
     assert any("failed the fit rule" in line for line in lines)
 
 
+def test_a_users_file_in_an_output_folder_stops_a_rerun(case, local_run, tmp_path):
+    """Snakemake deletes a job's folder output whole before it reruns the job: one that
+    holds a file of the user's (notes in the bundle) stops the run first, in one line,
+    and the file is kept."""
+    if case.run != "smoke":
+        pytest.skip(f"ran {case.note}")
+    work = tmp_path / "work"
+    shutil.copytree(local_run, work, symlinks=True)
+    bundle = case.results(work) / "bundles" / "tshirt1.clothreg"
+    (bundle / "notes.txt").write_text("mine")
+    log = tmp_path / "rerun.log"
+    command = snakemake_cmd(work, case, "--cores", "1", "--forcerun=export_model",
+                            str(bundle.relative_to(work)))
+    assert run(command, log) == 1, tail(log)
+    named = [line for line in log.read_text().splitlines() if "notes.txt" in line]
+    assert len(named) == 1 and "which clothreg did not write" in named[0], tail(log)
+    assert (bundle / "notes.txt").read_text() == "mine"
+
+
 def test_report_opens_on_the_results_table(case, local_run, tmp_path):
     """The smoke run's report, rendered by a real browser, shows the summary table on its
     first page, outside the page's scripts (where it sits before rendering)."""

@@ -322,15 +322,72 @@ def test_a_missing_scans_folder_or_frames_table_stops_the_dry_run(tmp_path, key)
     assert "Traceback" not in out and "MissingInput" not in out
 
 
-def test_synorim_training_does_not_read_its_test_time_settings():
-    """train_synorim's settings leave out SyNoRiM's test-time keys (a change of
-    test_passes reruns inference only), which infer_coarse's keep."""
-    result = snakemake("-n", "-p", "--nolock", "--forcerun", "train_synorim", "infer_coarse",
+def forced_commands(first: str, second: str, *markers: str) -> list[list[str]]:
+    """The smoke run's shell commands of the rules ``first`` and ``second`` (``-n -p``,
+    forced), those of each marker: what settings each rule's jobs are given."""
+    result = snakemake("-n", "-p", "--nolock", "--forcerun", first, second,
                        "--configfile", "config/smoke.yaml")
     out = result.stdout + result.stderr
     assert result.returncode == 0, out
-    train = [line for line in out.splitlines() if "clothreg train-synorim" in line]
-    infer = [line for line in out.splitlines() if "infer-coarse --method synorim" in line]
-    assert train and infer, out
+    lines = [[line for line in out.splitlines() if marker in line] for marker in markers]
+    assert all(lines), out
+    return lines
+
+
+def test_synorim_training_does_not_read_its_test_time_settings():
+    """train_synorim's settings leave out SyNoRiM's test-time keys (a change of
+    test_passes reruns inference only), which infer_coarse's keep."""
+    train, infer = forced_commands("train_synorim", "infer_coarse", "clothreg train-synorim",
+                                   "infer-coarse --method synorim")
     assert all('"test_passes"' not in line and '"descriptor_steps"' in line for line in train)
     assert all('"test_passes"' in line for line in infer)
+
+
+def test_scans_do_not_read_the_noise_levels():
+    """The rendering leaves out scans.noise and a noisy set the other levels (its own is
+    its wildcard): a level added reruns that set and what reads it, not every garment's
+    scans and the whole chain after them."""
+    render, noise = forced_commands("scans", "scan_noise", "clothreg scans ",
+                                    "clothreg noise ")
+    assert all('"noise"' not in line and '"rig"' in line for line in render)
+    assert all('"gaussian"' not in line and '"reestimate_normals": true' in line
+               for line in noise)
+
+
+def test_prior_training_does_not_read_the_quality_sample_count():
+    """train_prior's settings leave out prior.quality_samples, which prior_quality reads
+    (its -n): more quality samples rerun that report, not the prior and all after it."""
+    train, quality = forced_commands("train_prior", "prior_quality", "clothreg train-prior ",
+                                     "clothreg prior-quality ")
+    assert all('"quality_samples"' not in line and '"steps": 40' in line for line in train)
+    assert all(" -n 4 " in line for line in quality)
+
+
+def test_a_baseline_reads_its_own_settings_only():
+    """Each baseline's training and runs get its own block of `baselines` (and where it
+    runs): a change of the VAE's steps reruns neither PCA nor the refinements."""
+    pca, refined = forced_commands("train_baseline", "run_baseline",
+                                   "clothreg train-baseline --method pca",
+                                   "run-baseline --method lap_reg")
+    assert all('"pca": {"variance": 0.95}' in line and '"vae"' not in line
+               and '"refine"' not in line for line in pca)
+    assert all('"refine"' in line and '"vae"' not in line and '"coded"' not in line
+               for line in refined)
+
+
+def test_the_simple_coarse_methods_read_their_own_settings_only():
+    """The mean shape reads none of the synorim block and ICP its two keys: a change of
+    SyNoRiM's settings reruns neither their targets nor the registrations from them."""
+    from clothreg.coarse.settings import INFER_KEYS, SIMPLE_METHOD_KEYS
+    from clothreg.methods import COARSE_METHODS
+
+    assert set(SIMPLE_METHOD_KEYS) < set(COARSE_METHODS)
+    assert all(set(keys) <= set(INFER_KEYS) for keys in SIMPLE_METHOD_KEYS.values())
+    mean, icp, synorim = forced_commands("infer_coarse", "train_synorim",
+                                         "infer-coarse --method mean",
+                                         "infer-coarse --method icp",
+                                         "infer-coarse --method synorim")
+    assert all("--settings '{}'" in line for line in mean)
+    assert all("""--settings '{"icp_iterations": 30, "icp_trim": 0.9}'""" in line
+               for line in icp)
+    assert all('"test_passes"' in line and '"icp_trim"' in line for line in synorim)

@@ -3,7 +3,9 @@
 A killed job therefore never leaves a half-written file (or folder) that looks
 complete to Snakemake or to a later stage. A stage with several outputs writes those the
 later stages read last: past a checkpoint Snakemake reruns a killed job only when one of
-them is missing (docs/slurm.md).
+them is missing (docs/slurm.md). A SIGKILL skips the cleanup and leaves the temporary,
+named ``.<name>.<pid>-<host>.<random>.tmp...``: the next write of the same output on that
+host removes it once its writer is gone, and nothing else.
 
 Output folders carry a marker file (:data:`OUTPUT_MARKER`) that records the command that
 made the folder and, for one written whole, the files it wrote there. A rerun of that
@@ -19,7 +21,9 @@ import contextlib
 import contextvars
 import json
 import os
+import re
 import shutil
+import socket
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -72,6 +76,22 @@ def read_marker(folder: Path) -> dict[str, Any] | None:
     return {"command": record["command"], "files": files} if listed else {}
 
 
+# Snakemake's own file in each directory() output it made (its modification time).
+SNAKEMAKE_STAMP = ".snakemake_timestamp"
+
+
+def unrecorded_files(folder: str | os.PathLike[str]) -> list[str]:
+    """What a folder holds beside what its marker records clothreg writing there (your
+    notes, say): everything in a folder without a marker; nothing in one whose files are
+    not recorded (filled file by file, or an older clothreg's), which cannot be told."""
+    folder = Path(folder)
+    record = read_marker(folder)
+    if record is not None and (not record or record["files"] is None):
+        return []
+    listed = set(record["files"]) if record else set()
+    return sorted(set(_written_files(folder)) - listed - {SNAKEMAKE_STAMP})
+
+
 def _written_files(folder: Path) -> list[str]:
     """Every file and folder under ``folder`` but the marker, relative, in POSIX form."""
     return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
@@ -114,16 +134,60 @@ def _umask_mode(base: int) -> int:
     return base & ~umask
 
 
+# The host in a temporary's name, after the writer's PID (no dots: one field of the name).
+HOST = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname().split(".")[0]) or "host"
+
+
+def _temp_prefix(name: str) -> str:
+    """``.<name>.<pid>-<host>.``, the start of a temporary's name (mkstemp or mkdtemp adds
+    random letters and the suffix): a SIGKILL skips the ``finally`` that removes it, and
+    this says whose it is (:func:`_remove_stale`)."""
+    return f".{name}.{os.getpid()}-{HOST}."
+
+
+def _writer_gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except (OSError, OverflowError):  # another user's process (EPERM), or no valid PID
+        return False
+    return False
+
+
+def _remove_stale(folder: Path, name: str, suffix: str, is_dir: bool) -> None:
+    """Remove the temporaries that writers of ``name`` on this host left when killed:
+    only entries of exactly :func:`_temp_prefix`'s pattern and ``suffix``, of the kind
+    written (file or folder, never a link), whose writer process is gone."""
+    pattern = re.compile(re.escape(f".{name}.") + r"([1-9][0-9]*)" + re.escape(f"-{HOST}.")
+                         + r"[a-z0-9_]+" + re.escape(suffix))
+    try:  # listdir: half the time of scandir in a folder of thousands of meshes
+        names = [n for n in os.listdir(folder) if n.startswith(f".{name}.")]
+    except OSError:
+        return
+    for entry in (folder / n for n in names):
+        match = pattern.fullmatch(entry.name)
+        if not match or not _writer_gone(int(match.group(1))) or entry.is_symlink():
+            continue
+        with contextlib.suppress(OSError):
+            if is_dir and entry.is_dir():
+                shutil.rmtree(entry)
+            elif not is_dir and entry.is_file():
+                entry.unlink()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary sibling path; rename it onto ``path`` only on success.
+    """Yield a temporary sibling path; rename it onto ``path`` only on success, and then
+    remove the temporaries of ``path`` that killed writers left.
 
     The temporary name keeps the final suffix, so writers that infer the format
     from the extension (numpy, pandas, trimesh, imageio) behave as for ``path``.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
+    suffix = f".tmp{path.suffix}"
+    fd, tmp_name = tempfile.mkstemp(prefix=_temp_prefix(path.stem), suffix=suffix,
                                     dir=path.parent)
     os.close(fd)
     tmp = Path(tmp_name)
@@ -133,6 +197,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+    _remove_stale(path.parent, path.stem, suffix, is_dir=False)
 
 
 def _contains(folder: Path, path: Path) -> bool:
@@ -231,7 +296,8 @@ def atomic_dir(path: str | os.PathLike[str], overwrite: bool = False) -> Iterato
     """
     path = check_output_dir(path, overwrite=overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(path.name), suffix=".tmp",
+                                dir=path.parent))
     try:
         yield tmp
         write_marker(tmp, _written_files(tmp))
@@ -240,6 +306,8 @@ def atomic_dir(path: str | os.PathLike[str], overwrite: bool = False) -> Iterato
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+    for suffix in (".tmp", ".old"):  # what killed writers left: the new folder is in place
+        _remove_stale(path.parent, path.name, suffix, is_dir=True)
 
 
 def open_output_dir(path: str | os.PathLike[str],
@@ -267,7 +335,8 @@ def _replace_dir(new: Path, path: Path) -> None:
     if not any(path.iterdir()):
         _move_entries(new, path)
         return
-    old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+    old = Path(tempfile.mkdtemp(prefix=_temp_prefix(path.name), suffix=".old",
+                                dir=path.parent))
     os.replace(path, old)
     try:
         os.replace(new, path)

@@ -30,7 +30,7 @@ import numpy as np
 
 from clothreg.atomic import atomic_dir, atomic_path, save_json
 from clothreg.coarse.settings import InferSettings
-from clothreg.errors import InputError
+from clothreg.errors import ConfigError, InputError
 from clothreg.io.read import read_json, reading
 from clothreg.registration.settings import RegistrationSettings
 from clothreg.template import Template
@@ -125,6 +125,7 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
     from clothreg.coarse.train import load_model
     from clothreg.prior.model import load_prior
 
+    check_bundle_inputs(settings, settings_where)
     run = Path(run_dir)
     read = run_inputs(run, garment, settings.prior)  # the variant's own prior
     if not read["prior"].is_dir():
@@ -149,6 +150,20 @@ def export_bundle(run_dir: str | os.PathLike[str], garment: str, out: str | os.P
         meta["sha256"] = {name: sha256(tmp / name) for name in bundle_files()}
         save_json(tmp / BUNDLE_FILE, meta)
     return meta
+
+
+def check_bundle_inputs(settings: RegistrationSettings, where: str) -> None:
+    """A bundle carries SyNoRiM, and ``register --model`` takes its early targets from
+    ``--coarse`` or ``--keypoints FILE``: a variant of another coarse method would register
+    with SyNoRiM's targets, and one of ground-truth keypoints, which scans lack, likewise."""
+    if settings.coarse != "synorim":
+        raise ConfigError(f"{where}: coarse method {settings.coarse!r}: a bundle carries "
+                          "SyNoRiM, and register --model takes its coarse targets from "
+                          "--coarse (synorim, none or a mesh), not from the variant")
+    if settings.keypoints > 0:
+        raise ConfigError(f"{where}: keypoints {settings.keypoints}: ground-truth keypoints "
+                          "exist only for simulated frames; register --model takes a user's "
+                          "keypoints from --keypoints FILE, not from the variant")
 
 
 # bundle.json's entries and their JSON types: a hand-edited file is refused in one line.
@@ -213,6 +228,7 @@ def load_bundle(path: str | os.PathLike[str], overrides: Mapping[str, Any] | Non
                                              where=f"{path / BUNDLE_FILE}: synorim")
     if overrides:
         settings = RegistrationSettings.from_dict({**settings.to_dict(), **overrides}, where)
+        check_bundle_inputs(settings, where)
     prior = load_prior(path / "prior", device=resolve_device(settings.device))
     prior.check_sample_steps(settings.sample_steps, where if overrides else
                              f"{path / BUNDLE_FILE}: registration")

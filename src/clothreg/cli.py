@@ -3,7 +3,8 @@
 The error boundary: an expected failure (a :class:`ClothregError`, raised where bad
 input is found, or an ``OSError`` of the file system) ends in one line
 ``clothreg <command>: error: <file>: <problem>`` and exit status 1, as does a usage
-error (an option out of its range: ``clothreg.commands.arguments.number``). Anything else is a
+error (an option out of its range: ``clothreg.commands.arguments.number``), whose one
+line ends by pointing at ``--help``. Anything else is a
 bug and keeps its traceback; ``--debug`` (or ``CLOTHREG_DEBUG=1``) shows the traceback
 of an expected failure too. SIGTERM (what Snakemake, SLURM's ``scancel`` and its time
 limit send) ends the command like Ctrl-C, through its ``finally`` blocks, so no temporary
@@ -21,7 +22,7 @@ import sys
 import threading
 import warnings
 from collections.abc import Iterator
-from typing import NoReturn
+from typing import NoReturn, TextIO
 
 from clothreg import __version__
 from clothreg.atomic import made_by
@@ -53,12 +54,12 @@ DEBUG_HELP = "show the traceback of an error (also CLOTHREG_DEBUG=1)"
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse's parser, whose usage errors exit 1 like every other expected failure
-    (argparse exits 2); its subcommands' parsers are of this class too."""
+    """argparse's parser, whose usage errors are one line and exit 1 like every other
+    expected failure (argparse prints its usage block above and exits 2); its
+    subcommands' parsers are of this class too."""
 
     def error(self, message: str) -> NoReturn:
-        self.print_usage(sys.stderr)
-        self.exit(1, f"{self.prog}: error: {message}\n")
+        self.exit(1, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -88,7 +89,8 @@ def _warnings_as_lines(command: str) -> Iterator[None]:
     """Print each :class:`ClothregWarning` as one line, every time it is raised."""
     original = warnings.showwarning
 
-    def show(message, category, filename, lineno, file=None, line=None):
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: TextIO | None = None, line: str | None = None) -> None:
         if issubclass(category, ClothregWarning):
             print(f"clothreg {command}: warning: {message}", file=sys.stderr)
         else:
@@ -98,6 +100,14 @@ def _warnings_as_lines(command: str) -> Iterator[None]:
         warnings.simplefilter("always", ClothregWarning)
         warnings.showwarning = show
         yield
+
+
+def check_tracking_environment() -> None:
+    """Refuse a bad ``$MLFLOW_TRACKING_URI`` before any work: a stage logs its run at its
+    end (``register-shard``), a spooled one only when the workflow ends."""
+    from clothreg.tracking import environment_uri
+
+    environment_uri()
 
 
 class Terminated(KeyboardInterrupt):
@@ -128,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with _terminate_as_exception(), _warnings_as_lines(args.command), \
                 made_by(args.command):
+            check_tracking_environment()
             check_outputs_apart(args)
             check_output_files(args)
             with claimed_output_folder(args):

@@ -9,6 +9,7 @@ import math
 import os
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -19,6 +20,11 @@ import pandas as pd
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from clothreg.atomic import atomic_path
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from mpl_toolkits.mplot3d.axes3d import Axes3D
 
 ERROR_RANGE_MM = 50.0  # the paper's colour scale: 0 mm .. > 50 mm
 SPLIT_MARKERS = {"interpolation": "o", "extrapolation": "^"}
@@ -90,7 +96,7 @@ def sweep_curves(summary: pd.DataFrame, path: str | os.PathLike[str]) -> None:
     _save(fig, path)
 
 
-def _sweep_panel(ax, rows: pd.DataFrame, setting: str, colours: dict) -> None:
+def _sweep_panel(ax: Axes, rows: pd.DataFrame, setting: str, colours: dict) -> None:
     absolute = rows["change"].isna().all()
     for (garment, split), line in rows.groupby(["garment", "split"], sort=False):
         label = f"{garment} {split.removeprefix('validation_')[:3]}."
@@ -138,7 +144,8 @@ def error_plot(frames: pd.DataFrame, path: str | os.PathLike[str]) -> None:
     _save(fig, path)
 
 
-def _draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray | None) -> None:
+def _draw_mesh(ax: Axes3D, vertices: np.ndarray, faces: np.ndarray,
+               values: np.ndarray | None) -> None:
     tri = vertices[faces]
     if values is None:
         # Grey Lambert shading by the face normal's angle to the view.
@@ -152,7 +159,7 @@ def _draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray |
                                          edgecolor="none"))
 
 
-def _frame_axes(ax, vertices: np.ndarray, title: str) -> None:
+def _frame_axes(ax: Axes3D, vertices: np.ndarray, title: str) -> None:
     lo, hi = vertices.min(0), vertices.max(0)
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2
     ax.set_xlim(centre[0] - half, centre[0] + half)
@@ -199,7 +206,7 @@ def error_renders(frames: list[int], truth: np.ndarray, faces: np.ndarray,
     _save(fig, path)
 
 
-def _save(fig, path: str | os.PathLike[str]) -> None:
+def _save(fig: Figure, path: str | os.PathLike[str]) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight")
     plt.close(fig)

@@ -102,6 +102,12 @@ ENTRIES = (
     Entry("vae" + KEYPOINT_SUFFIX, "baseline", model="vae"),
 )
 
+# The sub-block of `baselines` (clothreg.baselines.settings) each baseline reads, by its
+# base name: its jobs get that one (with threads and device), so that a change of one
+# baseline's settings reruns it alone.
+BASELINE_BLOCKS = {**{name: "refine" for name in REFINED}, "pca": "pca", "vae": "vae",
+                   "3dcoded": "coded", "3dcoded_opt": "coded"}
+
 # The rows of the paper's Table 2 and Table 4 (the `table2`, `table4` targets), in order;
 # the ours* rows are registration variants that a config may name.
 TABLES = {

@@ -22,10 +22,11 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from clothreg.config import Settings
-from clothreg.errors import InputError
+from clothreg.errors import ConfigError, InputError
 from clothreg.tracking_spool import spool_folder, spooled_run
 
 RUN_ENV = "CLOTHREG_RUN"
+TRACKING_ENV = "MLFLOW_TRACKING_URI"
 RESULTS_ENV = "CLOTHREG_RESULTS"
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SQLITE_HEADER = b"SQLite format 3\x00"
@@ -41,6 +42,13 @@ class MlflowSettings(Settings):
     # False: the workflow's jobs spool their runs and its end writes them (clothreg.tracking_spool)
     live: bool = False
 
+    def check_values(self, where: str) -> None:
+        if self.tracking_uri:  # what the workflow exports as $MLFLOW_TRACKING_URI
+            try:
+                store_uri(self.tracking_uri, f"{where}.tracking_uri")
+            except InputError as exc:
+                raise ConfigError(str(exc)) from None
+
 
 def run_name() -> str:
     """The config's run name (``smoke``, ``demo``, ...) exported by the workflow."""
@@ -53,7 +61,7 @@ def default_tracking_uri(run: str) -> str:
 
 
 def tracking_uri(run: str | None = None) -> str:
-    return os.environ.get("MLFLOW_TRACKING_URI") or default_tracking_uri(run or run_name())
+    return environment_uri() or default_tracking_uri(run or run_name())
 
 
 @functools.cache
@@ -69,24 +77,43 @@ def git_commit() -> str:
     return commit + ("-dirty" if dirty else "")
 
 
-def check_sqlite_store(uri: str, must_exist: bool = False) -> None:
-    """Refuse a ``sqlite:///`` store that is a folder or another kind of file; with
-    ``must_exist`` also a missing or empty one (MLflow would quietly make a new store)."""
-    if not uri.startswith("sqlite:///"):
-        return
-    db = Path(uri.removeprefix("sqlite:///"))
-    if not db.exists() or (db.is_file() and db.stat().st_size == 0):
+def _sqlite_problem(db: Path, must_exist: bool) -> str | None:
+    """What is wrong with ``db`` as an SQLite store, or None. MLflow makes a missing
+    database and :func:`_store_lock` its folders; with ``must_exist`` (a store to read) a
+    missing or empty one is refused, as MLflow would quietly make a new, empty store."""
+    if db.is_dir():
+        return "a folder, not an MLflow store (give its database, e.g. results/<run>/mlflow.db)"
+    if not db.exists():
         if must_exist:
-            what = "an empty file" if db.exists() else "no such file"
-            raise InputError(f"{db}: no MLflow store there ({what})")
-        return
+            return ("no such MLflow store (a path names an SQLite file, e.g. "
+                    "results/<run>/mlflow.db)")
+        folder = next(p for p in db.absolute().parents if p.exists())
+        if not folder.is_dir():
+            return f"{folder} is a file, so the store cannot be made below it"
+        if not os.access(folder, os.W_OK | os.X_OK):
+            return f"{folder} is not writable, so the store cannot be made there"
+        return None
     try:
         with open(db, "rb") as fh:
             header = fh.read(len(SQLITE_HEADER))
     except OSError as exc:
-        raise InputError(f"{db}: cannot read the MLflow store ({exc.strerror})") from exc
+        return f"cannot read the MLflow store ({exc.strerror})"
+    if not header:
+        return "no MLflow store there (an empty file)" if must_exist else None
     if header != SQLITE_HEADER:
-        raise InputError(f"{db}: not an SQLite database, so not an MLflow store")
+        return "not an SQLite database, so not an MLflow store"
+    return None
+
+
+def check_sqlite_store(uri: str, must_exist: bool = False) -> None:
+    """Refuse a ``sqlite:///`` store that is a folder or another kind of file, or one that
+    cannot be made; with ``must_exist`` also a missing or empty one."""
+    if not uri.startswith("sqlite:///"):
+        return
+    db = Path(uri.removeprefix("sqlite:///"))
+    problem = _sqlite_problem(db, must_exist)
+    if problem:
+        raise InputError(f"{db}: {problem}")
 
 
 # Schemes of the stores MLflow reads (its tracking and model-registry stores); another one
@@ -95,24 +122,34 @@ STORE_SCHEMES = ("sqlite", "file", "http", "https", "postgresql", "mysql", "mssq
                  "databricks")
 
 
-def store_uri(uri: str, where: str) -> str:
-    """A tracking URI to read runs from, checked (``where`` names the option). A plain path
-    to an existing file is what a user means by ``sqlite:///<its absolute path>``: MLflow
-    would read it as a file store's folder and fail in some 45 lines."""
+def store_uri(uri: str, where: str, must_exist: bool = False) -> str:
+    """A tracking URI that the user gave, checked before any work: the one check of
+    ``$MLFLOW_TRACKING_URI``, the config's ``mlflow.tracking_uri`` and ``compare
+    --tracking-uri`` (``where`` names which). ``must_exist``: a store to read.
+
+    A plain path is what a user means by ``sqlite:///<its absolute path>``: MLflow would
+    read it as a file store's folder and fail in some 45 lines."""
     scheme = re.match(r"([A-Za-z][A-Za-z0-9+.-]*):", uri)
-    if scheme and len(scheme.group(1)) > 1:  # one letter: a Windows drive, a path
+    if uri == "databricks":  # MLflow's name of a Databricks workspace, not a path
+        checked = uri
+    elif scheme and len(scheme.group(1)) > 1:  # one letter: a Windows drive, a path
         if scheme.group(1).split("+")[0].lower() not in STORE_SCHEMES:
             raise InputError(f"{where} {uri}: not an MLflow store URI (give sqlite:///PATH.db, "
                              f"http(s)://HOST or another of {', '.join(STORE_SCHEMES)})")
-        return uri
-    path = Path(uri)
-    if path.is_dir():
-        raise InputError(f"{where} {uri}: a folder, not an MLflow store (give its database, "
-                         "e.g. results/<run>/mlflow.db)")
-    if not path.is_file():
-        raise InputError(f"{where} {uri}: no such MLflow store (a path names an SQLite "
-                         "file, e.g. results/<run>/mlflow.db)")
-    return f"sqlite:///{path.resolve()}"
+        checked = uri
+    else:
+        checked = f"sqlite:///{Path(uri).resolve()}"
+    if checked.startswith("sqlite:///"):
+        problem = _sqlite_problem(Path(checked.removeprefix("sqlite:///")), must_exist)
+        if problem:
+            raise InputError(f"{where} {uri}: {problem}")
+    return checked
+
+
+def environment_uri(must_exist: bool = False) -> str | None:
+    """``$MLFLOW_TRACKING_URI``, checked (:func:`store_uri`), if set."""
+    uri = os.environ.get(TRACKING_ENV)
+    return store_uri(uri, TRACKING_ENV, must_exist) if uri else None
 
 
 @contextlib.contextmanager

@@ -17,7 +17,7 @@ rule train_baseline:
             f"--uv {RESULTS}/uv/{wc.garment}" if wc.model == "vae"
             else f"--scans {input.scans}" if wc.model == "3dcoded" else ""
         ),
-        settings=BASELINE_SETTINGS,
+        settings=lambda wc: baseline_settings(wc.model),
         seed=config["seed"],
     wildcard_constraints:
         model=wildcard_choice(BASELINE_MODELS),
@@ -51,7 +51,7 @@ rule run_baseline:
             if model_of(wc.method) else ""
         ),
         coarse=lambda wc, input: f"--coarse {input.coarse}" if "coarse" in input.keys() else "",
-        settings=BASELINE_SETTINGS,
+        settings=lambda wc: baseline_settings(method_of(wc.method).base),
         seed=config["seed"],
     wildcard_constraints:
         method=name_pattern("baseline"),

@@ -108,8 +108,10 @@ rule user_scans_table:
     input:
         user_scan_shards,
     output:
-        report(f"{RESULTS}/user_scans/{{garment}}/frames.parquet",
-               caption="../report/user_scans.rst", category="Your scans"),
+        table=f"{RESULTS}/user_scans/{{garment}}/frames.parquet",
+        # the report shows this one: it cannot show a parquet file (binary)
+        markdown=report(f"{RESULTS}/user_scans/{{garment}}/frames.md",
+                        caption="../report/user_scans.rst", category="Your scans"),
     wildcard_constraints:
         garment=wildcard_choice(sorted(USER_SCANS)),
     log:
@@ -119,7 +121,8 @@ rule user_scans_table:
     conda:
         "../../envs/torch.yaml"
     shell:
-        "python -m clothreg register-table --shards {input} --out {output} > {log} 2>&1"
+        "python -m clothreg register-table --shards {input} --out {output.table} "
+        "--out-md {output.markdown} > {log} 2>&1"
 
 
 FINAL_TARGETS.extend(

@@ -46,7 +46,7 @@ rule infer_coarse:
             f"--model {RESULTS}/models/{wc.garment}/{model_of(wc.method)}"
             if model_of(wc.method) else ""
         ),
-        settings=settings_json(SYNORIM),
+        settings=lambda wc: settings_json(coarse_settings(wc.method)),
         seed=config["seed"],
     wildcard_constraints:
         method=wildcard_choice(COARSE_METHODS),

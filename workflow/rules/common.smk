@@ -6,17 +6,19 @@ import shlex
 from pathlib import Path
 
 import pandas as pd
+from snakemake.io import is_flagged
 from snakemake.logging import logger
 
-from clothreg.coarse.settings import INFER_KEYS
+from clothreg.atomic import unrecorded_files
+from clothreg.coarse.settings import INFER_KEYS, SIMPLE_METHOD_KEYS
 from clothreg.config import (capture_garments, garment_subjects, run_garments,
                              training_capture_garments)
 from clothreg.errors import ConfigError, InputError
 from clothreg.experiments import FOLD_MARK, STUDIES, fold_garment, parse_fold
 from clothreg.gpus import gpus_for
 from clothreg.ingest import list_frame_files
-from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, NOISE_PATTERN, SCAN_SET_MARK,
-                             name_pattern, on_scans, resolve, table_rows)
+from clothreg.methods import (BASELINE_BLOCKS, BASELINE_MODELS, COARSE_METHODS, NOISE_PATTERN,
+                             SCAN_SET_MARK, name_pattern, on_scans, resolve, table_rows)
 from clothreg.splits import TEST_SPLITS, fold_splits
 from clothreg.tracking_spool import SPOOL_ENV, pending_records
 
@@ -70,6 +72,21 @@ def flush_tracking():
     except Exception:  # the command printed its one-line reason
         logger.warning(f"MLflow: the finished jobs' runs stay in {MLFLOW_SPOOL}; "
                        f"`clothreg flush-tracking --spool {MLFLOW_SPOOL}` writes them")
+
+
+def keep_users_files():
+    """Snakemake deletes a job's outputs before it runs the job, a folder whole: one that
+    holds a file clothreg did not write there (your notes) stops the run first, in one
+    line, instead (the Snakefile's onstart). Jobs a checkpoint adds later are not seen."""
+    for job in workflow.dag.needrun_jobs():
+        for path in job.output:
+            if is_flagged(path, "directory") and os.path.isdir(path):
+                foreign = unrecorded_files(path)
+                if foreign:
+                    more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
+                    raise WorkflowError(f"{path}: holds {foreign[0]}{more}, which clothreg "
+                                        f"did not write, and rule {job.rule} would replace "
+                                        "it: move it out of the folder, then run again")
 
 
 # Files of a garment folder in the dataset format (see README, "Dataset format").
@@ -180,6 +197,14 @@ SCAN_NOISE_VARIANTS = [
 ]
 
 
+# The rendering reads the scans block without its noise levels, and a noisy set only
+# its own level (a wildcard): a level added or changed reruns that noisy set and what
+# reads it, not every garment's scans and the whole chain after them.
+SCAN_RENDER = {k: v for k, v in config["scans"].items() if k != "noise"}
+SCAN_NOISE = {**SCAN_RENDER, "noise": {"reestimate_normals":
+                                       config["scans"]["noise"]["reestimate_normals"]}}
+
+
 def scan_set(garment, variant="test"):
     """Path of a garment's scan set: "test", "train" or a noisy "test_<variant>"."""
     return f"{RESULTS}/scans/{garment}/{variant}.npz"
@@ -212,6 +237,13 @@ PRIOR_NAMES = ["prior", *PRIOR_VARIANTS]
 
 def prior_block(name):
     return {**config["prior"], **PRIOR_VARIANTS.get(name, {})}
+
+
+def prior_training_block(name):
+    """A prior's block as train_prior reads it: without quality_samples, which only
+    prior_quality reads (its -n), so that more quality samples rerun that report only, not
+    the prior's training and every registration after it."""
+    return {k: v for k, v in prior_block(name).items() if k != "quality_samples"}
 
 
 def prior_folder(method, garment):
@@ -286,7 +318,12 @@ def method_results(wildcards):
 
 # --- baselines of Table 2 / Table 4 (baselines.smk) ------------------------------
 BASELINES = config["baselines"]
-BASELINE_SETTINGS = settings_json(BASELINES)
+
+
+def baseline_settings(solver):
+    """The baselines block of a model's training or a method's run (by its solver)."""
+    kept = ("threads", "device", BASELINE_BLOCKS[solver])
+    return settings_json({k: v for k, v in BASELINES.items() if k in kept})
 
 
 def baseline_gpus(model):
@@ -451,6 +488,12 @@ SYNORIM = config["synorim"]
 # Training reads the block without its test-time keys, so that changing SyNoRiM's test
 # passes or iterations reruns inference only, not the training.
 SYNORIM_TRAINING = {k: v for k, v in SYNORIM.items() if k not in INFER_KEYS}
+
+
+def coarse_settings(method):
+    """The `synorim` keys a coarse method's inference reads (SyNoRiM: the whole block)."""
+    keys = SIMPLE_METHOD_KEYS.get(method)
+    return SYNORIM if keys is None else {k: SYNORIM[k] for k in keys if k in SYNORIM}
 
 
 def coarse_gpus(method):

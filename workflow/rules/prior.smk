@@ -30,7 +30,7 @@ rule train_prior:
         ),
     params:
         out=lambda wc: f"{RESULTS}/models/{wc.garment}/{wc.prior}",
-        settings=lambda wc: settings_json(prior_block(wc.prior)),
+        settings=lambda wc: settings_json(prior_training_block(wc.prior)),
         # MLflow's name of the run: the garment, and the variant's name beside it
         name=lambda wc: wc.garment if wc.prior == "prior" else f"{wc.garment}/{wc.prior}",
         seed=config["seed"],

@@ -24,7 +24,7 @@ rule scans:
     params:
         data=normalized_folder,
         out=lambda wc: f"{RESULTS}/scans/{wc.garment}",
-        settings=settings_json(config["scans"]),
+        settings=settings_json(SCAN_RENDER),
         seed=config["seed"],
     wildcard_constraints:
         garment=MODEL_GARMENTS,
@@ -49,7 +49,7 @@ rule scan_noise:
     output:
         f"{SCANS}/test_{{kind}}_{{level}}.npz",
     params:
-        settings=settings_json(config["scans"]),
+        settings=settings_json(SCAN_NOISE),
         seed=config["seed"],
     wildcard_constraints:
         garment=wildcard_choice(GARMENTS),

@@ -14,6 +14,8 @@ inputs and outputs are of order 1. Training and the optimisation run on the mode
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch import nn
@@ -70,7 +72,7 @@ def build_coded(settings: CodedSettings, template: np.ndarray,
 
 
 def make_coded_loss(model: Coded, points: np.ndarray, truth: np.ndarray,
-                    settings: CodedSettings):
+                    settings: CodedSettings) -> Callable[[torch.Generator], torch.Tensor]:
     """Mean squared vertex error (in units of scale_mm) on random scans, points, vertices.
 
     The data are held on the model's device; the draws come from the (CPU) training

@@ -33,7 +33,7 @@ CUDA, as largesteps uses it).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -44,6 +44,9 @@ from clothreg.errors import ConfigError
 from clothreg.neighbours import nearest_index
 from clothreg.registration.guidance import huber
 from clothreg.sparse import to_torch_csr
+
+if TYPE_CHECKING:
+    from torch.autograd.function import FunctionCtx
 
 REFINEMENTS = ("lap_reg", "lap_precond", "arap")
 
@@ -95,12 +98,12 @@ class _SymmetricApply(torch.autograd.Function):
     """y = M x for a fixed symmetric torch sparse matrix M, in float64 (backward: M g)."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, matrix: torch.Tensor) -> torch.Tensor:
+    def forward(ctx: FunctionCtx, x: torch.Tensor, matrix: torch.Tensor) -> torch.Tensor:
         ctx.matrix = matrix
         return (matrix @ x.detach().double()).to(x.dtype)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor):
+    def backward(ctx: FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
         return (ctx.matrix @ grad.double()).to(grad.dtype), None
 
 
@@ -115,12 +118,12 @@ class _SymmetricSolve(torch.autograd.Function):
     """v = M⁻¹ u for a fixed symmetric M (factorised once); the backward is the same solve."""
 
     @staticmethod
-    def forward(ctx, u: torch.Tensor, solver: Any) -> torch.Tensor:
+    def forward(ctx: FunctionCtx, u: torch.Tensor, solver: Any) -> torch.Tensor:
         ctx.solver = solver
         return _solve(solver, u)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor):
+    def backward(ctx: FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
         return _solve(ctx.solver, grad), None
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -21,8 +22,14 @@ from clothreg.io.model_folder import load_model_folder
 from clothreg.io.read import reading
 from clothreg.methods import REFINED, resolve
 
+if TYPE_CHECKING:  # torch: imported where used
+    from clothreg.baselines.coded import Coded
+    from clothreg.baselines.vae import CompositionalVAE
+    from clothreg.uv.layout import UVLayout
 
-def load_vae(model_dir: str | os.PathLike[str], vae: VAESettings, device: str = "cpu"):
+
+def load_vae(model_dir: str | os.PathLike[str], vae: VAESettings,
+             device: str = "cpu") -> tuple[CompositionalVAE, UVLayout, VAESettings]:
     """(model, layout, settings) of a trained VAE folder on ``device``: its architecture
     with the fit's settings of ``vae``."""
     from clothreg.baselines.vae import build_vae
@@ -37,7 +44,7 @@ def load_vae(model_dir: str | os.PathLike[str], vae: VAESettings, device: str = 
 
 
 def load_coded(model_dir: str | os.PathLike[str], template: np.ndarray,
-               coded: CodedSettings, device: str = "cpu"):
+               coded: CodedSettings, device: str = "cpu") -> tuple[Coded, CodedSettings]:
     """(model, settings) of a trained 3D-CODED folder on ``device``: its architecture with
     the optimisation's settings of ``coded``."""
     from clothreg.baselines.coded import build_coded
@@ -101,7 +108,8 @@ def frame_solver(base: str, indices: np.ndarray | None, mean_shape: np.ndarray,
 
         prior = PCAPrior.load(model_dir)
 
-        def pca(start, pts, nrm, kp, s):
+        def pca(start: np.ndarray | None, pts: np.ndarray, nrm: np.ndarray,
+                kp: tuple[np.ndarray, np.ndarray] | None, s: int) -> np.ndarray:
             if kp is None:
                 return prior.decode(prior.fit_targets(start[None]))[0]
             return prior.decode(prior.fit_targets(kp[1][None], kp[0]))[0]
@@ -111,7 +119,8 @@ def frame_solver(base: str, indices: np.ndarray | None, mean_shape: np.ndarray,
 
         model, layout, vae = load_vae(model_dir, settings.vae, settings.device)
 
-        def vae_fit(start, pts, nrm, kp, s):
+        def vae_fit(start: np.ndarray | None, pts: np.ndarray, nrm: np.ndarray,
+                    kp: tuple[np.ndarray, np.ndarray] | None, s: int) -> np.ndarray:
             codes = model.zero_codes(1) if kp is not None else encode_mean(model, layout, start)
             return fit_codes(model, layout, codes, pts, nrm, vae, keypoints=kp, seed=s)[0]
         return vae_fit

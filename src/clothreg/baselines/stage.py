@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -78,8 +79,11 @@ def write_summary(out: Path, summary: dict[str, Any], started: float) -> None:
     save_json(out / "summary.json", summary)
 
 
-def _train_pca(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
-               progress, started) -> dict[str, Any]:
+def _train_pca(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
+               out: Path, settings: BaselinesSettings, seed: int, garment: str | None,
+               uv_dir: str | os.PathLike[str] | None,
+               scans_path: str | os.PathLike[str] | None, progress: bool,
+               started: float) -> dict[str, Any]:
     from clothreg.baselines.pca import fit_pca
 
     data, frames = _train_frames(normalized_dir, splits_path)
@@ -101,7 +105,8 @@ def _train_pca(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
     return summary
 
 
-def _run_training(name: str, model: torch.nn.Module, config: dict[str, Any], loss_fn,
+def _run_training(name: str, model: torch.nn.Module, config: dict[str, Any],
+                  loss_fn: Callable[[torch.Generator], torch.Tensor],
                   steps: int, lr: float, checkpoint_every: int, log_every: int, seed: int,
                   key: str, out: Path, params: dict[str, Any], garment: str | None,
                   progress: bool, started: float) -> dict[str, Any]:
@@ -141,8 +146,11 @@ def _run_training(name: str, model: torch.nn.Module, config: dict[str, Any], los
     return summary
 
 
-def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
-               progress, started) -> dict[str, Any]:
+def _train_vae(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
+               out: Path, settings: BaselinesSettings, seed: int, garment: str | None,
+               uv_dir: str | os.PathLike[str] | None,
+               scans_path: str | os.PathLike[str] | None, progress: bool,
+               started: float) -> dict[str, Any]:
     from clothreg.baselines.vae import build_vae, make_vae_loss
     from clothreg.io.read import load_maps
     from clothreg.prior.train import data_fingerprint
@@ -166,8 +174,11 @@ def _train_vae(normalized_dir, splits_path, out, settings, seed, garment, uv_dir
                          progress, started)
 
 
-def _train_coded(normalized_dir, splits_path, out, settings, seed, garment, uv_dir, scans_path,
-                 progress, started) -> dict[str, Any]:
+def _train_coded(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
+                 out: Path, settings: BaselinesSettings, seed: int, garment: str | None,
+                 uv_dir: str | os.PathLike[str] | None,
+                 scans_path: str | os.PathLike[str] | None, progress: bool,
+                 started: float) -> dict[str, Any]:
     from clothreg.baselines.coded import build_coded, make_coded_loss
     from clothreg.scans import load_scans
 

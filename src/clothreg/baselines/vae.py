@@ -16,6 +16,7 @@ the scan. Training and fit run on the model's device (the layout's operators mov
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -112,7 +113,7 @@ def vae_loss(model: CompositionalVAE, batch: torch.Tensor, mask: torch.Tensor,
 
 
 def make_vae_loss(model: CompositionalVAE, maps: np.ndarray, mask: torch.Tensor,
-                  settings: VAESettings):
+                  settings: VAESettings) -> Callable[[torch.Generator], torch.Tensor]:
     """The training loss of random batches; the maps are held on the model's device."""
     data = torch.from_numpy(np.array(maps, dtype=np.float32)).to(model.device)
     mask_f = mask.to(device=model.device, dtype=torch.float32)

@@ -10,12 +10,16 @@ part so that it costs O(N) matrix products, not O(Nk).
 from __future__ import annotations
 
 import itertools
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from clothreg.neighbours import knn_indices
+
+if TYPE_CHECKING:
+    from torch.autograd.function import FunctionCtx
 
 
 def dilated_knn_graphs(points: torch.Tensor, k: int, layers: int,
@@ -69,7 +73,7 @@ class NeighbourMax(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, values: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
+    def forward(ctx: FunctionCtx, values: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
         # max with indices is fastest over the middle dimension of [N, k, C] on CPU
         best, which = gathered_neighbours(values, knn).max(dim=1)
         ctx.save_for_backward(torch.gather(knn, 1, which))  # the argmax rows of values
@@ -77,7 +81,7 @@ class NeighbourMax(torch.autograd.Function):
         return best
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+    def backward(ctx: FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
         (rows,) = ctx.saved_tensors
         grad_values = grad.new_zeros(ctx.rows, grad.shape[1]).scatter_add_(0, rows, grad)
         return grad_values, None

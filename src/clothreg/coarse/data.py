@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -12,6 +13,9 @@ import pandas as pd
 from clothreg.dataset import load_garment
 from clothreg.errors import InputError
 from clothreg.io.read import load_npz, read_parquet, reading
+
+if TYPE_CHECKING:  # torch: imported where used
+    from clothreg.coarse.train import TrainingData
 
 
 def read_scans(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -45,7 +49,7 @@ def read_split_table(path: str | os.PathLike[str]) -> pd.DataFrame:
 
 
 def load_training_data(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
-                       scans_path: str | os.PathLike[str]):
+                       scans_path: str | os.PathLike[str]) -> TrainingData:
     """The mean template, and each training scan with its registered frame."""
     from clothreg.coarse.train import TrainingData
 

@@ -9,7 +9,7 @@ side (descriptors, bases, graphs) does not depend on the scan and is computed on
 from __future__ import annotations
 
 import time
-from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -89,7 +89,8 @@ class SynorimRegistrar:
         return targets.astype(np.float32)
 
 
-def register_scans(registrar, frames: np.ndarray, points: np.ndarray, normals: np.ndarray,
+def register_scans(registrar: Callable[..., np.ndarray], frames: np.ndarray,
+                   points: np.ndarray, normals: np.ndarray,
                    progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Targets [N, V, 3] and seconds [N] for every scan of a set."""
     from tqdm import tqdm
@@ -102,8 +103,8 @@ def register_scans(registrar, frames: np.ndarray, points: np.ndarray, normals: n
     return np.stack(targets).astype(np.float32), np.asarray(seconds, dtype=np.float64)
 
 
-def synorim_registrar(model: Any, mean: np.ndarray, faces: np.ndarray,
-                      infer: InferSettings, seed: int):
+def synorim_registrar(model: Synorim, mean: np.ndarray, faces: np.ndarray,
+                      infer: InferSettings, seed: int) -> SynorimRegistrar:
     """SyNoRiM targets of a loaded model with the given inference settings."""
     return SynorimRegistrar(model, mean, faces, seed=seed, passes=infer.test_passes,
                             iterations=infer.test_iterations)

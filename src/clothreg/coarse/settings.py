@@ -102,6 +102,9 @@ TRAIN_KEYS = ("descriptor_steps", "basis_steps", "lr", "gt_align_prob", "checkpo
               "articulate_softness", "bootstrap_prob")
 INFER_KEYS = tuple(f.name for f in fields(InferSettings))
 JOB_KEYS = ("threads", "device")  # where a job runs, not what it computes
+# The keys of the block that the simple coarse methods read (SyNoRiM reads them all): a
+# change of SyNoRiM's settings reruns neither their targets nor what registers from them.
+SIMPLE_METHOD_KEYS = {"mean": (), "icp": ("icp_iterations", "icp_trim")}
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -73,7 +74,7 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
 
 def make_method(method: str, mean: np.ndarray, faces: np.ndarray,
                 model_dir: str | os.PathLike[str] | None, infer: InferSettings, seed: int,
-                device: str = "cpu"):
+                device: str = "cpu") -> Callable[..., np.ndarray]:
     """A callable (points, normals, where) -> [V, 3] targets for one method (SyNoRiM's
     networks on ``device``)."""
     from clothreg.coarse import simple

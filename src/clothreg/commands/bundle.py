@@ -49,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "one frames table of register --model shards")
     table.add_argument("--shards", nargs="+", required=True, help="register --model folders")
     add_output_file(table, "--out", (".parquet",), "output parquet")
+    add_output_file(table, "--out-md", (".md",), "the same table in markdown (the report's)",
+                    required=False)
 
 
 def bundle_settings(args: argparse.Namespace) -> tuple[Any, Any, int]:
@@ -197,12 +199,14 @@ def run_register_table(args: argparse.Namespace) -> None:
 
     import pandas as pd
 
-    from clothreg.atomic import save_parquet
+    from clothreg.atomic import save_parquet, save_text
     from clothreg.io.read import read_parquet
-    from clothreg.registration.user_scans import TABLE_FILE
+    from clothreg.registration.user_scans import TABLE_FILE, scans_markdown
 
     parts = [read_parquet(Path(d) / TABLE_FILE, "frames table").assign(shard=Path(d).name)
              for d in args.shards]
     table = pd.concat(parts, ignore_index=True)
+    if args.out_md:  # first: the parquet table, which later jobs read, is the last write
+        save_text(args.out_md, scans_markdown(table))
     save_parquet(args.out, table)
     print(f"{len(table)} scans, {int(table['failed'].sum())} failed fits")

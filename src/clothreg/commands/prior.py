@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING
 
 from clothreg.commands.arguments import (
     POSITIVE_INT,
@@ -12,6 +13,9 @@ from clothreg.commands.arguments import (
     add_shared,
     number,
 )
+
+if TYPE_CHECKING:
+    from clothreg.prior.settings import PriorSettings
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_shared(quality, "seed", "garment", "device", "threads")
 
 
-def settings_from_args(args: argparse.Namespace):
+def settings_from_args(args: argparse.Namespace) -> PriorSettings:
     from clothreg.config import load_config, parse_json_object
     from clothreg.prior.settings import PriorSettings
 

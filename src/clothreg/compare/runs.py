@@ -66,11 +66,10 @@ def default_uri(ref: str, cwd: str | os.PathLike[str] = ".") -> str:
 
 
 def environment_uri() -> str | None:
-    """``$MLFLOW_TRACKING_URI``, checked, if set."""
-    from clothreg.tracking import store_uri
+    """``$MLFLOW_TRACKING_URI``, checked as a store to read, if set."""
+    from clothreg import tracking
 
-    uri = os.environ.get("MLFLOW_TRACKING_URI")
-    return store_uri(uri, "MLFLOW_TRACKING_URI") if uri else None
+    return tracking.environment_uri(must_exist=True)
 
 
 def _client(uri: str) -> Any:
@@ -224,8 +223,8 @@ def compare_runs(ref_a: str, ref_b: str, uri_a: str | None = None, uri_b: str | 
 
     from clothreg.tracking import store_uri
 
-    uri_a = uri_a and store_uri(uri_a, "--tracking-uri")
-    uri_b = uri_b and store_uri(uri_b, "--tracking-uri-b")
+    uri_a = uri_a and store_uri(uri_a, "--tracking-uri", must_exist=True)
+    uri_b = uri_b and store_uri(uri_b, "--tracking-uri-b", must_exist=True)
 
     runs_a = [r for r in resolve_runs(ref_a, uri_a, cwd) if keep(r)]
     runs_b = [r for r in resolve_runs(ref_b, uri_b or uri_a, cwd) if keep(r)]

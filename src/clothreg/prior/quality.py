@@ -10,10 +10,13 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from clothreg.uv.layout import UVLayout
 
 
 def unique_edges(faces: np.ndarray) -> np.ndarray:
@@ -83,7 +86,7 @@ def seam_gaps_from_reads(reads_mm: np.ndarray, wedge_vertex: np.ndarray) -> np.n
     return gaps
 
 
-def seam_gaps(maps: np.ndarray | torch.Tensor, layout) -> np.ndarray:
+def seam_gaps(maps: np.ndarray | torch.Tensor, layout: UVLayout) -> np.ndarray:
     """[B, S] seam gap (mm) of normalised maps [B, 3, R, R]: the wedge reads of
     ``layout.read_wedges`` (before Ψ averages them), times the per-channel scale."""
     maps = torch.as_tensor(np.asarray(maps, dtype=np.float32)).to(layout.device)

@@ -11,12 +11,17 @@ object does not expose; ``tests/test_prior.py`` checks these functions against
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
+
+if TYPE_CHECKING:  # diffusers: imported where used
+    from diffusers import DDPMScheduler
 
 
 def make_noise_scheduler(train_timesteps: int = 1000, beta_start: float = 1e-4,
                          beta_end: float = 0.02, beta_schedule: str = "linear",
-                         prediction: str = "epsilon"):
+                         prediction: str = "epsilon") -> DDPMScheduler:
     """The diffusers ``DDPMScheduler`` that defines the forward process."""
     from diffusers import DDPMScheduler
 

@@ -319,6 +319,21 @@ def row(frame: int, path: Path, check: dict[str, Any] | None = None,
                                                    "sampler_seconds")}}
 
 
+def scans_markdown(table: pd.DataFrame) -> str:
+    """The frames table of registered scans as the report shows it: a failed fit flagged
+    with its problem (the report cannot show the parquet table, a binary file). Without
+    the seconds, which frames.parquet keeps: a rerun of the same run gives the same file."""
+    lines = ["# Your scans, registered", "",
+             "| scan | point-to-plane RMS (mm) | within 5 mm | size ratio | fit |",
+             "|---|---:|---:|---:|---|"]
+    for scan in table.itertuples():
+        fit = f"**failed**: {scan.problem}" if scan.failed else "ok"
+        lines.append(f"| {scan.name} | {scan.p2p_rms_mm:.2f} | {scan.within_5mm:.0%} | "
+                     f"{scan.extent_ratio:.2f} | {fit} |")
+    failed = int(table["failed"].sum())
+    return "\n".join([*lines, "", f"{len(table)} scans, {failed} failed fits."]) + "\n"
+
+
 def resume_key(bundle: Any, settings: RegistrationSettings, options: ScanOptions) -> str:
     """What every scan's result depends on besides its file and place in the sequence
     (``previous_rows`` checks those): a folder's scans are reused only under it."""

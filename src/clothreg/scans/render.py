@@ -43,15 +43,16 @@ def stable_program_cache(pyrender: ModuleType) -> object:
     compiled a new shader program and never freed it (about 0.5 MB and a few ms per
     view). One renderer has one context, so the context can be left out of the key.
     """
-    from pyrender.shader_program import ShaderProgramCache
+    from pyrender.shader_program import ShaderProgram, ShaderProgramCache
 
     class StableProgramCache(ShaderProgramCache):
         def __init__(self) -> None:
             super().__init__()
-            self._by_shaders: dict[tuple, object] = {}
+            self._by_shaders: dict[tuple, ShaderProgram] = {}
 
-        def get_program(self, vertex_shader, fragment_shader, geometry_shader=None,
-                        defines=None):
+        def get_program(self, vertex_shader: str, fragment_shader: str,
+                        geometry_shader: str | None = None,
+                        defines: dict[str, int] | None = None) -> ShaderProgram:
             key = (vertex_shader, fragment_shader, geometry_shader,
                    tuple(sorted((defines or {}).items())))
             if key not in self._by_shaders:

@@ -10,7 +10,7 @@ kind (``arms_diagonal_overhead``, ``high_knee``) is the extrapolation validation
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -30,7 +30,7 @@ def _wave(u: float, cycles: float, phase: float = 0.0) -> float:
     return float(np.sin(2.0 * np.pi * (cycles * u + phase)))
 
 
-def _add(pose: dict, joint: str, delta) -> None:
+def _add(pose: dict, joint: str, delta: Sequence[float]) -> None:
     base = np.asarray(pose.get(joint, (0.0, 0.0, 0.0)), dtype=np.float64)
     pose[joint] = tuple(base + np.asarray(delta, dtype=np.float64))
 

@@ -3,6 +3,8 @@ and applying a fixed sparse matrix to torch tensors, differentiably, on any devi
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import scipy.sparse as sp
 import torch
@@ -13,6 +15,9 @@ from clothreg.template import Template
 from clothreg.uv.raster import bilinear_footprints, pixel_coords, rasterize, wedge_charts
 from clothreg.uv.settings import REFINE_MODES
 from clothreg.uv.smooth import chart_differences, smooth_correction
+
+if TYPE_CHECKING:
+    from torch.autograd.function import FunctionCtx
 
 # refine="auto" solves the exact bake only when there are this many baked pixels per
 # wedge: below it footprints overlap so much that the corrections blow up. Between
@@ -249,12 +254,12 @@ class _SparseApply(torch.autograd.Function):
     """Rows of X times a fixed sparse Aᵀ; the backward pass applies the transposed matrix."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, operator: SparseOperator) -> torch.Tensor:
+    def forward(ctx: FunctionCtx, x: torch.Tensor, operator: SparseOperator) -> torch.Tensor:
         ctx.operator = operator
         return operator.apply_rows(x)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor):
+    def backward(ctx: FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
         return _SparseApply.apply(grad, ctx.operator.T), None
 
 

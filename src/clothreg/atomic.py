@@ -155,12 +155,12 @@ def _writer_gone(pid: int) -> bool:
     return False
 
 
-def _remove_stale(folder: Path, name: str, suffix: str, is_dir: bool) -> None:
+def _remove_stale(folder: Path, name: str, suffixes: tuple[str, ...], is_dir: bool) -> None:
     """Remove the temporaries that writers of ``name`` on this host left when killed:
-    only entries of exactly :func:`_temp_prefix`'s pattern and ``suffix``, of the kind
-    written (file or folder, never a link), whose writer process is gone."""
+    only entries of exactly :func:`_temp_prefix`'s pattern and one of ``suffixes``, of the
+    kind written (file or folder, never a link), whose writer process is gone."""
     pattern = re.compile(re.escape(f".{name}.") + r"([1-9][0-9]*)" + re.escape(f"-{HOST}.")
-                         + r"[a-z0-9_]+" + re.escape(suffix))
+                         + r"[a-z0-9_]+(?:" + "|".join(map(re.escape, suffixes)) + ")")
     try:  # listdir: half the time of scandir in a folder of thousands of meshes
         names = [n for n in os.listdir(folder) if n.startswith(f".{name}.")]
     except OSError:
@@ -197,7 +197,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-    _remove_stale(path.parent, path.stem, suffix, is_dir=False)
+    _remove_stale(path.parent, path.stem, (suffix,), is_dir=False)
 
 
 def _contains(folder: Path, path: Path) -> bool:
@@ -306,8 +306,8 @@ def atomic_dir(path: str | os.PathLike[str], overwrite: bool = False) -> Iterato
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    for suffix in (".tmp", ".old"):  # what killed writers left: the new folder is in place
-        _remove_stale(path.parent, path.name, suffix, is_dir=True)
+    # what killed writers left (their new folder, or the old one set aside): this one is in place
+    _remove_stale(path.parent, path.name, (".tmp", ".old"), is_dir=True)
 
 
 def open_output_dir(path: str | os.PathLike[str],

@@ -105,15 +105,16 @@ def _sqlite_problem(db: Path, must_exist: bool) -> str | None:
     return None
 
 
-def check_sqlite_store(uri: str, must_exist: bool = False) -> None:
+def check_sqlite_store(uri: str, must_exist: bool = False, label: str | None = None) -> None:
     """Refuse a ``sqlite:///`` store that is a folder or another kind of file, or one that
-    cannot be made; with ``must_exist`` also a missing or empty one."""
+    cannot be made; with ``must_exist`` also a missing or empty one. The error starts with
+    ``label`` (default: the database's path)."""
     if not uri.startswith("sqlite:///"):
         return
     db = Path(uri.removeprefix("sqlite:///"))
     problem = _sqlite_problem(db, must_exist)
     if problem:
-        raise InputError(f"{db}: {problem}")
+        raise InputError(f"{label or db}: {problem}")
 
 
 # Schemes of the stores MLflow reads (its tracking and model-registry stores); another one
@@ -139,10 +140,7 @@ def store_uri(uri: str, where: str, must_exist: bool = False) -> str:
         checked = uri
     else:
         checked = f"sqlite:///{Path(uri).resolve()}"
-    if checked.startswith("sqlite:///"):
-        problem = _sqlite_problem(Path(checked.removeprefix("sqlite:///")), must_exist)
-        if problem:
-            raise InputError(f"{where} {uri}: {problem}")
+    check_sqlite_store(checked, must_exist, label=f"{where} {uri}")
     return checked
 
 

@@ -107,8 +107,8 @@ def _run_by_id(run_id: str, uri: str | None, cwd: str | os.PathLike[str]) -> Run
 
     if uri:
         candidates = [uri]
-    elif environment_uri():
-        candidates = [environment_uri()]
+    elif env_uri := environment_uri():  # checked once: it reads the store's header
+        candidates = [env_uri]
     else:
         candidates = [f"sqlite:///{db.resolve()}"
                       for db in sorted(Path(cwd).glob("results/*/mlflow.db"))]

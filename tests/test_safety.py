@@ -1244,6 +1244,24 @@ def test_the_configs_tracking_uri_gets_the_same_check(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 
 
+def test_a_relative_sqlite_path_meant_absolute_is_refused(tmp_path, monkeypatch):
+    """sqlite:///tmp/x/mlflow.db is tmp/x/mlflow.db below the working folder (the absolute
+    form has four slashes): its first folder missing there but one of / is refused, before
+    a new store is made under ./tmp/; ./ or that folder present here is a relative path."""
+    monkeypatch.chdir(tmp_path)
+    uri = "sqlite:///tmp/x/mlflow.db"
+    with pytest.raises(InputError, match=r"^MLFLOW_TRACKING_URI sqlite:///tmp/x/mlflow.db: "
+                       r"names tmp/x/mlflow.db below .* write sqlite:////tmp/x/mlflow.db "
+                       r"\(four slashes\)"):
+        tracking.store_uri(uri, "MLFLOW_TRACKING_URI")
+    assert not list(tmp_path.iterdir())
+    meant = "sqlite:///./tmp/x/mlflow.db"
+    assert tracking.store_uri(meant, "MLFLOW_TRACKING_URI") == meant
+    (tmp_path / "tmp").mkdir()
+    assert tracking.store_uri(uri, "MLFLOW_TRACKING_URI") == uri
+    assert tracking.store_uri("sqlite:///mlflow.db", "MLFLOW_TRACKING_URI")  # no folder
+
+
 def test_compare_looks_for_stores_under_the_working_directory_only(tmp_path, monkeypatch):
     from clothreg.compare.runs import default_uri
 

@@ -262,10 +262,39 @@ def test_bake_stage_writes_maps_layout_and_pngs(tmp_path):
     np.testing.assert_array_equal(np.load(out / "frames.npy"), train)
     layout = UVLayout.load(out / "layout.safetensors")
     np.testing.assert_allclose(maps[2], layout.to_map(frames[train[2]])[0].numpy(), atol=1e-5)
-    for png in ("mask.png", "maps.png"):
-        assert (out / png).stat().st_size > 100
+    assert (out / "mask.png").stat().st_size > 100
     assert json.loads((out / "stats.json").read_text())["train_frames"] == len(train)
     assert stats["round_trip_mean_rel"] < 0.05
+
+
+def test_preview_draws_evenly_spaced_baked_maps(tmp_path):
+    """preview-uv draws N of the baked maps, evenly spaced (the first and the last among
+    them); a count past the maps draws them all."""
+    from PIL import Image
+
+    from clothreg.cli import main
+    from clothreg.uv.previews import save_maps_png
+
+    _tiny_dataset(tmp_path)
+    uv = tmp_path / "uv"
+    bake_garment(tmp_path / "norm", tmp_path / "splits.parquet", uv, UVSettings(resolution=32))
+    layout, maps = UVLayout.load(uv / "layout.safetensors"), np.load(uv / "maps.npy")
+    assert len(maps) >= 3
+
+    def drawn(n: int) -> np.ndarray:
+        out = tmp_path / f"previews_{n}"
+        assert main(["preview-uv", "--layout", str(uv / "layout.safetensors"), "--maps",
+                     str(uv / "maps.npy"), "--out", str(out), "-n", str(n)]) == 0
+        return np.asarray(Image.open(out / "maps.png"))
+
+    def expected(rows: list[int]) -> np.ndarray:
+        save_maps_png(tmp_path / "expected.png", layout, maps[rows])
+        return np.asarray(Image.open(tmp_path / "expected.png"))
+
+    first_last = expected([0, len(maps) - 1])
+    assert not np.array_equal(first_last, expected([0, 1]))
+    np.testing.assert_array_equal(drawn(2), first_last)
+    np.testing.assert_array_equal(drawn(len(maps) + 5), expected(list(range(len(maps)))))
 
 
 def test_bake_stage_rejects_bad_splits(tmp_path):

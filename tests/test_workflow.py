@@ -334,6 +334,20 @@ def forced_commands(first: str, second: str, *markers: str) -> list[list[str]]:
     return lines
 
 
+def test_no_job_reads_threads_in_its_settings():
+    """`threads` reaches a job as --threads (its rule's {threads}), never in its settings:
+    more threads rerun nothing, as --cores lowering them does not."""
+    result = snakemake("-n", "-p", "--nolock", "--forceall", "--configfile", "config/smoke.yaml")
+    out = result.stdout + result.stderr
+    assert result.returncode == 0, out
+    lines = out.splitlines()
+    given = [line for line in lines if "--settings" in line]
+    threaded = [line for line in lines if "--threads " in line]
+    assert given and threaded, out
+    assert not [line for line in given if '"threads"' in line]
+    assert any("bake-uv" in line and '"resolution"' in line for line in threaded)
+
+
 def test_synorim_training_does_not_read_its_test_time_settings():
     """train_synorim's settings leave out SyNoRiM's test-time keys (a change of
     test_passes reruns inference only), which infer_coarse's keep."""

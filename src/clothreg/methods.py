@@ -103,7 +103,7 @@ ENTRIES = (
 )
 
 # The sub-block of `baselines` (clothreg.baselines.settings) each baseline reads, by its
-# base name: its jobs get that one (with threads and device), so that a change of one
+# base name: its jobs get that one (and where it runs: device), so that a change of one
 # baseline's settings reruns it alone.
 BASELINE_BLOCKS = {**{name: "refine" for name in REFINED}, "pca": "pca", "vae": "vae",
                    "3dcoded": "coded", "3dcoded_opt": "coded"}

@@ -105,14 +105,29 @@ def _sqlite_problem(db: Path, must_exist: bool) -> str | None:
     return None
 
 
+def _meant_absolute(path: str) -> str | None:
+    """Why ``sqlite:///<path>`` is taken for ``sqlite:////<path>``, or None. SQLAlchemy reads
+    sqlite:///home/me/mlflow.db as home/me/mlflow.db below the working folder, where MLflow
+    would quietly make a new store: a relative path whose first folder is missing here but
+    is one of / is that slip. ``./`` says a relative one is meant."""
+    parts = Path(path).parts
+    if path.startswith("./") or len(parts) < 2 or Path(parts[0]).exists() \
+            or not (Path("/") / parts[0]).is_dir():
+        return None
+    return (f"names {path} below the working folder {Path.cwd()}, which has no {parts[0]}/: "
+            f"for /{path} write sqlite:////{path} (four slashes), for a new ./{parts[0]}/ "
+            f"sqlite:///./{path}")
+
+
 def check_sqlite_store(uri: str, must_exist: bool = False, label: str | None = None) -> None:
     """Refuse a ``sqlite:///`` store that is a folder or another kind of file, or one that
     cannot be made; with ``must_exist`` also a missing or empty one. The error starts with
     ``label`` (default: the database's path)."""
     if not uri.startswith("sqlite:///"):
         return
-    db = Path(uri.removeprefix("sqlite:///"))
-    problem = _sqlite_problem(db, must_exist)
+    path = uri.removeprefix("sqlite:///")
+    db = Path(path)
+    problem = _meant_absolute(path) or _sqlite_problem(db, must_exist)
     if problem:
         raise InputError(f"{label or db}: {problem}")
 

@@ -133,9 +133,17 @@ def garments_with_source(source):
     return sorted(g for g, spec in config["garments"].items() if spec["source"] == source)
 
 
+# Where a job runs, not what it computes: a rule gives `threads` as {threads} (which
+# Snakemake lowers to --cores without a rerun). In a job's settings a change of it would
+# rerun the job and every job after it.
+PLACEMENT_KEYS = ("threads",)
+
+
 def settings_json(block):
-    """A config block as the one `--settings` JSON of a job (shell-quoted by `{...:q}`)."""
-    return json.dumps(block, sort_keys=True)
+    """A config block as the one `--settings` JSON of a job (shell-quoted by `{...:q}`),
+    without its PLACEMENT_KEYS."""
+    kept = {k: v for k, v in block.items() if k not in PLACEMENT_KEYS}
+    return json.dumps(kept, sort_keys=True)
 
 
 def wildcard_choice(names):
@@ -203,6 +211,10 @@ SCAN_NOISE_VARIANTS = [
 SCAN_RENDER = {k: v for k, v in config["scans"].items() if k != "noise"}
 SCAN_NOISE = {**SCAN_RENDER, "noise": {"reestimate_normals":
                                        config["scans"]["noise"]["reestimate_normals"]}}
+
+
+# The UV bake reads the uv block without `previews`, which only preview_uv reads (its -n).
+UV_BAKE = {k: v for k, v in config["uv"].items() if k != "previews"}
 
 
 def scan_set(garment, variant="test"):
@@ -322,7 +334,7 @@ BASELINES = config["baselines"]
 
 def baseline_settings(solver):
     """The baselines block of a model's training or a method's run (by its solver)."""
-    kept = ("threads", "device", BASELINE_BLOCKS[solver])
+    kept = ("device", BASELINE_BLOCKS[solver])
     return settings_json({k: v for k, v in BASELINES.items() if k in kept})
 
 

@@ -21,16 +21,10 @@ rule bake_uv:
             category="UV maps",
             subcategory="{garment}",
         ),
-        previews=report(
-            f"{UV}/maps.png",
-            caption="../report/uv_maps.rst",
-            category="UV maps",
-            subcategory="{garment}",
-        ),
     params:
         data=normalized_folder,
         out=lambda wc: f"{RESULTS}/uv/{wc.garment}",
-        settings=settings_json(config["uv"]),
+        settings=settings_json(UV_BAKE),
     wildcard_constraints:
         garment=MODEL_GARMENTS,
     threads: config["uv"]["threads"]
@@ -46,4 +40,34 @@ rule bake_uv:
         "> {log} 2>&1"
 
 
-FINAL_TARGETS.extend(expand(f"{RESULTS}/uv/{{garment}}/stats.json", garment=GARMENTS))
+# A rule of its own: a change of uv.previews redraws the picture, not the bake and every
+# job after it.
+rule preview_uv:
+    input:
+        layout=f"{UV}/layout.safetensors",
+        maps=f"{UV}/maps.npy",
+    output:
+        report(
+            f"{UV}/previews/maps.png",
+            caption="../report/uv_maps.rst",
+            category="UV maps",
+            subcategory="{garment}",
+        ),
+    params:
+        out=lambda wc: f"{RESULTS}/uv/{wc.garment}/previews",
+        n=config["uv"]["previews"],
+    wildcard_constraints:
+        garment=MODEL_GARMENTS,
+    log:
+        f"{LOGS}/preview_uv/{{garment}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/preview_uv/{{garment}}.tsv",
+    conda:
+        "../../envs/torch.yaml"
+    shell:
+        "python -m clothreg preview-uv --layout {input.layout} --maps {input.maps} "
+        "--out {params.out} -n {params.n} --garment {wildcards.garment} > {log} 2>&1"
+
+
+FINAL_TARGETS.extend(expand(f"{RESULTS}/uv/{{garment}}/{{name}}", garment=GARMENTS,
+                            name=["stats.json", "previews/maps.png"]))

@@ -394,7 +394,7 @@ properties:
         type: integer
         minimum: 1
         default: 8
-        description: training maps shown in maps.png
+        description: training maps shown in previews/maps.png (rule preview_uv)
       threads:
         type: integer
         minimum: 1

@@ -237,7 +237,7 @@ def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
     save_npz(out, frames=frames, vertices=vertices, seconds=seconds)
     info = {"method": method, "frames": len(frames),
             "seconds_per_frame": float(np.mean(seconds)) if len(seconds) else 0.0}
-    params = {"seed": seed, **info, **settings.to_dict()}
+    params = {"seed": seed, **info, **settings.to_dict(), "threads": torch.get_num_threads()}
     with tracking.start_run(f"baseline/{method}", garment, params=params) as mlflow:
         mlflow.log_metric("seconds_per_frame", info["seconds_per_frame"])
     return info

@@ -24,5 +24,5 @@ class UVSettings(Settings):
     dilation: float = 2.0  # pixels filled beyond the charts
     refine: str = "auto"
     fit_box: bool = False  # stretch the UVs' bounding box to fill the map
-    previews: int = 8  # training maps shown in maps.png
+    previews: int = 8  # training maps shown in maps.png (preview-uv's -n; the bake's not)
     threads: int = 1

@@ -23,8 +23,9 @@ def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.P
     Reads the normalised garment folder (template = mean shape) and the split table
     (training frames = split "train"); writes into ``out_dir``: the layout,
     ``maps.npy`` (float32 [N_train, 3, R, R], row i = the i-th training frame in
-    ``frames.npy``), ``frames.npy``, ``mask.png``, ``maps.png`` and ``stats.json``.
-    Returns the statistics.
+    ``frames.npy``), ``frames.npy``, ``mask.png`` and ``stats.json``. Returns the
+    statistics. ``settings.previews`` is :func:`preview_maps`' (a stage of its own, so that
+    a change of it rebakes nothing).
     """
     import time
 
@@ -56,17 +57,27 @@ def bake_garment(normalized_dir: str | os.PathLike[str], splits_path: str | os.P
                                          shape=(len(train), 3, resolution, resolution))
         bake_maps(layout, train_vertices, out=maps)
         maps.flush()
-        shown = min(settings.previews, len(train))
-        pick = np.unique(np.linspace(0, len(train) - 1, shown).astype(int))
-        preview = np.array(maps[pick])
         del maps
         save_npy(out_dir / "frames.npy", train.astype(np.int64))
         save_mask_png(out_dir / "mask.png", layout)
-        save_maps_png(out_dir / "maps.png", layout, preview)
         stats = bake_stats(layout, train_vertices, build_s)
         save_json(out_dir / "stats.json", stats)
         layout.save(out_dir / layout_name)
     return stats
+
+
+def preview_maps(layout_path: str | os.PathLike[str], maps_path: str | os.PathLike[str],
+                 out_dir: str | os.PathLike[str], count: int) -> Path:
+    """Stage ``preview_uv``: ``out_dir/maps.png``, ``count`` of the baked training maps,
+    evenly spaced over ``maps.npy``. Returns its path."""
+    from clothreg.io.read import load_maps
+
+    layout = UVLayout.load(layout_path)
+    maps = load_maps(maps_path, layout.resolution)
+    pick = np.unique(np.linspace(0, len(maps) - 1, min(count, len(maps))).astype(int))
+    out = Path(out_dir) / "maps.png"
+    save_maps_png(out, layout, np.array(maps[pick]))
+    return out
 
 
 def bake_stats(layout: UVLayout, train_vertices: np.ndarray, build_s: float) -> dict[str, Any]:

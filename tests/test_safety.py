@@ -388,7 +388,7 @@ def test_a_duplicated_row_of_the_ingest_table(case, capsys):
     ("meta.json", b"{not json", "meta.json"),
     ("meta.json", b"[1, 2]", "JSON object"),
     ("vertices.npy", b"\x93NUMPY garbage", "vertices.npy"),
-    ("vertices.npy", b"1 2 3\n", "vertices.npy: cannot read vertices (not a NumPy .npy/.npz"),
+    ("vertices.npy", b"1 2 3\n", "vertices.npy: cannot read vertices (not an .npy array"),
     ("frames.parquet", b"PAR1 truncated", "frames.parquet"),
 ])
 def test_a_corrupt_dataset_file_is_named(case, capsys, name, content, words):
@@ -400,11 +400,19 @@ def test_a_corrupt_dataset_file_is_named(case, capsys, name, content, words):
     assert not (root / "norm").exists()
 
 
-def test_a_text_file_named_npz_is_not_a_numpy_file(tmp_path, capsys):
-    (tmp_path / "scans.npz").write_text("frame,x,y,z\n0,1,2,3\n")
-    assert main(["export-scans", "--scans", str(tmp_path / "scans.npz"), "--normalized",
+@pytest.mark.parametrize("kind", ["text", "npy"])
+def test_a_file_named_npz_that_is_no_archive_is_one_line(tmp_path, capsys, kind):
+    """numpy takes a text file for a pickle, and reads an .npy as one array, which has no
+    members (a TypeError traceback): both are one line."""
+    scans = tmp_path / "scans.npz"
+    if kind == "text":
+        scans.write_text("frame,x,y,z\n0,1,2,3\n")
+    else:
+        with open(scans, "wb") as fh:
+            np.save(fh, np.zeros((2, 3)))
+    assert main(["export-scans", "--scans", str(scans), "--normalized",
                  str(tmp_path / "normalized"), "--out", str(tmp_path / "out")]) == 1
-    line = one_error_line(capsys, "scans.npz", "not a NumPy .npy/.npz file")
+    line = one_error_line(capsys, "scans.npz", "not an .npz archive")
     assert "pickle" not in line
 
 

@@ -297,6 +297,27 @@ def test_preview_draws_evenly_spaced_baked_maps(tmp_path):
     np.testing.assert_array_equal(drawn(len(maps) + 5), expected(list(range(len(maps)))))
 
 
+def test_a_layout_path_that_is_no_layout_is_refused(tmp_path):
+    """The maps given as the layout (an .npy, which numpy reads as one array, not an
+    archive) was a TypeError traceback, an archive given as the maps an AttributeError."""
+    _tiny_dataset(tmp_path)
+    uv = tmp_path / "uv"
+    bake_garment(tmp_path / "norm", tmp_path / "splits.parquet", uv, UVSettings(resolution=32))
+    with pytest.raises(InputError, match=r"maps\.npy: not a UV layout"):
+        UVLayout.load(uv / "maps.npy")
+    (tmp_path / "maps.npz").write_bytes((uv / "maps.npy").read_bytes())
+    with pytest.raises(InputError,
+                       match=r"maps\.npz: cannot read UV layout \(not an \.npz archive"):
+        UVLayout.load(tmp_path / "maps.npz")
+    layout = UVLayout.load(uv / "layout.safetensors")
+    layout.save(tmp_path / "layout.npz")
+    assert UVLayout.load(tmp_path / "layout.npz").resolution == layout.resolution == 32
+    from clothreg.io.read import load_maps
+
+    with pytest.raises(InputError, match=r"layout\.npz: cannot read maps \(not an \.npy array"):
+        load_maps(tmp_path / "layout.npz", 32)  # numpy's archive, which has no ndim
+
+
 def test_bake_stage_rejects_bad_splits(tmp_path):
     _tiny_dataset(tmp_path)
     pd.DataFrame({"frame": [0, 99], "split": ["train", "train"]}).to_parquet(

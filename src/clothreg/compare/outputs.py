@@ -165,11 +165,12 @@ def _texts_differ(a: str, b: str, tol: Tolerance) -> str | None:
 
 
 def _load_arrays(path: Path) -> dict[str, np.ndarray]:
+    from clothreg.io.read import load_npy, load_npz
+
     if path.suffix == ".npy":
-        return {"": np.load(path, allow_pickle=False)}
+        return {"": load_npy(path)}
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+        return load_npz(path)
     from safetensors.numpy import load_file
 
     return load_file(path)

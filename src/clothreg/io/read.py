@@ -62,16 +62,19 @@ def read_json(path: str | os.PathLike[str], what: str = "JSON file") -> Any:
         return json.loads(Path(path).read_text())
 
 
-# The first bytes of an .npy file and of an .npz (zip) archive. numpy takes any other file
-# for a pickle, and without allow_pickle says so: misleading for a text file.
-NUMPY_MAGIC = (b"\x93NUMPY", b"PK")
+# The first bytes of an .npy array and of an .npz (zip) archive, by ``archive``. numpy
+# takes any other file for a pickle (misleading for a text file), and reads either one as
+# the other kind of object, which fails later as a traceback.
+NUMPY_MAGIC = {False: (b"\x93NUMPY", "an .npy array"), True: (b"PK", "an .npz archive")}
 
 
-def check_numpy_magic(path: str | os.PathLike[str], what: str) -> None:
+def check_numpy_magic(path: str | os.PathLike[str], what: str, archive: bool = False) -> None:
+    """Refuse a file that is not an .npy array (``archive``: not an .npz archive)."""
+    magic, kind = NUMPY_MAGIC[archive]
     with reading(path, what), open(path, "rb") as fh:
-        head = fh.read(6)
-    if not head.startswith(NUMPY_MAGIC):
-        raise InputError(f"{path}: cannot read {what} (not a NumPy .npy/.npz file)")
+        head = fh.read(len(magic))
+    if head != magic:
+        raise InputError(f"{path}: cannot read {what} (not {kind})")
 
 
 def load_npy(path: str | os.PathLike[str], what: str = "array", **kwargs: Any) -> np.ndarray:
@@ -82,7 +85,7 @@ def load_npy(path: str | os.PathLike[str], what: str = "array", **kwargs: Any) -
 
 def load_npz(path: str | os.PathLike[str], what: str = "archive") -> dict[str, np.ndarray]:
     """Every array of an ``.npz`` file, read at once (a truncated member fails here)."""
-    check_numpy_magic(path, what)
+    check_numpy_magic(path, what, archive=True)
     with reading(path, what), np.load(path, allow_pickle=False) as data:
         return {name: data[name] for name in data.files}
 

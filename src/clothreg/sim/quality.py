@@ -113,6 +113,7 @@ def summarize(per_frame: pd.DataFrame, extrapolation: np.ndarray) -> pd.DataFram
 def garment_quality(folder: str | os.PathLike[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(summary, per-frame) tables of a simulated garment folder."""
     from clothreg.dataset import load_garment
+    from clothreg.io.read import load_npy
 
     folder = Path(folder)
     data = load_garment(folder)
@@ -120,7 +121,7 @@ def garment_quality(folder: str | os.PathLike[str]) -> tuple[pd.DataFrame, pd.Da
     missing = [n for n in needed if not (folder / f"{n}.npy").is_file()]
     if missing:
         raise InputError(f"{folder}: not a simulated garment (missing {', '.join(missing)})")
-    arrays = {n: np.load(folder / f"{n}.npy") for n in needed}
+    arrays = {n: load_npy(folder / f"{n}.npy", n) for n in needed}
     per_frame = frame_quality(
         data.vertices, data.frames, data.template.faces, arrays["rest_vertices"].astype(float),
         data.template.vertices, arrays["mannequin_poses"].astype(float),

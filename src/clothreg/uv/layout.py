@@ -15,7 +15,7 @@ import torch
 
 from clothreg.atomic import atomic_path
 from clothreg.errors import InputError
-from clothreg.io.read import reading
+from clothreg.io.read import load_npz, reading
 from clothreg.template import Template
 from clothreg.uv.operators import SparseOperator, build_operators, sparse_apply, wedge_average
 
@@ -296,6 +296,9 @@ class UVLayout:
         path = Path(path)
         if not path.is_file():
             raise InputError(f"{path}: no such UV layout file")
+        if path.suffix not in (".safetensors", ".npz"):
+            raise InputError(f"{path}: not a UV layout (a .safetensors or .npz file, e.g. "
+                             "bake-uv's layout.safetensors)")
         with reading(path, "UV layout"):
             if path.suffix == ".safetensors":
                 from safetensors import safe_open
@@ -305,8 +308,7 @@ class UVLayout:
                 with safe_open(str(path), framework="numpy") as fh:
                     meta = json.loads(fh.metadata()["clothreg_uv"])
             else:
-                with np.load(path, allow_pickle=False) as npz:
-                    arrays = {k: npz[k] for k in npz.files}
+                arrays = load_npz(path, "UV layout")
                 meta = json.loads(str(arrays.pop("meta")))
         r, n_vert = int(meta["resolution"]), int(meta["n_vertices"])
         phi = sp.csr_matrix((arrays["phi_data"], arrays["phi_indices"], arrays["phi_indptr"]),

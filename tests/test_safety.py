@@ -416,6 +416,38 @@ def test_a_file_named_npz_that_is_no_archive_is_one_line(tmp_path, capsys, kind)
     assert "pickle" not in line
 
 
+@pytest.mark.parametrize("command,words", [
+    (["aggregate", "--tables", "{folder}", "--out-dir", "{out}"],
+     ["{folder}: a folder, not a metrics table"]),
+    (["figures", "--frames-table", "{folder}", "--error-plot", "{out}/e.png"],
+     ["{folder}: a folder, not a frames table"]),
+    (["figures", "--frames-table", "{other}", "--error-plot", "{out}/e.png"],
+     ["other.parquet: frames table lacks columns ['method', 'garment'"]),
+    (["floors-table", "--floors", "{text}", "--summary", "{other}", "--out-md", "{out}/f.md",
+      "--out-png", "{out}/f.png"], ["text.parquet: cannot read floors table"]),
+    (["tune-summary", "--registration", "{sweep}", "--coarse", "{binary}", "--garments", "g",
+      "--out-md", "{out}/t.md", "--out-png", "{out}/t.png"],
+     ["binary.csv: cannot read coarse sweep table"]),
+])
+def test_a_table_that_is_no_such_table_is_one_line(tmp_path, capsys, command, words):
+    """pandas reads a folder as an empty partitioned table, and a stage's own tables were
+    read without a check: a KeyError or pyarrow/pandas traceback, now one line."""
+    paths = {"folder": tmp_path / "tables", "out": tmp_path / "out",
+             "other": tmp_path / "other.parquet", "text": tmp_path / "text.parquet",
+             "sweep": tmp_path / "sweep.parquet", "binary": tmp_path / "binary.csv"}
+    paths["folder"].mkdir()
+    pd.DataFrame({"x": [1]}).to_parquet(paths["other"])
+    paths["text"].write_text("garment,split\n")
+    pd.DataFrame({"setting": ["rho"], "value": ["1"], "split": ["validation_interp"],
+                  "E_v": [1.0], "E_pt": [1.0], "E_ps": [1.0]}).to_parquet(paths["sweep"])
+    with open(paths["binary"], "wb") as fh:
+        np.save(fh, np.zeros(3))
+    names = {k: str(v) for k, v in paths.items()}
+    assert main([part.format(**names) for part in command]) == 1
+    one_error_line(capsys, *(word.format(**names) for word in words))
+    assert not paths["out"].exists()
+
+
 @pytest.mark.parametrize("frames,nan,words", [
     ([0, 5], False, "frame 5 is not a frame of the normalised dataset (0-2)"),
     ([-1, 1], False, "frame -1 is not a frame"),  # was the last frame's transform

@@ -148,7 +148,7 @@ def failed_note(summary: pd.DataFrame, thresholds: FitThresholds = FIT_RULE) -> 
 
 
 def read_tables(paths: Iterable[str | os.PathLike[str]]) -> pd.DataFrame:
-    tables = [read_parquet(Path(p), "metrics table") for p in paths]
+    tables = [read_parquet(Path(p), "metrics table", required=FRAME_COLUMNS) for p in paths]
     if not tables:
         raise InputError("no per-method metrics to aggregate")
     return pd.concat(tables, ignore_index=True)[FRAME_COLUMNS]

@@ -20,6 +20,7 @@ from clothreg.atomic import check_output_dir
 from clothreg.dataset import GarmentData, write_garment
 from clothreg.errors import ClothregWarning, InputError
 from clothreg.io.obj import read_obj
+from clothreg.io.read import read_csv, read_parquet
 from clothreg.template import Template
 
 UNIT_SCALE_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -127,10 +128,8 @@ def read_frame_table(table: str | os.PathLike[str] | None, files: list[Path]) ->
     if table is None:
         return frames
     table = Path(table)
-    try:
-        info = pd.read_parquet(table) if table.suffix == ".parquet" else pd.read_csv(table)
-    except Exception as exc:
-        raise InputError(f"{table}: cannot read frame table ({exc})") from exc
+    read = read_parquet if table.suffix == ".parquet" else read_csv
+    info = read(table, "frame table")
     key = "source" if "source" in info.columns else "file"
     if key not in info.columns:
         raise InputError(f"{table}: frame table needs a 'source' (or 'file') column")

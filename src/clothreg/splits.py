@@ -296,21 +296,15 @@ def evenly_spread(frames: np.ndarray, count: int | None) -> np.ndarray:
 
 
 def load_splits(path: str | os.PathLike[str]) -> pd.DataFrame:
-    table = read_parquet(path, "split table")
-    for column in ("frame", "split"):
-        if column not in table.columns:
-            raise InputError(f"{path}: split table lacks column '{column}'")
-    return table
+    """A split table (``splits``' output: a frame and its set per row)."""
+    return read_parquet(path, "split table", required=("frame", "split"))
 
 
 def write_splits(frames_path: str | os.PathLike[str], out: str | os.PathLike[str],
                  cross_out: str | os.PathLike[str] | None = None,
                  settings: SplitSettings = SplitSettings()) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Stage: split table (and cross-subject folds) from a garment's ``frames.parquet``."""
-    try:
-        frames = pd.read_parquet(frames_path)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{frames_path}: cannot read frames table ({exc})") from exc
+    frames = read_parquet(frames_path, "frames table")
     if len(frames) == 0:
         raise InputError(f"{frames_path}: no frames")
     s = settings

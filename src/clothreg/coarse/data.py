@@ -8,11 +8,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from clothreg.dataset import load_garment
 from clothreg.errors import InputError
-from clothreg.io.read import load_npz, read_parquet, reading
+from clothreg.io.read import load_npz, reading
+from clothreg.splits import load_splits
 
 if TYPE_CHECKING:  # torch: imported where used
     from clothreg.coarse.train import TrainingData
@@ -37,24 +37,13 @@ def read_scans(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np
     return frames, points, normals
 
 
-def read_split_table(path: str | os.PathLike[str]) -> pd.DataFrame:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: split table not found")
-    table = read_parquet(path, "split table")
-    missing = [c for c in ("frame", "split") if c not in table.columns]
-    if missing:
-        raise InputError(f"{path}: split table lacks columns {missing}")
-    return table
-
-
 def load_training_data(normalized_dir: str | os.PathLike[str], splits_path: str | os.PathLike[str],
                        scans_path: str | os.PathLike[str]) -> TrainingData:
     """The mean template, and each training scan with its registered frame."""
     from clothreg.coarse.train import TrainingData
 
     garment = load_garment(normalized_dir)
-    table = read_split_table(splits_path)
+    table = load_splits(splits_path)
     frames, points, normals = read_scans(scans_path)
     train_frames = set(table.loc[table["split"] == "train", "frame"].astype(int))
     leaked = sorted(set(frames.tolist()) - train_frames)

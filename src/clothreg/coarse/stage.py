@@ -20,13 +20,14 @@ import torch
 
 from clothreg import tracking
 from clothreg.atomic import save_npz
-from clothreg.coarse.data import load_mean, load_training_data, read_scans, read_split_table
+from clothreg.coarse.data import load_mean, load_training_data, read_scans
 from clothreg.coarse.settings import InferSettings, SynorimConfig, SynorimSettings
 from clothreg.dataset import load_garment
 from clothreg.device import resolve_device
 from clothreg.errors import InputError
 from clothreg.io.read import load_npz, reading
 from clothreg.methods import COARSE_METHODS
+from clothreg.splits import load_splits
 
 
 def model_config(mean: np.ndarray, model: SynorimConfig) -> SynorimConfig:
@@ -136,7 +137,7 @@ def evaluate_coarse(coarse_path: str | os.PathLike[str], normalized_dir: str | o
              "seconds": float(seconds[i])} for i, f in enumerate(frames)]
     table = pd.DataFrame(rows)
     if splits_path is not None:
-        split = read_split_table(splits_path).set_index("frame")["split"]
+        split = load_splits(splits_path).set_index("frame")["split"]
         table["split"] = table["frame"].map(split)
     return table
 

@@ -98,17 +98,16 @@ def register_study(sub: argparse._SubParsersAction) -> None:
 
 
 def run_evaluate(args: argparse.Namespace) -> None:
-    import pandas as pd
-
     from clothreg.atomic import save_parquet
     from clothreg.dataset import load_garment
     from clothreg.evaluation import evaluate
     from clothreg.scans import load_scans
+    from clothreg.splits import load_splits
 
     truth = load_garment(args.normalized)
     scans = load_scans(args.scans)
     table = evaluate(args.method, args.garment, args.results, truth.vertices,
-                     truth.template.faces, pd.read_parquet(args.splits),
+                     truth.template.faces, load_splits(args.splits),
                      {int(frame): scans.get(frame)[0] for frame in scans.frames})
     save_parquet(args.out, table)
     if table["failed"].any():
@@ -152,16 +151,16 @@ def run_figures(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     import numpy as np
-    import pandas as pd
 
     from clothreg.dataset import load_garment
-    from clothreg.evaluation import load_result
+    from clothreg.evaluation import FRAME_COLUMNS, load_result
     from clothreg.figures import error_plot, error_renders, spread_frames
+    from clothreg.io.read import read_parquet
     from clothreg.scans import load_scans
     from clothreg.scans.rig import parse_axis, resolve_up_axis
     from clothreg.splits import TEST_SPLITS
 
-    table = pd.read_parquet(args.frames_table)
+    table = read_parquet(args.frames_table, "frames table", required=FRAME_COLUMNS)
     if args.error_plot:
         error_plot(table, args.error_plot)
     if not args.renders:
@@ -209,10 +208,18 @@ def run_floors_table(args: argparse.Namespace) -> None:
 
     from clothreg.atomic import save_text
     from clothreg.figures import floors_plot
-    from clothreg.registration.floors import floors_markdown, floors_summary
+    from clothreg.io.read import read_parquet
+    from clothreg.registration.floors import (
+        FLOOR_COLUMNS,
+        SUMMARY_COLUMNS,
+        floors_markdown,
+        floors_summary,
+    )
 
-    floors = pd.concat([pd.read_parquet(p) for p in args.floors], ignore_index=True)
-    table = floors_summary(floors, pd.read_parquet(args.summary), args.method)
+    floors = pd.concat([read_parquet(p, "floors table", required=FLOOR_COLUMNS)
+                        for p in args.floors], ignore_index=True)
+    summary = read_parquet(args.summary, "summary table", required=SUMMARY_COLUMNS)
+    table = floors_summary(floors, summary, args.method)
     save_text(args.out_md, "# Error floors (E_v, mm)\n\n" + floors_markdown(table))
     floors_plot(table, args.method, args.out_png)
 

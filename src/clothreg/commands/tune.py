@@ -76,16 +76,25 @@ def run_tune_summary(args: argparse.Namespace) -> None:
     from clothreg.atomic import save_text
     from clothreg.errors import InputError
     from clothreg.figures import sweep_curves
-    from clothreg.registration.tune import coarse_sweep, sweep_summary, sweeps_markdown
+    from clothreg.io.read import read_csv, read_parquet
+    from clothreg.registration.tune import (
+        COARSE_COLUMNS,
+        SWEEP_COLUMNS,
+        coarse_sweep,
+        sweep_summary,
+        sweeps_markdown,
+    )
 
     if len(args.registration) != len(args.garments) or \
             (args.coarse and len(args.coarse) != len(args.garments)):
         raise InputError("tune-summary: give one --registration (and --coarse) file per garment")
     parts = []
     for i, garment in enumerate(args.garments):
-        parts.append(sweep_summary(pd.read_parquet(args.registration[i])).assign(garment=garment))
+        sweep = read_parquet(args.registration[i], "sweep table", required=SWEEP_COLUMNS)
+        parts.append(sweep_summary(sweep).assign(garment=garment))
         if args.coarse:
-            parts.append(coarse_sweep(pd.read_csv(args.coarse[i])).assign(garment=garment))
+            coarse = read_csv(args.coarse[i], "coarse sweep table", required=COARSE_COLUMNS)
+            parts.append(coarse_sweep(coarse).assign(garment=garment))
     summary = pd.concat(parts, ignore_index=True)
     save_text(args.out_md, sweeps_markdown(summary))
     sweep_curves(summary, args.out_png)

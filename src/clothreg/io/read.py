@@ -13,7 +13,7 @@ import json
 import os
 import pickle
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -90,11 +90,35 @@ def load_npz(path: str | os.PathLike[str], what: str = "archive") -> dict[str, n
         return {name: data[name] for name in data.files}
 
 
-def read_parquet(path: str | os.PathLike[str], what: str = "table", **kwargs: Any) -> Any:
+def read_parquet(path: str | os.PathLike[str], what: str = "table",
+                 required: Iterable[str] = (), **kwargs: Any) -> Any:
+    """A parquet table that has the ``required`` columns. A folder is refused: pandas reads
+    it as a partitioned dataset, an empty table without them."""
+    import pandas as pd
+
+    if Path(path).is_dir():
+        raise InputError(f"{path}: a folder, not a {what} (a .parquet file)")
+    with reading(path, what):
+        table = pd.read_parquet(path, **kwargs)
+    return _with_columns(table, path, what, required)
+
+
+def read_csv(path: str | os.PathLike[str], what: str = "table",
+             required: Iterable[str] = ()) -> Any:
+    """A CSV table that has the ``required`` columns."""
     import pandas as pd
 
     with reading(path, what):
-        return pd.read_parquet(path, **kwargs)
+        table = pd.read_csv(path)
+    return _with_columns(table, path, what, required)
+
+
+def _with_columns(table: Any, path: str | os.PathLike[str], what: str,
+                  required: Iterable[str]) -> Any:
+    missing = [column for column in required if column not in table.columns]
+    if missing:
+        raise InputError(f"{path}: {what} lacks columns {missing}")
+    return table
 
 
 def load_maps(path: str | os.PathLike[str], resolution: int) -> np.ndarray:

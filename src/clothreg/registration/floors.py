@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from clothreg.io.read import read_parquet
 from clothreg.metrics import frame_metrics
 from clothreg.registration.pipeline import register_frames
 from clothreg.registration.settings import RegistrationSettings
@@ -118,13 +119,19 @@ def floors_stage(prior_dir: str | os.PathLike[str], splits_path: str | os.PathLi
     data = load_garment(normalized_dir)
     coarse_frames, coarse_vertices, _ = load_result(coarse_path)
     coarse = dict(zip(coarse_frames.tolist(), coarse_vertices, strict=True))
-    quality = pd.read_parquet(quality_path)
+    quality = read_parquet(quality_path, "prior quality table",
+                           required=("stitched", "nearest_train_mm"))
     samples = quality.loc[quality["stitched"], "nearest_train_mm"].to_numpy()
     table = error_floors(prior, garment, load_splits(splits_path), data.vertices,
                          data.template.faces, coarse, load_maps(maps_path, prior.resolution),
                          samples, settings, seed, per_split)
     save_parquet(out, table)
     return table
+
+
+# The columns floors_summary reads of the floors tables and of the aggregate's summary.
+FLOOR_COLUMNS = ("garment", "split", "floor", "E_v")
+SUMMARY_COLUMNS = ("method", "garment", "split", "E_v")
 
 
 def floors_summary(floors: pd.DataFrame, summary: pd.DataFrame, method: str = "ours"

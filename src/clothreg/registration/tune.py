@@ -95,6 +95,9 @@ def tune_stage(prior_dir: str | os.PathLike[str], scans_path: str | os.PathLike[
     return table
 
 
+SWEEP_COLUMNS = ("setting", "value", "split", "E_v", "E_pt", "E_ps")  # what it averages
+
+
 def sweep_summary(table: pd.DataFrame) -> pd.DataFrame:
     """Mean errors per candidate and validation split (the curves)."""
     return (table.groupby(["setting", "value", "split"], sort=False)[["E_v", "E_pt", "E_ps"]]
@@ -102,6 +105,9 @@ def sweep_summary(table: pd.DataFrame) -> pd.DataFrame:
 
 
 COARSE_SETTING = "synorim.test_iterations"  # another stage's sweep: no registration base
+
+
+COARSE_COLUMNS = ("method", "split", "E_v")  # of eval-coarse's table, what coarse_sweep reads
 
 
 def coarse_sweep(table: pd.DataFrame) -> pd.DataFrame:

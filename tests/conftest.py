@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -103,3 +104,19 @@ def write_ingest_inputs(folder: Path):
     for i, verts in enumerate(deforming_sequence(template, n_frames=3)):
         trimesh.Trimesh(verts, template.faces, process=False).export(frames / f"f{i:03d}.ply")
     return template
+
+
+@pytest.fixture
+def logged_params(tmp_path, monkeypatch):
+    """The test's stages spool their MLflow runs (no store is opened); called, it gives the
+    params of each spooled run, by run name."""
+    from clothreg.tracking_spool import RECORD_FILE, SPOOL_ENV
+
+    spool = tmp_path / "mlflow_spool"
+    monkeypatch.setenv(SPOOL_ENV, str(spool))
+
+    def read() -> dict[str, dict[str, str]]:
+        records = (json.loads(path.read_text()) for path in spool.glob(f"*/{RECORD_FILE}"))
+        return {record["name"]: record["params"] for record in records}
+
+    return read

@@ -182,7 +182,8 @@ def garment_folders(tmp_path_factory):
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
-def test_stages_train_and_run_every_method(garment_folders, tmp_path, monkeypatch, device):
+def test_stages_train_and_run_every_method(garment_folders, tmp_path, monkeypatch, device,
+                                           logged_params):
     from clothreg.baselines.stage import run_baseline_stage, train_baseline_stage
     from clothreg.evaluation import load_result
 
@@ -210,6 +211,12 @@ def test_stages_train_and_run_every_method(garment_folders, tmp_path, monkeypatc
         assert frames.tolist() == [5, 6, 7]
         assert vertices.shape == (3, truth.shape[1], 3) and np.isfinite(vertices).all()
         assert (seconds >= 0).all()
+    # Each run's MLflow params hold its own sub-block of `baselines` and where it ran.
+    params = logged_params()
+    refined, vae = params["baseline/lap_reg"], params["baseline/vae_kp20"]
+    assert refined["device"] == device and "refine.iterations" in refined
+    assert not [name for name in refined if name.startswith(("vae.", "pca.", "coded."))]
+    assert "vae.steps" in vae and not [name for name in vae if name.startswith("refine.")]
 
 
 def test_resume_continues_from_the_checkpoint(tmp_path):

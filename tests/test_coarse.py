@@ -253,7 +253,7 @@ def _write_problem(root, template, frames, scans):
                  normals=np.stack([scans[i][1] for i in idx]))
 
 
-def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch):
+def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch, logged_params):
     from clothreg.cli import main
     from clothreg.coarse.stage import evaluate_coarse, summarize
 
@@ -284,6 +284,15 @@ def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch):
                                          tmp_path / "splits.parquet")
     summary = summarize(tables)
     assert set(summary["split"]) == {"interpolation", "extrapolation"}
+    # Each MLflow run records the settings its job read: training not the test-time keys,
+    # inference its method's (SyNoRiM all of them, ICP its two, the mean shape none).
+    params = logged_params()
+    assert params["train_synorim"]["descriptor_steps"] == "3"
+    assert "test_passes" not in params["train_synorim"]
+    assert {"test_passes", "icp_trim", "device"} <= set(params["infer_coarse_synorim/synorim"])
+    assert set(params["infer_coarse_icp/icp"]) == {"method", "scans", "seed", "threads",
+                                                  "icp_iterations", "icp_trim"}
+    assert set(params["infer_coarse_mean/mean"]) == {"method", "scans", "seed", "threads"}
     gt = frames[6]
     expected = float(np.linalg.norm(template.vertices - gt, axis=1).mean())
     mean_row = tables["mean"].set_index("frame").loc[6, "E_v"]

@@ -478,7 +478,7 @@ def test_quality_measures():
 # ----------------------------------------------------------------------------- CLI stages
 
 
-def test_cli_train_sample_and_quality(tiny_garment, tmp_path, monkeypatch):
+def test_cli_train_sample_and_quality(tiny_garment, tmp_path, monkeypatch, logged_params):
     import trimesh
 
     from clothreg.cli import main
@@ -495,6 +495,9 @@ def test_cli_train_sample_and_quality(tiny_garment, tmp_path, monkeypatch):
         assert (out / name).is_file(), name
     config = json.loads((out / "config.json").read_text())
     assert config["training"]["steps"] == TINY["steps"]
+    # Its MLflow run records what the training read, not prior-quality's sample count.
+    params = logged_params()["train_prior/grid"]
+    assert params["steps"] == str(TINY["steps"]) and "quality_samples" not in params
     prior = load_prior(out)
     assert prior.timesteps(8)[0] == 875 and prior.resolution == 16
 

@@ -294,3 +294,23 @@ def test_samples_average_independent_guided_samples(tiny_prior, garment_case, mo
         return np.linalg.norm(vertices - truth[:3], axis=-1).mean(1)
 
     assert (error(both) <= (error(first) + error(second)) / 2 + 1e-4).all()
+
+
+def test_a_shard_records_the_settings_it_registered_with(tiny_prior, garment_case, tmp_path,
+                                                         monkeypatch, logged_params):
+    """`clothreg compare` shows the params that differ between two runs: a registration's
+    run must hold its variant's settings, or a change of rho would not show."""
+    prior_dir, _ = tiny_prior
+    work, _ = garment_case
+    monkeypatch.setenv("CLOTHREG_RESULTS", str(tmp_path / "results"))
+    settings = {**SETTINGS, "rho": 0.45}
+    assert main(["register-shard", "--prior", str(prior_dir), "--scans", str(work / "test.npz"),
+                 "--splits", str(work / "splits.parquet"), "--normalized",
+                 str(work / "normalized"), "--coarse", str(work / "coarse.npz"), "--shard", "0",
+                 "--frames-per-job", "2", "--out", str(tmp_path / "shard.npz"), "--meshes",
+                 str(tmp_path / "meshes"), "--settings", json.dumps(settings), "--seed", "4",
+                 "--garment", "grid"]) == 0
+    params = logged_params()["register/ours/grid"]
+    assert params["rho"] == "0.45" and params["tau"] == "3" and params["seed"] == "4"
+    assert params["final_repeats"] == "1" and params["shard"] == "0"
+    assert params["huber_p2p_mm"] == str(RegistrationSettings().huber_p2p_mm)

@@ -337,12 +337,16 @@ def run_stage(tmp_path, monkeypatch, data_dir, out_dir, extra=()):
                  "--garment", "tube", *extra])
 
 
-def test_stage_end_to_end_on_a_tiny_garment(tmp_path, monkeypatch):
+def test_stage_end_to_end_on_a_tiny_garment(tmp_path, monkeypatch, logged_params):
     from clothreg.cli import main
 
     tiny_garment(tmp_path / "data")
     out = tmp_path / "scans"
     assert run_stage(tmp_path, monkeypatch, tmp_path / "data", out) == 0
+    # Its MLflow run records what the rendering read, not the noise levels.
+    params = logged_params()["scans/tube"]
+    assert params["settings.points"] == "400" and params["settings.rig.width"] == "96"
+    assert not [name for name in params if name.startswith("settings.noise")]
     test, train = load_scans(out / "test.npz"), load_scans(out / "train.npz")
     # 24 ordinary frames, every 10th -> 0, 10, 20; the rare clip is 24..29.
     np.testing.assert_array_equal(test.frames, [0, 10, 20, 24, 25, 26, 27, 28, 29])

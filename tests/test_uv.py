@@ -328,7 +328,7 @@ def test_bake_stage_rejects_bad_splits(tmp_path):
     assert not (tmp_path / "uv" / "maps.npy").exists()
 
 
-def test_cli_bake_uv(tmp_path, monkeypatch):
+def test_cli_bake_uv(tmp_path, monkeypatch, logged_params):
     from clothreg.cli import main
 
     _tiny_dataset(tmp_path)
@@ -337,6 +337,10 @@ def test_cli_bake_uv(tmp_path, monkeypatch):
                  str(tmp_path / "splits.parquet"), "--out", str(tmp_path / "uv"),
                  "--settings", '{"resolution": 16}', "--garment", "g"]) == 0
     assert (tmp_path / "uv" / "maps.npy").is_file()
+    # Its MLflow run records the settings the bake read, not preview-uv's count.
+    params = logged_params()["bake_uv/g"]
+    assert params["resolution"] == "16" and params["threads"] == str(torch.get_num_threads())
+    assert "previews" not in params
     assert main(["bake-uv", "--data", str(tmp_path / "nope"), "--splits",
                  str(tmp_path / "splits.parquet"), "--out", str(tmp_path / "uv2"),
                  "--settings", '{"resolution": 16}']) == 1

@@ -405,3 +405,13 @@ def test_the_simple_coarse_methods_read_their_own_settings_only():
     assert all("""--settings '{"icp_iterations": 30, "icp_trim": 0.9}'""" in line
                for line in icp)
     assert all('"test_passes"' in line and '"icp_trim"' in line for line in synorim)
+
+
+def test_a_study_reads_its_own_rows_variants_only():
+    """A study's table reads the registration defaults and the variants among its rows: a
+    change of the stitching variant reruns the seams study, not the tau one."""
+    table3, seams = forced_commands("study_table", "all", "clothreg study --study table3",
+                                    "clothreg study --study seams")
+    assert all('"ours_tau0"' in line and '"ours_nostitch"' not in line
+               and '"defaults"' in line for line in table3)
+    assert all('"ours_nostitch"' in line and '"ours_tau0"' not in line for line in seams)

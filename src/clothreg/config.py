@@ -16,7 +16,7 @@ import os
 import re
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -297,6 +297,22 @@ def prior_variant_settings(config: Mapping[str, Any]) -> dict[str, Any]:
     return {name: PriorSettings.from_dict({**config.get("prior", {}), **overrides},
                                           where=f"prior_variants/{name}")
             for name, overrides in config.get("prior_variants", {}).items()}
+
+
+# Where a job runs, not what it computes: a rule gives `threads` as --threads {threads}
+# (which Snakemake lowers to --cores without a rerun), and a stage logs the count it ran
+# with. In a job's settings a change of it would rerun the job and every job after it.
+PLACEMENT_KEYS = ("threads",)
+
+
+def job_block(block: Mapping[str, Any], leave_out: Collection[str] = (),
+              only: Collection[str] | None = None) -> dict[str, Any]:
+    """The part of a config block that one job reads: all of it but ``leave_out`` (or only
+    the keys ``only``), never :data:`PLACEMENT_KEYS`. The workflow gives a job this as its
+    ``--settings`` (common.smk) and the job logs the same keys to MLflow, so that neither
+    a rerun nor a run's record follows a key the job does not read."""
+    return {k: v for k, v in block.items() if k not in leave_out and k not in PLACEMENT_KEYS
+            and (only is None or k in only)}
 
 
 def parse_json_object(text: str, where: str) -> dict[str, Any]:

@@ -108,6 +108,11 @@ ENTRIES = (
 BASELINE_BLOCKS = {**{name: "refine" for name in REFINED}, "pca": "pca", "vae": "vae",
                    "3dcoded": "coded", "3dcoded_opt": "coded"}
 
+
+def baseline_keys(solver: str) -> tuple[str, str]:
+    """The keys of the `baselines` block that a baseline's jobs read (by its base name)."""
+    return ("device", BASELINE_BLOCKS[solver])
+
 # The rows of the paper's Table 2 and Table 4 (the `table2`, `table4` targets), in order;
 # the ours* rows are registration variants that a config may name.
 TABLES = {

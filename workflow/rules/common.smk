@@ -11,16 +11,19 @@ from snakemake.logging import logger
 
 from clothreg.atomic import unrecorded_files
 from clothreg.coarse.settings import INFER_KEYS, SIMPLE_METHOD_KEYS
-from clothreg.config import (capture_garments, garment_subjects, run_garments,
+from clothreg.config import (capture_garments, garment_subjects, job_block, run_garments,
                              training_capture_garments)
 from clothreg.errors import ConfigError, InputError
 from clothreg.experiments import FOLD_MARK, STUDIES, fold_garment, parse_fold
 from clothreg.gpus import gpus_for
 from clothreg.ingest import list_frame_files
-from clothreg.methods import (BASELINE_BLOCKS, BASELINE_MODELS, COARSE_METHODS, NOISE_PATTERN,
-                             SCAN_SET_MARK, name_pattern, on_scans, resolve, table_rows)
+from clothreg.methods import (BASELINE_MODELS, COARSE_METHODS, NOISE_PATTERN, SCAN_SET_MARK,
+                             baseline_keys, name_pattern, on_scans, resolve, table_rows)
+from clothreg.prior.settings import QUALITY_KEYS
+from clothreg.scans.settings import NOISE_KEYS
 from clothreg.splits import TEST_SPLITS, fold_splits
 from clothreg.tracking_spool import SPOOL_ENV, pending_records
+from clothreg.uv.settings import PREVIEW_KEYS
 
 RUN = config["run"]
 RESULTS = f"results/{RUN}"
@@ -133,17 +136,11 @@ def garments_with_source(source):
     return sorted(g for g, spec in config["garments"].items() if spec["source"] == source)
 
 
-# Where a job runs, not what it computes: a rule gives `threads` as {threads} (which
-# Snakemake lowers to --cores without a rerun). In a job's settings a change of it would
-# rerun the job and every job after it.
-PLACEMENT_KEYS = ("threads",)
-
-
-def settings_json(block):
-    """A config block as the one `--settings` JSON of a job (shell-quoted by `{...:q}`),
-    without its PLACEMENT_KEYS."""
-    kept = {k: v for k, v in block.items() if k not in PLACEMENT_KEYS}
-    return json.dumps(kept, sort_keys=True)
+def settings_json(block, leave_out=(), only=None):
+    """The part of a config block that a job reads (clothreg.config.job_block: never
+    `threads`, which reaches it as --threads) as its one `--settings` JSON (shell-quoted by
+    `{...:q}`)."""
+    return json.dumps(job_block(block, leave_out, only), sort_keys=True)
 
 
 def wildcard_choice(names):
@@ -208,13 +205,13 @@ SCAN_NOISE_VARIANTS = [
 # The rendering reads the scans block without its noise levels, and a noisy set only
 # its own level (a wildcard): a level added or changed reruns that noisy set and what
 # reads it, not every garment's scans and the whole chain after them.
-SCAN_RENDER = {k: v for k, v in config["scans"].items() if k != "noise"}
+SCAN_RENDER = job_block(config["scans"], leave_out=NOISE_KEYS)
 SCAN_NOISE = {**SCAN_RENDER, "noise": {"reestimate_normals":
                                        config["scans"]["noise"]["reestimate_normals"]}}
 
 
 # The UV bake reads the uv block without `previews`, which only preview_uv reads (its -n).
-UV_BAKE = {k: v for k, v in config["uv"].items() if k != "previews"}
+UV_BAKE = job_block(config["uv"], leave_out=PREVIEW_KEYS)
 
 
 def scan_set(garment, variant="test"):
@@ -255,7 +252,7 @@ def prior_training_block(name):
     """A prior's block as train_prior reads it: without quality_samples, which only
     prior_quality reads (its -n), so that more quality samples rerun that report only, not
     the prior's training and every registration after it."""
-    return {k: v for k, v in prior_block(name).items() if k != "quality_samples"}
+    return job_block(prior_block(name), leave_out=QUALITY_KEYS)
 
 
 def prior_folder(method, garment):
@@ -334,8 +331,7 @@ BASELINES = config["baselines"]
 
 def baseline_settings(solver):
     """The baselines block of a model's training or a method's run (by its solver)."""
-    kept = ("device", BASELINE_BLOCKS[solver])
-    return settings_json({k: v for k, v in BASELINES.items() if k in kept})
+    return settings_json(BASELINES, only=baseline_keys(solver))
 
 
 def baseline_gpus(model):
@@ -429,6 +425,17 @@ def study_methods(study):
     return list(EXPERIMENTS[study])
 
 
+def study_registration(wildcards):
+    """The registration block as a study's table reads it: the defaults and the variants
+    among its rows (their tau, stitch or prior), so that a change of another variant
+    reruns none of the studies."""
+    block = config["registration"]
+    rows = set(EXPERIMENTS[wildcards.study])
+    return settings_json({"defaults": block["defaults"],
+                          "variants": {name: keys for name, keys in block["variants"].items()
+                                       if name in rows}})
+
+
 def study_tables(wildcards):
     """The per-method metrics of a study's rows on its garments."""
     study = wildcards.study
@@ -499,13 +506,12 @@ def study_frames_table(wildcards):
 SYNORIM = config["synorim"]
 # Training reads the block without its test-time keys, so that changing SyNoRiM's test
 # passes or iterations reruns inference only, not the training.
-SYNORIM_TRAINING = {k: v for k, v in SYNORIM.items() if k not in INFER_KEYS}
+SYNORIM_TRAINING = job_block(SYNORIM, leave_out=INFER_KEYS)
 
 
 def coarse_settings(method):
     """The `synorim` keys a coarse method's inference reads (SyNoRiM: the whole block)."""
-    keys = SIMPLE_METHOD_KEYS.get(method)
-    return SYNORIM if keys is None else {k: SYNORIM[k] for k in keys if k in SYNORIM}
+    return job_block(SYNORIM, only=SIMPLE_METHOD_KEYS.get(method))
 
 
 def coarse_gpus(method):

@@ -36,7 +36,7 @@ rule study_table:
         plot=report(f"{RESULTS}/figures/{{study}}.png", caption="../report/experiments.rst",
                     category="Experiments", subcategory="{study}"),
     params:
-        settings=settings_json(config["registration"]),
+        settings=study_registration,
     wildcard_constraints:
         study=wildcard_choice(STUDY_NAMES),
     log:

@@ -29,6 +29,7 @@ from clothreg import tracking
 from clothreg.atomic import save_json, save_npz, save_parquet
 from clothreg.baselines.settings import BaselinesSettings
 from clothreg.baselines.solve import run_method
+from clothreg.config import job_block
 from clothreg.device import resolve_device, set_threads
 from clothreg.errors import ConfigError, InputError
 from clothreg.io.model_folder import (
@@ -37,7 +38,7 @@ from clothreg.io.model_folder import (
     fingerprint,
     save_model_folder,
 )
-from clothreg.methods import BASELINE_MODELS, resolve
+from clothreg.methods import BASELINE_MODELS, baseline_keys, resolve
 
 # --------------------------------------------------------------------------- training
 
@@ -237,7 +238,8 @@ def run_baseline_stage(method: str, normalized_dir: str | os.PathLike[str],
     save_npz(out, frames=frames, vertices=vertices, seconds=seconds)
     info = {"method": method, "frames": len(frames),
             "seconds_per_frame": float(np.mean(seconds)) if len(seconds) else 0.0}
-    params = {"seed": seed, **info, **settings.to_dict(), "threads": torch.get_num_threads()}
+    params = {"seed": seed, **info, **job_block(settings.to_dict(), only=baseline_keys(spec.base)),
+              "threads": torch.get_num_threads()}
     with tracking.start_run(f"baseline/{method}", garment, params=params) as mlflow:
         mlflow.log_metric("seconds_per_frame", info["seconds_per_frame"])
     return info

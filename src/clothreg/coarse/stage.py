@@ -21,7 +21,14 @@ import torch
 from clothreg import tracking
 from clothreg.atomic import save_npz
 from clothreg.coarse.data import load_mean, load_training_data, read_scans
-from clothreg.coarse.settings import InferSettings, SynorimConfig, SynorimSettings
+from clothreg.coarse.settings import (
+    INFER_KEYS,
+    SIMPLE_METHOD_KEYS,
+    InferSettings,
+    SynorimConfig,
+    SynorimSettings,
+)
+from clothreg.config import job_block
 from clothreg.dataset import load_garment
 from clothreg.device import resolve_device
 from clothreg.errors import InputError
@@ -56,7 +63,8 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    params = {**synorim.to_dict(), "threads": threads, "seed": seed}
+    params = {**job_block(synorim.to_dict(), leave_out=INFER_KEYS),
+              "threads": torch.get_num_threads(), "seed": seed}
     with tracking.start_run("train_synorim", garment, params=params) as mlf:
         def log(step: int, record: dict[str, float]) -> None:
             if step % 10 == 0:
@@ -118,8 +126,13 @@ def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],
     save_npz(out_path, frames=frames, targets=targets, seconds=seconds)
     # One MLflow stage per output (scan set, or tuning point): compare takes the latest
     # run of each (stage, garment), so jobs sharing a name would race each other.
+    params = {"method": method, "scans": str(scans_path), "seed": seed,
+              **job_block(infer.to_dict(), only=SIMPLE_METHOD_KEYS.get(method)),
+              "threads": torch.get_num_threads()}
+    if method == "synorim":
+        params["device"] = device
     with tracking.start_run(f"infer_coarse_{method}/{Path(out_path).stem}", garment,
-                            params={"method": method, "scans": str(scans_path)}) as mlf:
+                            params=params) as mlf:
         mlf.log_metrics({"frames": len(frames), "seconds_per_frame": float(seconds.mean())})
     return {"frames": frames, "targets": targets, "seconds": seconds}
 

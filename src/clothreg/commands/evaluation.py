@@ -197,7 +197,8 @@ def run_floors(args: argparse.Namespace) -> None:
                          args.quality, settings, args.seed, args.garment, args.out,
                          args.per_split or None)
     means = table.groupby(["split", "floor"])["E_v"].mean()
-    with tracking.start_run("floors", args.garment) as mlflow:
+    params = {"seed": args.seed, **settings.to_dict(), "threads": torch.get_num_threads()}
+    with tracking.start_run("floors", args.garment, params=params) as mlflow:
         mlflow.log_metrics({f"{floor}.{split}.E_v": float(v)
                             for (split, floor), v in means.items()})
     print(means.to_string())

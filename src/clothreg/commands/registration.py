@@ -139,6 +139,7 @@ def run_register_shard(args: argparse.Namespace) -> None:
                                 args.shard, args.frames_per_job, settings, args.seed,
                                 args.out, args.meshes, coarse_path=args.coarse,
                                 overwrite=args.overwrite)
-    with tracking.start_run(f"register/{args.method}", args.garment,
-                            params={"shard": args.shard, **info}) as mlflow:
+    params = {"shard": args.shard, "seed": args.seed, **info, **settings.to_dict(),
+              "threads": torch.get_num_threads()}
+    with tracking.start_run(f"register/{args.method}", args.garment, params=params) as mlflow:
         mlflow.log_metric("seconds_per_frame", info["seconds_per_frame"])

@@ -104,7 +104,8 @@ def run_scans(args: argparse.Namespace) -> None:
     frames) from a camera rig with pyrender, fuse them with open3d into P points with
     normals, and write test.npz, validation.npz, train.npz and quality.parquet. Nothing is
     written when a frame fails."""
-    from clothreg.scans.settings import ScanSettings
+    from clothreg.config import job_block
+    from clothreg.scans.settings import NOISE_KEYS, ScanSettings
     from clothreg.scans.stage import synthesize_scans
 
     settings = ScanSettings.from_json(args.settings)
@@ -120,7 +121,8 @@ def run_scans(args: argparse.Namespace) -> None:
                     "within_1mm_min": float(q["within_1mm"].min()),
                     "p99_distance_mm_max": float(q["p99_distance_mm"].max()),
                     "border_pixels_max": int(q["border_pixels"].max())}
-    params = vars_of(args) | {"settings": settings.to_dict(), "up_axis": result.up_axis}
+    params = vars_of(args) | {"settings": job_block(settings.to_dict(), leave_out=NOISE_KEYS),
+                              "up_axis": result.up_axis}
     with tracking.start_run("scans", args.garment, params=params) as mlflow:
         mlflow.log_metrics(metrics)
     print(json.dumps(metrics, sort_keys=True))

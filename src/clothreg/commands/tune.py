@@ -59,11 +59,13 @@ def run_tune(args: argparse.Namespace) -> None:
     sweep = parse_json_object(args.sweep, "--sweep")
     if not all(isinstance(v, list) for v in sweep.values()):
         raise ConfigError("--sweep must be a JSON object of setting -> list of values")
-    table = tune_stage(args.prior, args.scans, args.coarse, args.splits, args.normalized,
-                       RegistrationSettings.from_json(args.settings), sweep, args.seed, args.out,
-                       args.per_split or None)
+    base = RegistrationSettings.from_json(args.settings)
+    table = tune_stage(args.prior, args.scans, args.coarse, args.splits, args.normalized, base,
+                       sweep, args.seed, args.out, args.per_split or None)
     summary = sweep_summary(table)
-    with tracking.start_run("tune_registration", args.garment) as mlflow:
+    params = {"seed": args.seed, **base.to_dict(), "sweep": sweep,
+              "threads": torch.get_num_threads()}
+    with tracking.start_run("tune_registration", args.garment, params=params) as mlflow:
         # MLflow names allow alphanumerics, _ - . space : / only.
         mlflow.log_metrics({re.sub(r"[^\w.\- :/]", "_", f"{r.setting}:{r.value}.{r.split}.E_v"):
                             float(r.E_v) for r in summary.itertuples()})

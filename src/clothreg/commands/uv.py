@@ -36,7 +36,8 @@ def run_bake(args: argparse.Namespace) -> None:
     (`clothreg preview-uv` pictures a few of the maps)."""
     import torch
 
-    from clothreg.uv.settings import UVSettings
+    from clothreg.config import job_block
+    from clothreg.uv.settings import PREVIEW_KEYS, UVSettings
     from clothreg.uv.stage import bake_garment
 
     settings = UVSettings.from_json(args.settings)
@@ -44,7 +45,8 @@ def run_bake(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
     stats = bake_garment(args.data, args.splits, args.out, settings)
     params = {"data": args.data, "splits": args.splits, "out": args.out,
-              **settings.to_dict(), "threads": torch.get_num_threads()}
+              **job_block(settings.to_dict(), leave_out=PREVIEW_KEYS),
+              "threads": torch.get_num_threads()}
     with tracking.start_run("bake_uv", args.garment, params=params) as mlflow:
         mlflow.log_metrics({k: float(v) for k, v in stats.items()
                             if isinstance(v, (int, float)) and not isinstance(v, bool)})

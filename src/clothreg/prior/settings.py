@@ -15,6 +15,9 @@ from clothreg.errors import ConfigError
 
 PREDICTIONS = ("epsilon", "sample", "v_prediction")  # diffusers' prediction_type names
 LOSS_WEIGHTINGS = ("none", "min_snr")
+# Read by prior-quality only (its -n), not by the training: more quality samples rerun
+# that report, not the prior and every registration after it.
+QUALITY_KEYS = ("quality_samples",)
 # The schema's `prior` block carries the same bounds (a test compares them).
 RANGES = {
     "block_out_channels": Range(minimum=1), "layers_per_block": Range(minimum=1),

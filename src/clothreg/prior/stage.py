@@ -20,6 +20,7 @@ import torch
 
 from clothreg import tracking
 from clothreg.atomic import atomic_dir, check_output_dir, save_json, save_parquet
+from clothreg.config import job_block
 from clothreg.device import resolve_device, set_threads
 from clothreg.errors import InputError
 from clothreg.io.model_folder import CHECKPOINT_FILE, CONFIG_FILE, WEIGHTS_FILE
@@ -39,7 +40,7 @@ from clothreg.prior.quality import (
     seam_vertex_wedges,
     unique_edges,
 )
-from clothreg.prior.settings import PriorSettings
+from clothreg.prior.settings import QUALITY_KEYS, PriorSettings
 from clothreg.uv.layout import UVLayout
 
 
@@ -56,8 +57,8 @@ def train_prior_stage(layout_path: str | os.PathLike[str], maps_path: str | os.P
     layout = UVLayout.load(layout_path)
     maps = load_maps(maps_path, layout.resolution)
     dev = resolve_device(device or settings.device)
-    params = {**settings.to_dict(), "seed": seed, "train_maps": len(maps),
-              "resolution": layout.resolution, "device": str(dev),
+    params = {**job_block(settings.to_dict(), leave_out=QUALITY_KEYS), "seed": seed,
+              "train_maps": len(maps), "resolution": layout.resolution, "device": str(dev),
               "threads": torch.get_num_threads()}
     with tracking.start_run("train_prior", garment, params=params) as mlflow:
         start = time.perf_counter()

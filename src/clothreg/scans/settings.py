@@ -16,6 +16,9 @@ from clothreg.errors import ConfigError
 AXIS_PATTERN = re.compile(r"auto|[+-]?[xyz]")
 NORMALS = ("image", "knn")
 BACKENDS = ("osmesa", "egl")
+# Read by the noisy sets (clothreg noise), not by the rendering: a noise level added or
+# changed reruns its noisy set, not every garment's scans and the chain after them.
+NOISE_KEYS = ("noise",)
 
 
 def check_axis(name: str, where: str) -> None:

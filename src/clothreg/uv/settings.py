@@ -11,6 +11,8 @@ from clothreg.config import Range, Settings
 # smooth: the least-squares correction with a smoothness regulariser (clothreg.uv.smooth);
 # auto: chosen from the baked pixels per wedge and the number of wedges.
 REFINE_MODES = ("none", "exact", "lsq", "smooth", "auto")
+# Read by preview-uv only (its -n), not by the bake: more previews redraw maps.png, not the maps.
+PREVIEW_KEYS = ("previews",)
 
 
 @dataclass(frozen=True)

@@ -316,6 +316,12 @@ def test_a_layout_path_that_is_no_layout_is_refused(tmp_path):
 
     with pytest.raises(InputError, match=r"layout\.npz: cannot read maps \(not an \.npy array"):
         load_maps(tmp_path / "layout.npz", 32)  # numpy's archive, which has no ndim
+    # A folder is not "no such maps file", and a missing file says so in the same words.
+    with pytest.raises(InputError, match=r"uv: cannot read maps \(Is a directory\)"):
+        load_maps(uv, 32)
+    with pytest.raises(InputError, match=r"gone\.npy: cannot read maps \(no such file\)"):
+        load_maps(tmp_path / "gone.npy", 32)
+    assert load_maps(uv / "maps.npy", 32).shape[1:] == (3, 32, 32)
 
 
 def test_bake_stage_rejects_bad_splits(tmp_path):

@@ -113,6 +113,7 @@ def baseline_keys(solver: str) -> tuple[str, str]:
     """The keys of the `baselines` block that a baseline's jobs read (by its base name)."""
     return ("device", BASELINE_BLOCKS[solver])
 
+
 # The rows of the paper's Table 2 and Table 4 (the `table2`, `table4` targets), in order;
 # the ours* rows are registration variants that a config may name.
 TABLES = {

@@ -192,3 +192,8 @@ def check_output_files(args: argparse.Namespace) -> None:
         path = getattr(args, name)
         if path is not None:
             check_output_file(path, suffixes, overwrite=args.overwrite)
+
+
+def vars_of(args: argparse.Namespace) -> dict[str, Any]:
+    """A command's arguments as its MLflow params (all but the function it dispatches to)."""
+    return {k: v for k, v in vars(args).items() if k != "func"}

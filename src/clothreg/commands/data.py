@@ -7,7 +7,7 @@ import argparse
 import numpy as np
 
 from clothreg import tracking
-from clothreg.commands.arguments import add_command, add_settings, add_shared
+from clothreg.commands.arguments import add_command, add_settings, add_shared, vars_of
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -67,7 +67,3 @@ def run_normalize(args: argparse.Namespace) -> None:
     with tracking.start_run("normalize", args.garment, params=vars_of(args)) as mlflow:
         mlflow.log_metrics({"iterations": result.iterations,
                             "mean_residual_mm": float(residual)})
-
-
-def vars_of(args: argparse.Namespace) -> dict:
-    return {k: v for k, v in vars(args).items() if k != "func"}

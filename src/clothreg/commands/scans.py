@@ -13,6 +13,7 @@ from clothreg.commands.arguments import (
     add_output_file,
     add_settings,
     add_shared,
+    vars_of,
 )
 
 
@@ -142,7 +143,3 @@ def run_noise(args: argparse.Namespace) -> None:
     with tracking.start_run("noise", args.garment or None, params=vars_of(args)) as mlflow:
         mlflow.log_metrics({"frames": len(noisy), "points": noisy.num_points,
                             "sample_std_mm": float(noisy.extra["noise_sample_std"])})
-
-
-def vars_of(args: argparse.Namespace) -> dict:
-    return {k: v for k, v in vars(args).items() if k != "func"}

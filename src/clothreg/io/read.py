@@ -123,14 +123,7 @@ def _with_columns(table: Any, path: str | os.PathLike[str], what: str,
 
 def load_maps(path: str | os.PathLike[str], resolution: int) -> np.ndarray:
     """The normalised training maps [N, 3, R, R] of ``bake_uv`` (checked, memory-mapped)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such maps file")
-    check_numpy_magic(path, "maps")
-    try:
-        maps = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: unreadable maps ({exc})") from exc
+    maps = load_npy(path, "maps", mmap_mode="r")
     if maps.ndim != 4 or maps.shape[1:] != (3, resolution, resolution):
         raise InputError(f"{path}: maps have shape {maps.shape}, expected "
                          f"[N, 3, {resolution}, {resolution}] (the layout's resolution)")

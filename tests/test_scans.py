@@ -347,6 +347,7 @@ def test_stage_end_to_end_on_a_tiny_garment(tmp_path, monkeypatch, logged_params
     params = logged_params()["scans/tube"]
     assert params["settings.points"] == "400" and params["settings.rig.width"] == "96"
     assert not [name for name in params if name.startswith("settings.noise")]
+    assert params["seed"] == "0" and not {"command", "fills_folder"} & set(params)
     test, train = load_scans(out / "test.npz"), load_scans(out / "train.npz")
     # 24 ordinary frames, every 10th -> 0, 10, 20; the rare clip is 24..29.
     np.testing.assert_array_equal(test.frames, [0, 10, 20, 24, 25, 26, 27, 28, 29])

@@ -194,6 +194,11 @@ def check_output_files(args: argparse.Namespace) -> None:
             check_output_file(path, suffixes, overwrite=args.overwrite)
 
 
+# What the CLI sets for its own dispatch and checks (add_command, add_output_file, the
+# subparser's dest), not arguments a user gave.
+DISPATCH_KEYS = frozenset({"func", "command", "fills_folder", "output_files"})
+
+
 def vars_of(args: argparse.Namespace) -> dict[str, Any]:
-    """A command's arguments as its MLflow params (all but the function it dispatches to)."""
-    return {k: v for k, v in vars(args).items() if k != "func"}
+    """A command's arguments as its MLflow params."""
+    return {k: v for k, v in vars(args).items() if k not in DISPATCH_KEYS}

@@ -256,6 +256,7 @@ def _write_problem(root, template, frames, scans):
 def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch, logged_params):
     from clothreg.cli import main
     from clothreg.coarse.stage import evaluate_coarse, summarize
+    from clothreg.device import resolve_device
 
     monkeypatch.setenv("CLOTHREG_RESULTS", str(tmp_path))
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
@@ -275,7 +276,7 @@ def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch, logged
         out = tmp_path / f"{method}.npz"
         assert main(["infer-coarse", "--method", method, *common, "--scans",
                      str(tmp_path / "test.npz"), "--model", str(tmp_path / "model"),
-                     "--out", str(out), "--settings", '{"device": "cpu"}', "--threads", "1",
+                     "--out", str(out), "--settings", '{"device": "auto"}', "--threads", "1",
                      "--no-progress"]) == 0
         with np.load(out) as npz:
             assert npz["targets"].shape == (2, template.n_vertices, 3)
@@ -289,7 +290,10 @@ def test_stages_train_infer_evaluate(tiny_problem, tmp_path, monkeypatch, logged
     params = logged_params()
     assert params["train_synorim"]["descriptor_steps"] == "3"
     assert "test_passes" not in params["train_synorim"]
-    assert {"test_passes", "icp_trim", "device"} <= set(params["infer_coarse_synorim/synorim"])
+    assert {"test_passes", "icp_trim"} <= set(params["infer_coarse_synorim/synorim"])
+    # The device each ran on, not the configured "auto".
+    assert params["train_synorim"]["device"] == "cpu"
+    assert params["infer_coarse_synorim/synorim"]["device"] == str(resolve_device("auto"))
     assert set(params["infer_coarse_icp/icp"]) == {"method", "scans", "seed", "threads",
                                                   "icp_iterations", "icp_trim"}
     assert set(params["infer_coarse_mean/mean"]) == {"method", "scans", "seed", "threads"}

@@ -63,7 +63,8 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    params = {**job_block(synorim.to_dict(), leave_out=INFER_KEYS),
+    device = resolve_device(synorim.device)
+    params = {**job_block(synorim.to_dict(), leave_out=INFER_KEYS), "device": str(device),
               "threads": torch.get_num_threads(), "seed": seed}
     with tracking.start_run("train_synorim", garment, params=params) as mlf:
         def log(step: int, record: dict[str, float]) -> None:
@@ -71,8 +72,7 @@ def train_synorim_stage(normalized_dir: str | os.PathLike[str],
                 mlf.log_metrics(record, step=step)
 
         model, history = train(data, config, settings, checkpoint=out_dir / CHECKPOINT_FILE,
-                               callback=log, progress=progress,
-                               device=resolve_device(synorim.device))
+                               callback=log, progress=progress, device=device)
         seconds = time.perf_counter() - start
         mlf.log_metric("train_seconds", seconds)
     save_model(model, out_dir, run_fingerprint(data, config, settings),
@@ -130,7 +130,7 @@ def infer_coarse_stage(method: str, normalized_dir: str | os.PathLike[str],
               **job_block(infer.to_dict(), only=SIMPLE_METHOD_KEYS.get(method)),
               "threads": torch.get_num_threads()}
     if method == "synorim":
-        params["device"] = device
+        params["device"] = str(resolve_device(device))
     with tracking.start_run(f"infer_coarse_{method}/{Path(out_path).stem}", garment,
                             params=params) as mlf:
         mlf.log_metrics({"frames": len(frames), "seconds_per_frame": float(seconds.mean())})

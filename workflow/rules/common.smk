@@ -136,11 +136,10 @@ def garments_with_source(source):
     return sorted(g for g, spec in config["garments"].items() if spec["source"] == source)
 
 
-def settings_json(block, leave_out=(), only=None):
-    """The part of a config block that a job reads (clothreg.config.job_block: never
-    `threads`, which reaches it as --threads) as its one `--settings` JSON (shell-quoted by
-    `{...:q}`)."""
-    return json.dumps(job_block(block, leave_out, only), sort_keys=True)
+def settings_json(block):
+    """A job's part of a config block (job_block) as its one `--settings` JSON (shell-quoted
+    by `{...:q}`), never with `threads`, which reaches it as --threads."""
+    return json.dumps(job_block(block), sort_keys=True)
 
 
 def wildcard_choice(names):
@@ -331,7 +330,7 @@ BASELINES = config["baselines"]
 
 def baseline_settings(solver):
     """The baselines block of a model's training or a method's run (by its solver)."""
-    return settings_json(BASELINES, only=baseline_keys(solver))
+    return settings_json(job_block(BASELINES, only=baseline_keys(solver)))
 
 
 def baseline_gpus(model):

@@ -23,6 +23,9 @@ OUTPUT_ARGUMENTS = ("out", "out_dir", "out_md", "out_png", "renders", "meshes",
 NOT_PATHS = frozenset({"command", "garment", "garments", "method", "methods", "kind",
                        "units", "variant", "stage", "device", "settings", "sweep", "synorim",
                        "pattern", "tracking_uri", "tracking_uri_b", "fit_rule"})
+# What the CLI sets for its own dispatch and checks (add_command, add_output_file, the
+# subparser's dest), not arguments a user gave.
+DISPATCH_KEYS = frozenset({"func", "command", "fills_folder", "output_files"})
 
 
 def number(kind: type[int] | type[float], **bounds: float) -> Callable[[str], Any]:
@@ -192,11 +195,6 @@ def check_output_files(args: argparse.Namespace) -> None:
         path = getattr(args, name)
         if path is not None:
             check_output_file(path, suffixes, overwrite=args.overwrite)
-
-
-# What the CLI sets for its own dispatch and checks (add_command, add_output_file, the
-# subparser's dest), not arguments a user gave.
-DISPATCH_KEYS = frozenset({"func", "command", "fills_folder", "output_files"})
 
 
 def vars_of(args: argparse.Namespace) -> dict[str, Any]:

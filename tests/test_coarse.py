@@ -202,6 +202,49 @@ def test_later_iterations_start_from_the_previous_targets(tiny_problem):
     assert moved > 1e-3 and np.abs(twice - again).max() < 0.05 * moved
 
 
+def test_passes_on_two_workers_give_the_targets_of_one_thread(tiny_problem):
+    from clothreg.coarse.infer import SynorimRegistrar
+    from clothreg.coarse.synorim import Synorim
+
+    template, _, scans = tiny_problem
+    torch.manual_seed(0)
+    model = Synorim(_tiny_config(template.vertices))
+    points, normals = scans[2]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        alone = SynorimRegistrar(model, template.vertices, template.faces, passes=3,
+                                 iterations=2, workers=1)(points, normals)
+    finally:
+        torch.set_num_threads(threads)
+    two = SynorimRegistrar(model, template.vertices, template.faces, passes=3, iterations=2,
+                           workers=2)
+    # bit for bit, pass by pass in order, and torch's thread count left as it was
+    np.testing.assert_array_equal(two(points, normals), alone)
+    assert torch.get_num_threads() == threads
+    assert not np.array_equal(two(points, normals), two(*scans[5]))
+
+
+def test_map_on_threads_keeps_order_grad_mode_and_thread_count():
+    from clothreg.device import map_on_threads
+
+    threads = torch.get_num_threads()
+    seen = []
+
+    def probe(item: int) -> tuple[int, bool, int]:
+        seen.append(item)
+        return item * item, torch.is_grad_enabled(), torch.get_num_threads()
+
+    items = list(range(9))
+    with torch.no_grad():
+        results = map_on_threads(probe, items, workers=3)
+    assert [r[0] for r in results] == [i * i for i in items] and sorted(seen) == items
+    # each worker on one torch thread, under the caller's (thread-local) grad mode
+    assert all(not grad and count == 1 for _, grad, count in results)
+    assert torch.get_num_threads() == threads
+    assert map_on_threads(probe, items, workers=1) == [(i * i, True, threads) for i in items]
+
+
 def test_bootstrapped_pairs_keep_the_ground_truth(tiny_problem):
     from clothreg.coarse.synorim import Synorim
     from clothreg.coarse.train import bootstrapped, sample_pair

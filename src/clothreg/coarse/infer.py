@@ -17,6 +17,7 @@ import torch
 from clothreg.coarse.settings import InferSettings
 from clothreg.coarse.synorim import Encoded, Synorim, make_cloud
 from clothreg.coarse.train import check_scan
+from clothreg.device import map_on_threads
 from clothreg.metrics import area_weighted_vertex_normals
 
 
@@ -36,47 +37,62 @@ class SynorimRegistrar:
     warped to its targets), which the networks learn with ``bootstrap_prob`` > 0: a part
     moved far from the template (a sleeve overhead) is first moved partway, then,
     starting nearer, matched to where it is.
+
+    On the CPU the passes run ``workers`` at a time (default: torch's thread count when
+    called), each on one thread (:func:`clothreg.device.map_on_threads`): the targets are
+    those of one thread, whatever the count.
     """
 
     def __init__(self, model: Synorim, mean: np.ndarray, faces: np.ndarray, seed: int = 0,
-                 passes: int = 1, iterations: int = 1) -> None:
+                 passes: int = 1, iterations: int = 1, workers: int | None = None) -> None:
         self.model = model.eval()
         self.seed = seed
         self.faces = np.asarray(faces)
         self.iterations = max(1, iterations)
+        self.workers = workers
         self.mean = np.asarray(mean, dtype=np.float64)
         self.partitions = [template_chunks(len(mean), model.config.source_points, seed + p)
                            for p in range(max(1, passes))]
         self.mean_sources = self._encode_sources(self.mean)  # scan-independent: once
 
+    def _map(self, function: Callable, items: list) -> list:
+        """``function`` over the passes' items, without gradients, on the CPU's workers."""
+        def passes(item: object) -> object:
+            with torch.no_grad():
+                return function(item)
+
+        on_cpu = self.model.device.type == "cpu"
+        workers = (self.workers or torch.get_num_threads()) if on_cpu else 1
+        return map_on_threads(passes, items, workers)
+
+    def _encode(self, points: np.ndarray, normals: np.ndarray) -> Encoded:
+        return self.model.encode(make_cloud(points, normals, self.model.config,
+                                            self.model.device))
+
     def _encode_sources(self, vertices: np.ndarray) -> list[list[Encoded]]:
         normals = area_weighted_vertex_normals(vertices, self.faces)
-        with torch.no_grad():
-            return [[self.model.encode(make_cloud(vertices[idx], normals[idx],
-                                                  self.model.config, self.model.device))
-                     for idx in chunks]
-                    for chunks in self.partitions]
+        return self._map(lambda chunks: [self._encode(vertices[idx], normals[idx])
+                                         for idx in chunks], self.partitions)
 
     def _encode_scan(self, points: np.ndarray, normals: np.ndarray) -> list[Encoded]:
         """One random subset of ``target_points`` scan points per pass, encoded."""
-        config = self.model.config
         rng = np.random.default_rng(self.seed)
-        encoded = []
-        with torch.no_grad():
-            for _ in self.partitions:
-                pick = rng.choice(len(points), size=min(config.target_points, len(points)),
-                                  replace=False)
-                encoded.append(self.model.encode(make_cloud(points[pick], normals[pick],
-                                                            config, self.model.device)))
-        return encoded
+        size = min(self.model.config.target_points, len(points))
+        picks = [rng.choice(len(points), size=size, replace=False) for _ in self.partitions]
+        return self._map(lambda pick: self._encode(points[pick], normals[pick]), picks)
+
+    def _pass_targets(self, work: tuple[list[Encoded], Encoded]) -> list[np.ndarray]:
+        """One pass: the targets of each template chunk, registered to its scan subset."""
+        sources, scan = work
+        return [self.model.targets_mm(source, self.model.flow(source, scan)["final"])
+                for source in sources]
 
     def _register_from(self, sources: list[list[Encoded]], scan: list[Encoded]) -> np.ndarray:
+        passes = self._map(self._pass_targets, list(zip(sources, scan, strict=True)))
         targets = np.zeros_like(self.mean)
-        with torch.no_grad():
-            for chunks, encoded, target in zip(self.partitions, sources, scan, strict=True):
-                for idx, source in zip(chunks, encoded, strict=True):
-                    flow = self.model.flow(source, target)["final"]
-                    targets[idx] += self.model.targets_mm(source, flow)
+        for chunks, chunk_targets in zip(self.partitions, passes, strict=True):
+            for idx, chunk_target in zip(chunks, chunk_targets, strict=True):
+                targets[idx] += chunk_target
         return targets / len(self.partitions)
 
     def __call__(self, points: np.ndarray, normals: np.ndarray,

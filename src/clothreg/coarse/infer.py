@@ -56,14 +56,12 @@ class SynorimRegistrar:
         self.mean_sources = self._encode_sources(self.mean)  # scan-independent: once
 
     def _map(self, function: Callable, items: list) -> list:
-        """``function`` over the passes' items, without gradients, on the CPU's workers."""
-        def passes(item: object) -> object:
-            with torch.no_grad():
-                return function(item)
-
+        """``function`` over the passes' items, without gradients, on the CPU's workers
+        (which take the caller's grad mode)."""
         on_cpu = self.model.device.type == "cpu"
         workers = (self.workers or torch.get_num_threads()) if on_cpu else 1
-        return map_on_threads(passes, items, workers)
+        with torch.no_grad():
+            return map_on_threads(function, items, workers)
 
     def _encode(self, points: np.ndarray, normals: np.ndarray) -> Encoded:
         return self.model.encode(make_cloud(points, normals, self.model.config,

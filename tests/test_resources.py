@@ -10,6 +10,7 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -28,11 +29,14 @@ GPU_RULES = {"train_prior", "prior_quality", "error_floors", "scans", "register_
 
 
 def dry_run_gpus(config: str, gpus: int, *extra: str) -> dict[str, set[int]]:
-    """rule -> the `gpu` values its jobs ask for, in a dry run of `config`."""
+    """rule -> the `gpu` values its jobs ask for, in a dry run of `config` in an empty
+    working directory (a finished run in the checkout would plan no jobs)."""
     env = {**os.environ, "CLOTHREG_GPUS": str(gpus)}
-    done = subprocess.run(
-        [str(SNAKEMAKE), "-n", "--nolock", *extra, "--configfile", config],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    with tempfile.TemporaryDirectory() as workdir:
+        done = subprocess.run(
+            [str(SNAKEMAKE), "-s", str(REPO / "Snakefile"), "-d", workdir, "-n", "--nolock",
+             *extra, "--configfile", str(REPO / config)],
+            cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     asked: dict[str, set[int]] = {}
     rule = None

@@ -40,11 +40,12 @@ def test_lint_is_clean(name):
     assert "Congratulations" in result.stdout + result.stderr
 
 
-def test_smoke_config_schedules_every_study():
+def test_smoke_config_schedules_every_study(tmp_path):
     """`snakemake noise table3 seams prediction` builds its DAG at smoke scale; the noise
     study registers on the noisy scans, a config that names no rows says so."""
     result = snakemake("noise", "table3", "seams", "prediction", "-n", "--nolock",
-                       "--configfile", "config/smoke.yaml")
+                       "-d", str(tmp_path / "run"), "--configfile",
+                       str(REPO / "config/smoke.yaml"))
     out = result.stdout + result.stderr
     assert result.returncode == 0, out
     for study in ("noise", "table3", "seams", "prediction"):
@@ -53,7 +54,8 @@ def test_smoke_config_schedules_every_study():
     for study in ("prediction", "seams"):  # rendered beside the ground truth too
         assert f"output: results/smoke/figures/{study}_tshirt1_renders.png" in out
     assert "output: results/smoke/baselines/lap_reg/tshirt1/test_gaussian_2.npz" in out
-    demo = snakemake("seams", "-n", "--nolock", "--configfile", "config/config.yaml")
+    demo = snakemake("seams", "-n", "--nolock", "-d", str(tmp_path / "demo"), "--configfile",
+                     str(REPO / "config/config.yaml"))
     assert demo.returncode != 0
     assert "the seams target: this config names no rows (experiments/seams)" in \
         demo.stdout + demo.stderr

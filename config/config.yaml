@@ -81,11 +81,11 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
 registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
   frames_per_job: 32  # one shard per variant and garment (12 + 20 test frames)
   # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio, max_points
-  # precision, final_correspondence_every and huber_coarse_mm from the validation sweeps
-  # (docs/registration.md: benchmarks/results/tune_demo/)
+  # precision, final_correspondence_every, huber_coarse_mm and uncovered_weight from the
+  # validation sweeps (docs/registration.md: benchmarks/results/tune_demo/)
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 100, final_rho_ratio: 0.1,
              max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
-             huber_coarse_mm: 30.0}
+             huber_coarse_mm: 30.0, uncovered_weight: 10.0}
   variants:
     ours: {}
 evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
@@ -104,10 +104,14 @@ tune:  # `snakemake tune`: one setting at a time around `ours`, validation frame
     tau: [0, 10, 15, 25]
     huber_p2p_mm: [1.0, 5.0]
     max_step_rms: [0.1, 0.5]
+    uncovered_weight: [0.0, 3.0, 30.0]
   coarse_iterations: [1, 2, 3, 4]
 baselines:  # every Table-2 row; <= 6 min for both garments on 2 cores (docs/baselines.md)
   threads: 1
-  refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, huber_mm: 2.0, correspondence_every: 10, scan_points: 8192, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}
+  # uncovered_*: the registration's pull of unpicked vertices, each refinement's weight chosen
+  # on the validation frames as ours' was (benchmarks/results/tune_demo/round25.md)
+  refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, huber_mm: 2.0, correspondence_every: 10, scan_points: 8192, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3,
+           uncovered_lap: 3.0, uncovered_precond: 10.0, uncovered_arap: 1.0}
   pca: {variance: 0.95}
   vae: {channels: [16, 32, 64, 64], latent_channels: [8, 4], steps: 500, batch_size: 16, lr: 2.0e-3, kl_weight: 1.0e-3, checkpoint_every: 100, fit_iterations: 60, keypoint_iterations: 60, scan_points: 8192}
   coded: {latent: 256, encoder_width: 64, decoder_width: 128, input_points: 1024, decoder_vertices: 512, steps: 500, batch_size: 8, lr: 1.0e-3, checkpoint_every: 100, opt_iterations: 50, opt_points: 2048}

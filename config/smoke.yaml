@@ -66,7 +66,8 @@ synorim:  # tiny: a few dozen steps of 16-channel networks on 256-point subsets
   checkpoint_every: 50
 registration:  # tiny: 10 DDIM steps instead of the paper's 50
   frames_per_job: 16  # one shard per variant and garment (each job pays ~5 s of imports)
-  defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4, precision: bf16}
+  defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4, precision: bf16,
+             uncovered_weight: 10.0}  # the demo's pull of unpicked vertices (its code path)
   variants:
     ours: {}
     ours_tau0: {tau: 0}  # the tau ablation at 10 steps: 4 (ours), 0
@@ -93,7 +94,7 @@ experiments:  # every study on tshirt1 in the default target (CI runs the wiring
   in_all: true
 baselines:  # tiny: only lap_reg and pca are evaluated in the smoke run (seconds)
   threads: 1
-  refine: {iterations: 200, scan_points: 2048}
+  refine: {iterations: 200, scan_points: 2048, uncovered_lap: 3.0}
   pca: {variance: 0.95}
   vae: {channels: [8, 16, 32], latent_channels: [4], steps: 20, batch_size: 4, checkpoint_every: 10, fit_iterations: 10, keypoint_iterations: 10, scan_points: 2048}
   coded: {latent: 32, encoder_width: 16, decoder_width: 64, input_points: 256, steps: 20, batch_size: 4, checkpoint_every: 10, opt_iterations: 10, opt_points: 1024}

@@ -12,6 +12,7 @@ from conftest import deforming_sequence, grid_template
 from clothreg.baselines.refine import REFINEMENTS, Refiner, uniform_laplacian
 from clothreg.baselines.settings import BaselinesSettings, RefineSettings
 from clothreg.metrics import area_weighted_vertex_normals, frame_metrics
+from clothreg.neighbours import FixedPoints
 
 
 def _smoothed(vertices: np.ndarray, faces: np.ndarray, rounds: int = 20) -> np.ndarray:
@@ -48,6 +49,59 @@ def test_refinement_energy_falls_and_fits_the_scan(toy_case, method):
     after = frame_metrics(result, truth, template.faces)
     assert after["E_pt"] < before["E_pt"]
     assert after["E_v"] < before["E_v"]
+
+
+WEIGHT_KEY = {"lap_reg": "uncovered_lap", "lap_precond": "uncovered_precond",
+              "arap": "uncovered_arap"}
+
+
+@pytest.fixture(scope="module")
+def stray_case(toy_case):
+    """The wavy sheet's scan, and a start on the sheet whose last column hangs 30 mm
+    below it: the scan points above that column are nearer the next one (20 mm away), so
+    none picks it, and Eq. 7 alone gives it no pull."""
+    template, truth, points, normals, _ = toy_case
+    stray = template.vertices[:, 0] > np.quantile(template.vertices[:, 0], 0.9)
+    start = truth + np.array([0.0, 0.0, 2.0])
+    start[stray, 2] -= 30.0
+    return template, truth, points, normals, start, stray
+
+
+@pytest.mark.parametrize("method", REFINEMENTS)
+def test_uncovered_weight_adds_the_unpicked_vertices_plane_term(stray_case, method):
+    from clothreg.registration.guidance import huber, uncovered_plane_offsets
+
+    template, _, points, normals, start, stray = stray_case
+    unit = RefineSettings().unit_mm
+    v = torch.as_tensor(start / unit, dtype=torch.float32)
+    y = torch.as_tensor(points / unit, dtype=torch.float32)
+    n = torch.as_tensor(normals, dtype=torch.float32)
+    energies, terms = [], []
+    for weight in (0.0, 3.0):
+        refiner = Refiner(method, template.faces, template.vertices,
+                          RefineSettings(**{WEIGHT_KEY[method]: weight}))
+        state = {"scan": FixedPoints(y[None])} if weight else {}
+        refiner.update(v, y, state)
+        energies.append(refiner.energy(v, v, y, n, state, 2.0 / unit))
+        if weight:
+            offsets = uncovered_plane_offsets(v[None], y[None], n[None], state["nearest"][None],
+                                              state["nearest_point"])
+            assert bool((offsets[0, torch.as_tensor(stray)] != 0).any())
+            terms.append(weight * huber(offsets, 2.0 / unit).sum())
+    assert terms[0] > 0 and torch.allclose(energies[1] - energies[0], terms[0])
+
+
+@pytest.mark.parametrize("method", ["lap_reg", "lap_precond"])
+def test_uncovered_weight_brings_back_a_column_no_scan_point_picks(stray_case, method):
+    # (ARAP's rigidity alone brings this column back, so the toy cannot show the term there.)
+    template, truth, points, normals, start, stray = stray_case
+    gap = {}
+    for weight in (0.0, 10.0):
+        refiner = Refiner(method, template.faces, template.vertices,
+                          RefineSettings(**{WEIGHT_KEY[method]: weight}))
+        result, _ = refiner.refine(start, points, normals)
+        gap[weight] = np.abs(result[stray, 2] - truth[stray, 2]).mean()
+    assert gap[10.0] < 0.9 * gap[0.0]
 
 
 def test_precond_matrix_is_largesteps_formula():

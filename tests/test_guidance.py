@@ -16,6 +16,7 @@ from clothreg.registration.guidance import (
     coarse_targets,
     huber,
     sparse_keypoints,
+    uncovered_plane_offsets,
 )
 from clothreg.registration.sampler import GuidanceSettings, guided_sample, guided_step
 
@@ -89,6 +90,37 @@ def test_point_to_plane_ignores_sliding_but_not_offsets():
     assert torch.allclose(slid.distance(verts), torch.zeros(1))
     lifted = PointToPlane(verts + torch.tensor([0.0, 0.0, 1.0]), normals, delta=5.0)
     assert torch.allclose(lifted.distance(verts), torch.full((1,), 4 * 0.5))
+
+
+def _scan_and_a_stray_vertex():
+    """A flat scan at z = 0 over x in [0, 30]; vertices 0-3 lie on it, vertex 4 hangs
+    8 mm below the plane beyond the scan's end, so no scan point picks it."""
+    points = torch.zeros(1, 31, 3)
+    points[0, :, 0] = torch.arange(31.0)
+    normals = torch.tensor([[[0.0, 0.0, 1.0]]]).expand(1, 31, 3)
+    verts = torch.tensor([[[0.0, 0, 0], [10, 0, 0], [20, 0, 0], [30, 0, 0], [60, 0, -8]]])
+    return points, normals, verts
+
+
+def test_uncovered_offsets_are_the_plane_offsets_of_unpicked_vertices_only():
+    points, normals, verts = _scan_and_a_stray_vertex()
+    picked = PointToPlane(points, normals)
+    picked.distance(verts)
+    scan_of_vertex = ((verts[:, :, None] - points[:, None]) ** 2).sum(-1).argmin(-1)
+    offsets = uncovered_plane_offsets(verts, points, normals, picked._nearest, scan_of_vertex)
+    assert torch.equal(offsets, torch.tensor([[0.0, 0.0, 0.0, 0.0, -8.0]]))
+
+
+def test_uncovered_weight_pulls_an_unpicked_vertex_onto_the_scan_plane():
+    points, normals, verts = _scan_and_a_stray_vertex()
+    verts = verts.requires_grad_(True)
+    plain = PointToPlane(points, normals, delta=2.0).distance(verts)
+    (plain_grad,) = torch.autograd.grad(plain.sum(), verts)
+    assert torch.equal(plain_grad[0, 4], torch.zeros(3))  # Eq. 7 alone: no pull on it
+    pulled = PointToPlane(points, normals, delta=2.0, uncovered_weight=3.0).distance(verts)
+    assert torch.allclose(pulled - plain, torch.full((1,), 3.0 * 2.0 * (8.0 - 1.0)))  # δ 2
+    (grad,) = torch.autograd.grad(pulled.sum(), verts)
+    assert grad[0, 4, 2] < 0 and torch.equal(grad[0, :4], plain_grad[0, :4])
 
 
 def test_weighted_sum_composes_terms():

@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from clothreg.neighbours import chunked_knn, knn_indices, nearest_index
+from clothreg.neighbours import FixedPoints, chunked_knn, knn_indices, nearest_index
 
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
@@ -47,6 +47,16 @@ def test_knn_indices_are_the_kdtree_neighbours_with_or_without_a_batch(k):
     np.testing.assert_array_equal(nearest_index(torch.from_numpy(queries),
                                                 torch.from_numpy(points)).numpy(),
                                   expected[..., 0])
+
+
+def test_fixed_points_answer_as_a_fresh_search_for_every_query():
+    queries, points = (torch.from_numpy(a).float() for a in _clouds(4))
+    index = FixedPoints(points)
+    for shift in (0.0, 25.0):  # the queries move, the points stay
+        moved = queries + shift
+        found = index.nearest(moved)
+        assert found.dtype == torch.long and found.shape == (2, 700)
+        assert torch.equal(found, nearest_index(moved, points))
 
 
 def test_search_carries_no_gradient_and_refuses_bad_shapes():

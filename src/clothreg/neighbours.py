@@ -62,3 +62,24 @@ def _kdtree_knn(queries: torch.Tensor, points: torch.Tensor, k: int) -> torch.Te
     found = [cKDTree(pts).query(qs, k=k)[1].reshape(len(qs), k)
              for qs, pts in zip(q, p, strict=True)]
     return torch.from_numpy(np.stack(found).astype(np.int64)).reshape(*batch, -1, k)
+
+
+class FixedPoints:
+    """Nearest-point queries into points [B, N, 3] that stay fixed while the queries move
+    (a scan, searched by a template's vertices at every guidance step): on the CPU the
+    k-d trees are built once, not per query; elsewhere each query is :func:`chunked_knn`.
+    The answers are those of :func:`nearest_index` on the same points."""
+
+    def __init__(self, points: torch.Tensor) -> None:
+        self.points = points.detach()
+        self._trees = None
+        if self.points.device.type == "cpu":
+            self._trees = [cKDTree(p) for p in self.points.double().numpy()]
+
+    def nearest(self, queries: torch.Tensor) -> torch.Tensor:
+        """Index [B, Q] of each query's [B, Q, 3] nearest point."""
+        if self._trees is None:
+            return chunked_knn(queries, self.points, 1)[..., 0]
+        q = queries.detach().double().cpu().numpy()
+        found = [tree.query(qs, k=1)[1] for qs, tree in zip(q, self._trees, strict=True)]
+        return torch.from_numpy(np.stack(found).astype(np.int64))

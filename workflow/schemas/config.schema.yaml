@@ -922,6 +922,9 @@ properties:
           lambda_lap: {type: number, minimum: 0, default: 1000.0, description: "Laplacian regularisation weight (paper: 1e3)"}
           lambda_precond: {type: number, minimum: 0, default: 10.0, description: "lambda of (I + lambda L), Nicolet et al. 2021 Eq. 14 (paper: 10)"}
           lambda_arap: {type: number, minimum: 0, default: 1.0e-3, description: "ARAP regularisation weight (paper: 1e-3)"}
+          uncovered_lap: {type: number, minimum: 0, default: 0.0, description: "lap_reg's weight of the registration's pull on the vertices no scan point picks, towards their nearest scan point's tangent plane (0 = the paper's point-to-plane term alone)"}
+          uncovered_precond: {type: number, minimum: 0, default: 0.0, description: "the same weight for lap_precond"}
+          uncovered_arap: {type: number, minimum: 0, default: 0.0, description: "the same weight for arap"}
       pca:
         type: object
         description: PCA of per-vertex displacements from the mean shape
@@ -1106,6 +1109,13 @@ $defs:
       huber_p2p_mm:
         type: number
         exclusiveMinimum: 0
+      uncovered_weight:
+        type: number
+        minimum: 0
+        description: >-
+          weight of a pull on the vertices that are the nearest vertex of no scan point,
+          towards the tangent plane of their own nearest scan point, in the late stage and
+          the final repeats (0 = the paper's point-to-plane term alone)
       batch_frames:
         type: integer
         minimum: 1

@@ -41,8 +41,8 @@ import torch
 
 from clothreg.baselines.settings import RefineSettings
 from clothreg.errors import ConfigError
-from clothreg.neighbours import nearest_index
-from clothreg.registration.guidance import huber
+from clothreg.neighbours import FixedPoints, nearest_index
+from clothreg.registration.guidance import huber, uncovered_plane_offsets
 from clothreg.sparse import to_torch_csr
 
 if TYPE_CHECKING:
@@ -243,7 +243,8 @@ class Refiner:
                 return param
 
         energies: list[torch.Tensor] = []  # read once at the end: no sync per iteration
-        state: dict[str, torch.Tensor] = {}
+        uncovered = s.uncovered_weight(self.method)
+        state: dict[str, Any] = {"scan": FixedPoints(y[None])} if uncovered else {}
         for it in range(s.iterations + 1):
             v = vertices()
             if it % s.correspondence_every == 0:
@@ -259,19 +260,26 @@ class Refiner:
             result = vertices().cpu().numpy().astype(np.float64) * unit
         return result.astype(np.float32), torch.stack(energies).tolist()
 
-    def update(self, v: torch.Tensor, points: torch.Tensor, state: dict[str, torch.Tensor]) -> None:
+    def update(self, v: torch.Tensor, points: torch.Tensor, state: dict[str, Any]) -> None:
         """The discrete parts held fixed between updates: nearest vertices, ARAP rotations."""
         state["nearest"] = nearest_index(points, v)
+        if "scan" in state:
+            state["nearest_point"] = state["scan"].nearest(v[None])
         if self.method == "arap":
             i, j, w = self._edges
             state["rotated_rest"] = rotated_rest_edges(
                 self._rest, best_rotations(v, self._rest, i, j, w), i, j)
 
     def energy(self, v: torch.Tensor, v0: torch.Tensor, points: torch.Tensor,
-               normals: torch.Tensor, state: dict[str, torch.Tensor],
+               normals: torch.Tensor, state: dict[str, Any],
                delta: float) -> torch.Tensor:
         """The refinement's total energy at vertices ``v`` (optimisation units)."""
         data = point_to_plane_energy(v, points, normals, state["nearest"], delta)
+        if "scan" in state:
+            uncovered = uncovered_plane_offsets(v[None], points[None], normals[None],
+                                                state["nearest"][None], state["nearest_point"])
+            weight = self.settings.uncovered_weight(self.method)
+            data = data + weight * huber(uncovered, delta).sum()
         if self.method == "lap_reg":
             diff = _SymmetricApply.apply(v - v0, self._laplacian)
             return data + self.settings.lambda_lap * (diff * diff).sum(-1).mean()

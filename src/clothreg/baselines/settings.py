@@ -23,7 +23,8 @@ class RefineSettings(Settings):
         "unit_mm": Range(exclusive_minimum=0), "huber_mm": Range(exclusive_minimum=0),
         "correspondence_every": Range(minimum=1), "scan_points": Range(minimum=0),
         "lambda_lap": Range(minimum=0), "lambda_precond": Range(minimum=0),
-        "lambda_arap": Range(minimum=0),
+        "lambda_arap": Range(minimum=0), "uncovered_lap": Range(minimum=0),
+        "uncovered_precond": Range(minimum=0), "uncovered_arap": Range(minimum=0),
     }
 
     iterations: int = 200
@@ -35,6 +36,16 @@ class RefineSettings(Settings):
     lambda_lap: float = 1e3
     lambda_precond: float = 10.0
     lambda_arap: float = 1e-3
+    # Each refinement's weight of the registration's pull on the vertices no scan point
+    # picks (registration.guidance.uncovered_plane_offsets); 0: the paper's data term.
+    uncovered_lap: float = 0.0
+    uncovered_precond: float = 0.0
+    uncovered_arap: float = 0.0
+
+    def uncovered_weight(self, method: str) -> float:
+        """The uncovered-vertex weight of refinement ``method`` (lap_reg, lap_precond, arap)."""
+        return {"lap_reg": self.uncovered_lap, "lap_precond": self.uncovered_precond,
+                "arap": self.uncovered_arap}[method]
 
 
 @dataclass(frozen=True)

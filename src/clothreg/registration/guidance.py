@@ -14,7 +14,7 @@ from typing import Protocol
 import torch
 import torch.nn.functional as F
 
-from clothreg.neighbours import nearest_index
+from clothreg.neighbours import FixedPoints, nearest_index
 
 
 class GuidanceTerm(Protocol):
@@ -68,22 +68,46 @@ def nearest_vertices(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tens
     return nearest_index(points, vertices)
 
 
+def uncovered_plane_offsets(vertices: torch.Tensor, points: torch.Tensor,
+                            normals: torch.Tensor, nearest_vertex: torch.Tensor,
+                            nearest_point: torch.Tensor) -> torch.Tensor:
+    """[B, V]: each vertex's offset (v − y_{M(v)})ᵀ n_{y_{M(v)}} from the tangent plane of
+    its nearest scan point M(v), and 0 for the vertices that are the nearest vertex
+    (``nearest_vertex`` [B, P]) of some scan point. ``nearest_point`` [B, V]: M.
+
+    Eq. 7 sums over scan points, so a vertex no scan point picks gets no pull at all: where
+    the prior has put a part away from the scan (a skirt's extrapolation frames), nothing
+    brings it back. This term pulls only those vertices; the picked ones keep Eq. 7 alone.
+    """
+    index = nearest_point[..., None].expand(-1, -1, 3)
+    offsets = ((vertices - torch.gather(points, 1, index))
+               * torch.gather(normals, 1, index)).sum(-1)
+    covered = torch.zeros(offsets.shape, dtype=torch.bool, device=offsets.device)
+    covered.scatter_(1, nearest_vertex, True)
+    return offsets * (~covered)
+
+
 @dataclass
 class PointToPlane:
-    """Σ_i ϱ((y_i − N(V̂, y_i))ᵀ n_{y_i}) over the scan points (N = nearest vertex).
+    """Σ_i ϱ((y_i − N(V̂, y_i))ᵀ n_{y_i}) over the scan points (N = nearest vertex), plus
+    ``uncovered_weight`` × Σ_v ϱ of :func:`uncovered_plane_offsets` (0: the paper's Eq. 7).
 
     ``points``/``normals`` [B, P, 3]. The nearest-vertex assignment is not differentiated
     (as in ICP); the gradient flows through the positions of the chosen vertices. It is
     recomputed every ``correspondence_every`` calls (1 = every call): where the vertices
     barely move between calls, as in the final repeats, the search is most of a step's
-    cost and its answer hardly changes.
+    cost and its answer hardly changes. The vertices' nearest scan points follow the same
+    cadence.
     """
 
     points: torch.Tensor
     normals: torch.Tensor
     delta: float = 2.0
     correspondence_every: int = 1
+    uncovered_weight: float = 0.0
     _nearest: torch.Tensor | None = field(default=None, init=False, repr=False)
+    _nearest_point: torch.Tensor | None = field(default=None, init=False, repr=False)
+    _scan: FixedPoints | None = field(default=None, init=False, repr=False)
     _calls: int = field(default=0, init=False, repr=False)
 
     def distance(self, vertices: torch.Tensor) -> torch.Tensor:
@@ -91,10 +115,22 @@ class PointToPlane:
         normals = self.normals.to(vertices)
         if self._nearest is None or self._calls % self.correspondence_every == 0:
             self._nearest = nearest_vertices(points, vertices)
+            if self.uncovered_weight > 0:
+                self._nearest_point = self._scan_points(points).nearest(vertices)
         self._calls += 1
         matched = torch.gather(vertices, 1, self._nearest[..., None].expand(-1, -1, 3))
         offsets = ((points - matched) * normals).sum(-1)
-        return huber(offsets, self.delta).sum(-1)
+        distance = huber(offsets, self.delta).sum(-1)
+        if self.uncovered_weight > 0:
+            uncovered = uncovered_plane_offsets(vertices, points, normals, self._nearest,
+                                                self._nearest_point)
+            distance = distance + self.uncovered_weight * huber(uncovered, self.delta).sum(-1)
+        return distance
+
+    def _scan_points(self, points: torch.Tensor) -> FixedPoints:
+        if self._scan is None:  # the scan does not move: its search structure is built once
+            self._scan = FixedPoints(points)
+        return self._scan
 
 
 @dataclass

@@ -53,9 +53,11 @@ def schedule(batch: list[torch.Tensor], settings: RegistrationSettings,
     early: GuidanceTerm = VertexTargets(targets, settings.huber_coarse_mm, indices)
     if targets_throughout:
         return MultiStageSchedule(early=early, late=early, tau=0, final=early)
-    late = PointToPlane(points, normals, delta=settings.huber_p2p_mm)
+    late = PointToPlane(points, normals, delta=settings.huber_p2p_mm,
+                        uncovered_weight=settings.uncovered_weight)
     final = PointToPlane(points, normals, delta=settings.huber_p2p_mm,
-                         correspondence_every=settings.final_correspondence_every)
+                         correspondence_every=settings.final_correspondence_every,
+                         uncovered_weight=settings.uncovered_weight)
     return MultiStageSchedule(early=early, late=late, tau=settings.tau, final=final)
 
 

@@ -26,6 +26,7 @@ RANGES = {
     "final_correspondence_every": Range(minimum=1),
     "huber_coarse_mm": Range(exclusive_minimum=0),
     "huber_p2p_mm": Range(exclusive_minimum=0),
+    "uncovered_weight": Range(minimum=0),
     "batch_frames": Range(minimum=1),
     "max_points": Range(minimum=100),
     "samples": Range(minimum=1),
@@ -58,6 +59,7 @@ class RegistrationSettings(Settings):
     final_correspondence_every: int = 1  # their nearest-vertex search every n-th repeat
     huber_coarse_mm: float = 10.0
     huber_p2p_mm: float = 2.0
+    uncovered_weight: float = 0.0  # pull of the vertices no scan point picks (0: Eq. 7 alone)
     batch_frames: int = 4  # frames per network pass
     max_points: int = 8192  # scan points used by point-to-plane guidance (a seeded subset)
     samples: int = 1  # guided samples per frame, each from its own x_T, averaged (1: paper)

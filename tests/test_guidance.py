@@ -315,9 +315,11 @@ def test_stitching_can_be_switched_off():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_point_to_plane_on_cuda_is_the_cpu_term():
+@pytest.mark.parametrize("uncovered_weight", [0.0, 10.0])
+def test_point_to_plane_on_cuda_is_the_cpu_term(uncovered_weight):
     points, normals = torch.randn(2, 400, 3) * 50.0, torch.randn(2, 400, 3)
     vertices = torch.randn(2, 150, 3) * 50.0
-    on_cpu = PointToPlane(points, normals).distance(vertices)
-    on_cuda = PointToPlane(points.cuda(), normals.cuda()).distance(vertices.cuda())
+    on_cpu = PointToPlane(points, normals, uncovered_weight=uncovered_weight).distance(vertices)
+    on_cuda = PointToPlane(points.cuda(), normals.cuda(),
+                           uncovered_weight=uncovered_weight).distance(vertices.cuda())
     torch.testing.assert_close(on_cuda.cpu(), on_cpu)

@@ -243,8 +243,9 @@ class Refiner:
                 return param
 
         energies: list[torch.Tensor] = []  # read once at the end: no sync per iteration
-        uncovered = s.uncovered_weight(self.method)
-        state: dict[str, Any] = {"scan": FixedPoints(y[None])} if uncovered else {}
+        # The unpicked vertices' term searches the scan, which does not move: one tree.
+        state: dict[str, Any] = {"scan": FixedPoints(y[None])} if s.uncovered_weight(
+            self.method) else {}
         for it in range(s.iterations + 1):
             v = vertices()
             if it % s.correspondence_every == 0:

@@ -106,11 +106,11 @@ registration:  # the paper's sampler (S = 50); tau and rho chosen on this garmen
   # final_correspondence_every from the demo's validation sweeps (docs/registration.md).
   # tau, rho, final_repeats and huber_coarse_mm from this garment's own validation frames,
   # with the prior and SyNoRiM above: tau 20 (the paper's), rho 0.15 (round 2), 40 final
-  # repeats and a 3 mm coarse Huber width (round 3); the curves in docs/real-data.md,
-  # "Choosing the settings"
+  # repeats and a 3 mm coarse Huber width (round 3), uncovered_weight 30 (round 5); the
+  # curves in docs/real-data.md, "Choosing the settings"
   defaults: {sample_steps: 50, tau: 20, rho: 0.15, final_repeats: 40, final_rho_ratio: 0.1,
              max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
-             huber_coarse_mm: 3.0}
+             huber_coarse_mm: 3.0, uncovered_weight: 30.0}
   variants:
     ours: {}
 evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
@@ -131,10 +131,15 @@ tune:  # `snakemake tune`: one setting at a time around `ours`, validation frame
     huber_coarse_mm: [10.0, 30.0]
     max_step_rms: [0.5]
     samples: [2]
+    uncovered_weight: [0.0, 10.0]
   coarse_iterations: [1, 2, 3, 4]
 baselines:  # every Table-2 row; <= 6 min for both garments on 2 cores (docs/baselines.md)
   threads: 1
-  refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, huber_mm: 2.0, correspondence_every: 10, scan_points: 8192, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3}
+  # uncovered_*: each refinement's weight of the registration's pull on the vertices no scan
+  # point picks, chosen on this garment's validation frames as ours' was (round 5,
+  # benchmarks/results/tune_real_tshirt/round5.md; ARAP: 0, every weight was worse)
+  refine: {iterations: 200, lr: 1.0e-3, unit_mm: 1000.0, huber_mm: 2.0, correspondence_every: 10, scan_points: 8192, lambda_lap: 1000.0, lambda_precond: 10.0, lambda_arap: 1.0e-3,
+           uncovered_lap: 100.0, uncovered_precond: 30.0, uncovered_arap: 0.0}
   pca: {variance: 0.95}
   vae: {channels: [16, 32, 64, 64], latent_channels: [8, 4], steps: 500, batch_size: 16, lr: 2.0e-3, kl_weight: 1.0e-3, checkpoint_every: 100, fit_iterations: 60, keypoint_iterations: 60, scan_points: 8192}
   coded: {latent: 256, encoder_width: 64, decoder_width: 128, input_points: 1024, decoder_vertices: 512, steps: 500, batch_size: 8, lr: 1.0e-3, checkpoint_every: 100, opt_iterations: 50, opt_points: 2048}

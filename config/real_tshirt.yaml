@@ -97,6 +97,7 @@ synorim:  # SyNoRiM coarse registration: ~8.5 min training, ~1.5 s/frame here
   descriptor_steps: 8000  # the descriptors' matches limit the extrapolation sets
   basis_steps: 4800  # half of them restarted from the model's own result (bootstrap_prob)
   gt_align_prob: 0.3
+  articulate_prob: 0.0  # no articulation augmentation: chosen on this garment's validation frames (round 6, docs/real-data.md: 0.5 -> 16.27, 0 -> 15.35 mm)
   checkpoint_every: 100
   test_passes: 16  # averaged random scan subsets; chosen on validation (docs/coarse.md: 4 -> 16.81, 8 -> 16.44, 16 -> 16.26 mm)
   test_iterations: 2  # the demo's choice; on this garment's validation frames too (docs/real-data.md)

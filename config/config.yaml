@@ -81,11 +81,12 @@ synorim:  # SyNoRiM coarse registration: <= 6 min training per garment, <= 2 s/f
 registration:  # the paper's sampler (S = 50, tau = 20); the tau ablation (Table 3) is in config/full.yaml
   frames_per_job: 32  # one shard per variant and garment (12 + 20 test frames)
   # S = 50 and tau = 20 are the paper's; rho, final_repeats, final_rho_ratio, max_points
-  # precision, final_correspondence_every, huber_coarse_mm and uncovered_weight from the
-  # validation sweeps (docs/registration.md: benchmarks/results/tune_demo/)
+  # precision, final_correspondence_every, huber_coarse_mm, uncovered_weight and
+  # unpicked_anchor_weight from the validation sweeps (docs/registration.md:
+  # benchmarks/results/tune_demo/)
   defaults: {sample_steps: 50, tau: 20, rho: 0.3, final_repeats: 100, final_rho_ratio: 0.1,
              max_points: 24000, batch_frames: 8, precision: bf16, final_correspondence_every: 5,
-             huber_coarse_mm: 30.0, uncovered_weight: 10.0}
+             huber_coarse_mm: 30.0, uncovered_weight: 10.0, unpicked_anchor_weight: 3.0}
   variants:
     ours: {}
 evaluation:  # every row of the paper's Table 2, plus the mean shape and ICP as references
@@ -105,6 +106,7 @@ tune:  # `snakemake tune`: one setting at a time around `ours`, validation frame
     huber_p2p_mm: [1.0, 5.0]
     max_step_rms: [0.1, 0.5]
     uncovered_weight: [0.0, 3.0, 30.0]
+    unpicked_anchor_weight: [0.0, 0.3, 1.0]
   coarse_iterations: [1, 2, 3, 4]
 baselines:  # every Table-2 row; <= 6 min for both garments on 2 cores (docs/baselines.md)
   threads: 1

@@ -86,7 +86,7 @@ scans:
   quality_every: 10
   rig: {side_cameras: 6, top_cameras: 1, distance_mm: 1500.0, width: 256, height: 256, fx: 300.0, fy: 300.0, up_axis: auto}
   noise: {gaussian: [2.0], laplace: [], reestimate_normals: true}  # the smoke run's: `snakemake noise`
-synorim:  # SyNoRiM coarse registration: ~8.5 min training, ~1.5 s/frame here
+synorim:  # SyNoRiM coarse registration: 7.5-8.5 min training (measured twice), ~1.5 s/frame here
   threads: 1
   n_basis: 24
   width: 48

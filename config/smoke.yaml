@@ -67,7 +67,7 @@ synorim:  # tiny: a few dozen steps of 16-channel networks on 256-point subsets
 registration:  # tiny: 10 DDIM steps instead of the paper's 50
   frames_per_job: 16  # one shard per variant and garment (each job pays ~5 s of imports)
   defaults: {sample_steps: 10, tau: 4, final_repeats: 2, batch_frames: 4, precision: bf16,
-             uncovered_weight: 10.0}  # the demo's pull of unpicked vertices (its code path)
+             uncovered_weight: 10.0, unpicked_anchor_weight: 3.0}  # the demo's unpicked-vertex terms
   variants:
     ours: {}
     ours_tau0: {tau: 0}  # the tau ablation at 10 steps: 4 (ours), 0

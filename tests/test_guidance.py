@@ -11,6 +11,7 @@ from clothreg.prior.schedule import alpha_bar_at, alphas_cumprod, ddim_timesteps
 from clothreg.registration.guidance import (
     MultiStageSchedule,
     PointToPlane,
+    UnpickedTargets,
     VertexTargets,
     WeightedSum,
     coarse_targets,
@@ -121,6 +122,33 @@ def test_uncovered_weight_pulls_an_unpicked_vertex_onto_the_scan_plane():
     assert torch.allclose(pulled - plain, torch.full((1,), 3.0 * 2.0 * (8.0 - 1.0)))  # δ 2
     (grad,) = torch.autograd.grad(pulled.sum(), verts)
     assert grad[0, 4, 2] < 0 and torch.equal(grad[0, :4], plain_grad[0, :4])
+
+
+def test_unpicked_targets_pull_only_the_vertices_no_scan_point_picks():
+    points, normals, verts = _scan_and_a_stray_vertex()
+    targets = verts + torch.tensor([0.0, 5.0, 0.0])  # every vertex 5 mm off its target
+    scan = PointToPlane(points, normals, delta=2.0)
+    verts = verts.requires_grad_(True)
+    total = WeightedSum([scan, UnpickedTargets(targets, scan, delta=30.0)], [1.0, 0.5])
+    distance = total.distance(verts)
+    assert torch.allclose(distance - scan.distance(verts), torch.full((1,), 0.5 * 12.5))
+    (grad,) = torch.autograd.grad(distance.sum(), verts)
+    assert grad[0, 4, 1] < 0  # the unpicked vertex is pulled towards +y, its target
+    assert torch.equal(grad[0, :4, 1], torch.zeros(4))  # the picked ones are not
+
+
+def test_unpicked_targets_read_the_scan_terms_assignment_of_the_same_step():
+    points, normals, verts = _scan_and_a_stray_vertex()
+    scan = PointToPlane(points, normals)
+    anchor = UnpickedTargets(verts + 1.0, scan)
+    with pytest.raises(RuntimeError, match="distance"):
+        anchor.distance(verts)
+    scan.distance(verts)
+    moved = verts.clone()
+    moved[0, 4] = points[0, 25]  # now the nearest vertex of scan points 23-27
+    scan.distance(moved)
+    assert torch.equal(scan.picked(5), torch.ones(1, 5, dtype=torch.bool))
+    assert torch.equal(anchor.distance(moved), torch.zeros(1))
 
 
 def test_weighted_sum_composes_terms():

@@ -1116,6 +1116,13 @@ $defs:
           weight of a pull on the vertices that are the nearest vertex of no scan point,
           towards the tangent plane of their own nearest scan point, in the late stage and
           the final repeats (0 = the paper's point-to-plane term alone)
+      unpicked_anchor_weight:
+        type: number
+        minimum: 0
+        description: >-
+          weight of a pull of the same unpicked vertices towards the early stage's targets
+          (SyNoRiM's), Huber width huber_coarse_mm, in the late stage and the final repeats
+          (0 = none, the paper)
       batch_frames:
         type: integer
         minimum: 1

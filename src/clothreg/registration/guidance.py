@@ -82,9 +82,15 @@ def uncovered_plane_offsets(vertices: torch.Tensor, points: torch.Tensor,
     index = nearest_point[..., None].expand(-1, -1, 3)
     offsets = ((vertices - torch.gather(points, 1, index))
                * torch.gather(normals, 1, index)).sum(-1)
-    covered = torch.zeros(offsets.shape, dtype=torch.bool, device=offsets.device)
-    covered.scatter_(1, nearest_vertex, True)
-    return offsets * (~covered)
+    return offsets * ~picked_vertices(nearest_vertex, vertices.shape[1])
+
+
+def picked_vertices(nearest_vertex: torch.Tensor, vertex_count: int) -> torch.Tensor:
+    """[B, V] bool: the vertices that are the nearest vertex (``nearest_vertex`` [B, P]) of
+    some scan point."""
+    picked = torch.zeros((nearest_vertex.shape[0], vertex_count), dtype=torch.bool,
+                         device=nearest_vertex.device)
+    return picked.scatter_(1, nearest_vertex, True)
 
 
 @dataclass
@@ -127,10 +133,36 @@ class PointToPlane:
             distance = distance + self.uncovered_weight * huber(uncovered, self.delta).sum(-1)
         return distance
 
+    def picked(self, vertex_count: int) -> torch.Tensor:
+        """[B, V] bool: the vertices that are the nearest vertex of some scan point in the
+        assignment of the last :meth:`distance` call."""
+        if self._nearest is None:
+            raise RuntimeError("PointToPlane.picked: call distance() first")
+        return picked_vertices(self._nearest, vertex_count)
+
     def _scan_points(self, points: torch.Tensor) -> FixedPoints:
         if self._scan is None:  # the scan does not move: its search structure is built once
             self._scan = FixedPoints(points)
         return self._scan
+
+
+@dataclass
+class UnpickedTargets:
+    """Σ_v ϱ(‖ṽ_v − v̂_v‖) over the vertices that ``scan_term`` left unpicked: the coarse
+    targets hold the parts the scan does not reach, as a refinement's regulariser does.
+
+    Put it after ``scan_term`` in a :class:`WeightedSum`, which evaluates its terms in
+    order, so that it reads the assignment of the same step.
+    """
+
+    targets: torch.Tensor
+    scan_term: PointToPlane
+    delta: float = 30.0
+
+    def distance(self, vertices: torch.Tensor) -> torch.Tensor:
+        unpicked = ~self.scan_term.picked(vertices.shape[1])
+        offsets = _safe_norm(self.targets.to(vertices) - vertices)
+        return (huber(offsets, self.delta) * unpicked).sum(-1)
 
 
 @dataclass

@@ -15,7 +15,9 @@ from clothreg.registration.guidance import (
     GuidanceTerm,
     MultiStageSchedule,
     PointToPlane,
+    UnpickedTargets,
     VertexTargets,
+    WeightedSum,
 )
 from clothreg.registration.sampler import guided_sample
 from clothreg.registration.settings import RegistrationSettings
@@ -58,6 +60,10 @@ def schedule(batch: list[torch.Tensor], settings: RegistrationSettings,
     final = PointToPlane(points, normals, delta=settings.huber_p2p_mm,
                          correspondence_every=settings.final_correspondence_every,
                          uncovered_weight=settings.uncovered_weight)
+    if settings.unpicked_anchor_weight > 0:
+        late, final = (WeightedSum([term, UnpickedTargets(targets, term, settings.huber_coarse_mm)],
+                                   [1.0, settings.unpicked_anchor_weight])
+                       for term in (late, final))
     return MultiStageSchedule(early=early, late=late, tau=settings.tau, final=final)
 
 

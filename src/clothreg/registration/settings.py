@@ -27,6 +27,7 @@ RANGES = {
     "huber_coarse_mm": Range(exclusive_minimum=0),
     "huber_p2p_mm": Range(exclusive_minimum=0),
     "uncovered_weight": Range(minimum=0),
+    "unpicked_anchor_weight": Range(minimum=0),
     "batch_frames": Range(minimum=1),
     "max_points": Range(minimum=100),
     "samples": Range(minimum=1),
@@ -60,6 +61,7 @@ class RegistrationSettings(Settings):
     huber_coarse_mm: float = 10.0
     huber_p2p_mm: float = 2.0
     uncovered_weight: float = 0.0  # pull of the vertices no scan point picks (0: Eq. 7 alone)
+    unpicked_anchor_weight: float = 0.0  # their pull to the early targets (0: none)
     batch_frames: int = 4  # frames per network pass
     max_points: int = 8192  # scan points used by point-to-plane guidance (a seeded subset)
     samples: int = 1  # guided samples per frame, each from its own x_T, averaged (1: paper)

@@ -129,7 +129,8 @@ def test_unpicked_targets_pull_only_the_vertices_no_scan_point_picks():
     targets = verts + torch.tensor([0.0, 5.0, 0.0])  # every vertex 5 mm off its target
     scan = PointToPlane(points, normals, delta=2.0)
     verts = verts.requires_grad_(True)
-    total = WeightedSum([scan, UnpickedTargets(targets, scan, delta=30.0)], [1.0, 0.5])
+    total = WeightedSum([scan, UnpickedTargets(VertexTargets(targets, 30.0), scan)],
+                        [1.0, 0.5])
     distance = total.distance(verts)
     assert torch.allclose(distance - scan.distance(verts), torch.full((1,), 0.5 * 12.5))
     (grad,) = torch.autograd.grad(distance.sum(), verts)
@@ -140,7 +141,7 @@ def test_unpicked_targets_pull_only_the_vertices_no_scan_point_picks():
 def test_unpicked_targets_read_the_scan_terms_assignment_of_the_same_step():
     points, normals, verts = _scan_and_a_stray_vertex()
     scan = PointToPlane(points, normals)
-    anchor = UnpickedTargets(verts + 1.0, scan)
+    anchor = UnpickedTargets(VertexTargets(verts + 1.0), scan)
     with pytest.raises(RuntimeError, match="distance"):
         anchor.distance(verts)
     scan.distance(verts)
@@ -149,6 +150,16 @@ def test_unpicked_targets_read_the_scan_terms_assignment_of_the_same_step():
     scan.distance(moved)
     assert torch.equal(scan.picked(5), torch.ones(1, 5, dtype=torch.bool))
     assert torch.equal(anchor.distance(moved), torch.zeros(1))
+
+
+def test_unpicked_targets_of_sparse_keypoints_pull_their_own_unpicked_vertex():
+    points, normals, verts = _scan_and_a_stray_vertex()
+    scan = PointToPlane(points, normals)
+    scan.distance(verts)
+    keypoints = torch.tensor([1, 4])  # one picked vertex, and the stray one
+    anchor = UnpickedTargets(sparse_keypoints(verts[:, keypoints] + 1.0, keypoints), scan)
+    dense = UnpickedTargets(VertexTargets(verts + 1.0), scan)
+    assert torch.allclose(anchor.distance(verts), dense.distance(verts))
 
 
 def test_weighted_sum_composes_terms():

@@ -46,10 +46,13 @@ class VertexTargets:
     indices: torch.Tensor | None = None
 
     def distance(self, vertices: torch.Tensor) -> torch.Tensor:
+        return self.per_target(vertices).sum(-1)
+
+    def per_target(self, vertices: torch.Tensor) -> torch.Tensor:
+        """[B, K]: ϱ(‖ṽ_k − v̂_k‖) of each target."""
         if self.indices is not None:
             vertices = vertices[:, self.indices]
-        targets = self.targets.to(vertices)
-        return huber(_safe_norm(targets - vertices), self.delta).sum(-1)
+        return huber(_safe_norm(self.targets.to(vertices) - vertices), self.delta)
 
 
 def coarse_targets(targets: torch.Tensor, delta: float = 10.0) -> VertexTargets:
@@ -148,21 +151,22 @@ class PointToPlane:
 
 @dataclass
 class UnpickedTargets:
-    """Σ_v ϱ(‖ṽ_v − v̂_v‖) over the vertices that ``scan_term`` left unpicked: the coarse
-    targets hold the parts the scan does not reach, as a refinement's regulariser does.
+    """``targets``' terms summed over the vertices that ``scan_term`` left unpicked only: the
+    early stage's targets hold the parts the scan does not reach, as a refinement's
+    regulariser does.
 
     Put it after ``scan_term`` in a :class:`WeightedSum`, which evaluates its terms in
     order, so that it reads the assignment of the same step.
     """
 
-    targets: torch.Tensor
+    targets: VertexTargets
     scan_term: PointToPlane
-    delta: float = 30.0
 
     def distance(self, vertices: torch.Tensor) -> torch.Tensor:
         unpicked = ~self.scan_term.picked(vertices.shape[1])
-        offsets = _safe_norm(self.targets.to(vertices) - vertices)
-        return (huber(offsets, self.delta) * unpicked).sum(-1)
+        if self.targets.indices is not None:  # sparse keypoints: their own vertices
+            unpicked = unpicked[:, self.targets.indices]
+        return (self.targets.per_target(vertices) * unpicked).sum(-1)
 
 
 @dataclass

@@ -61,7 +61,7 @@ def schedule(batch: list[torch.Tensor], settings: RegistrationSettings,
                          correspondence_every=settings.final_correspondence_every,
                          uncovered_weight=settings.uncovered_weight)
     if settings.unpicked_anchor_weight > 0:
-        late, final = (WeightedSum([term, UnpickedTargets(targets, term, settings.huber_coarse_mm)],
+        late, final = (WeightedSum([term, UnpickedTargets(early, term)],
                                    [1.0, settings.unpicked_anchor_weight])
                        for term in (late, final))
     return MultiStageSchedule(early=early, late=late, tau=settings.tau, final=final)
